@@ -1,0 +1,32 @@
+"""phantom_jax: ray / thick-curve intersection in JAX.
+
+The phantom intersector of Reshetov and Luebke (HPG 2018), an exact swept-circle oracle, and
+the baselines the paper compares against, on the same inputs, vectorised and differentiable.
+"""
+
+from ._types import RESULTS, Curves, Hit, Rays
+from ._base import AbstractMethod, available_methods
+from ._phantom import Phantom
+from ._exact import Exact
+from ._cpa import CPA
+from ._linearized import Linearized
+from ._cylinders import Cylinders
+from ._api import intersect, intersect_pairwise
+
+__all__ = [
+    "RESULTS",
+    "Curves",
+    "Hit",
+    "Rays",
+    "AbstractMethod",
+    "available_methods",
+    "Phantom",
+    "Exact",
+    "CPA",
+    "Linearized",
+    "Cylinders",
+    "intersect",
+    "intersect_pairwise",
+]
+
+__version__ = "0.1.0"

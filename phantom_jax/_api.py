@@ -1,0 +1,130 @@
+"""`intersect` and `intersect_pairwise`: validation, broadcasting and batching.
+
+Batching is vmap over a flattened batch of (ray, curve) pairs, optionally in chunks
+(`lax.map(..., batch_size=chunk_size)`) to bound memory. Every pair is checked first
+(`_geometry.check_pair`); a bad pair gets its result code and `hit=False`, and runs the
+kernel on a benign stand-in so that it costs no more than a clean miss.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _geometry as geo
+from ._base import AbstractMethod, resolve_method
+from ._types import Curves, Hit, Rays
+
+
+def _guarded_kernel(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> Hit:
+    code = geo.check_pair(o, d, tmin, tmax, points, radii)
+    bad = code != 0
+    args = geo.sanitize_pair(bad, o, d, tmin, tmax, points, radii)
+    h = method.kernel(*args)
+    dtype = points.dtype
+    return Hit(
+        hit=h.hit & ~bad,
+        s=jnp.where(bad, jnp.asarray(jnp.inf, dtype), h.s),
+        t=jnp.where(bad, 0, h.t).astype(dtype),
+        point=jnp.where(bad, 0, h.point).astype(dtype),
+        normal=jnp.where(bad, 0, h.normal).astype(dtype),
+        iterations=h.iterations,
+        result=jnp.where(bad, code, h.result).astype(jnp.int32),
+        phantom_steps=h.phantom_steps,
+        endpoint=jnp.where(bad, -1, h.endpoint),
+        piece=jnp.where(bad, -1, h.piece),
+    )
+
+
+@eqx.filter_jit
+def _intersect_flat(method, o, d, tmin, tmax, points, radii, chunk_size):
+    f = lambda args: _guarded_kernel(method, *args)
+    args = (o, d, tmin, tmax, points, radii)
+    if chunk_size is None or chunk_size >= o.shape[0]:
+        return jax.vmap(f)(args)
+    return jax.lax.map(f, args, batch_size=chunk_size)
+
+
+def _empty_hit(batch, dtype) -> Hit:
+    z = lambda *s: jnp.zeros(batch + s, dtype)
+    i = lambda: jnp.zeros(batch, jnp.int32)
+    return Hit(
+        hit=jnp.zeros(batch, bool), s=jnp.full(batch, jnp.inf, dtype), t=z(), point=z(3),
+        normal=z(3), iterations=i(), result=i(), phantom_steps=i(), endpoint=i() - 1,
+        piece=i() - 1,
+    )
+
+
+def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None, **options) -> Hit:
+    """Intersect rays with tube curves.
+
+    **Arguments:**
+
+    - `rays`: `pj.Rays` of batch shape `A`.
+    - `curves`: `pj.Curves` of batch shape `B`; `A` and `B` broadcast like numpy
+      (`(N,)` with `(N,)` pairs them, `(N, 1)` with `(M,)` gives all `(N, M)` pairs).
+    - `method`: a name ("phantom", "exact", "cpa", "linearized", "cylinders") or a method
+      object such as `pj.Phantom(splits=8)`.
+    - `chunk_size`: optional int; pairs are processed `chunk_size` at a time (bounded memory).
+    - `**options`: fields of the method (`splits=8` with "phantom" is `pj.Phantom(splits=8)`).
+
+    **Returns:** a `pj.Hit` of the broadcast batch shape.
+
+    Works under `jax.jit` and `jax.vmap`. Wrong shapes or mixed dtypes raise `ValueError`;
+    non-finite or degenerate pairs give `hit=False` and a non-zero `result`.
+    """
+    if not isinstance(rays, Rays):
+        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
+    if not isinstance(curves, Curves):
+        raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
+    m = resolve_method(method, options)
+    if rays.dtype != curves.dtype:
+        raise ValueError(
+            f"rays have dtype {rays.dtype} but curves have dtype {curves.dtype}; convert one "
+            "explicitly (phantom_jax does not upcast silently)"
+        )
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
+    try:
+        batch = tuple(np.broadcast_shapes(rays.shape, curves.shape))
+    except ValueError:
+        raise ValueError(
+            f"rays batch shape {rays.shape} and curves batch shape {curves.shape} do not "
+            "broadcast"
+        ) from None
+    n = math.prod(batch)
+    if n == 0:
+        return _empty_hit(batch, rays.dtype)
+    flat = lambda x, tail: jnp.broadcast_to(x, batch + tail).reshape((n,) + tail)
+    h = _intersect_flat(
+        m,
+        flat(rays.origins, (3,)),
+        flat(rays.directions, (3,)),
+        flat(rays.tmin, ()),
+        flat(rays.tmax, ()),
+        flat(curves.points, (4, 3)),
+        flat(curves.radii, (4,)),
+        chunk_size,
+    )
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
+
+
+def intersect_pairwise(rays: Rays, curves: Curves, method="phantom", **options) -> Hit:
+    """Every ray against every curve: batch shape `rays.shape + curves.shape`."""
+    if not isinstance(rays, Rays):
+        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
+    if not isinstance(curves, Curves):
+        raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
+    k = len(curves.shape)
+    expand = lambda x, tail: x.reshape(rays.shape + (1,) * k + tail)
+    r = Rays(
+        expand(rays.origins, (3,)),
+        expand(rays.directions, (3,)),
+        expand(rays.tmin, ()),
+        expand(rays.tmax, ()),
+    )
+    return intersect(r, curves, method, **options)

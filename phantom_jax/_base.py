@@ -1,0 +1,72 @@
+"""The abstract base of every intersection method, and the name registry.
+
+A method is an equinox Module whose fields are its settings (all static: they size loops or
+pick code paths). Its `kernel` intersects ONE ray with ONE curve:
+
+    kernel(o (3,), d (3,), tmin (), tmax (), points (4, 3), radii (4,)) -> Hit
+
+The kernel may assume the pair passed `_geometry.check_pair` (finite, non-degenerate input):
+`intersect` checks every pair first and hands bad pairs a stand-in that misses.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+
+from ._types import Hit
+
+_REGISTRY: dict[str, type] = {}
+
+
+def register(name: str):
+    """Class decorator: make a method available as `pj.intersect(..., method=name)`."""
+
+    def deco(cls):
+        cls.name = name
+        _REGISTRY[name] = cls
+        return cls
+
+    return deco
+
+
+class AbstractMethod(eqx.Module):
+    """Base class of the intersectors. Subclasses set their settings as static fields."""
+
+    @abc.abstractmethod
+    def kernel(self, o, d, tmin, tmax, points, radii) -> Hit:
+        """Intersect one ray with one curve. See the module docstring."""
+        raise NotImplementedError
+
+
+def resolve_method(method, options: dict) -> AbstractMethod:
+    """A method object from a name plus keyword options, or an object plus overrides."""
+    if isinstance(method, str):
+        try:
+            cls = _REGISTRY[method]
+        except KeyError:
+            raise ValueError(
+                f"unknown method {method!r}; available: {', '.join(sorted(_REGISTRY))}"
+            ) from None
+        try:
+            return cls(**options)
+        except TypeError as e:
+            raise ValueError(f"bad options for method {method!r}: {e}") from None
+    if isinstance(method, AbstractMethod):
+        if options:
+            import dataclasses
+
+            try:
+                return dataclasses.replace(method, **options)
+            except TypeError as e:
+                raise ValueError(f"bad options for {type(method).__name__}: {e}") from None
+        return method
+    raise ValueError(
+        f"method must be a name ({', '.join(sorted(_REGISTRY))}) or a method object such as "
+        f"pj.Phantom(); got {method!r}"
+    )
+
+
+def available_methods() -> list[str]:
+    return sorted(_REGISTRY)

@@ -1,0 +1,169 @@
+"""Small numerical helpers for Bezier curves and polynomials in Bernstein form.
+
+All functions act on one curve / one polynomial; the coefficient axis is the leading axis
+(`(n + 1, ...)`), so a cubic curve in 3D is `(4, 3)` and a scalar polynomial of degree n is
+`(n + 1,)`. Nothing here broadcasts over batches: batching is vmap at the API.
+
+Conventions follow Farin, "Curves and Surfaces for CAGD", ch. 4-5 (de Casteljau, blossoms,
+degree elevation) and pbrt-v4 `util/splines.h` (cubic Bezier evaluation and subdivision).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import jax.numpy as jnp
+import numpy as np
+
+
+# --- cubic Bezier curves ------------------------------------------------------------------
+
+
+def cubic_basis(t):
+    """Cubic Bernstein weights $B_{i,3}(t)$, stacked on the last axis: `(..., 4)`."""
+    u = 1 - t
+    return jnp.stack([u * u * u, 3 * u * u * t, 3 * u * t * t, t * t * t], axis=-1)
+
+
+def cubic_eval(p, t):
+    """$c(t)$ for control points `p` of shape `(4, ...)` (de Casteljau, stable on [0, 1])."""
+    u = 1 - t
+    a = u * p[0] + t * p[1]
+    b = u * p[1] + t * p[2]
+    c = u * p[2] + t * p[3]
+    a = u * a + t * b
+    b = u * b + t * c
+    return u * a + t * b
+
+
+def cubic_deriv(p, t):
+    """$c'(t) = 3 \\sum_i B_{i,2}(t) (p_{i+1} - p_i)$."""
+    d = p[1:] - p[:-1]
+    u = 1 - t
+    a = u * d[0] + t * d[1]
+    b = u * d[1] + t * d[2]
+    return 3 * (u * a + t * b)
+
+
+def cubic_deriv2(p, t):
+    """$c''(t) = 6 ((1 - t)(p_2 - 2p_1 + p_0) + t (p_3 - 2p_2 + p_1))$."""
+    dd = p[2:] - 2 * p[1:-1] + p[:-2]
+    return 6 * ((1 - t) * dd[0] + t * dd[1])
+
+
+def cubic_blossom(p, u0, u1, u2):
+    """The blossom (polar form) $b(u_0, u_1, u_2)$ of a cubic with control points `p`."""
+    a = [(1 - u0) * p[i] + u0 * p[i + 1] for i in range(3)]
+    b = [(1 - u1) * a[i] + u1 * a[i + 1] for i in range(2)]
+    return (1 - u2) * b[0] + u2 * b[1]
+
+
+def cubic_subsegment(p, t0, t1):
+    """Control points of the piece of the cubic on $[t_0, t_1]$, reparametrised to [0, 1]."""
+    return jnp.stack(
+        [
+            cubic_blossom(p, t0, t0, t0),
+            cubic_blossom(p, t0, t0, t1),
+            cubic_blossom(p, t0, t1, t1),
+            cubic_blossom(p, t1, t1, t1),
+        ]
+    )
+
+
+def cubic_split_uniform(p, n: int):
+    """Split a cubic into `n` equal pieces in $t$: `(n, 4, ...)`. `n` is a static int."""
+    knots = np.linspace(0.0, 1.0, n + 1)
+    return jnp.stack(
+        [cubic_subsegment(p, float(knots[i]), float(knots[i + 1])) for i in range(n)]
+    )
+
+
+def cubic_bounds(p):
+    """Axis-aligned box containing the curve: the control polygon's box (convex hull)."""
+    return jnp.min(p, axis=0), jnp.max(p, axis=0)
+
+
+# --- polynomials in Bernstein form on [0, 1] -----------------------------------------------
+
+
+@lru_cache(maxsize=None)
+def _product_matrix(m: int, n: int) -> np.ndarray:
+    """W[i, j, k] = C(m, i) C(n, j) / C(m + n, k) if i + j == k else 0."""
+    w = np.zeros((m + 1, n + 1, m + n + 1))
+    for i in range(m + 1):
+        for j in range(n + 1):
+            w[i, j, i + j] = math.comb(m, i) * math.comb(n, j) / math.comb(m + n, i + j)
+    return w
+
+
+def bern_mul(a, b):
+    """Product of two scalar polynomials in Bernstein form: degrees add."""
+    m, n = a.shape[0] - 1, b.shape[0] - 1
+    w = jnp.asarray(_product_matrix(m, n), dtype=jnp.result_type(a, b))
+    return jnp.einsum("i,j,ijk->k", a, b, w)
+
+
+@lru_cache(maxsize=None)
+def _elevation_matrix(n: int, r: int) -> np.ndarray:
+    """E[i, k]: degree-n coefficients i contribute to degree-(n + r) coefficient k."""
+    e = np.zeros((n + 1, n + r + 1))
+    for i in range(n + 1):
+        for j in range(r + 1):
+            e[i, i + j] = math.comb(n, i) * math.comb(r, j) / math.comb(n + r, i + j)
+    return e
+
+
+def bern_elevate(a, degree: int):
+    """Raise a Bernstein polynomial to a higher (static) degree."""
+    n = a.shape[0] - 1
+    if degree == n:
+        return a
+    e = jnp.asarray(_elevation_matrix(n, degree - n), dtype=a.dtype)
+    return jnp.einsum("i...,ik->k...", a, e)
+
+
+def bern_deriv(a):
+    """Derivative: $n (a_{i+1} - a_i)$, degree n - 1."""
+    n = a.shape[0] - 1
+    return n * (a[1:] - a[:-1])
+
+
+def bern_eval(a, t):
+    """Evaluate by de Casteljau (degree from the static shape)."""
+    b = a
+    u = 1 - t
+    while b.shape[0] > 1:
+        b = u * b[:-1] + t * b[1:]
+    return b[0]
+
+
+def bern_split(a, t=0.5):
+    """de Casteljau split at `t`: coefficients of the left piece $[0, t]$ and right $[t, 1]$,
+    each reparametrised to [0, 1]."""
+    n = a.shape[0] - 1
+    left = [a[0]]
+    right = [a[n]]
+    b = a
+    u = 1 - t
+    for _ in range(n):
+        b = u * b[:-1] + t * b[1:]
+        left.append(b[0])
+        right.append(b[-1])
+    return jnp.stack(left), jnp.stack(right[::-1])
+
+
+def sign_variations(a):
+    """Number of sign changes in the coefficient sequence, zeros skipped (Descartes' rule).
+
+    The number of roots in the open interval (0, 1), with multiplicity, is this count minus
+    an even number. `a` is `(n + 1,)`; the result is int32.
+    """
+    count = jnp.zeros((), jnp.int32)
+    last = jnp.zeros((), a.dtype)  # sign of the last nonzero coefficient, 0 before any
+    for i in range(a.shape[0]):
+        s = jnp.sign(a[i])
+        count = count + ((s * last) < 0).astype(jnp.int32)
+        last = jnp.where(s != 0, s, last)
+    return count
+

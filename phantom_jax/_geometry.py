@@ -1,0 +1,271 @@
+"""Geometry shared by every method, on one ray and one curve.
+
+- the ray-centric frame (origin at the ray origin, unit direction along +z);
+- per-pair input checks that give a result code, and the benign stand-in a bad lane gets;
+- the swept-circle normal ("bona fide" normal, cone normal, radial normal);
+- the implicit-function derivative of a hit, re-attached at the converged root;
+- `make_hit`, which turns a method's root `(t, s)` into a `Hit` with the same conventions
+  for every method (placeholders on a miss, no NaN anywhere).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import _bezier as bz
+from ._types import RESULTS, Hit
+
+# kinds of root, for the residual used by implicit differentiation
+SIDE = 0  # on the swept circle
+CAP0 = 1  # on the flat cap at t = 0
+CAP1 = 2  # on the flat cap at t = 1
+FIXED = 3  # a method whose surface is not the swept circle: no derivative is attached
+
+
+# --- ray-centric frame ----------------------------------------------------------------
+
+
+def orthonormal_basis(n):
+    """Two unit vectors completing unit `n` to a right-handed orthonormal frame.
+
+    Duff et al., "Building an Orthonormal Basis, Revisited", JCGT 6(1), 2017 (branch-free,
+    continuous except on the plane n.z = 0 crossing, and exact at n = +-z).
+    """
+    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n.dtype)
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    e1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
+    e2 = jnp.stack([b, sign + n[1] * n[1] * a, -n[1]])
+    return e1, e2
+
+
+def ray_frame(o, d):
+    """Rotation to the ray-centric frame: rows `(e1, e2, d / |d|)`, and `|d|`."""
+    dlen = jnp.sqrt(jnp.sum(d * d))
+    dn = d / jnp.where(dlen > 0, dlen, 1)
+    e1, e2 = orthonormal_basis(dn)
+    return jnp.stack([e1, e2, dn]), dlen
+
+
+def to_ray_frame(frame, o, points):
+    """Control points `(4, 3)` in the ray-centric frame (the origin moved to 0)."""
+    return (points - o) @ frame.T
+
+
+# --- input checks -----------------------------------------------------------------------
+
+
+def check_pair(o, d, tmin, tmax, points, radii):
+    """Result code for one pair: 0 when the pair can be intersected."""
+    finite = (
+        jnp.all(jnp.isfinite(o))
+        & jnp.all(jnp.isfinite(d))
+        & jnp.all(jnp.isfinite(points))
+        & jnp.all(jnp.isfinite(radii))
+    )
+    zero_dir = ~(jnp.sum(d * d) > 0)
+    negative = jnp.any(radii < 0)
+    extent = jnp.max(jnp.abs(points - points[0]))
+    coord = jnp.max(jnp.abs(points))
+    eps = jnp.finfo(points.dtype).eps
+    degenerate = (~(extent > 4 * eps * coord)) | ~(jnp.max(radii) > 0)
+    bad_interval = jnp.isnan(tmin) | jnp.isnan(tmax) | (tmin > tmax)
+    code = jnp.where(
+        ~finite,
+        RESULTS.nonfinite_input,
+        jnp.where(
+            zero_dir,
+            RESULTS.zero_direction,
+            jnp.where(
+                negative,
+                RESULTS.negative_radius,
+                jnp.where(
+                    degenerate,
+                    RESULTS.degenerate_curve,
+                    jnp.where(bad_interval, RESULTS.invalid_interval, RESULTS.successful),
+                ),
+            ),
+        ),
+    )
+    return code.astype(jnp.int32)
+
+
+def sanitize_pair(bad, o, d, tmin, tmax, points, radii):
+    """Replace a bad pair by a stand-in that every method rejects at once (its ray misses the
+    curve's bounds), so NaN lanes cost nothing and produce nothing."""
+    dt = points.dtype
+    o = jnp.where(bad, jnp.zeros(3, dt), o)
+    d = jnp.where(bad, jnp.asarray([0.0, 0.0, 1.0], dt), d)
+    tmin = jnp.where(bad, jnp.zeros((), dt), tmin)
+    tmax = jnp.where(bad, jnp.ones((), dt), tmax)
+    stand_in = jnp.asarray([[4.0, 0.0, 0.0], [4.0, 1.0, 0.0], [4.0, 2.0, 0.0], [4.0, 3.0, 0.0]], dt)
+    points = jnp.where(bad, stand_in, points)
+    radii = jnp.where(bad, jnp.full((4,), 0.5, dt), radii)
+    return o, d, tmin, tmax, points, radii
+
+
+# --- normals ------------------------------------------------------------------------------
+
+
+def _safe_unit(v):
+    n2 = jnp.sum(v * v)
+    ok = n2 > 0
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), jnp.zeros_like(v))
+
+
+def swept_normal(points, radii, t, x, mode: str = "exact"):
+    """Unit outward normal of the swept circle at curve parameter `t` and surface point `x`.
+
+    With $o_1$ = `x - c(t)` made orthogonal to $c'$ and rescaled to length $r$,
+    "exact": $n \\propto (|c'|^2 - c'' \\cdot o_1)\\, o_1 - r r' c'$ (the normal of the
+    envelope, as in the OptiX SDK's `curve.h`); "cone" drops $c''$; "radial" is $o_1$.
+    """
+    c = bz.cubic_eval(points, t)
+    cp = bz.cubic_deriv(points, t)
+    r = bz.cubic_eval(radii, t)
+    rp = bz.cubic_deriv(radii, t)
+    cp2 = jnp.sum(cp * cp)
+    w = x - c
+    w = w - cp * (jnp.sum(w * cp) / jnp.where(cp2 > 0, cp2, 1))
+    o1 = _safe_unit(w) * r
+    if mode == "radial":
+        n = o1
+    elif mode == "cone":
+        n = cp2 * o1 - r * rp * cp
+    elif mode == "exact":
+        cpp = bz.cubic_deriv2(points, t)
+        n = (cp2 - jnp.sum(cpp * o1)) * o1 - r * rp * cp
+    else:
+        raise ValueError(f"normal must be 'exact', 'cone' or 'radial', got {mode!r}")
+    return _safe_unit(n)
+
+
+def cap_normal(points, at_end: bool):
+    """Outward normal of the flat cap at t = 0 (`-c'(0)`) or t = 1 (`+c'(1)`)."""
+    t = jnp.ones((), points.dtype) if at_end else jnp.zeros((), points.dtype)
+    cp = bz.cubic_deriv(points, t)
+    return _safe_unit(cp if at_end else -cp)
+
+
+# --- implicit differentiation at the root ----------------------------------------------------
+#
+# A side hit (t*, s*) solves F(t, s; theta) = 0 with theta = (o, d, points, radii) and
+#
+#     x  = o + s d,   w = x - c(t),
+#     F1 = w . c'(t)              (x lies in the normal plane of c at t)
+#     F2 = w . w - r(t)^2         (x lies on the circle of radius r(t) there).
+#
+# A cap hit at t_c in {0, 1} solves F = (t - t_c, w . c'(t)).
+# By the implicit function theorem, where J = dF/d(t, s) is invertible,
+#
+#     d(t*, s*) = -J^{-1} (dF/dtheta) dtheta,
+#
+# which is exact at the root whatever iteration found it: the iterations never enter the
+# derivative. The JVP below forms dF/dtheta . dtheta with one forward-mode pass of F and
+# solves the 2 x 2 system by Cramer's rule; reverse mode transposes that linear map.
+# Where the pair is a miss, or J is singular to working precision (a ray exactly tangent
+# to the surface, where the true derivative is infinite), the tangent is 0: the determinant
+# is replaced before dividing (the double-`where`), so no NaN can enter a batch.
+
+
+def _residual(ts, kind, o, d, points, radii):
+    t, s = ts[0], ts[1]
+    x = o + s * d
+    c = bz.cubic_eval(points, t)
+    cp = bz.cubic_deriv(points, t)
+    w = x - c
+    f1 = jnp.sum(w * cp)
+    r = bz.cubic_eval(radii, t)
+    f2 = jnp.sum(w * w) - r * r
+    tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
+    side = kind == SIDE
+    return jnp.stack([jnp.where(side, f2, t - tc), f1])
+
+
+@jax.custom_jvp
+def implicit_root(ts, kind, active, o, d, points, radii):
+    """Identity on `ts = (t*, s*)` whose derivative is the implicit-function derivative."""
+    return ts
+
+
+@implicit_root.defjvp
+def _implicit_root_jvp(primals, tangents):
+    ts, kind, active, o, d, points, radii = primals
+    _, _, _, do, dd, dp, dr = tangents
+    theta = (o, d, points, radii)
+    jac = jax.jacfwd(lambda y: _residual(y, kind, *theta))(ts)
+    _, df = jax.jvp(lambda *th: _residual(ts, kind, *th), theta, (do, dd, dp, dr))
+    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+    size = jnp.abs(jac[0, 0] * jac[1, 1]) + jnp.abs(jac[0, 1] * jac[1, 0])
+    eps = jnp.finfo(ts.dtype).eps
+    ok = active & (kind != FIXED) & (jnp.abs(det) > 64 * eps * size) & jnp.all(jnp.isfinite(jac))
+    sdet = jnp.where(ok, det, 1)
+    dt_ = (-df[0] * jac[1, 1] + df[1] * jac[0, 1]) / sdet
+    ds_ = (-df[1] * jac[0, 0] + df[0] * jac[1, 0]) / sdet
+    dts = jnp.where(ok, jnp.stack([dt_, ds_]), jnp.zeros_like(ts))
+    return ts, dts
+
+
+# --- assembling a Hit -----------------------------------------------------------------------
+
+
+def make_hit(
+    *,
+    hit,
+    t,
+    s,
+    kind,
+    o,
+    d,
+    points,
+    radii,
+    iterations,
+    result,
+    normal_mode: str = "exact",
+    phantom_steps=None,
+    endpoint=None,
+    piece=None,
+    normal=None,
+):
+    """Build a `Hit` for one pair from a method's root.
+
+    **Arguments:**
+
+    - `hit`: bool, the method found a valid front-facing hit.
+    - `t`, `s`: the root (curve parameter on the whole segment, ray parameter in units of
+      `|d|`); any finite values on a miss.
+    - `kind`: SIDE, CAP0, CAP1 (implicit derivative attached), or FIXED (none).
+    - `normal`: optional precomputed normal (methods with their own surface); otherwise the
+      swept-circle normal of `normal_mode`, or the cap normal.
+    """
+    dtype = points.dtype
+    zero = jnp.zeros((), dtype)
+    kind = jnp.asarray(kind, jnp.int32)
+    ts = jnp.stack([jnp.where(hit, t, zero), jnp.where(hit, s, zero)])
+    ts = jax.lax.stop_gradient(ts)
+    ts = implicit_root(ts, kind, hit, o, d, points, radii)
+    t_h, s_h = ts[0], ts[1]
+    x = o + s_h * d
+    if normal is None:
+        n_side = swept_normal(points, radii, t_h, x, normal_mode)
+        n = jnp.where(
+            kind == CAP0,
+            cap_normal(points, False),
+            jnp.where(kind == CAP1, cap_normal(points, True), n_side),
+        )
+    else:
+        n = normal
+    i32 = lambda v, default: jnp.asarray(default if v is None else v, jnp.int32)
+    return Hit(
+        hit=hit,
+        s=jnp.where(hit, s_h, jnp.asarray(jnp.inf, dtype)),
+        t=jnp.where(hit, jnp.clip(t_h, 0, 1), zero),
+        point=jnp.where(hit, x, jnp.zeros(3, dtype)),
+        normal=jnp.where(hit, n, jnp.zeros(3, dtype)),
+        iterations=i32(iterations, 0),
+        result=i32(result, 0),
+        phantom_steps=i32(phantom_steps, 0),
+        endpoint=jnp.where(hit, i32(endpoint, -1), -1),
+        piece=jnp.where(hit, i32(piece, -1), -1),
+    )

@@ -1,0 +1,170 @@
+"""Root-finding helpers: stable quadratic, bracketed Newton-bisection, and real-root isolation
+of polynomials in Bernstein form by Descartes' rule of signs with de Casteljau bisection.
+
+The isolation is Vincent / Budan-Fourier in Bernstein form (Lane and Riesenfeld 1981;
+Mourrain, Rouillier and Roy, "The Bernstein basis and real root isolation", 2005): the
+number of sign variations V of the Bernstein coefficients on an interval bounds the number
+of roots there, and V = 0 or 1 is exact. Intervals with V >= 2 are halved.
+
+Static-shape design for jit / vmap: a depth-first stack of fixed size in a bounded
+`lax.while_loop`. Roots come out in increasing t. Intervals whose coefficients all lie
+within a roundoff band `tol` of zero without a certified sign change (a double root, or two
+roots closer than `min_width`) are subdivided down to `min_width` and then reported as
+*clusters* (kind 2), contiguous clusters merged, so that a grazing double root is never
+silently dropped.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import _bezier as bz
+
+
+def stable_quadratic(a, b, c):
+    """Real roots of $a x^2 + b x + c$ without cancellation.
+
+    $q = -(b + \\mathrm{sign}(b)\\sqrt{b^2 - 4ac})/2$, roots $q / a$ and $c / q$; the linear
+    case $a = 0$ gives $-c / b$ twice. Returns `(x_lo, x_hi, real)`, placeholders 0 where
+    there is no real root.
+    """
+    disc = b * b - 4 * a * c
+    linear = a == 0
+    real = jnp.where(linear, b != 0, disc >= 0)
+    sq = jnp.sqrt(jnp.maximum(disc, 0))
+    q = -0.5 * (b + jnp.where(b >= 0, sq, -sq))
+    safe_a = jnp.where(linear, 1, a)
+    safe_b = jnp.where(b == 0, 1, b)
+    safe_q = jnp.where(q == 0, 1, q)
+    x1 = jnp.where(linear, -c / safe_b, q / safe_a)
+    # q == 0 with a != 0 means b == 0 and c == 0: a double root at 0
+    x2 = jnp.where(linear, x1, jnp.where(q == 0, 0, c / safe_q))
+    lo = jnp.where(real, jnp.minimum(x1, x2), 0)
+    hi = jnp.where(real, jnp.maximum(x1, x2), 0)
+    return lo, hi, real
+
+
+def newton_bisect(f, lo, hi, iters: int):
+    """Bracketed Newton-bisection for a root of scalar `f` in `[lo, hi]`, fixed `iters` steps.
+
+    `f(t) -> (value, derivative)`. The bracket must have a sign change (or a zero at an end).
+    Each step tries Newton from the current best point and falls back to bisection when the
+    Newton point leaves the bracket (pbrt-v4 `NewtonBisection`). Returns `(t, value)`.
+    """
+    flo, _ = f(lo)
+    fhi, _ = f(hi)
+    # orient so that f(a) <= 0 <= f(b)
+    swap = flo > 0
+    a = jnp.where(swap, hi, lo)
+    b = jnp.where(swap, lo, hi)
+    t0 = 0.5 * (lo + hi)
+
+    def body(_, state):
+        a, b, t = state
+        ft, dft = f(t)
+        a = jnp.where(ft <= 0, t, a)
+        b = jnp.where(ft > 0, t, b)
+        safe = jnp.where(dft == 0, 1, dft)
+        tn = t - ft / safe
+        inside = (dft != 0) & (tn > jnp.minimum(a, b)) & (tn < jnp.maximum(a, b))
+        tn = jnp.where(inside, tn, 0.5 * (a + b))
+        return a, b, tn
+
+    a, b, t = lax.fori_loop(0, iters, body, (a, b, t0))
+    ft, _ = f(t)
+    # an exact zero at an end of the bracket wins
+    t = jnp.where(flo == 0, lo, jnp.where(fhi == 0, hi, t))
+    return t, ft
+
+
+def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol):
+    """Isolate the real roots in [0, 1] of a polynomial given by Bernstein coefficients.
+
+    **Arguments:**
+
+    - `coeffs`: `(n + 1,)` Bernstein coefficients on [0, 1].
+    - `max_roots`: static capacity of the output (n is a safe choice).
+    - `max_depth`: static maximum bisection depth; intervals narrower than `2**-max_depth`
+      that are still undecided are reported as clusters.
+    - `max_steps`: static cap on the number of intervals examined.
+    - `rel_tol`: roundoff band relative to `max |coeffs|`; coefficients within it count as
+      possibly zero when deciding that an interval holds no root.
+
+    **Returns:** `(lo, hi, kind, count, steps)`: brackets `(max_roots,)` in increasing order,
+    `kind` 1 = one certified simple root (sign change), 2 = a cluster (near-double root,
+    no certified sign change), 0 = unused slot; `count` roots found; `steps` intervals examined;
+    and `complete` False when `max_steps` or `max_roots` cut the search short.
+    """
+    n1 = coeffs.shape[0]
+    dtype = coeffs.dtype
+    scale = jnp.max(jnp.abs(coeffs))
+    tol = rel_tol * scale
+    depth_cap = max_depth + 2  # DFS stack: at most one pending right child per level + 1
+
+    stack_c = jnp.zeros((depth_cap, n1), dtype).at[0].set(coeffs)
+    stack_lo = jnp.zeros((depth_cap,), dtype)
+    stack_d = jnp.zeros((depth_cap,), jnp.int32)
+    out_lo = jnp.zeros((max_roots,), dtype)
+    out_hi = jnp.zeros((max_roots,), dtype)
+    out_kind = jnp.zeros((max_roots,), jnp.int32)
+
+    init = (stack_c, stack_lo, stack_d, jnp.int32(1), out_lo, out_hi, out_kind, jnp.int32(0),
+            jnp.int32(0))
+
+    def cond(state):
+        _, _, _, sp, _, _, _, count, steps = state
+        return (sp > 0) & (steps < max_steps) & (count < max_roots)
+
+    def body(state):
+        stack_c, stack_lo, stack_d, sp, out_lo, out_hi, out_kind, count, steps = state
+        top = sp - 1
+        c = stack_c[top]
+        lo = stack_lo[top]
+        d = stack_d[top]
+        width = jnp.ldexp(jnp.ones((), dtype), -d)
+        hi = lo + width
+        v = bz.sign_variations(c)
+        cmin = jnp.min(c)
+        cmax = jnp.max(c)
+        identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
+        certain_sign = (cmin > tol) | (cmax < -tol)
+        no_root = certain_sign | identically_zero | ((v == 0) & (scale == 0))
+        simple = (~no_root) & (v == 1)
+        undecided = (~no_root) & (~simple)
+        can_split = undecided & (d < max_depth)
+        cluster = undecided & (d >= max_depth)
+
+        # record a simple bracket or a cluster (merging with a contiguous previous cluster)
+        prev = jnp.maximum(count - 1, 0)
+        merge = cluster & (count > 0) & (out_kind[prev] == 2) & (out_hi[prev] == lo)
+        record = (simple | cluster) & ~merge
+        slot = jnp.where(record, count, prev)
+        write = record | merge
+        new_lo = jnp.where(merge, out_lo[prev], lo)
+        out_lo = out_lo.at[slot].set(jnp.where(write, new_lo, out_lo[slot]))
+        out_hi = out_hi.at[slot].set(jnp.where(write, hi, out_hi[slot]))
+        out_kind = out_kind.at[slot].set(
+            jnp.where(write, jnp.where(simple, 1, 2), out_kind[slot])
+        )
+        count = count + record.astype(jnp.int32)
+
+        # pop, and push the two halves (right first so the left is examined next)
+        left, right = bz.bern_split(c, 0.5)
+        half = 0.5 * width
+        sp_pop = sp - 1
+        stack_c = stack_c.at[sp_pop].set(jnp.where(can_split, right, stack_c[sp_pop]))
+        stack_lo = stack_lo.at[sp_pop].set(jnp.where(can_split, lo + half, stack_lo[sp_pop]))
+        stack_d = stack_d.at[sp_pop].set(jnp.where(can_split, d + 1, stack_d[sp_pop]))
+        idx = jnp.minimum(sp, depth_cap - 1)
+        stack_c = stack_c.at[idx].set(jnp.where(can_split, left, stack_c[idx]))
+        stack_lo = stack_lo.at[idx].set(jnp.where(can_split, lo, stack_lo[idx]))
+        stack_d = stack_d.at[idx].set(jnp.where(can_split, d + 1, stack_d[idx]))
+        sp = jnp.where(can_split, sp + 1, sp_pop)
+        return stack_c, stack_lo, stack_d, sp, out_lo, out_hi, out_kind, count, steps + 1
+
+    state = lax.while_loop(cond, body, init)
+    _, _, _, sp, out_lo, out_hi, out_kind, count, steps = state
+    complete = sp == 0
+    return out_lo, out_hi, out_kind, count, steps, complete
