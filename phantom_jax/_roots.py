@@ -130,7 +130,10 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
         cmax = jnp.max(c)
         identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
         certain_sign = (cmin > tol) | (cmax < -tol)
-        no_root = certain_sign | identically_zero | ((v == 0) & (scale == 0))
+        # V = 0 inside the roundoff band: a root is possible only near a local extremum
+        # (a near-double root); a monotone piece without a sign change holds none.
+        monotone = bz.sign_variations(bz.bern_deriv(c)) == 0
+        no_root = certain_sign | identically_zero | (scale == 0) | ((v == 0) & monotone)
         simple = (~no_root) & (v == 1)
         undecided = (~no_root) & (~simple)
         can_split = undecided & (d < max_depth)
@@ -166,5 +169,5 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
 
     state = lax.while_loop(cond, body, init)
     _, _, _, sp, out_lo, out_hi, out_kind, count, steps = state
-    complete = sp == 0
+    complete = (sp == 0) | (count >= max_roots)
     return out_lo, out_hi, out_kind, count, steps, complete
