@@ -79,6 +79,52 @@ def newton_bisect(f, lo, hi, iters: int):
     return t, ft
 
 
+def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
+    """Bracketed Newton-bisection that stops when converged, with a step count.
+
+    Like `newton_bisect`, but a bounded `lax.while_loop` that ends once the Newton step or
+    the bracket is below `xtol`, or `f` is exactly 0 (write `xtol` in the dtype of `lo`). A
+    NaN value makes every comparison false, so such a lane simply runs to `max_iters`. An
+    exact zero at an end of the bracket is treated as the positive side, so a sign change
+    inside the bracket is still found; a bracket with no sign change converges to an end.
+
+    **Arguments:**
+
+    - `f`: `t -> (value, derivative)`, scalar.
+    - `lo`, `hi`: the bracket.
+    - `max_iters`: static cap on the number of steps.
+    - `xtol`: absolute tolerance on `t`.
+
+    **Returns:** `(t, value, steps)`, `steps` int32.
+    """
+    flo, _ = f(lo)
+    swap = flo > 0
+    a = jnp.where(swap, hi, lo)  # f(a) <= 0
+    b = jnp.where(swap, lo, hi)
+    t0 = 0.5 * (lo + hi)
+
+    def cond(state):
+        _, _, _, done, k = state
+        return (~done) & (k < max_iters)
+
+    def body(state):
+        a, b, t, _, k = state
+        ft, dft = f(t)
+        a = jnp.where(ft <= 0, t, a)
+        b = jnp.where(ft > 0, t, b)
+        safe = jnp.where(dft == 0, 1, dft)
+        tn = t - ft / safe
+        inside = (dft != 0) & (tn > jnp.minimum(a, b)) & (tn < jnp.maximum(a, b))
+        tn = jnp.where(inside, tn, 0.5 * (a + b))
+        done = (ft == 0) | (jnp.abs(tn - t) <= xtol) | (jnp.abs(b - a) <= xtol)
+        tn = jnp.where(ft == 0, t, tn)
+        return a, b, tn, done, k + 1
+
+    _, _, t, _, k = lax.while_loop(cond, body, (a, b, t0, jnp.asarray(False), jnp.int32(0)))
+    ft, _ = f(t)
+    return t, ft, k
+
+
 def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol):
     """Isolate the real roots in [0, 1] of a polynomial given by Bernstein coefficients.
 
@@ -92,10 +138,11 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     - `rel_tol`: roundoff band relative to `max |coeffs|`; coefficients within it count as
       possibly zero when deciding that an interval holds no root.
 
-    **Returns:** `(lo, hi, kind, count, steps)`: brackets `(max_roots,)` in increasing order,
-    `kind` 1 = one certified simple root (sign change), 2 = a cluster (near-double root,
-    no certified sign change), 0 = unused slot; `count` roots found; `steps` intervals examined;
-    and `complete` False when `max_steps` or `max_roots` cut the search short.
+    **Returns:** `(lo, hi, kind, count, steps, complete)`: brackets `(max_roots,)` in
+    increasing order, `kind` 1 = one certified simple root (sign change), 2 = a cluster
+    (near-double root, no certified sign change; possibly of zero width `lo == hi` when it
+    sits on a split point), 0 = unused slot; `count` roots found; `steps` intervals
+    examined; and `complete` False when `max_steps` or `max_roots` cut the search short.
     """
     n1 = coeffs.shape[0]
     dtype = coeffs.dtype
@@ -139,15 +186,33 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
         can_split = undecided & (d < max_depth)
         cluster = undecided & (d >= max_depth)
 
+        # A monotone in-band piece can still end at a (near-)double root: one that sits on a
+        # split point (e.g. t = 1/2 exactly) is an end of both neighbouring pieces and the
+        # interior extremum of neither. The end value c_0 (or c_n) is the polynomial there and
+        # n (c_1 - c_0) / width its derivative, so both lying in the band marks the end as a
+        # possible double root; an exact zero there is a root whatever its multiplicity
+        # (Descartes counts the open interval only). Such an end becomes a point cluster,
+        # merged with the neighbour's.
+        dropped = (v == 0) & monotone & ~certain_sign & ~identically_zero & (scale > 0)
+        end_lo = dropped & ((c[0] == 0) | ((jnp.abs(c[0]) <= tol) & (jnp.abs(c[1] - c[0]) <= tol)))
+        end_hi = dropped & (
+            (c[-1] == 0) | ((jnp.abs(c[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
+        )
+        point = end_lo | end_hi
+        cl_lo = jnp.where(cluster | end_lo, lo, hi)
+        cl_hi = jnp.where(cluster | end_hi, hi, lo)
+        cluster = cluster | point
+
         # record a simple bracket or a cluster (merging with a contiguous previous cluster)
         prev = jnp.maximum(count - 1, 0)
-        merge = cluster & (count > 0) & (out_kind[prev] == 2) & (out_hi[prev] == lo)
+        merge = cluster & (count > 0) & (out_kind[prev] == 2) & (out_hi[prev] >= cl_lo)
         record = (simple | cluster) & ~merge
         slot = jnp.where(record, count, prev)
         write = record | merge
-        new_lo = jnp.where(merge, out_lo[prev], lo)
+        new_lo = jnp.where(merge, out_lo[prev], jnp.where(simple, lo, cl_lo))
+        new_hi = jnp.where(simple, hi, jnp.maximum(cl_hi, jnp.where(merge, out_hi[prev], cl_hi)))
         out_lo = out_lo.at[slot].set(jnp.where(write, new_lo, out_lo[slot]))
-        out_hi = out_hi.at[slot].set(jnp.where(write, hi, out_hi[slot]))
+        out_hi = out_hi.at[slot].set(jnp.where(write, new_hi, out_hi[slot]))
         out_kind = out_kind.at[slot].set(
             jnp.where(write, jnp.where(simple, 1, 2), out_kind[slot])
         )
