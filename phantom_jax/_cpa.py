@@ -1,9 +1,210 @@
-"""Placeholder: CPA is being written (see the issues)."""
+# Closest point of approach (CPA) baseline.
+#
+# Source: A. Reshetov, "Exploiting Budan-Fourier and Vincent's Theorems for Ray Tracing 3D
+# Bezier Curves", HPG 2017, DOI 10.1145/3105762.3105783 (the "Budan" intersector the phantom
+# paper compares against), in the form summarised in reference/algorithms.md:
+#
+# 1. Ray-centric frame (`_geometry.ray_frame`): the ray is the z axis, depth z is distance
+#    along the unit ray. The centre line's x(t), y(t) are cubics in Bernstein form.
+# 2. The squared distance of c(t) from the ray, $D(t) = x(t)^2 + y(t)^2$, has degree 6 in
+#    Bernstein form (`bern_mul`); its derivative $D'(t)$ is a quintic.
+# 3. Early elimination: the control polygon's xy box padded by max r must contain the ray
+#    (0, 0), its z range padded by max r must meet the ray interval, and the Bernstein
+#    coefficients of $D(t) - r(t)^2$ must not all be positive (they bound the function from
+#    below by the convex-hull property, so all positive means the ray passes outside the
+#    radius everywhere: no candidate can hit).
+# 4. The real roots of $D'$ in [0, 1] are isolated by Descartes' rule on Bernstein
+#    coefficients with de Casteljau halving (`_roots.isolate_roots`; the Bernstein form of
+#    Budan-Fourier / Vincent). Only minima of D are kept (D' < 0 at the left end of the
+#    bracket, > 0 at the right), plus near-double clusters, plus the two endpoints t = 0, 1.
+# 5. Each bracket is refined by ONE Ridders step (the 2017 paper's choice, `refine="ridders"`)
+#    or, with `refine="converge"`, by bracketed Newton-bisection to working precision.
+# 6. A candidate t* hits when $D(t^*) \le r(t^*)^2$ and $t_{min} < s < t_{max}$; the nearest s
+#    wins. s is the depth $z(t^*)$ of the closest point (divided by |d|), or, with
+#    `surface=True`, the depth where the ray enters the sphere of radius $r(t^*)$ about
+#    $c(t^*)$: $z - \sqrt{r^2 - D}$.
+#
+# This is NOT the swept-tube intersection: with a varying radius, $D - r^2$ can be negative
+# away from every minimum of D (the slides' example: CPA root at t = 0.2 with distance / r =
+# 1.4, a miss, while the ray enters the swept volume at t = 0.92), and the reported point is
+# view dependent. tests/test_baselines.py builds that case.
+#
+# Deliberate departures:
+# - The elimination in step 3 is applied once to the whole segment (not per subinterval of the
+#   isolation), and uses $D - r^2$ rather than $D - r_{max}^2$ (tighter, same cost).
+# - The normal is radial: the hit point minus $c(t^*)$, made orthogonal to $c'(t^*)$; -d/|d|
+#   when the point is on the axis. CPA has no facing, so `cull_backfaces` is accepted and
+#   ignored; end caps are not supported (`endcaps=True` raises).
 
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import _bezier as bz
+from . import _geometry as geo
 from ._base import AbstractMethod, register
+from ._roots import isolate_roots, newton_bisect
+
+_CONVERGE_ITERS = 40  # newton_bisect steps for refine="converge" (bisection alone: 2^-40)
+
+
+def radial_normal(x, c, axis, d):
+    """Unit vector from `c` to `x` with its component along `axis` removed; `-d/|d|` when
+    `x` is on the axis line. Shared by the CPA and linearized baselines."""
+    w = x - c
+    a2 = jnp.sum(axis * axis)
+    w = w - axis * (jnp.sum(w * axis) / jnp.where(a2 > 0, a2, 1))
+    w2 = jnp.sum(w * w)
+    scale = jnp.maximum(jnp.sum(c * c), jnp.sum(x * x))
+    ok = w2 > (jnp.finfo(x.dtype).eps ** 2) * scale
+    dn = -d / jnp.sqrt(jnp.sum(d * d))
+    return jnp.where(ok, w / jnp.sqrt(jnp.where(ok, w2, 1)), dn)
+
+
+def _ridders_step(f, lo, hi):
+    """One Ridders step on a bracket of `f` (a sign change): the exponential-fit update, which
+    stays inside the bracket. Falls back to the midpoint where there is no sign change."""
+    m = 0.5 * (lo + hi)
+    fl, fh, fm = f(lo), f(hi), f(m)
+    disc = fm * fm - fl * fh
+    ok = (fl * fh < 0) & (disc > 0)
+    sq = jnp.sqrt(jnp.where(ok, disc, 1))
+    x = m + (m - lo) * jnp.sign(fl - fh) * fm / sq
+    return jnp.where(ok, jnp.clip(x, lo, hi), m)
 
 
 @register("cpa")
 class CPA(AbstractMethod):
+    """Closest point of approach with Budan-Fourier root isolation (Reshetov 2017).
+
+    **Arguments:**
+
+    - `refine`: `"ridders"` (one Ridders step per isolated root, the 2017 choice) or
+      `"converge"` (bracketed Newton-bisection, 40 steps).
+    - `surface`: report the depth where the ray enters the sphere of radius $r(t^*)$ about
+      the closest centre-line point, instead of the closest point's depth.
+    - `max_depth`: static depth cap of the root isolation ($2^{-depth}$ brackets).
+    - `cull_backfaces`: accepted for a uniform interface and ignored (CPA has no facing).
+    - `endcaps`: must be False (CPA has no caps).
+
+    `Hit.iterations` counts the isolation intervals examined plus the refinement evaluations
+    of $D'$ (3 per Ridders step, 2 + 2 per Newton-bisection step). A culled pair costs 1.
+
+    **Reference:**
+
+    ```bibtex
+    @inproceedings{reshetov2017budan,
+      author = {Reshetov, Alexander},
+      title = {Exploiting {Budan-Fourier} and {Vincent's} Theorems for Ray Tracing {3D}
+               {Bezier} Curves},
+      booktitle = {Proceedings of High Performance Graphics},
+      year = {2017},
+      doi = {10.1145/3105762.3105783}
+    }
+    ```
+    """
+
+    refine: str = eqx.field(static=True, default="ridders")
+    surface: bool = eqx.field(static=True, default=False)
+    max_depth: int = eqx.field(static=True, default=12)
+    cull_backfaces: bool = eqx.field(static=True, default=True)
+    endcaps: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        if self.refine not in ("ridders", "converge"):
+            raise ValueError(f"CPA: refine must be 'ridders' or 'converge', got {self.refine!r}")
+        if not isinstance(self.max_depth, int) or not 1 <= self.max_depth <= 40:
+            raise ValueError(f"CPA: max_depth must be an int in [1, 40], got {self.max_depth!r}")
+        if self.endcaps:
+            raise ValueError("CPA: endcaps=True is not supported (CPA has no caps)")
+
     def kernel(self, o, d, tmin, tmax, points, radii):
-        raise NotImplementedError("CPA is not implemented yet")
+        """Intersect one ray with one curve.
+
+        **Arguments:** `o`, `d` `(3,)`; `tmin`, `tmax` scalars; `points` `(4, 3)`;
+        `radii` `(4,)`.
+
+        **Returns:** a `Hit` (kind FIXED: no implicit derivative; the radial normal).
+        """
+        dtype = points.dtype
+        eps = jnp.finfo(dtype).eps
+        frame, dlen = geo.ray_frame(o, d)
+        p = geo.to_ray_frame(frame, o, points)
+        zlo, zhi = tmin * dlen, tmax * dlen
+        rmax = jnp.max(radii)
+
+        # -- early elimination (cheapest first) ---------------------------------------------
+        bmin, bmax = bz.cubic_bounds(p)
+        outside_xy = jnp.any(bmin[:2] > rmax) | jnp.any(bmax[:2] < -rmax)
+        outside_z = (bmax[2] + rmax <= zlo) | (bmin[2] - rmax >= zhi)
+        dist2 = bz.bern_mul(p[:, 0], p[:, 0]) + bz.bern_mul(p[:, 1], p[:, 1])  # degree 6
+        gap = dist2 - bz.bern_mul(radii, radii)
+        culled = outside_xy | outside_z | jnp.all(gap > 0)
+
+        # -- isolate the roots of D' --------------------------------------------------------
+        dd = bz.bern_deriv(dist2)  # quintic
+        ddd = bz.bern_deriv(dd)
+        dd_iso = jnp.where(culled, jnp.ones_like(dd), dd)  # a culled lane stops in 1 step
+        max_roots = 5
+        lo, hi, kind, _, steps, _ = isolate_roots(
+            dd_iso,
+            max_roots=max_roots,
+            max_depth=self.max_depth,
+            max_steps=12 * self.max_depth + 1,
+            rel_tol=16 * eps,
+        )
+        f = lambda t: bz.bern_eval(dd, t)
+        fd = lambda t: (bz.bern_eval(dd, t), bz.bern_eval(ddd, t))
+
+        def refine_one(lo, hi, kind):
+            if self.refine == "ridders":
+                t = _ridders_step(f, lo, hi)
+            else:
+                t, _ = newton_bisect(fd, lo, hi, _CONVERGE_ITERS)
+            # a cluster (near-double root, no certified sign change): its midpoint
+            t = jnp.where(kind == 1, t, 0.5 * (lo + hi))
+            is_min = (kind == 2) | ((kind == 1) & (f(lo) <= 0) & (f(hi) >= 0))
+            return t, is_min
+
+        t_root, is_min = jax.vmap(refine_one)(lo, hi, kind)
+        refine_cost = 3 if self.refine == "ridders" else 2 * _CONVERGE_ITERS + 2
+        n_refined = jnp.sum((kind > 0).astype(jnp.int32))
+
+        # -- candidates: the minima and both endpoints -----------------------------------------
+        t_all = jnp.concatenate([t_root, jnp.asarray([0.0, 1.0], dtype)])
+        use = jnp.concatenate([is_min & (kind > 0), jnp.asarray([True, True])]) & ~culled
+        c_all = bz.cubic_eval(p, t_all[:, None])  # (7, 3) ray frame
+        r_all = bz.cubic_eval(radii, t_all)
+        d_all = c_all[:, 0] ** 2 + c_all[:, 1] ** 2
+        inside = d_all <= r_all * r_all
+        z_all = c_all[:, 2]
+        if self.surface:
+            z_all = z_all - jnp.sqrt(jnp.maximum(r_all * r_all - d_all, 0))
+        s_all = z_all / dlen
+        valid = use & inside & (s_all > tmin) & (s_all < tmax)
+        best = jnp.argmin(jnp.where(valid, s_all, jnp.inf))
+        hit = valid[best]
+        t_star = t_all[best]
+        s_star = jnp.where(hit, s_all[best], 0)
+
+        x = o + s_star * d
+        c_w = bz.cubic_eval(points, t_star)
+        cp_w = bz.cubic_deriv(points, t_star)
+        normal = radial_normal(x, c_w, cp_w, d)
+        iterations = steps + jnp.where(culled, 0, refine_cost * n_refined)
+        return geo.make_hit(
+            hit=hit,
+            t=t_star,
+            s=s_star,
+            kind=geo.FIXED,
+            o=o,
+            d=d,
+            points=points,
+            radii=radii,
+            iterations=iterations,
+            result=0,
+            piece=0,
+            normal=normal,
+        )
