@@ -12,6 +12,8 @@ from ._cpa import CPA
 from ._linearized import Linearized
 from ._cylinders import Cylinders
 from ._api import intersect, intersect_pairwise
+from ._compare import Comparison, MethodStats, compare
+from . import families
 
 __all__ = [
     "RESULTS",
@@ -27,6 +29,10 @@ __all__ = [
     "Cylinders",
     "intersect",
     "intersect_pairwise",
+    "compare",
+    "Comparison",
+    "MethodStats",
+    "families",
 ]
 
 __version__ = "0.1.0"

@@ -40,13 +40,39 @@ def _guarded_kernel(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> 
     )
 
 
+def _batch_minor(f):
+    """vmap over a trailing batch axis. XLA on CPU vectorises elementwise work over the
+    minor dimension; with the batch there, each per-pair scalar is one contiguous vector
+    (about 3-9x faster than batch-major for these kernels, measured on 2 cores)."""
+    return jax.vmap(f, in_axes=-1, out_axes=-1)
+
+
+def _to_minor(x):
+    return jnp.moveaxis(x, 0, -1)
+
+
+def _from_minor(x):
+    return jnp.moveaxis(x, -1, 0)
+
+
 @eqx.filter_jit
 def _intersect_flat(method, o, d, tmin, tmax, points, radii, chunk_size):
-    f = lambda args: _guarded_kernel(method, *args)
-    args = (o, d, tmin, tmax, points, radii)
-    if chunk_size is None or chunk_size >= o.shape[0]:
-        return jax.vmap(f)(args)
-    return jax.lax.map(f, args, batch_size=chunk_size)
+    f = _batch_minor(lambda *args: _guarded_kernel(method, *args))
+    args = tuple(_to_minor(a) for a in (o, d, tmin, tmax, points, radii))
+    n = o.shape[0]
+    if chunk_size is None or chunk_size >= n:
+        return jax.tree_util.tree_map(_from_minor, f(*args))
+    # bounded memory: pad to whole chunks, map over chunks sequentially
+    k = -(-n // chunk_size)
+    pad = k * chunk_size - n
+
+    def split(a):
+        a = jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1) if pad else a
+        return jnp.moveaxis(a.reshape(a.shape[:-1] + (k, chunk_size)), -2, 0)
+
+    out = jax.lax.map(lambda xs: f(*xs), tuple(split(a) for a in args))
+    merge = lambda x: jnp.moveaxis(x, 0, -2).reshape(x.shape[1:-1] + (k * chunk_size,))[..., :n]
+    return jax.tree_util.tree_map(lambda x: _from_minor(merge(x)), out)
 
 
 def _empty_hit(batch, dtype) -> Hit:

@@ -1,0 +1,190 @@
+"""`compare`: every method against the exact oracle on the same pairs.
+
+Accuracy is measured on the pairs where both the method and the reference hit:
+`|ds| / r` is the hit-distance error in world units divided by the tube radius at the
+reference hit, `|dt|` the curve-parameter error, and the normal error the angle between the
+two normals. Agreement counts the pairs whose hit flag matches the reference; false hits
+(method hits, reference misses) and false misses are listed apart. Speed is pair tests per
+second of the jitted batched call, after a warm-up call, median of `repeats` timed calls,
+each ended by `block_until_ready`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._api import intersect
+from ._base import resolve_method
+from ._types import Curves, Hit, Rays
+
+
+@dataclasses.dataclass
+class MethodStats:
+    """One row of a comparison table."""
+
+    method: str
+    pairs: int
+    hits: int
+    agreement: float
+    false_hits: int
+    false_misses: int
+    ds_p50: float
+    ds_p99: float
+    ds_max: float
+    dt_p99: float
+    normal_deg_p99: float
+    normal_deg_max: float
+    iter_mean: float
+    iter_max: int
+    pairs_per_s: float
+    failures: int  # pairs with a non-zero result code
+
+
+@dataclasses.dataclass
+class Comparison:
+    """The result of `compare`: rows per method, plus the setting they were measured in."""
+
+    rows: list[MethodStats]
+    dtype: str
+    device: str
+    reference: str
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """Column name -> array over methods (easy to plot)."""
+        cols = [f.name for f in dataclasses.fields(MethodStats)]
+        return {c: np.asarray([getattr(r, c) for r in self.rows]) for c in cols}
+
+    def to_markdown(self) -> str:
+        head = (
+            "| method | hits | agree | false hit | false miss | \\|ds\\|/r p50 | p99 | max "
+            "| \\|dt\\| p99 | normal deg p99 | iter mean | iter max | pairs/s |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        )
+        lines = []
+        for r in self.rows:
+            lines.append(
+                f"| {r.method} | {r.hits} | {100 * r.agreement:.2f}% | {r.false_hits} | "
+                f"{r.false_misses} | {r.ds_p50:.2e} | {r.ds_p99:.2e} | {r.ds_max:.2e} | "
+                f"{r.dt_p99:.1e} | {r.normal_deg_p99:.2e} | {r.iter_mean:.1f} | {r.iter_max} | "
+                f"{r.pairs_per_s:.3g} |"
+            )
+        foot = (
+            f"\n{self.rows[0].pairs if self.rows else 0} pairs, dtype {self.dtype}, device "
+            f"{self.device}, reference '{self.reference}'.\n"
+        )
+        return head + "\n".join(lines) + "\n" + foot
+
+    def __str__(self) -> str:
+        return self.to_markdown()
+
+
+def _label(method) -> str:
+    return method if isinstance(method, str) else repr(method)
+
+
+def timed_intersect(rays: Rays, curves: Curves, method, repeats: int = 3) -> tuple[Hit, float]:
+    """Run the jitted batched intersection: warm-up, then the median of `repeats` timings.
+
+    **Returns:** `(hit, seconds)`.
+    """
+    m = resolve_method(method, {})
+    f = jax.jit(lambda r, c: intersect(r, c, m))
+    hit = jax.block_until_ready(f(rays, curves))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(rays, curves))
+        times.append(time.perf_counter() - t0)
+    return hit, float(np.median(times))
+
+
+def _angle_deg(a, b):
+    cos = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
+    return np.degrees(np.arccos(cos))
+
+
+def _radius_at(curves: Curves, t):
+    t = np.asarray(t, np.float64)
+    r = np.broadcast_to(np.asarray(curves.radii, np.float64), t.shape + (4,))
+    u = 1 - t
+    w = np.stack([u**3, 3 * u * u * t, 3 * u * t * t, t**3], axis=-1)
+    return np.sum(w * r, axis=-1)
+
+
+def stats_against(hit: Hit, ref: Hit, rays: Rays, curves: Curves, *, name: str, seconds: float) -> MethodStats:
+    """The comparison row of one method's `hit` against the reference `ref`."""
+    h = np.asarray(hit.hit).ravel()
+    hr = np.asarray(ref.hit).ravel()
+    both = h & hr
+    n = h.size
+    dlen = np.linalg.norm(np.asarray(rays.directions, np.float64), axis=-1)
+    dlen = np.broadcast_to(dlen, hit.s.shape).ravel()
+    r_ref = _radius_at(curves, np.asarray(ref.t)).ravel()
+    s = np.asarray(hit.s, np.float64).ravel()
+    sr = np.asarray(ref.s, np.float64).ravel()
+    ds = np.abs(s - sr)[both] * dlen[both] / r_ref[both]
+    dtt = np.abs(np.asarray(hit.t, np.float64) - np.asarray(ref.t, np.float64)).ravel()[both]
+    nrm = np.asarray(hit.normal, np.float64).reshape(-1, 3)[both]
+    nrm_ref = np.asarray(ref.normal, np.float64).reshape(-1, 3)[both]
+    ang = _angle_deg(nrm, nrm_ref)
+    pct = lambda x, q: float(np.percentile(x, q)) if x.size else 0.0
+    it = np.asarray(hit.iterations).ravel()
+    return MethodStats(
+        method=name,
+        pairs=n,
+        hits=int(h.sum()),
+        agreement=float(np.mean(h == hr)),
+        false_hits=int(np.sum(h & ~hr)),
+        false_misses=int(np.sum(~h & hr)),
+        ds_p50=pct(ds, 50),
+        ds_p99=pct(ds, 99),
+        ds_max=float(ds.max()) if ds.size else 0.0,
+        dt_p99=pct(dtt, 99),
+        normal_deg_p99=pct(ang, 99),
+        normal_deg_max=float(ang.max()) if ang.size else 0.0,
+        iter_mean=float(it.mean()),
+        iter_max=int(it.max()),
+        pairs_per_s=n / seconds if seconds > 0 else float("nan"),
+        failures=int(np.sum(np.asarray(hit.result) != 0)),
+    )
+
+
+def compare(
+    rays: Rays,
+    curves: Curves,
+    methods=("phantom", "exact", "cpa", "linearized", "cylinders"),
+    *,
+    reference="exact",
+    repeats: int = 3,
+) -> Comparison:
+    """Intersect the same pairs by every method and measure each against the reference.
+
+    **Arguments:**
+
+    - `rays`, `curves`: broadcastable batches, as for `intersect`.
+    - `methods`: names or method objects.
+    - `reference`: the oracle (default the exact swept-circle intersector).
+    - `repeats`: timed calls per method (after one warm-up call); the median is reported.
+
+    **Returns:** a `Comparison` (`.rows`, `.to_markdown()`, `.as_dict()`).
+    """
+    ref, ref_time = timed_intersect(rays, curves, reference, repeats)
+    rows = []
+    for m in methods:
+        if _label(m) == _label(reference):
+            hit, secs = ref, ref_time
+        else:
+            hit, secs = timed_intersect(rays, curves, m, repeats)
+        rows.append(stats_against(hit, ref, rays, curves, name=_label(m), seconds=secs))
+    dev = jax.devices()[0]
+    return Comparison(
+        rows=rows,
+        dtype=str(rays.dtype),
+        device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        reference=_label(reference),
+    )

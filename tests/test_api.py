@@ -1,0 +1,265 @@
+"""The public API of CONTRACT.md: shapes, broadcasting, dtypes, bad input, jit and vmap."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phantom_jax as pj
+
+METHODS = ["phantom", "exact", "cpa", "linearized", "cylinders"]
+
+
+def straight(dtype=np.float64, r=0.1, n=None):
+    p = np.array([[-1, 0, 0], [-1 / 3, 0, 0], [1 / 3, 0, 0], [1, 0, 0]], dtype)
+    rad = np.full(4, r, dtype)
+    if n is not None:
+        p = np.broadcast_to(p, (n, 4, 3))
+        rad = np.broadcast_to(rad, (n, 4))
+    return pj.Curves(p, rad)
+
+
+def down_rays(xs, dtype=np.float64, z=5.0):
+    xs = np.asarray(xs, dtype)
+    o = np.stack([xs, np.zeros_like(xs), np.full_like(xs, z)], -1)
+    d = np.broadcast_to(np.array([0, 0, -1], dtype), o.shape)
+    return pj.Rays(o, d)
+
+
+# --- shapes and broadcasting ------------------------------------------------------------
+
+
+def test_paired_and_all_pairs_shapes():
+    rays = down_rays([-0.5, 0.0, 0.5])
+    curves = straight(n=3)
+    assert pj.intersect(rays, curves).shape == (3,)
+    r2 = pj.Rays(rays.origins[:, None, :], rays.directions[:, None, :])
+    curves4 = pj.Curves(
+        np.broadcast_to(curves.points[:1], (4, 4, 3)) + np.arange(4)[:, None, None] * [0, 0, 0.0],
+        np.broadcast_to(curves.radii[:1], (4, 4)),
+    )
+    h = pj.intersect(r2, curves4)
+    assert h.shape == (3, 4)
+    assert h.point.shape == (3, 4, 3)
+    hp = pj.intersect_pairwise(rays, curves4)
+    assert hp.shape == (3, 4)
+    np.testing.assert_array_equal(np.asarray(h.s), np.asarray(hp.s))
+    assert bool(jnp.all(h.hit))
+
+
+def test_single_pair_scalar_shapes():
+    h = pj.intersect(pj.Rays([0.0, 0, 5], [0.0, 0, -1]), straight())
+    assert h.shape == ()
+    assert h.point.shape == (3,)
+    assert bool(h.hit)
+
+
+def test_empty_batch():
+    rays = pj.Rays(np.zeros((0, 3)), np.ones((0, 3)))
+    h = pj.intersect(rays, straight())
+    assert h.shape == (0,)
+    assert h.point.shape == (0, 3)
+
+
+@pytest.mark.parametrize(
+    "make, name",
+    [
+        (lambda: pj.Curves(np.zeros((4, 2)), np.ones(4)), "points"),
+        (lambda: pj.Curves(np.zeros((3, 3)), np.ones(4)), "points"),
+        (lambda: pj.Curves(np.zeros((4, 3)), np.ones(3)), "radii"),
+        (lambda: pj.Curves(np.zeros((2, 4, 3)), np.ones((3, 4))), "radii"),
+        (lambda: pj.Rays(np.zeros(2), np.ones(3)), "origins"),
+        (lambda: pj.Rays(np.zeros(3), np.ones((2, 2))), "directions"),
+        (lambda: pj.Rays(np.zeros((2, 3)), np.ones((3, 3))), "origins"),
+        (lambda: pj.Curves(np.zeros((4, 3), np.float32), np.ones(4, np.float64)), "dtype"),
+        (lambda: pj.Rays(np.zeros(3, np.float32), np.ones(3, np.float64)), "dtype"),
+    ],
+)
+def test_wrong_shapes_raise_valueerror_naming_argument(make, name):
+    with pytest.raises(ValueError, match=name):
+        make()
+
+
+def test_batch_shapes_that_do_not_broadcast():
+    with pytest.raises(ValueError, match="broadcast"):
+        pj.intersect(down_rays([0.0, 0.1, 0.2]), straight(n=2))
+
+
+def test_mixed_dtypes_between_rays_and_curves():
+    with pytest.raises(ValueError, match="dtype"):
+        pj.intersect(down_rays([0.0], np.float32), straight(np.float64))
+
+
+def test_not_rays_or_curves():
+    with pytest.raises(ValueError, match="rays"):
+        pj.intersect("rays", straight())
+    with pytest.raises(ValueError, match="curves"):
+        pj.intersect(down_rays([0.0]), np.zeros((4, 3)))
+
+
+# --- methods and options --------------------------------------------------------------------
+
+
+def test_method_names_and_objects_and_options():
+    assert set(METHODS) <= set(pj.available_methods())
+    rays, curves = down_rays([0.2]), straight(n=1)
+    a = pj.intersect(rays, curves, method="phantom", splits=8)
+    b = pj.intersect(rays, curves, method=pj.Phantom(splits=8))
+    np.testing.assert_array_equal(np.asarray(a.s), np.asarray(b.s))
+    with pytest.raises(ValueError, match="unknown method"):
+        pj.intersect(rays, curves, method="nope")
+    with pytest.raises(ValueError, match="splits"):
+        pj.intersect(rays, curves, method="phantom", splits=0)
+    with pytest.raises(ValueError, match="options"):
+        pj.intersect(rays, curves, method="phantom", no_such_option=1)
+
+
+# --- dtypes ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("method", METHODS)
+def test_dtype_is_preserved(dtype, method):
+    h = pj.intersect(down_rays([0.0, 0.3], dtype), straight(dtype, n=2), method=method)
+    assert h.s.dtype == dtype
+    assert h.point.dtype == dtype and h.normal.dtype == dtype and h.t.dtype == dtype
+    assert h.iterations.dtype == jnp.int32
+    assert bool(jnp.all(h.hit))
+
+
+# --- bad input: result codes, hit=False, no NaN, good pairs unaffected ------------------------
+
+
+def _bad_batch(dtype):
+    """Nine pairs: good ones at 0 and 8, bad ones in between, one defect each."""
+    n = 9
+    o = np.tile(np.array([0.2, 0, 5], dtype), (n, 1))
+    d = np.tile(np.array([0, 0, -1], dtype), (n, 1))
+    p = np.tile(straight(dtype).points, (n, 1, 1)).astype(dtype)
+    r = np.full((n, 4), 0.1, dtype)
+    tmin = np.zeros(n, dtype)
+    tmax = np.full(n, np.inf, dtype)
+    o[1, 0] = np.nan
+    d[2, 2] = np.inf
+    p[3, 2, 1] = np.nan
+    r[4, 1] = np.inf
+    d[5] = 0
+    p[6] = p[6, 0]  # all control points equal
+    r[7, 2] = -0.05
+    expected = [
+        pj.RESULTS.successful,
+        pj.RESULTS.nonfinite_input,
+        pj.RESULTS.nonfinite_input,
+        pj.RESULTS.nonfinite_input,
+        pj.RESULTS.nonfinite_input,
+        pj.RESULTS.zero_direction,
+        pj.RESULTS.degenerate_curve,
+        pj.RESULTS.negative_radius,
+        pj.RESULTS.successful,
+    ]
+    return pj.Rays(o, d, tmin, tmax), pj.Curves(p, r), np.array(expected)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("method", METHODS)
+def test_bad_input_gives_result_code_and_no_nan(dtype, method):
+    rays, curves, expected = _bad_batch(dtype)
+    h = jax.jit(lambda r, c: pj.intersect(r, c, method))(rays, curves)
+    np.testing.assert_array_equal(np.asarray(h.result), expected)
+    hit = np.asarray(h.hit)
+    assert hit[0] and hit[-1]
+    assert not hit[1:-1].any()
+    for f in (h.t, h.point, h.normal):
+        assert np.isfinite(np.asarray(f)).all()
+    s = np.asarray(h.s)
+    assert np.isinf(s[1:-1]).all() and np.isfinite(s[[0, -1]]).all()
+    # bad lanes stop at once: no more work than a clean miss
+    assert np.asarray(h.iterations)[1:-1].max() <= max(1, np.asarray(h.iterations)[[0, -1]].max())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_inverted_interval_is_flagged(method):
+    rays = pj.Rays(np.array([[0.2, 0, 5.0]] * 2), np.array([[0, 0, -1.0]] * 2), [0.0, 6.0], [np.inf, 1.0])
+    h = pj.intersect(rays, straight(n=2), method)
+    np.testing.assert_array_equal(np.asarray(h.result), [0, pj.RESULTS.invalid_interval])
+    np.testing.assert_array_equal(np.asarray(h.hit), [True, False])
+
+
+def test_ray_interval_is_respected():
+    # the hit of down_rays(0) is at s = 4.9: outside (0, 4), inside (4, 6)
+    o, d = np.array([0.0, 0, 5]), np.array([0.0, 0, -1])
+    assert not bool(pj.intersect(pj.Rays(o, d, 0.0, 4.0), straight()).hit)
+    assert bool(pj.intersect(pj.Rays(o, d, 4.0, 6.0), straight()).hit)
+    assert not bool(pj.intersect(pj.Rays(o, d, 4.95, 6.0), straight()).hit)
+
+
+# --- jit and vmap ------------------------------------------------------------------------------
+
+
+def test_jit_vmap_equals_loop():
+    rays, curves = pj.families.make_family("general", 16, seed=3)
+    batched = jax.jit(lambda r, c: pj.intersect(r, c))(rays, curves)
+    one = jax.jit(lambda o, d, p, r: pj.intersect(pj.Rays(o, d), pj.Curves(p, r)))
+    for i in range(16):
+        h = one(rays.origins[i], rays.directions[i], curves.points[i], curves.radii[i])
+        assert bool(h.hit) == bool(batched.hit[i])
+        np.testing.assert_allclose(float(h.s), float(batched.s[i]), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(h.point), np.asarray(batched.point[i]), atol=1e-12)
+
+
+def test_user_vmap_over_intersect():
+    rays, curves = pj.families.make_family("general", 8, seed=4)
+    f = lambda o, d, p, r: pj.intersect(pj.Rays(o, d), pj.Curves(p, r)).s
+    vs = jax.vmap(f)(rays.origins, rays.directions, curves.points, curves.radii)
+    np.testing.assert_array_equal(np.asarray(vs), np.asarray(pj.intersect(rays, curves).s))
+
+
+def test_chunked_equals_unchunked():
+    rays, curves = pj.families.make_family("general", 50, seed=5)
+    a = pj.intersect(rays, curves)
+    b = pj.intersect(rays, curves, chunk_size=16)
+    np.testing.assert_array_equal(np.asarray(a.hit), np.asarray(b.hit))
+    np.testing.assert_allclose(np.asarray(a.point), np.asarray(b.point), atol=1e-12)
+    with pytest.raises(ValueError, match="chunk_size"):
+        pj.intersect(rays, curves, chunk_size=0)
+
+
+# --- curve constructors ------------------------------------------------------------------------
+
+
+def _eval(p, t):
+    u = 1 - t
+    return u**3 * p[..., 0, :] + 3 * u * u * t * p[..., 1, :] + 3 * u * t * t * p[..., 2, :] + t**3 * p[..., 3, :]
+
+
+def test_from_linear_radius():
+    p = straight().points
+    c = pj.Curves.from_linear_radius(p, 0.1, 0.4)
+    np.testing.assert_allclose(np.asarray(c.radii), [0.1, 0.2, 0.3, 0.4])
+
+
+def test_from_bspline_segments_join_c2():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(7, 3))
+    c = pj.Curves.from_bspline(pts, np.linspace(0.1, 0.2, 7))
+    assert c.shape == (4,)
+    p = np.asarray(c.points)
+    np.testing.assert_allclose(p[:-1, 3], p[1:, 0], atol=1e-12)  # C0
+    np.testing.assert_allclose(p[:-1, 3] - p[:-1, 2], p[1:, 1] - p[1:, 0], atol=1e-12)  # C1
+    # uniform B-spline endpoint = (b0 + 4 b1 + b2) / 6
+    np.testing.assert_allclose(p[0, 0], (pts[0] + 4 * pts[1] + pts[2]) / 6, atol=1e-12)
+
+
+def test_from_catmull_rom_interpolates():
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(2, 6, 3))  # a batch of two strands
+    c = pj.Curves.from_catmull_rom(pts, 0.05)
+    assert c.shape == (2, 3)
+    p = np.asarray(c.points)
+    np.testing.assert_allclose(p[:, :, 0], pts[:, 1:4], atol=1e-12)
+    np.testing.assert_allclose(p[:, :, 3], pts[:, 2:5], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(c.radii), 0.05)
+    with pytest.raises(ValueError, match="n >= 4"):
+        pj.Curves.from_catmull_rom(pts[:, :3], 0.05)

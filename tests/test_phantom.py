@@ -1,0 +1,144 @@
+"""Golden cases for the phantom intersector, worked by hand, in float32 and float64."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phantom_jax as pj
+
+TOL = {np.float32: dict(s=2e-4, n=1e-3), np.float64: dict(s=2e-7, n=1e-6)}
+# phantom stops at |dt| < 5e-5 of the curve length: on a tube of length 2 that is 1e-4 along
+# the axis, which for a perpendicular hit moves s only to second order; the s tolerance
+# above is generous for float32 roundoff (coordinates ~5) and tight for float64.
+
+
+def tube(dtype, r0=0.1, r1=None, length=2.0):
+    h = length / 2
+    p = np.array([[-h, 0, 0], [-h / 3, 0, 0], [h / 3, 0, 0], [h, 0, 0]], dtype)
+    if r1 is None:
+        return pj.Curves(p, np.full(4, r0, dtype))
+    return pj.Curves.from_linear_radius(p, dtype(r0), dtype(r1))
+
+
+run = jax.jit(lambda r, c, m: pj.intersect(r, c, m), static_argnums=2)
+
+
+def one(o, d, curves, dtype, method=pj.Phantom(), tmin=0.0, tmax=np.inf):
+    return run(pj.Rays(np.array(o, dtype), np.array(d, dtype), tmin, tmax), curves, method)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("x, y", [(0.0, 0.0), (0.3, 0.0), (-0.55, 0.06), (0.8, -0.099)])
+def test_straight_tube_perpendicular(dtype, x, y):
+    r = 0.1
+    h = one([x, y, 5.0], [0.0, 0.0, -2.0], tube(dtype, r), dtype)
+    assert bool(h.hit)
+    z = np.sqrt(r * r - y * y)
+    np.testing.assert_allclose(float(h.s), (5.0 - z) / 2, rtol=TOL[dtype]["s"])
+    np.testing.assert_allclose(float(h.t), (x + 1) / 2, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(h.normal), [0, y / r, z / r], atol=TOL[dtype]["n"] + 1e-3 * (abs(y) > 0.09))
+    np.testing.assert_allclose(np.asarray(h.point), [x, y, z], atol=1e-3)
+    assert int(h.result) == 0 and int(h.endpoint) in (0, 1) and int(h.iterations) >= 2
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_oblique_ray_on_straight_tube(dtype):
+    # ray in the x-z plane at 45 degrees onto the top line z = r
+    r = 0.1
+    h = one([-2.0, 0.0, 2.0 + r], [1.0, 0.0, -1.0], tube(dtype, r), dtype)
+    assert bool(h.hit)
+    np.testing.assert_allclose(float(h.s), 2.0, rtol=TOL[dtype]["s"])
+    np.testing.assert_allclose(np.asarray(h.point), [0, 0, r], atol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_ray_along_axis_misses_open_tube_and_hits_cap(dtype):
+    c = tube(dtype)
+    h = one([-3.0, 0.02, 0.0], [1.0, 0.0, 0.0], c, dtype)
+    assert not bool(h.hit) and int(h.result) == 0
+    h = one([-3.0, 0.02, 0.0], [1.0, 0.0, 0.0], c, dtype, pj.Phantom(endcaps=True))
+    assert bool(h.hit)
+    np.testing.assert_allclose(float(h.s), 2.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(h.normal), [-1, 0, 0], atol=1e-6)
+    assert float(h.t) == 0.0
+    # from the other side the t = 1 cap faces the ray
+    h = one([3.0, 0.0, 0.05], [-1.0, 0.0, 0.0], c, dtype, pj.Phantom(endcaps=True))
+    assert bool(h.hit) and float(h.t) == 1.0
+    np.testing.assert_allclose(np.asarray(h.normal), [1, 0, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("x", [-0.7, 0.0, 0.45])
+def test_cone_perpendicular(dtype, x):
+    # straight centre line: the swept circle is the cone itself, r(x) linear
+    r0, r1 = 0.05, 0.25
+    rx = r0 + (r1 - r0) * (x + 1) / 2
+    h = one([x, 0.0, 5.0], [0.0, 0.0, -1.0], tube(dtype, r0, r1), dtype)
+    assert bool(h.hit)
+    np.testing.assert_allclose(float(h.s), 5.0 - rx, rtol=TOL[dtype]["s"])
+    # outward normal of the cone tilts against the growing radius: (-(r1-r0)/L, 0, 1) normalised
+    k = (r1 - r0) / 2
+    np.testing.assert_allclose(np.asarray(h.normal), np.array([-k, 0, 1]) / np.hypot(k, 1), atol=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_ray_starting_inside_does_not_hit_inner_wall(dtype):
+    c = tube(dtype)
+    for d in ([0.0, 0.0, 1.0], [0.3, 1.0, 0.2], [1.0, 0.0, 0.0]):
+        h = one([0.0, 0.02, 0.01], d, c, dtype)
+        assert not bool(h.hit)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_ray_through_open_end_sees_no_inner_wall(dtype):
+    # enters through the open end at t = 0 and would leave through the wall from inside
+    h = one([-1.5, 0.0, -0.04], [1.0, 0.0, 0.1], tube(dtype), dtype)
+    assert not bool(h.hit)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_tangent_ray(dtype):
+    r = 0.1
+    c = tube(dtype, r)
+    # exactly tangent: either a miss or a hit on the surface at the tangent point
+    h = one([0.2, r, 5.0], [0.0, 0.0, -1.0], c, dtype)
+    if bool(h.hit):
+        np.testing.assert_allclose(np.asarray(h.point), [0.2, r, 0.0], atol=2e-2)
+    # just outside: miss; just inside: hit near z = sqrt(r^2 - y^2)
+    assert not bool(one([0.2, r * (1 + 1e-3), 5.0], [0.0, 0.0, -1.0], c, dtype).hit)
+    y = r * (1 - 1e-3)
+    h = one([0.2, y, 5.0], [0.0, 0.0, -1.0], c, dtype)
+    assert bool(h.hit)
+    np.testing.assert_allclose(float(h.s), 5.0 - np.sqrt(r * r - y * y), atol=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_splits_and_options_agree_on_simple_hit(dtype):
+    c = tube(dtype)
+    for m in (pj.Phantom(splits=8), pj.Phantom(culling=False), pj.Phantom(normal="cone"), pj.Phantom(normal="radial"), pj.Phantom(bisect_every=0)):
+        h = one([0.3, 0.05, 5.0], [0.0, 0.0, -1.0], c, dtype, m)
+        assert bool(h.hit)
+        np.testing.assert_allclose(float(h.s), 5.0 - np.sqrt(0.01 - 0.0025), rtol=TOL[dtype]["s"])
+    h = one([0.3, 0.05, 5.0], [0.0, 0.0, -1.0], c, dtype, pj.Phantom(splits=8))
+    assert int(h.piece) == int((0.3 + 1) / 2 * 8)
+
+
+def test_cull_backfaces_false_reports_inner_wall():
+    c = tube(np.float64)
+    h = one([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], c, np.float64, pj.Phantom(cull_backfaces=False))
+    assert bool(h.hit)
+    np.testing.assert_allclose(float(h.s), 0.1, rtol=1e-6)
+    assert float(h.normal[2]) > 0.99  # outward normal, facing away from the ray
+
+
+def test_iteration_counts_and_cap():
+    c = tube(np.float64)
+    h = one([0.3, 0.05, 5.0], [0.0, 0.0, -1.0], c, np.float64)
+    assert 2 <= int(h.iterations) <= 80 and 0 <= int(h.phantom_steps) <= int(h.iterations)
+    # a cap of one evaluation per start cannot converge from the ends: a miss with a code
+    h = one([0.3, 0.05, 5.0], [0.0, 0.0, -1.0], c, np.float64, pj.Phantom(max_iterations=1))
+    assert not bool(h.hit) and int(h.result) == pj.RESULTS.max_iterations
+    # culled rays do no iterations
+    h = one([5.0, 5.0, 5.0], [0.0, 0.0, -1.0], c, np.float64)
+    assert not bool(h.hit) and int(h.iterations) == 0
