@@ -144,9 +144,14 @@ class Linearized(AbstractMethod):
     included) or segments tested (`2**fixed_depth`). `Hit.piece`: the leaf's index at its
     depth.
 
-    Cost of the static-depth design, measured on 2 CPU cores (float32, jit(vmap), 8192 random
-    rays against one bent curve, about 4% hits): adaptive DFS, mean 2.5 boxes per pair (max
-    about 60), ~9 ms; the masked alternative `fixed_depth=10` (1024 leaves per pair) ~170 ms.
+    Cost of the static-depth design, measured on the 2-core CPU dev box (shared, so +-30%),
+    float32, jit(vmap), 8192 rays from above at random points of one bent curve's box (6%
+    hits): adaptive DFS 126 ms (mean 5.0 boxes per pair, the slowest lane 19, which the whole
+    vmapped batch waits for); the masked alternative `fixed_depth=10` (all 1024 leaves per
+    pair) 1200 ms; `fixed_depth=3` (8 segments, no loop) 15 ms, as fast as
+    `Cylinders(n=8)`. So the DFS is ~10x cheaper than masking to the depth cap, and ~8x
+    dearer than a fixed 8 segments: its per-step cost is the vmapped while loop and the
+    dynamic stack updates, not the arithmetic.
 
     **Reference:**
 

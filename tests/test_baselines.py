@@ -439,3 +439,15 @@ def test_options_validation():
     assert resolve_method("cylinders", {"n": 4}) == CYL4
     assert resolve_method("linearized", {"fixed_depth": 3}) == LIN_FIXED[3]
     assert resolve_method("cpa", {"surface": True}) == CPA_SURF
+
+
+def test_cpa_ridders_close_to_converged():
+    """One Ridders step after 4 bisections of the certified bracket agrees with the converged
+    minimum: same hits, t within 1e-4 (measured 1.4e-5 on 8192 rays), s within 1e-4 relative
+    (z(t) is steep where the ray runs along the curve)."""
+    o, d = _bent_rays(1, _N)
+    a = _run(CPA_AXIS, o, d, BENT, BENT_R)
+    b = _run(CPA_CONV, o, d, BENT, BENT_R)
+    np.testing.assert_array_equal(a.hit, b.hit)
+    np.testing.assert_allclose(a.t[a.hit], b.t[b.hit], atol=1e-4)
+    np.testing.assert_allclose(a.s[a.hit], b.s[b.hit], rtol=1e-4)
