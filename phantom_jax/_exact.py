@@ -55,8 +55,10 @@ point of the circle along the ray, s = z - h), F_back = 0 is u = +h (s = z + h).
   otherwise (a tangent ray) the sampled point of least |F| is taken and kept only when it
   lies on the surface to roundoff.
 - Depth: u = q / z' is ill-conditioned when z' ~ 0, u = -+h near the silhouette (h ~ 0,
-  where dh/dt is infinite). Their relative sensitivities are ~ 1 / (|z'| / |c'|) and
-  ~ 1 / (h / r), so the division is used where |z'| r > h |c'| and the square root elsewhere.
+  where dh/dt is infinite). With e_F the roundoff of q - u z' and e_2 that of h^2 (both
+  from the size of the coordinates), their errors are ~ e_F / |z'| and min(e_2 / h,
+  sqrt(e_2)); the form with the smaller estimate is used. The division needs no branch; the
+  square root takes the branch of its lane.
 
 Each candidate is kept when it lies on the tube to roundoff (rho^2 - r^2 <= band), has its
 branch, lies in (tmin, tmax) and (with `cull_backfaces`) has the world-frame swept-circle
@@ -204,6 +206,34 @@ class Exact(AbstractMethod):
 
         **Returns:** a `Hit` (see `_geometry.make_hit`) with kind SIDE, CAP0 or CAP1.
         """
+        c = self.candidates(o, d, tmin, tmax, points, radii)
+        s_key = jnp.where(c["accept"], c["s"], jnp.inf)
+        best = jnp.argmin(s_key)
+        hit = jnp.any(c["accept"])
+        result = jnp.where(c["complete"], RESULTS.successful, RESULTS.max_iterations)
+        return geo.make_hit(
+            hit=hit,
+            t=c["t"][best],
+            s=jnp.where(c["accept"], c["s"], 0)[best],
+            kind=c["kind"][best],
+            o=o,
+            d=d,
+            points=points,
+            radii=radii,
+            iterations=c["iterations"],
+            result=result,
+            piece=0,
+        )
+
+    def candidates(self, o, d, tmin, tmax, points, radii) -> dict:
+        """Every candidate crossing of one pair, before the first one is chosen (for tests
+        and diagnostics; `kernel` is the method).
+
+        **Returns:** a dict of arrays: `t`, `s` (world units, inf where invalid), `kind`,
+        `valid` (on the surface, on its branch), `accept` (also in (tmin, tmax) and facing),
+        one entry per candidate (2 per isolated bracket, then the caps); and the scalars
+        `iterations`, `complete`, plus the isolation output `brackets = (lo, hi, kind)`.
+        """
         dtype = points.dtype
         eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
         band = jnp.asarray(self.band, dtype) * eps
@@ -220,11 +250,13 @@ class Exact(AbstractMethod):
         ps = p_rf * inv
         rs = rad * inv
         z_rf = p_rf[:, 2]  # unscaled ray-frame z, for s = z + scale * u
+        # size of the coordinates behind the scaled ones: their roundoff is ~ eps * coord
+        coord = jnp.maximum(jnp.max(jnp.abs(p_rf)) * inv, 1)
 
         # --- isolation ---------------------------------------------------------------------
         g, mag = _g_bernstein(ps, rs)
         gmax = jnp.max(jnp.abs(g))
-        tol = band * jnp.max(mag)
+        tol = band * coord * jnp.max(mag)
         rel_tol = tol / jnp.where(gmax > 0, gmax, 1)
         lo, hi, kind, _, iso_steps, complete = _roots.isolate_roots(
             g, max_roots=_DEGREE, max_depth=depth, max_steps=max_steps, rel_tol=rel_tol
@@ -286,10 +318,14 @@ class Exact(AbstractMethod):
             f_this = v["q"] + sgf * v["zp"] * h
             f_other = v["q"] - sgf * v["zp"] * h
             rho2 = v["x"] * v["x"] + v["y"] * v["y"]
-            tol2 = band * (v["r"] * v["r"] + rho2)
+            rho = jnp.sqrt(rho2)
+            # x, y, z' carry an absolute error ~ eps * coord (the rotation into the ray
+            # frame), however small they are themselves
+            tol2 = 4 * eps * (v["r"] * v["r"] + rho2 + coord * (rho + v["r"]))
             tol_f = band * (
                 jnp.abs(v["x"] * v["xp"]) + jnp.abs(v["y"] * v["yp"])
-                + jnp.abs(v["zp"]) * (jnp.abs(v["r"]) + jnp.sqrt(rho2))
+                + jnp.abs(v["zp"]) * (jnp.abs(v["r"]) + rho)
+                + coord * v["cpn"] * (1 + v["r"] + rho)
             )
             on_tube = -v["a"] <= tol2
             branch_ok = jnp.where(
@@ -297,7 +333,12 @@ class Exact(AbstractMethod):
                 jnp.abs(f_this) <= jnp.abs(f_other) + tol_f,
                 certified | (jnp.abs(f_this) <= tol_f),
             )
-            use_div = jnp.abs(v["zp"]) * v["r"] > h * v["cpn"]
+            # error estimates of the two forms of u: q / z' and -+sqrt(h^2), where h^2 is
+            # known to tol2 (sqrt(h^2 + e) - h <= min(e / h, sqrt(e)))
+            err_div = tol_f / jnp.abs(v["zp"])
+            err_sqrt = jnp.minimum(tol2 / jnp.where(h > 0, h, 1), jnp.sqrt(tol2))
+            err_sqrt = jnp.where(h > 0, err_sqrt, jnp.sqrt(tol2))
+            use_div = err_div < err_sqrt
             u = jnp.where(
                 use_div, v["q"] / jnp.where(v["zp"] == 0, 1, v["zp"]), -sgf * h
             )
@@ -350,22 +391,13 @@ class Exact(AbstractMethod):
         if self.cull_backfaces:
             face = jax.vmap(facing_side)(t_all, s_fin)
             accept = accept & jnp.where(kind_all == geo.SIDE, face, True)
-        s_key = jnp.where(accept, s_all, jnp.inf)
-        best = jnp.argmin(s_key)
-        hit = jnp.any(accept)
-
-        iterations = iso_steps + polish_steps
-        result = jnp.where(complete, RESULTS.successful, RESULTS.max_iterations)
-        return geo.make_hit(
-            hit=hit,
-            t=t_all[best],
-            s=s_fin[best],
-            kind=kind_all[best],
-            o=o,
-            d=d,
-            points=points,
-            radii=radii,
-            iterations=iterations,
-            result=result,
-            piece=0,
+        return dict(
+            t=t_all,
+            s=s_all,
+            kind=kind_all,
+            valid=ok_all,
+            accept=accept,
+            iterations=iso_steps + polish_steps,
+            complete=complete,
+            brackets=(lo, hi, kind),
         )

@@ -86,7 +86,8 @@ def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
     the bracket is below `xtol`, or `f` is exactly 0 (write `xtol` in the dtype of `lo`). A
     NaN value makes every comparison false, so such a lane simply runs to `max_iters`. An
     exact zero at an end of the bracket is treated as the positive side, so a sign change
-    inside the bracket is still found; a bracket with no sign change converges to an end.
+    inside the bracket is still found; a bracket with no sign change at its ends converges
+    towards the end where `|f|` is smaller (a root within roundoff of that end).
 
     **Arguments:**
 
@@ -98,8 +99,14 @@ def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
     **Returns:** `(t, value, steps)`, `steps` int32.
     """
     flo, _ = f(lo)
-    swap = flo > 0
-    a = jnp.where(swap, hi, lo)  # f(a) <= 0
+    fhi, _ = f(hi)
+    same = (flo > 0) == (fhi > 0)
+    # a: the side with f <= 0; without a sign change all steps move one end, so put the
+    # end nearer zero where the iterates converge (a if f > 0 throughout, b otherwise)
+    swap = jnp.where(
+        same, jnp.where(flo > 0, fhi < flo, fhi > flo), flo > 0
+    )
+    a = jnp.where(swap, hi, lo)
     b = jnp.where(swap, lo, hi)
     t0 = 0.5 * (lo + hi)
 
@@ -123,6 +130,21 @@ def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
     _, _, t, _, k = lax.while_loop(cond, body, (a, b, t0, jnp.asarray(False), jnp.int32(0)))
     ft, _ = f(t)
     return t, ft, k
+
+
+def _pick(arr, i):
+    """`arr[i]` for a traced scalar `i`, as a one-hot select: under vmap this stays
+    elementwise instead of becoming a gather (much cheaper to compile and run on CPU)."""
+    hot = jnp.arange(arr.shape[0]) == i
+    hot = hot.reshape(hot.shape + (1,) * (arr.ndim - 1))
+    return jnp.sum(jnp.where(hot, arr, jnp.zeros_like(arr)), axis=0)
+
+
+def _put(arr, i, value, pred):
+    """`arr.at[i].set(value)` where `pred`, as a one-hot select (see `_pick`)."""
+    hot = (jnp.arange(arr.shape[0]) == i) & pred
+    hot = hot.reshape(hot.shape + (1,) * (arr.ndim - 1))
+    return jnp.where(hot, jnp.asarray(value, arr.dtype), arr)
 
 
 def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol):
@@ -167,9 +189,9 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     def body(state):
         stack_c, stack_lo, stack_d, sp, out_lo, out_hi, out_kind, count, steps = state
         top = sp - 1
-        c = stack_c[top]
-        lo = stack_lo[top]
-        d = stack_d[top]
+        c = _pick(stack_c, top)
+        lo = _pick(stack_lo, top)
+        d = _pick(stack_d, top)
         width = jnp.ldexp(jnp.ones((), dtype), -d)
         hi = lo + width
         v = bz.sign_variations(c)
@@ -205,30 +227,29 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
 
         # record a simple bracket or a cluster (merging with a contiguous previous cluster)
         prev = jnp.maximum(count - 1, 0)
-        merge = cluster & (count > 0) & (out_kind[prev] == 2) & (out_hi[prev] >= cl_lo)
+        prev_lo, prev_hi = _pick(out_lo, prev), _pick(out_hi, prev)
+        merge = cluster & (count > 0) & (_pick(out_kind, prev) == 2) & (prev_hi >= cl_lo)
         record = (simple | cluster) & ~merge
         slot = jnp.where(record, count, prev)
         write = record | merge
-        new_lo = jnp.where(merge, out_lo[prev], jnp.where(simple, lo, cl_lo))
-        new_hi = jnp.where(simple, hi, jnp.maximum(cl_hi, jnp.where(merge, out_hi[prev], cl_hi)))
-        out_lo = out_lo.at[slot].set(jnp.where(write, new_lo, out_lo[slot]))
-        out_hi = out_hi.at[slot].set(jnp.where(write, new_hi, out_hi[slot]))
-        out_kind = out_kind.at[slot].set(
-            jnp.where(write, jnp.where(simple, 1, 2), out_kind[slot])
-        )
+        new_lo = jnp.where(merge, prev_lo, jnp.where(simple, lo, cl_lo))
+        new_hi = jnp.where(simple, hi, jnp.maximum(cl_hi, jnp.where(merge, prev_hi, cl_hi)))
+        out_lo = _put(out_lo, slot, new_lo, write)
+        out_hi = _put(out_hi, slot, new_hi, write)
+        out_kind = _put(out_kind, slot, jnp.where(simple, 1, 2).astype(jnp.int32), write)
         count = count + record.astype(jnp.int32)
 
         # pop, and push the two halves (right first so the left is examined next)
         left, right = bz.bern_split(c, 0.5)
         half = 0.5 * width
         sp_pop = sp - 1
-        stack_c = stack_c.at[sp_pop].set(jnp.where(can_split, right, stack_c[sp_pop]))
-        stack_lo = stack_lo.at[sp_pop].set(jnp.where(can_split, lo + half, stack_lo[sp_pop]))
-        stack_d = stack_d.at[sp_pop].set(jnp.where(can_split, d + 1, stack_d[sp_pop]))
+        stack_c = _put(stack_c, sp_pop, right, can_split)
+        stack_lo = _put(stack_lo, sp_pop, lo + half, can_split)
+        stack_d = _put(stack_d, sp_pop, d + 1, can_split)
         idx = jnp.minimum(sp, depth_cap - 1)
-        stack_c = stack_c.at[idx].set(jnp.where(can_split, left, stack_c[idx]))
-        stack_lo = stack_lo.at[idx].set(jnp.where(can_split, lo, stack_lo[idx]))
-        stack_d = stack_d.at[idx].set(jnp.where(can_split, d + 1, stack_d[idx]))
+        stack_c = _put(stack_c, idx, left, can_split)
+        stack_lo = _put(stack_lo, idx, lo, can_split)
+        stack_d = _put(stack_d, idx, d + 1, can_split)
         sp = jnp.where(can_split, sp + 1, sp_pop)
         return stack_c, stack_lo, stack_d, sp, out_lo, out_hi, out_kind, count, steps + 1
 
