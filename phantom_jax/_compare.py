@@ -104,8 +104,8 @@ def timed_intersect(rays: Rays, curves: Curves, method, repeats: int = 3) -> tup
 
 
 def _angle_deg(a, b):
-    cos = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
+    # atan2(|a x b|, a . b): accurate for nearly equal vectors, where arccos is not
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 def _radius_at(curves: Curves, t):
@@ -127,7 +127,7 @@ def stats_against(hit: Hit, ref: Hit, rays: Rays, curves: Curves, *, name: str, 
     r_ref = _radius_at(curves, np.asarray(ref.t)).ravel()
     s = np.asarray(hit.s, np.float64).ravel()
     sr = np.asarray(ref.s, np.float64).ravel()
-    ds = np.abs(s - sr)[both] * dlen[both] / r_ref[both]
+    ds = np.abs(s[both] - sr[both]) * dlen[both] / r_ref[both]
     dtt = np.abs(np.asarray(hit.t, np.float64) - np.asarray(ref.t, np.float64)).ravel()[both]
     nrm = np.asarray(hit.normal, np.float64).reshape(-1, 3)[both]
     nrm_ref = np.asarray(ref.normal, np.float64).reshape(-1, 3)[both]

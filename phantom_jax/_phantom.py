@@ -28,7 +28,11 @@ What the code follows (section numbers of the paper; see also reference/algorith
   polygon from that axis plus the maximum radius. We add the ray-space bounding box of the
   control points padded by the radius, which is what a BVH leaf test would give.
 - Pre-splitting (Sec. 5): `splits` pieces by de Casteljau, each with the skip rule
-  dt(t1) < 0 and dt(t2) > 0 => no entry root in the piece.
+  dt(t1) < 0 and dt(t2) > 0 => no entry root in the piece. (On its own the rule saves
+  no work: those are exactly the pieces where both starts step out of [0, 1] at once. On a
+  whole, curved segment such a piece can still hold a hit, which is why the paper splits
+  into 8: measured on the "general" family, splits=1 misses 0.75% of the exact hits and
+  splits=2 none; see the README.)
 
 Deliberate departures, each named:
 
