@@ -1,0 +1,73 @@
+"""One plotting style for every experiment script (STYLE.md item 11).
+
+Usage, at the top of an experiment::
+
+    from experiments import _style as style   # or: import _style as style (run as a script)
+    style.apply()
+    fig, ax = plt.subplots()
+    ...
+    style.save(fig, "dt_curves")      # -> figures/dt_curves.png, printed and returned
+
+`METHOD_COLORS` gives each intersector one colour in every figure; `FIGURES` is the output
+folder (the repository's figures/, whatever the working directory).
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+FIGURES = ROOT / "figures"
+
+METHOD_COLORS = {
+    "exact": "#222222",
+    "phantom": "#d62728",
+    "cpa": "#1f77b4",
+    "linearized": "#2ca02c",
+    "cylinders": "#ff7f0e",
+}
+PHANTOM_SHADE = "#bbbbbb"  # regions where det <= 0 (phantom cone hits)
+DPI = 120
+
+
+def color(method: str) -> str:
+    """The colour of a method, by name (unknown names get matplotlib's default cycle)."""
+    return METHOD_COLORS.get(str(method).split("(")[0].lower(), None)
+
+
+def apply() -> None:
+    """Set the shared rcParams (call once per script, before making figures)."""
+    plt.rcParams.update(
+        {
+            "figure.dpi": DPI,
+            "savefig.dpi": DPI,
+            "savefig.bbox": "tight",
+            "font.size": 9,
+            "axes.titlesize": 10,
+            "axes.labelsize": 9,
+            "legend.fontsize": 8,
+            "xtick.labelsize": 8,
+            "ytick.labelsize": 8,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+            "lines.linewidth": 1.4,
+            "image.cmap": "viridis",
+        }
+    )
+
+
+def save(fig, name: str) -> pathlib.Path:
+    """Write `fig` to figures/<name>.png, close it, print the path and return it."""
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    path = FIGURES / f"{name}.png"
+    fig.savefig(path)
+    plt.close(fig)
+    print(f"wrote {path}", flush=True)
+    return path
