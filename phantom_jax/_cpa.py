@@ -156,17 +156,22 @@ class CPA(AbstractMethod):
         """
         dtype = points.dtype
         eps = jnp.finfo(dtype).eps
-        frame, dlen = geo.ray_frame(o, d)
-        p = geo.to_ray_frame(frame, o, points)
+        # No derivative is attached to this method's surface (kind FIXED): the search runs on
+        # constants, so jax.grad gives 0 rather than NaN from the square roots of misses.
+        o_c, d_c, tmin, tmax, points_c, radii_c = jax.lax.stop_gradient(
+            (o, d, tmin, tmax, points, radii)
+        )
+        frame, dlen = geo.ray_frame(o_c, d_c)
+        p = geo.to_ray_frame(frame, o_c, points_c)
         zlo, zhi = tmin * dlen, tmax * dlen
-        rmax = jnp.max(radii)
+        rmax = jnp.max(radii_c)
 
         # -- early elimination (cheapest first) ---------------------------------------------
         bmin, bmax = bz.cubic_bounds(p)
         outside_xy = jnp.any(bmin[:2] > rmax) | jnp.any(bmax[:2] < -rmax)
         outside_z = (bmax[2] + rmax <= zlo) | (bmin[2] - rmax >= zhi)
         dist2 = bz.bern_mul(p[:, 0], p[:, 0]) + bz.bern_mul(p[:, 1], p[:, 1])  # degree 6
-        gap = dist2 - bz.bern_mul(radii, radii)
+        gap = dist2 - bz.bern_mul(radii_c, radii_c)
         culled = outside_xy | outside_z | jnp.all(gap > 0)
 
         # -- isolate the roots of D' --------------------------------------------------------
@@ -206,7 +211,7 @@ class CPA(AbstractMethod):
         t_all = jnp.concatenate([t_root, jnp.asarray([0.0, 1.0], dtype)])
         use = jnp.concatenate([is_min & (kind > 0), jnp.asarray([True, True])]) & ~culled
         c_all = bz.cubic_eval(p, t_all[:, None])  # (7, 3) ray frame
-        r_all = bz.cubic_eval(radii, t_all)
+        r_all = bz.cubic_eval(radii_c, t_all)
         d_all = c_all[:, 0] ** 2 + c_all[:, 1] ** 2
         inside = d_all <= r_all * r_all
         z_all = c_all[:, 2]
@@ -219,10 +224,10 @@ class CPA(AbstractMethod):
         t_star = t_all[best]
         s_star = jnp.where(hit, s_all[best], 0)
 
-        x = o + s_star * d
-        c_w = bz.cubic_eval(points, t_star)
-        cp_w = bz.cubic_deriv(points, t_star)
-        normal = _radial_normal(x, c_w, cp_w, d)
+        x = o_c + s_star * d_c
+        c_w = bz.cubic_eval(points_c, t_star)
+        cp_w = bz.cubic_deriv(points_c, t_star)
+        normal = _radial_normal(x, c_w, cp_w, d_c)
         iterations = steps + jnp.where(culled, 0, refine_cost * n_refined)
         return geo.make_hit(
             hit=hit,

@@ -160,11 +160,16 @@ class Cylinders(AbstractMethod):
         dtype = points.dtype
         n = self.n
         cull = self.cull_backfaces
-        frame, dlen = geo.ray_frame(o, d)
-        p = geo.to_ray_frame(frame, o, points)
+        # No derivative is attached to this method's surface (kind FIXED): the search runs on
+        # constants, so jax.grad gives 0 rather than NaN from the square roots of misses.
+        o_c, d_c, tmin, tmax, points_c, radii_c = jax.lax.stop_gradient(
+            (o, d, tmin, tmax, points, radii)
+        )
+        frame, dlen = geo.ray_frame(o_c, d_c)
+        p = geo.to_ray_frame(frame, o_c, points_c)
         knots = jnp.asarray(np.linspace(0.0, 1.0, n + 1), dtype)
         cs = bz.cubic_eval(p, knots[:, None])  # (n + 1, 3)
-        rs = bz.cubic_eval(radii, knots)  # (n + 1,)
+        rs = bz.cubic_eval(radii_c, knots)  # (n + 1,)
 
         sig, frac, nrm, ok = _vmap_cones(cs[:-1], cs[1:], rs[:-1], rs[1:], cull)
         # (n, 2) each; curve parameter of each root

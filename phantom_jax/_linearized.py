@@ -198,10 +198,13 @@ class Linearized(AbstractMethod):
         frame, dlen = geo.ray_frame(o, d)
         p = geo.to_ray_frame(frame, o, points)
         zlo, zhi = tmin * dlen, tmax * dlen
+        # No derivative is attached to this approximate surface (kind FIXED), and reverse mode
+        # cannot pass the DFS while loop: the search runs on constants.
+        p, radii_c, zlo, zhi = lax.stop_gradient((p, radii, zlo, zhi))
         if self.fixed_depth is None:
-            sig, u, n, hit, piece, iters = self._adaptive(p, radii, zlo, zhi)
+            sig, u, n, hit, piece, iters = self._adaptive(p, radii_c, zlo, zhi)
         else:
-            sig, u, n, hit, piece, iters = self._fixed(p, radii, zlo, zhi)
+            sig, u, n, hit, piece, iters = self._fixed(p, radii_c, zlo, zhi)
         return geo.make_hit(
             hit=hit,
             t=u,

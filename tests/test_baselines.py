@@ -151,15 +151,11 @@ def test_golden_straight_tube(dtype):
     hits = np.array([True, True, False])
     tol = TOL[dtype]
     radii = np.full(4, R_TUBE)
-    cases = {
-        CYL8: s_surface,
-        LIN: s_surface,
-        LIN_FIXED[3]: s_surface,
-        CPA_AXIS: s_axis,
-        CPA_SURF: s_surface,
-    }
-    if dtype == np.float64:
-        cases.update({CYL3_JOINTS: s_surface, LIN_RIBBON: s_axis, CPA_CONV: s_axis})
+    cases = {CYL8: s_surface, LIN: s_surface, LIN_FIXED[3]: s_surface, CPA_AXIS: s_axis}
+    if dtype == np.float64:  # (fewer compiles: the variants run in float64 only)
+        cases.update(
+            {CYL3_JOINTS: s_surface, LIN_RIBBON: s_axis, CPA_SURF: s_surface, CPA_CONV: s_axis}
+        )
     for method, want in cases.items():
         h = _run(method, o, d, STRAIGHT, radii, dtype=dtype)
         assert h.s.dtype == dtype
@@ -168,8 +164,7 @@ def test_golden_straight_tube(dtype):
         assert np.isinf(h.s[2]) and np.all(h.result == 0)
         np.testing.assert_allclose(h.t[:2], 0.4, atol=10 * tol, err_msg=str(method))
         np.testing.assert_allclose(np.linalg.norm(h.normal[:2], axis=1), 1, atol=tol)
-        if method in (CYL8, LIN, CPA_SURF):
-            # the outward normal of the tube at the hit: (0, y, chord) / r
+        if method in (CYL8, LIN, CPA_SURF):  # the tube's outward normal (0, y, chord) / r
             want_n = np.stack([np.zeros(2), ys[:2], chord[:2]], -1) / R_TUBE
             np.testing.assert_allclose(h.normal[:2], want_n, atol=20 * tol, err_msg=str(method))
     # tmin / tmax are open bounds
@@ -259,7 +254,7 @@ def test_hits_on_own_surface(dtype):
         dist = np.min(np.linalg.norm(_bez(BENT, tt) - x, axis=1))
         assert dist <= BENT_R.max() * 1.01 + tol
     # cpa: the reported point is inside its sphere |x - c(t*)| <= r(t*), on it with surface
-    for method in (CPA_AXIS, CPA_SURF):
+    for method in (CPA_AXIS, CPA_SURF) if dtype == np.float64 else (CPA_AXIS,):
         h = _run(method, o, d, BENT, BENT_R, dtype=dtype)
         assert h.hit.sum() > _N // 2
         for k in np.nonzero(h.hit)[0]:
@@ -338,7 +333,7 @@ def test_cpa_failure_case_geometry():
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_cpa_failure_case(dtype):
     s_ref, _ = swept_first_hit(FAIL_O, FAIL_D, FAIL_P, FAIL_R)
-    methods = (CPA_AXIS, CPA_SURF) + ((CPA_CONV,) if dtype == np.float64 else ())
+    methods = (CPA_AXIS, CPA_SURF, CPA_CONV) if dtype == np.float64 else (CPA_AXIS,)
     for method in methods:
         h = _run(method, FAIL_O, FAIL_D, FAIL_P, FAIL_R, dtype=dtype)
         assert not h.hit[0] and h.result[0] == 0
