@@ -1,0 +1,91 @@
+"""Benchmark: pair tests per second of every method on the same pairs, and the paper's ratios.
+
+What it measures: `pj.intersect` under `jax.jit` on N pairs of the seeded "general" family
+(rays aimed at random curves, about half hit), float32 and float64. Each timing is the
+median of `--repeats` calls after one warm-up (compile) call, each ended by
+`block_until_ready`. Device, dtype, jax version and core count are printed with the table.
+
+The paper's CPU claims (Reshetov & Luebke 2018, talk): phantom about 1.25x faster than the
+Budan (CPA) intersector, fixed cylinders about 1.05x faster than phantom, CPA about 5x
+faster than adaptive linearization (the 2017 abstract: 5-50x).
+
+Usage:
+    python experiments/bench_methods.py                 # 10^6 pairs (exact: 10^5), 5 repeats
+    python experiments/bench_methods.py --quick         # 2*10^4 pairs, 2 repeats
+    python experiments/bench_methods.py --n 1000000 --exact-n 1000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np
+
+import phantom_jax as pj
+from phantom_jax import families
+
+PAPER = {"phantom / cpa": 1.25, "cylinders / phantom": 1.05, "cpa / linearized": 5.0}
+
+
+def bench(method, rays, curves, repeats):
+    f = jax.jit(lambda r, c: pj.intersect(r, c, method))
+    t0 = time.perf_counter()
+    h = jax.block_until_ready(f(rays, curves))
+    compile_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(rays, curves))
+        ts.append(time.perf_counter() - t0)
+    n = int(np.prod(h.shape))
+    return dict(pairs_per_s=n / float(np.median(ts)), median_s=float(np.median(ts)),
+                compile_s=compile_s, hit_rate=float(np.mean(h.hit)),
+                iter_mean=float(np.mean(h.iterations)), iter_max=int(np.max(h.iterations)))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--n", type=int, default=1_000_000)
+    p.add_argument("--exact-n", type=int, default=100_000,
+                   help="pairs for the exact oracle (it is ~100x slower; its rate is per pair)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--methods", default="phantom,exact,cpa,linearized,cylinders")
+    p.add_argument("--dtypes", default="float32,float64")
+    a = p.parse_args(argv)
+    n, exact_n, repeats = (20_000, 20_000, 2) if a.quick else (a.n, a.exact_n, a.repeats)
+    dev = jax.devices()[0]
+    print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}), jax {jax.__version__}, "
+          f"{os.cpu_count()} cores; median of {repeats} after warm-up", flush=True)
+    results = {}
+    for dname in a.dtypes.split(","):
+        dtype = np.dtype(dname).type
+        rays, curves = families.make_family("general", n, seed=0, dtype=dtype)
+        print(f"\n## {dname}: {n} pairs of the 'general' family\n")
+        print("| method | pairs | pair tests / s | median s | compile s | hit rate | iter mean | iter max |")
+        print("|---|---|---|---|---|---|---|---|", flush=True)
+        for name in a.methods.split(","):
+            rr, cc = (rays[:exact_n], curves[:exact_n]) if name == "exact" else (rays, curves)
+            r = bench(name, rr, cc, repeats)
+            results[(dname, name)] = r
+            print(f"| {name} | {rr.shape[0]} | {r['pairs_per_s']:.3g} | {r['median_s']:.3f} | "
+                  f"{r['compile_s']:.1f} | {r['hit_rate']:.3f} | {r['iter_mean']:.1f} | {r['iter_max']} |",
+                  flush=True)
+        rate = {m: results[(dname, m)]["pairs_per_s"] for m in a.methods.split(",")}
+        print(f"\nspeed ratios ({dname}), ours vs paper:")
+        for key, paper in PAPER.items():
+            x, y = (s.strip() for s in key.split("/"))
+            if x in rate and y in rate:
+                print(f"  {key}: {rate[x] / rate[y]:.2f}x (paper {paper}x)")
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
