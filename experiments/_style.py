@@ -10,6 +10,11 @@ Usage, at the top of an experiment::
 
 `METHOD_COLORS` gives each intersector one colour in every figure; `FIGURES` is the output
 folder (the repository's figures/, whatever the working directory).
+
+`run(rays, curves, method)` is the batched intersection every experiment shares: it feeds
+`pj.intersect` fixed-size chunks, so each (method, dtype) is compiled once per process even
+when `python -m paper_repro` runs all the scripts in one go (compilation, not running, is
+most of a quick run on a CPU).
 """
 
 from __future__ import annotations
@@ -61,6 +66,26 @@ def apply() -> None:
             "image.cmap": "viridis",
         }
     )
+
+
+CHUNK = 2048
+
+
+def run(rays, curves, method="phantom", chunk: int = CHUNK):
+    """`pj.intersect` of paired batches `(n,)`, in chunks of `chunk` pairs; numpy `Hit`."""
+    import jax
+    import numpy as np
+
+    import phantom_jax as pj
+
+    n = rays.shape[0]
+    pad = (-n) % chunk
+    idx = np.concatenate([np.arange(n), np.zeros(pad, int)])
+    outs = []
+    for i in range(0, n + pad, chunk):
+        sl = idx[i : i + chunk]
+        outs.append(jax.device_get(pj.intersect(rays[sl], curves[sl], method)))
+    return jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:n], *outs)
 
 
 def save(fig, name: str) -> pathlib.Path:

@@ -1,0 +1,277 @@
+"""dt(t) for the talk's configurations, with the phantom iterates drawn on the curve.
+
+What it shows (the talk's "this is dt(t) function" slides): for one ray and one curve, the
+signed distance dt(t) from the base plane of the tangential cone at t to the ray-cone hit,
+evaluated densely with `phantom_jax._phantom.cone_step` in the ray-centric frame. Regions
+where the ray misses the cone (det <= 0, phantom values) are shaded; the zero crossings of
+dt(t) with det > 0 (real roots) are marked, with the hit of the exact swept-circle method;
+the iterates of the phantom method are drawn on the curve. Four configurations: ray nearly
+parallel to the curve, ray perpendicular, a reduced interval (one of the pre-split pieces),
+and a case that needs bisections (the slowest converging hit of a seeded "bent" batch).
+
+The iterates come from `trace`, a plain-Python mirror of `Phantom._piece` (nearer endpoint
+first, t += clamp(dt), regula falsi once dt changes sign, bisection every 4th bracketed
+step, restart from the other end); the script checks that its answer (hit, t, s, number of
+cone evaluations) equals `pj.intersect`'s on these cases and on a seeded batch.
+
+Run: `python experiments/dt_curves.py [--quick]` -> figures/dt_curves.png.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _style as style  # noqa: E402
+
+import phantom_jax as pj  # noqa: E402
+from phantom_jax import _bezier as bz  # noqa: E402
+from phantom_jax import _geometry as geo  # noqa: E402
+from phantom_jax import _phantom as ph  # noqa: E402
+
+_step = jax.jit(ph.cone_step)
+_steps = jax.jit(jax.vmap(ph.cone_step, in_axes=(None, None, 0, None)))
+
+
+def ray_space(o, d, points, radii):
+    """Control points in the ray-centric frame, |d|, and the kernel's `tiny`."""
+    o, d, points, radii = (jnp.asarray(x) for x in (o, d, points, radii))
+    frame, dlen = geo.ray_frame(o, d)
+    q = geo.to_ray_frame(frame, o, points)
+    scale = jnp.max(jnp.abs(q)) + jnp.max(radii)
+    tiny = jnp.square(jnp.finfo(q.dtype).eps * scale) + jnp.finfo(q.dtype).tiny
+    return q, radii, float(dlen), tiny
+
+
+def dense_dt(q, rr, tiny, n=1501):
+    """dt(t), real(t) on a uniform grid, and the zero crossings of dt with det > 0."""
+    t = jnp.linspace(0.0, 1.0, n, dtype=q.dtype)
+    h = _steps(q, rr, t, tiny)
+    t, dt, real = np.asarray(t), np.asarray(h.dt), np.asarray(h.real)
+    sc = (dt[:-1] * dt[1:] < 0) & real[:-1] & real[1:]
+    sc &= np.abs(dt[:-1]) + np.abs(dt[1:]) < 20.0 / n  # a crossing, not a pole
+    i = np.nonzero(sc)[0]
+    roots = t[i] - dt[i] * (t[i + 1] - t[i]) / (dt[i + 1] - dt[i])
+    return t, dt, real, roots
+
+
+def trace_piece(q, rr, zmin, zmax, tiny, m: pj.Phantom, skip_all=False):
+    """The phantom iteration on one piece, step by step (mirrors `Phantom._piece`).
+
+    **Returns:** a dict with `found`, `t_hit`, `s_hit`, `evals`, `phase` and `steps`, a list
+    of `(t, dt, real, kind, phase)` for every cone evaluated, `kind` one of "start",
+    "step", "regula falsi", "bisection".
+    """
+    step = lambda t: _step(q, rr, jnp.asarray(t, q.dtype), tiny)
+    get = lambda h: (float(h.dt), bool(h.real), float(h.s), bool(h.facing))
+    e0, e1 = get(step(0.0)), get(step(1.0))
+    skip = skip_all or (e0[0] < 0 and e1[0] > 0)
+    if m.culling:
+        skip = skip or bool(ph._box_misses(q, jnp.max(rr), zmin, zmax))
+    near0 = bool(q[0, 2] <= q[3, 2])
+    t_first = 0.0 if near0 else 1.0
+    first, second = (e0, e1) if near0 else (e1, e0)
+    out = dict(found=False, t_hit=np.nan, s_hit=np.inf, evals=2, phase=-1, steps=[])
+    if skip:
+        return out
+    steps = out["steps"]
+    for phase, t, cur in ((0, t_first, first), (1, 1 - t_first, second)):
+        f, real, s, facing = cur
+        steps.append((t, f, real, "start", phase))
+        bracket, ta, fa, tb, fb, k = False, 0.0, 0.0, 0.0, 0.0, 0
+        while True:
+            small = abs(f) < m.tol
+            t_root = t + f
+            accept = (
+                small and real and zmin < s < zmax and -m.tol <= t_root <= 1 + m.tol
+                and (facing or not m.cull_backfaces)
+            )
+            if accept:
+                out.update(found=True, t_hit=min(max(t_root, 0.0), 1.0), s_hit=s, phase=phase)
+                return out
+            every = max(m.bisect_every, 1)
+            bisect_now = m.bisect_every > 0 and k % every == every - 1
+            if bracket:
+                den = fb - fa
+                rf = ta - fa * (tb - ta) / (den if den != 0 else 1.0)
+                rf_ok = den != 0 and min(ta, tb) < rf < max(ta, tb)
+                kind = "bisection" if (bisect_now or not rf_ok) else "regula falsi"
+                t_next = 0.5 * (ta + tb) if kind == "bisection" else rf
+            else:
+                kind, t_next = "step", t + min(max(f, -m.clamp), m.clamp)
+            if small or not (0 <= t_next <= 1) or k + 1 >= m.max_iterations:
+                break
+            h = get(step(t_next))
+            out["evals"] += 1
+            steps.append((t_next, h[0], h[1], kind, phase))
+            if not bracket and h[0] * f < 0:
+                bracket, ta, fa, tb, fb = True, t, f, t_next, h[0]
+            elif bracket:
+                if h[0] * fa > 0:
+                    ta, fa = t_next, h[0]
+                else:
+                    tb, fb = t_next, h[0]
+            t, (f, real, s, facing), k = t_next, h, k + 1
+    return out
+
+
+def trace(o, d, points, radii, m: pj.Phantom = pj.Phantom(), tmin=0.0, tmax=np.inf):
+    """The traced phantom answer for one pair: hit, t, s (world units of |d|), iterations,
+    and the trace of the piece that gave the answer (or of every piece on a miss)."""
+    q, rr, dlen, tiny = ray_space(o, d, points, radii)
+    zmin, zmax = tmin * dlen, tmax * dlen
+    culled = bool(ph._enclosing_cylinder_misses(q, jnp.max(rr)) | ph._box_misses(q, jnp.max(rr), zmin, zmax)) if m.culling else False
+    n = m.splits
+    qs = q[None] if n == 1 else bz.cubic_split_uniform(q, n)
+    rs = rr[None] if n == 1 else bz.cubic_split_uniform(rr, n)
+    pieces = [trace_piece(qs[i], rs[i], zmin, zmax, tiny, m, culled) for i in range(n)]
+    s = [p["s_hit"] if p["found"] else np.inf for p in pieces]
+    best = int(np.argmin(s))
+    found = pieces[best]["found"]
+    return dict(
+        hit=found,
+        t=(best + pieces[best]["t_hit"]) / n if found else np.nan,
+        s=s[best] / dlen,
+        iterations=0 if culled else sum(p["evals"] for p in pieces),
+        piece=best,
+        pieces=pieces,
+    )
+
+
+def _matches(tr, h, i=None):
+    g = (lambda x: np.asarray(x)[i]) if i is not None else np.asarray
+    if bool(g(h.hit)) != tr["hit"] or int(g(h.iterations)) != tr["iterations"]:
+        return False
+    return (not tr["hit"]) or (abs(float(g(h.t)) - tr["t"]) < 1e-9 and abs(float(g(h.s)) - tr["s"]) < 1e-9)
+
+
+# --- the configurations (ray-centric already: origin 0, direction +z) ------------------
+
+O = np.zeros(3)
+D = np.array([0.0, 0.0, 1.0])
+
+
+def configurations(bent_rays, bent_curves, bent_hit):
+    cases = {
+        "ray nearly parallel to the curve": (
+            np.array([[0.12, 0.004, 1.0], [0.05, 0.02, 1.35], [-0.03, -0.01, 1.7], [-0.12, 0.006, 2.0]]),
+            np.full(4, 0.02), 1,
+        ),
+        "ray perpendicular to the curve": (
+            np.array([[-0.5, 0.01, 2.0], [-0.17, 0.08, 2.15], [0.17, -0.05, 1.9], [0.5, 0.02, 2.0]]),
+            np.full(4, 0.05), 1,
+        ),
+        "reduced interval: one of 3 pre-split pieces": (
+            np.array([[-0.6, 0.02, 2.3], [-0.3, 0.5, 1.6], [0.3, -0.45, 2.4], [0.6, 0.03, 1.8]]),
+            np.array([0.03, 0.04, 0.04, 0.03]), 3,
+        ),
+    }
+    # a hit that needs bisections: the slowest phantom hits of the batch, first one traced
+    # with a bisection step
+    order = np.argsort(-np.where(bent_hit.hit, bent_hit.iterations, -1))
+    for i in order[:40]:
+        o, d = np.asarray(bent_rays.origins[i]), np.asarray(bent_rays.directions[i])
+        p, r = np.asarray(bent_curves.points[i]), np.asarray(bent_curves.radii[i])
+        tr = trace(o, d, p, r)
+        kinds = [s[3] for s in tr["pieces"][tr["piece"]]["steps"]]
+        if "bisection" in kinds:
+            frame, _ = geo.ray_frame(jnp.asarray(o), jnp.asarray(d))
+            q = np.asarray(geo.to_ray_frame(frame, jnp.asarray(o), jnp.asarray(p)))
+            cases[f"needs bisections ('bent' pair {int(i)})"] = (q, r, 1)
+            break
+    return cases
+
+
+def main(quick: bool = False) -> dict:
+    style.apply()
+    m = pj.Phantom()
+    nb = 2048 if quick else 8192
+    bent_rays, bent_curves = pj.families.make_family("bent", nb, seed=1)
+    bent_hit = style.run(bent_rays, bent_curves, m)
+    cases = configurations(bent_rays, bent_curves, bent_hit)
+
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.2))
+    numbers = {"cases": {}}
+    all_match = True
+    for ax, (title, (p, r, n)) in zip(axes.ravel(), cases.items()):
+        mm = pj.Phantom(splits=n)
+        rays = pj.Rays(O[None], D[None])
+        curves = pj.Curves(p[None], r[None])
+        lib = jax.device_get(pj.intersect(rays, curves, mm))
+        ex = jax.device_get(pj.intersect(rays, curves, "exact"))
+        tr = trace(O, D, p, r, mm)
+        ok = _matches(tr, lib, 0)
+        all_match &= ok
+        q, rr, _, tiny = ray_space(O, D, p, r)
+        piece = tr["piece"] if tr["hit"] else 0
+        if n > 1:
+            q = bz.cubic_split_uniform(q, n)[piece]
+            rr = bz.cubic_split_uniform(rr, n)[piece]
+        t, dt, real, roots = dense_dt(q, rr, tiny)
+        ax.fill_between(t, 0, 1, where=~real, color=style.PHANTOM_SHADE, alpha=0.5, lw=0,
+                        transform=ax.get_xaxis_transform(), label="phantom (det <= 0)")
+        ax.plot(t, np.where(np.abs(dt) < 5, dt, np.nan), color="k", lw=1.2, label="dt(t)")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.plot(roots, np.zeros_like(roots), "o", ms=7, mfc="none", mec="tab:green", mew=1.5,
+                label="real roots (dt = 0, det > 0)")
+        if bool(ex.hit[0]):
+            t_ex = float(ex.t[0]) * n - piece
+            ax.axvline(t_ex, color=style.color("exact"), ls="--", lw=0.9, label=f"exact hit t = {t_ex:.4f}")
+        steps = tr["pieces"][piece]["steps"]
+        for ph_, mk in ((0, "-"), (1, ":")):
+            pts = [(s[0], s[1]) for s in steps if s[4] == ph_]
+            if pts:
+                xs, ys = zip(*pts)
+                ax.plot(xs, np.clip(ys, -1.4, 1.4), mk, color=style.color("phantom"), lw=0.7, alpha=0.7)
+        colors = {"start": "k", "step": style.color("phantom"), "regula falsi": "tab:purple", "bisection": "tab:orange"}
+        for kind, c in colors.items():
+            pts = [(s[0], s[1]) for s in steps if s[3] == kind]
+            if pts:
+                xs, ys = zip(*pts)
+                ax.scatter(xs, np.clip(ys, -1.4, 1.4), s=22, color=c, zorder=5, label=f"iterate: {kind}")
+        for j, s in enumerate(steps[:12]):
+            ax.annotate(str(j), (s[0], float(np.clip(s[1], -1.4, 1.4))), fontsize=6,
+                        xytext=(3, 3), textcoords="offset points")
+        ax.set_ylim(-1.5, 1.5)
+        ax.set_xlim(0, 1)
+        ax.set_xlabel("t" if n == 1 else f"t on piece {piece} of {n}")
+        ax.set_ylabel("dt(t)")
+        verdict = f"phantom: {'hit' if tr['hit'] else 'miss'} in {tr['iterations']} cone evals"
+        ax.set_title(f"{title}\n{verdict}; tracer == pj.intersect: {ok}", fontsize=8.5)
+        ax.legend(loc="best", fontsize=6)
+        numbers["cases"][title] = dict(
+            phantom_hit=bool(tr["hit"]), phantom_iterations=int(tr["iterations"]),
+            phantom_t=float(tr["t"]), exact_hit=bool(ex.hit[0]), exact_t=float(ex.t[0]),
+            real_roots=[float(x) for x in roots], tracer_matches=bool(ok),
+            kinds={k: sum(s[3] == k for s in steps) for k in colors},
+        )
+        print(f"  {title}: {verdict}, exact t={float(ex.t[0]):.5f}, tracer matches={ok}", flush=True)
+    fig.suptitle("dt(t) of the phantom intersector (Reshetov & Luebke 2018), ray-centric frame")
+    fig.tight_layout()
+    style.save(fig, "dt_curves")
+
+    # the tracer against the library on a seeded batch
+    nt = 64 if quick else 256
+    rays, curves = pj.families.make_family("general", 2048, seed=2)
+    lib = style.run(rays, curves, m)
+    agree = sum(
+        _matches(trace(np.asarray(rays.origins[i]), np.asarray(rays.directions[i]),
+                       np.asarray(curves.points[i]), np.asarray(curves.radii[i]), m), lib, i)
+        for i in range(nt)
+    )
+    numbers.update(tracer_pairs=nt, tracer_agree=int(agree), tracer_cases_match=bool(all_match))
+    print(f"  tracer == pj.intersect on {agree}/{nt} 'general' pairs", flush=True)
+    return numbers
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)
