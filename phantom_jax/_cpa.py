@@ -166,7 +166,7 @@ class CPA(AbstractMethod):
         zlo, zhi = tmin * dlen, tmax * dlen
         rmax = jnp.max(radii_c)
 
-        # -- early elimination (cheapest first) ---------------------------------------------
+        # -- early elimination (branch-free; a culled lane leaves the isolation at once) ----
         bmin, bmax = bz.cubic_bounds(p)
         outside_xy = jnp.any(bmin[:2] > rmax) | jnp.any(bmax[:2] < -rmax)
         outside_z = (bmax[2] + rmax <= zlo) | (bmin[2] - rmax >= zhi)

@@ -175,12 +175,15 @@ class Linearized(AbstractMethod):
 
     def __check_init__(self):
         if not isinstance(self.max_depth, int) or not 0 <= self.max_depth <= 16:
-            raise ValueError(f"Linearized: max_depth must be an int in [0, 16], got {self.max_depth!r}")
+            raise ValueError(
+                f"Linearized: max_depth must be an int in [0, 16], got {self.max_depth!r}"
+            )
         if self.fixed_depth is not None and (
             not isinstance(self.fixed_depth, int) or not 0 <= self.fixed_depth <= 12
         ):
             raise ValueError(
-                f"Linearized: fixed_depth must be None or an int in [0, 12], got {self.fixed_depth!r}"
+                "Linearized: fixed_depth must be None or an int in [0, 12], "
+                f"got {self.fixed_depth!r}"
             )
         if not self.eps_scale > 0:
             raise ValueError(f"Linearized: eps_scale must be > 0, got {self.eps_scale!r}")
