@@ -1,0 +1,112 @@
+"""Speed ratios of the methods against the paper's (phantom/CPA 1.25x, cylinders/phantom 1.05x,
+CPA/linearized 5x; the talk's CPU numbers).
+
+What it shows: pair tests per second of each method (`pj.compare`'s `pairs_per_s`: the jitted
+batched call, one warm-up call, median of repeated timed calls each ended by
+`block_until_ready`) on the same seeded "general" pairs, and the three ratios next to the
+paper's. Also written as a markdown table, figures/speed_table.md, with the device and dtype.
+Caveat: the paper times scalar C++ per ray inside a BVH; here every method is a vmapped JAX
+kernel on a batch, where a while loop runs until its slowest lane ends, so the ratios
+measure batched JAX code on this machine, not the paper's setting.
+
+Quick mode times float32 only and uses phantom as the accuracy reference (so the exact
+method is not compiled); the full mode times float32 and float64 against exact.
+
+Run: `python experiments/speed_table.py [--quick]` -> figures/speed_table.png, figures/speed_table.md.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _style as style  # noqa: E402
+
+import phantom_jax as pj  # noqa: E402
+
+PAPER = {"phantom / cpa": 1.25, "cylinders / phantom": 1.05, "cpa / linearized": 5.0}
+METHODS = ("phantom", "cpa", "linearized", "cylinders")
+
+
+def ratios(pps):
+    return {
+        "phantom / cpa": pps["phantom"] / pps["cpa"],
+        "cylinders / phantom": pps["cylinders"] / pps["phantom"],
+        "cpa / linearized": pps["cpa"] / pps["linearized"],
+    }
+
+
+def main(quick: bool = False) -> dict:
+    style.apply()
+    n = 4096 if quick else 32768
+    repeats = 3 if quick else 7
+    dtypes = (np.float32,) if quick else (np.float32, np.float64)
+    numbers = {"pairs": n, "repeats": repeats, "paper": PAPER}
+    md = []
+    for dt in dtypes:
+        rays, curves = pj.families.make_family("general", n, seed=13, dtype=dt)
+        if quick:
+            cmp = pj.compare(rays, curves, METHODS, reference="phantom", repeats=repeats)
+        else:
+            cmp = pj.compare(rays, curves, ("exact",) + METHODS, reference="exact", repeats=repeats)
+        pps = {r.method: r.pairs_per_s for r in cmp.rows}
+        name = np.dtype(dt).name
+        numbers[name] = dict(pairs_per_s=pps, ratios=ratios(pps), device=cmp.device)
+        md.append(f"### {name}, {n} 'general' pairs, device {cmp.device}, median of {repeats}\n")
+        md.append("| ratio | paper | ours |\n|---|---|---|\n")
+        for k, v in ratios(pps).items():
+            md.append(f"| {k} | {PAPER[k]:.2f}x | {v:.2f}x |\n")
+        md.append("\n| method | pairs/s |\n|---|---|\n")
+        for m, v in pps.items():
+            md.append(f"| {m} | {v:.3g} |\n")
+        md.append("\n")
+        if not quick:
+            md.append("Accuracy on the same pairs (reference exact):\n\n" + cmp.to_markdown() + "\n")
+        print(f"  {name} on {cmp.device}: pairs/s {{{', '.join(f'{m}: {v:.3g}' for m, v in pps.items())}}}", flush=True)
+        print(f"  {name} ratios: {{{', '.join(f'{k}: {v:.2f}' for k, v in ratios(pps).items())}}} (paper {PAPER})", flush=True)
+    style.FIGURES.mkdir(parents=True, exist_ok=True)
+    (style.FIGURES / "speed_table.md").write_text("".join(md))
+    numbers["markdown"] = "".join(md)
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    ks = list(PAPER)
+    x = np.arange(len(ks))
+    w = 0.8 / (1 + len(dtypes))
+    a1.bar(x - 0.4 + w / 2, [PAPER[k] for k in ks], w, color="0.6", label="paper (CPU, C++)")
+    for j, dt in enumerate(dtypes):
+        name = np.dtype(dt).name
+        v = [numbers[name]["ratios"][k] for k in ks]
+        a1.bar(x - 0.4 + w * (j + 1.5), v, w, label=f"ours, {name}", color=("tab:red", "tab:purple")[j])
+        for i, y in enumerate(v):
+            a1.text(x[i] - 0.4 + w * (j + 1.5), y, f"{y:.2f}", ha="center", va="bottom", fontsize=7)
+    a1.axhline(1, color="k", lw=0.6)
+    a1.set_xticks(x, ks)
+    a1.set_ylabel("speed ratio")
+    a1.set_title("speed ratios, ours vs the paper")
+    a1.legend(fontsize=7)
+    for j, dt in enumerate(dtypes):
+        name = np.dtype(dt).name
+        pps = numbers[name]["pairs_per_s"]
+        ms = [m for m in pps if m in METHODS or m == "exact"]
+        a2.bar(np.arange(len(ms)) + 0.4 * j - 0.2 * (len(dtypes) - 1), [pps[m] for m in ms], 0.4,
+               color=[style.color(m) for m in ms], alpha=1.0 if j == 0 else 0.5, label=name)
+        a2.set_xticks(np.arange(len(ms)), ms)
+    a2.set_yscale("log")
+    a2.set_ylabel("pair tests / s")
+    a2.set_title(f"throughput, {n} pairs, {numbers[np.dtype(dtypes[0]).name]['device']}")
+    a2.legend(fontsize=7)
+    fig.tight_layout()
+    style.save(fig, "speed_table")
+    return numbers
+
+
+if __name__ == "__main__":
+    main(quick="--quick" in sys.argv)

@@ -1,0 +1,281 @@
+"""`python -m paper_repro [--quick] [--only name,name] [--no-readme]`: run every experiment.
+
+Discovers experiments/*.py that are not private (no leading underscore) and define
+`main(quick: bool) -> dict`, runs them in one process (so each method compiles once; see
+experiments/_style.run), collects their numbers into figures/numbers.json and rewrites the
+part of paper_repro/README.md between the GENERATED markers. A script that raises is
+reported and the others still run; the exit status is then 1.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import pathlib
+import sys
+import time
+import traceback
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+EXPERIMENTS = ROOT / "experiments"
+FIGURES = ROOT / "figures"
+README = pathlib.Path(__file__).resolve().parent / "README.md"
+BEGIN = "<!-- BEGIN GENERATED: written by `python -m paper_repro`; edit the scripts, not this part -->"
+END = "<!-- END GENERATED -->"
+
+# run these first, in this order (the cheap illustrations first); any other script after,
+# alphabetically
+ORDER = ("dt_curves", "iterations_illustrated", "curve_images", "convergence_counts",
+         "failure_cases", "accuracy_vs_thickness", "speed_table")
+
+
+def discover():
+    """`(name, path)` of the public experiment scripts, in running order."""
+    paths = {p.stem: p for p in sorted(EXPERIMENTS.glob("*.py")) if not p.name.startswith("_")}
+    names = [n for n in ORDER if n in paths] + sorted(n for n in paths if n not in ORDER)
+    out = []
+    for n in names:
+        text = paths[n].read_text()
+        if "def main(" in text:
+            out.append((n, paths[n]))
+    return out
+
+
+def load(name, path):
+    if str(EXPERIMENTS) not in sys.path:
+        sys.path.insert(0, str(EXPERIMENTS))
+    mod = sys.modules.get(name)
+    if mod is not None and getattr(mod, "__file__", None) == str(path):
+        return mod
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # scripts import each other by name (dt_curves, curve_images)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def jsonable(x):
+    """numpy scalars / arrays, tuples, non-finite floats -> plain JSON values."""
+    try:
+        import numpy as np
+    except ImportError:  # pragma: no cover
+        np = None
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if np is not None and isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if np is not None and isinstance(x, np.generic):
+        return jsonable(x.item())
+    if isinstance(x, float) and not math.isfinite(x):
+        return str(x)
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    return str(x)
+
+
+def run_all(quick: bool, only=None):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    scripts = discover()
+    if only:
+        scripts = [s for s in scripts if s[0] in only]
+    results = {}
+    t_all = time.perf_counter()
+    dev = jax.devices()[0]
+    print(f"paper_repro: {len(scripts)} experiments, quick={quick}, device "
+          f"{dev.platform}:{getattr(dev, 'device_kind', '')}", flush=True)
+    for k, (name, path) in enumerate(scripts):
+        print(f"[{k + 1}/{len(scripts)}] {name} ...", flush=True)
+        t0 = time.perf_counter()
+        wall0 = time.time()
+        entry = {"script": f"experiments/{path.name}"}
+        try:
+            mod = load(name, path)
+            if not callable(getattr(mod, "main", None)):
+                print(f"  skipped: no main()", flush=True)
+                continue
+            entry["numbers"] = jsonable(mod.main(quick=quick) or {})
+            entry["ok"] = True
+            doc = (mod.__doc__ or "").strip().splitlines()
+            entry["title"] = doc[0] if doc else name
+        except Exception:  # one broken script must not stop the others
+            traceback.print_exc()
+            entry["ok"] = False
+            entry["error"] = traceback.format_exc(limit=3)
+        entry["seconds"] = round(time.perf_counter() - t0, 1)
+        entry["figures"] = sorted(
+            f"figures/{p.name}" for p in FIGURES.glob("*") if p.is_file() and p.stat().st_mtime >= wall0 - 1
+            and p.name != "numbers.json"
+        )
+        results[name] = entry
+        print(f"[{k + 1}/{len(scripts)}] {name} done in {entry['seconds']:.0f} s "
+              f"({'ok' if entry['ok'] else 'FAILED'}); {time.perf_counter() - t_all:.0f} s so far", flush=True)
+    total = time.perf_counter() - t_all
+    return results, total, f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+
+
+# --- the generated part of README.md -------------------------------------------------------
+
+
+def _get(doc, script, *keys):
+    x = doc["scripts"].get(script, {}).get("numbers")
+    for k in keys:
+        if not isinstance(x, dict) or k not in x:
+            return None
+        x = x[k]
+    return x
+
+
+def _pct(x):
+    return "n/a" if x is None else f"{100 * float(x):.2f}%"
+
+
+def _f(x, fmt="{:.2f}"):
+    return "n/a" if x is None else fmt.format(float(x))
+
+
+def _claims(doc):
+    """Rows `(claim, source, paper, ours, script)`; ours read from the run's numbers."""
+    rows = []
+    r32 = lambda k: _get(doc, "speed_table", "float32", "ratios", k)
+    r64 = lambda k: _get(doc, "speed_table", "float64", "ratios", k)
+    for k, paper, src in (("phantom / cpa", "1.25x", "talk: phantom 25% faster than Budan (CPA) on CPU"),
+                          ("cylinders / phantom", "1.05x", "talk: fixed cylinders about 5% faster"),
+                          ("cpa / linearized", "5x", "talk: Budan 5x faster than adaptive linearization")):
+        ours = f"{_f(r32(k))}x (float32)"
+        if r64(k) is not None:
+            ours += f", {_f(r64(k))}x (float64)"
+        rows.append((f"speed {k}", src, paper, ours, "speed_table"))
+    w = _get(doc, "convergence_counts", "worst_hit_iterations")
+    where = _get(doc, "convergence_counts", "worst_hit_where")
+    mean = _get(doc, "convergence_counts", "phantom", "hit_mean")
+    rows.append(("worst-case iterations", "paper Sec. 4: worst model needed 36", "36",
+                 f"{w} per hit ({where}; counts both starts and endpoint evaluations, cap 40 per start); "
+                 f"mean {_f(mean, '{:.1f}')} per hit on 'general'", "convergence_counts"))
+    ab = _get(doc, "convergence_counts", "ablations_bent") or {}
+    if ab:
+        txt = "; ".join(f"{k}: mean {_f(v.get('mean'), '{:.1f}')}, max {v.get('max')}, misses {_pct(v.get('missed_exact_hits'))} of exact hits"
+                        for k, v in ab.items())
+        rows.append(("regula falsi + bisection every 4th step, clamp 0.5", "paper Sec. 4 / talk", "(design choice)", txt, "convergence_counts"))
+    acc = _get(doc, "accuracy_vs_thickness", "vs_thickness", "phantom")
+    th = _get(doc, "accuracy_vs_thickness", "thickness")
+    if acc and th:
+        rows.append(("phantom stop tolerance |dt| < 5e-5", "paper Sec. 4", "5e-5 in t",
+                     "|ds|/r p99 vs exact: " + ", ".join(f"{_f(a['ds_p99'], '{:.1e}')} at r/L={t:g}" for a, t in zip(acc, th)),
+                     "accuracy_vs_thickness"))
+    cpa = _get(doc, "accuracy_vs_thickness", "vs_thickness", "cpa")
+    lin = _get(doc, "accuracy_vs_thickness", "vs_thickness", "linearized")
+    if cpa and lin:
+        rows.append(("CPA more accurate than adaptive linearization", "Reshetov 2017 abstract: 1000x", "1000x",
+                     "p99 |ds|/r linearized / CPA: " + ", ".join(
+                         f"{(l['ds_p99'] / c['ds_p99']) if c['ds_p99'] else float('nan'):.2g}x at r/L={t:g}" for c, l, t in zip(cpa, lin, th))
+                     + " (CPA reports the centre line's depth, so against the swept surface it is off by ~r)",
+                     "accuracy_vs_thickness"))
+    ex = _get(doc, "failure_cases", "cpa_failure_example")
+    if ex:
+        rows.append(("CPA failure", "talk: CPA root t=0.2 at 1.4 r, ray enters at t=0.92", "t=0.2, 1.4 r, entry 0.92",
+                     f"CPA root t={_f(ex['cpa_t'])} at {_f(ex['cpa_distance_over_r'])} r (miss), exact entry t={_f(ex['exact_t'])}, "
+                     f"phantom {'hits' if ex['phantom_hit'] else 'misses'}", "failure_cases"))
+    cr = _get(doc, "failure_cases", "cpa_rates_general")
+    if cr:
+        rows.append(("CPA is not the swept-volume intersection", "talk", "(qualitative)",
+                     f"on 'general': false hits {_pct(cr['false_hit'])}, false misses {_pct(cr['false_miss'])} of pairs", "failure_cases"))
+    hr = _get(doc, "failure_cases", "hidden_root_missed_exact_hits")
+    if hr:
+        rows.append(("hidden root; pre-splitting into 8 cures it", "paper Sec. 5, talk", "(qualitative; paper splits 8)",
+                     "; ".join(f"{fam}: " + ", ".join(f"{k} misses {_pct(v)}" for k, v in d.items()) for fam, d in hr.items())
+                     + " of exact hits", "failure_cases"))
+    er = _get(doc, "failure_cases", "end_radii")
+    if er:
+        rows.append(("very different end radii fail", "paper Sec. 5 ('impossible curves')", "(qualitative)",
+                     "phantom disagreement with exact at r ratio " + ", ".join(
+                         f"{r}: {_pct(v)}" for r, v in zip(er["ratios"], er["disagreement"]["phantom"])), "failure_cases"))
+    gr = _get(doc, "failure_cases", "grazing_disagreement")
+    if gr:
+        rows.append(("grazing rays (silhouettes)", "users' reports (reference notes)", "(qualitative)",
+                     ", ".join(f"{m} {_pct(v)}" for m, v in gr.items()) + " disagree with exact on 'near_miss'", "failure_cases"))
+    far = _get(doc, "failure_cases", "far_float32")
+    if far:
+        d = far["disagreement"]["phantom float32"]
+        rows.append(("float32 far from the origin", "(ours)", "-",
+                     "phantom float32 disagreement at " + ", ".join(f"{D:g} L: {_pct(v)}" for D, v in zip(far["distances"], d)),
+                     "failure_cases"))
+    tr = doc["scripts"].get("dt_curves", {}).get("numbers")
+    if tr:
+        rows.append(("iteration as described (Python tracer vs the library)", "paper Sec. 4, Appendix A", "-",
+                     f"{tr.get('tracer_agree')}/{tr.get('tracer_pairs')} pairs identical (hit, t, s, evaluations)", "dt_curves"))
+    rows.append(("phantom at ~2/3 of ray-triangle speed; GPU yarn timings", "abstract; talk", "2/3; Titan Xp table",
+                 "not reproduced (no triangle intersector, no BVH, no GPU run here)", "-"))
+    return rows
+
+
+def write_readme(path, doc):
+    lines = [BEGIN, "", f"Run: {'`--quick`' if doc['quick'] else 'full'}, device {doc['device']}, "
+             f"{doc['total_seconds']:.0f} s in all, {doc['generated']}. Numbers from figures/numbers.json.", ""]
+    lines += ["### Figures", "", "| script | output | seconds | what it shows |", "|---|---|---|---|"]
+    for name, e in doc["scripts"].items():
+        figs = ", ".join(f"[{f}](../{f})" for f in e.get("figures", [])) or "-"
+        status = "" if e.get("ok") else " **(failed on this run)**"
+        lines.append(f"| [{e['script']}](../{e['script']}) | {figs} | {e.get('seconds', 0):.0f} | {e.get('title', name)}{status} |")
+    lines += ["", "### Claims: the paper's number and ours", "",
+              "| claim | source | paper | ours | script |", "|---|---|---|---|---|"]
+    for c in _claims(doc):
+        lines.append("| " + " | ".join(str(x).replace("|", "/") for x in c) + " |")
+    known = {"dt_curves", "iterations_illustrated", "curve_images", "convergence_counts", "failure_cases",
+             "accuracy_vs_thickness", "speed_table"}
+    others = [(n, e) for n, e in doc["scripts"].items() if n not in known and isinstance(e.get("numbers"), dict)]
+    if others:
+        lines += ["", "### Numbers of the other experiments (top-level scalars)", "", "| script | key | value |", "|---|---|---|"]
+        for n, e in others:
+            for k, v in e["numbers"].items():
+                if isinstance(v, (int, float, str, bool)):
+                    lines.append(f"| {n} | {k} | {v:.4g} |" if isinstance(v, float) else f"| {n} | {k} | {v} |")
+    sp = _get(doc, "speed_table", "markdown")
+    if sp:
+        lines += ["", "### Speed table (experiments/speed_table.py)", "", sp.strip()]
+    lines += ["", END]
+    text = path.read_text() if path.exists() else ""
+    block = "\n".join(lines)
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        tail = rest.split(END, 1)[1]
+        text = head + block + tail
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    quick = "--quick" in argv
+    only = None
+    if "--only" in argv:
+        only = set(argv[argv.index("--only") + 1].split(","))
+    results, total, device = run_all(quick, only)
+    FIGURES.mkdir(exist_ok=True)
+    path = FIGURES / "numbers.json"
+    old = {}
+    if only and path.exists():  # a partial run updates its scripts' entries only
+        old = json.loads(path.read_text()).get("scripts", {})
+    doc = {
+        "quick": quick,
+        "device": device,
+        "total_seconds": round(total, 1),
+        "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "scripts": {**old, **results},
+    }
+    path.write_text(json.dumps(doc, indent=1))
+    print(f"wrote {path}", flush=True)
+    if "--no-readme" not in argv:
+        write_readme(README, doc)
+        print(f"wrote {README} (generated part)", flush=True)
+    print(f"paper_repro: total {total:.0f} s", flush=True)
+    return 0 if all(r.get("ok") for r in results.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
