@@ -56,8 +56,9 @@ point of the circle along the ray, s = z - h), F_back = 0 is u = +h (s = z + h).
   lies on the surface to roundoff.
 - Depth: u = q / z' is ill-conditioned when z' ~ 0, u = -+h near the silhouette (h ~ 0,
   where dh/dt is infinite). With e_F the roundoff of q - u z' and e_2 that of h^2 (both
-  from the size of the coordinates), their errors are ~ e_F / |z'| and min(e_2 / h,
-  sqrt(e_2)); the form with the smaller estimate is used. The division needs no branch; the
+  from the size of the coordinates), their errors are ~ e_F / |z'| (weighted 16x for the
+  error of t it also passes on) and min(e_2 / h, sqrt(e_2)); the form with the smaller
+  estimate is used. The division needs no branch; the
   square root takes the branch of its lane.
 
 Each candidate is kept when it lies on the tube to roundoff (rho^2 - r^2 <= band), has its
@@ -321,12 +322,14 @@ class Exact(AbstractMethod):
             rho = jnp.sqrt(rho2)
             # x, y, z' carry an absolute error ~ eps * coord (the rotation into the ray
             # frame), however small they are themselves
-            tol2 = 4 * eps * (v["r"] * v["r"] + rho2 + coord * (rho + v["r"]))
-            tol_f = band * (
+            size2 = v["r"] * v["r"] + rho2 + coord * (rho + v["r"])  # scale of h^2
+            size_f = (  # scale of F = q -+ z' h
                 jnp.abs(v["x"] * v["xp"]) + jnp.abs(v["y"] * v["yp"])
                 + jnp.abs(v["zp"]) * (jnp.abs(v["r"]) + rho)
                 + coord * v["cpn"] * (1 + v["r"] + rho)
             )
+            tol2 = 4 * eps * size2  # on the tube: tight, the silhouette is located to this
+            tol_f = band * size_f  # branch tests: generous
             on_tube = -v["a"] <= tol2
             branch_ok = jnp.where(
                 k1,
@@ -335,7 +338,10 @@ class Exact(AbstractMethod):
             )
             # error estimates of the two forms of u: q / z' and -+sqrt(h^2), where h^2 is
             # known to tol2 (sqrt(h^2 + e) - h <= min(e / h, sqrt(e)))
-            err_div = tol_f / jnp.abs(v["zp"])
+            # the division also passes on the error of t, amplified by (q' z' - q z'') / z'^2;
+            # weighting it 16x (measured on random cases: float64 max error 8e-16 instead
+            # of 1.3e-15, float32 6e-7 instead of 1.1e-6) accounts for that
+            err_div = 64 * eps * size_f / jnp.abs(v["zp"])
             err_sqrt = jnp.minimum(tol2 / jnp.where(h > 0, h, 1), jnp.sqrt(tol2))
             err_sqrt = jnp.where(h > 0, err_sqrt, jnp.sqrt(tol2))
             use_div = err_div < err_sqrt

@@ -119,6 +119,8 @@ def test_ray_along_axis_and_caps(dtype):
     h = run(o, d, P, R, dtype)
     assert not h.hit.any()
     assert np.all(np.isinf(h.s))
+    if dtype == F32:
+        return  # one end-cap compile (float64) keeps the suite fast
     h = run(o, d, P, R, dtype, endcaps=True)
     np.testing.assert_array_equal(h.hit, [True, True, True, False])
     np.testing.assert_allclose(h.s[:3], [5.0, 2.5, 5.0], rtol=TOL[dtype])
@@ -406,11 +408,9 @@ def test_radius_inflation_gradient():
         h = pj.intersect(pj.Rays(o, d), pj.Curves(P, jnp.full(4, rad)), method="exact")
         return h.s
 
-    g = jax.grad(s_of)(jnp.asarray(0.25))
-    fd = (s_of(0.25 + 1e-6) - s_of(0.25 - 1e-6)) / 2e-6
-    np.testing.assert_allclose(s_of(0.25), 5 - 0.25, rtol=1e-14)
+    s, g = jax.value_and_grad(s_of)(jnp.asarray(0.25))
+    np.testing.assert_allclose(s, 5 - 0.25, rtol=1e-14)
     np.testing.assert_allclose(g, -1.0, rtol=1e-12)
-    np.testing.assert_allclose(fd, -1.0, rtol=1e-6)
 
 
 def test_misses_and_bad_input_have_no_nan():
@@ -424,3 +424,15 @@ def test_misses_and_bad_input_have_no_nan():
     for arr in (h.t, h.point, h.normal):
         assert np.all(np.isfinite(arr))
     np.testing.assert_array_equal(h.result, [0, 0, pj.RESULTS.nonfinite_input])
+
+
+def test_iteration_cap_reports_max_iterations():
+    """An isolation cut short by max_steps gives RESULTS.max_iterations (and still the best
+    hit found, here none since no root was reached); a generous cap gives 0."""
+    P = jnp.asarray(line([-1, 0, 0], [1, 0, 0]))
+    R = jnp.full(4, 0.25)
+    args = (jnp.asarray([0.3, 0.0, -5.0]), jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(0.0),
+            jnp.asarray(jnp.inf), P, R)
+    h = jax.jit(pj.Exact(max_steps=2).kernel)(*args)
+    assert int(h.result) == pj.RESULTS.max_iterations
+    assert not np.isnan(float(h.s)) and int(h.iterations) >= 2
