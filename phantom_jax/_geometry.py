@@ -164,6 +164,14 @@ def cap_normal(points, at_end: bool):
 # which is exact at the root whatever iteration found it: the iterations never enter the
 # derivative. The JVP below forms dF/dtheta . dtheta with one forward-mode pass of F and
 # solves the 2 x 2 system by Cramer's rule; reverse mode transposes that linear map.
+#
+# A method may stop within its tolerance of the root (the phantom intersector accepts
+# |dt| < 5e-5), and J, dF/dtheta evaluated there carry that error into the derivative
+# (measured: ~1e-4 relative). So the derivative is taken at the root polished by two
+# Newton steps on F, y <- y - J^{-1} F(y) (quadratic convergence from within the method's
+# tolerance: float64 reaches roundoff). The primal (t*, s*) the method reported is left
+# as it is. A polished point is used only when it is finite and lowers the row-scaled
+# residual max_i |F_i| / (|J_i0| + |J_i1|); otherwise the reported root is used.
 # Where the pair is a miss, or J is singular to working precision (a ray exactly tangent
 # to the surface, where the true derivative is infinite), the tangent is 0: the determinant
 # is replaced before dividing (the double-`where`), so no NaN can enter a batch.
@@ -189,21 +197,49 @@ def implicit_root(ts, kind, active, o, d, points, radii):
     return ts
 
 
+def _solve2(jac, rhs, ok):
+    """Cramer's rule for the 2 x 2 system jac @ x = rhs (x = 0 where not `ok`)."""
+    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+    sdet = jnp.where(ok, det, 1)
+    x0 = (rhs[0] * jac[1, 1] - rhs[1] * jac[0, 1]) / sdet
+    x1 = (rhs[1] * jac[0, 0] - rhs[0] * jac[1, 0]) / sdet
+    return jnp.where(ok, jnp.stack([x0, x1]), jnp.zeros_like(rhs))
+
+
+def _regular(jac, eps):
+    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+    size = jnp.abs(jac[0, 0] * jac[1, 1]) + jnp.abs(jac[0, 1] * jac[1, 0])
+    return (jnp.abs(det) > 64 * eps * size) & jnp.all(jnp.isfinite(jac))
+
+
+def _polish(ts, kind, theta, eps, steps: int = 2):
+    """The root `ts` refined by `steps` guarded Newton steps on the residual."""
+    res = lambda y: _residual(y, kind, *theta)
+    jac0 = jax.jacfwd(res)(ts)
+    row = jnp.abs(jac0[:, 0]) + jnp.abs(jac0[:, 1])
+    row = jnp.where(row > 0, row, 1)
+    size = lambda f: jnp.max(jnp.abs(f) / row)
+    y = ts
+    for _ in range(steps):
+        jac = jax.jacfwd(res)(y)
+        y = y - _solve2(jac, res(y), _regular(jac, eps))
+    better = jnp.all(jnp.isfinite(y)) & (size(res(y)) <= size(res(ts)))
+    return jnp.where(better, y, ts)
+
+
 @implicit_root.defjvp
 def _implicit_root_jvp(primals, tangents):
     ts, kind, active, o, d, points, radii = primals
     _, _, _, do, dd, dp, dr = tangents
     theta = (o, d, points, radii)
-    jac = jax.jacfwd(lambda y: _residual(y, kind, *theta))(ts)
-    _, df = jax.jvp(lambda *th: _residual(ts, kind, *th), theta, (do, dd, dp, dr))
-    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
-    size = jnp.abs(jac[0, 0] * jac[1, 1]) + jnp.abs(jac[0, 1] * jac[1, 0])
     eps = jnp.finfo(ts.dtype).eps
-    ok = active & (kind != FIXED) & (jnp.abs(det) > 64 * eps * size) & jnp.all(jnp.isfinite(jac))
-    sdet = jnp.where(ok, det, 1)
-    dt_ = (-df[0] * jac[1, 1] + df[1] * jac[0, 1]) / sdet
-    ds_ = (-df[1] * jac[0, 0] + df[0] * jac[1, 0]) / sdet
-    dts = jnp.where(ok, jnp.stack([dt_, ds_]), jnp.zeros_like(ts))
+    # lanes that miss (or have no derivative) are replaced before any arithmetic
+    live = active & (kind != FIXED)
+    y = jnp.where(live, _polish(ts, kind, theta, eps), ts)
+    jac = jax.jacfwd(lambda v: _residual(v, kind, *theta))(y)
+    _, df = jax.jvp(lambda *th: _residual(y, kind, *th), theta, (do, dd, dp, dr))
+    ok = live & _regular(jac, eps)
+    dts = -_solve2(jac, df, ok)
     return ts, dts
 
 
