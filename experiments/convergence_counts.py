@@ -84,7 +84,7 @@ def main(quick: bool = False) -> dict:
     rb, cb = pj.families.make_family("bent", n, seed=4)
     exb = style.run(rb, cb, "exact")
     variants = {
-        "default (bisect 4, clamp 0.5)": pj.Phantom(),
+        "default\n(bisect 4, clamp 0.5)": pj.Phantom(),
         "bisect_every=0": pj.Phantom(bisect_every=0),
         "clamp=10": pj.Phantom(clamp=10.0),
     }
@@ -100,9 +100,10 @@ def main(quick: bool = False) -> dict:
     ax = axes[1, 0]
     x = np.arange(len(ab))
     ax.bar(x - 0.2, [v["hit_mean"] for v in ab.values()], 0.4, label="mean per hit", color=style.color("phantom"))
+    ax.bar(x - 0.2, [v["mean"] for v in ab.values()], 0.4, label="mean per pair", color="none", edgecolor="k")
     ax.bar(x + 0.2, [v["max"] for v in ab.values()], 0.4, label="max", color="0.6")
     for i, v in enumerate(ab.values()):
-        ax.text(i, v["max"] + 1, f"miss {100 * v['missed_exact_hits']:.2f}%\ncapped {v['capped']}", ha="center", fontsize=6)
+        ax.text(i, 0.5 * v["max"], f"misses {100 * v['missed_exact_hits']:.2f}%\nof exact hits\n{v['capped']} pairs\nhit the cap", ha="center", fontsize=6)
     ax.set_xticks(x, list(ab), fontsize=7)
     ax.set_ylabel("iterations")
     ax.set_title(f"phantom ablations ('bent', {n} pairs)")

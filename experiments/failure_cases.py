@@ -49,16 +49,18 @@ def _ray_frame_np(o, d, p):
     return np.stack([np.sum(rel * e1[..., None, :], -1), np.sum(rel * e2[..., None, :], -1), np.sum(rel * dn[..., None, :], -1)], -1)
 
 
-def distance_ratio(rays, curves, m=513):
-    """Closest distance of the ray line to c(t) in units of r(t), on a grid: (min, argmin t)."""
+def distance_ratio(rays, curves, m=513, absolute=False):
+    """Distance of the ray line to c(t) in units of r(t), on a grid: (value, t) at the
+    minimum of the ratio, or (`absolute=True`) at the closest approach, CPA's choice."""
     q = _ray_frame_np(np.asarray(rays.origins, float), np.asarray(rays.directions, float), np.asarray(curves.points, float))
     t = np.linspace(0, 1, m)
     u = 1 - t
     w = np.stack([u**3, 3 * u * u * t, 3 * u * t * t, t**3], -1)  # (m, 4)
     c = np.einsum("mk,nkj->nmj", w, q)
     r = np.einsum("mk,nk->nm", w, np.asarray(curves.radii, float))
-    ratio = np.hypot(c[..., 0], c[..., 1]) / r
-    i = np.argmin(ratio, axis=1)
+    dist = np.hypot(c[..., 0], c[..., 1])
+    ratio = dist / r
+    i = np.argmin(dist if absolute else ratio, axis=1)
     return ratio[np.arange(len(i)), i], t[i], ratio, t
 
 
@@ -165,8 +167,8 @@ def cpa_failure(ax, quick, numbers):
     ex = style.run(rays, curves, "exact")
     cpa = style.run(rays, curves, "cpa")
     phm = style.run(rays, curves, "phantom")
-    dmin, tmin, ratio, tg = distance_ratio(rays, curves)
-    ok = ex.hit & ~cpa.hit
+    dmin, tmin, ratio, tg = distance_ratio(rays, curves, absolute=True)
+    ok = ex.hit & ~cpa.hit & (dmin > 1)
     score = np.abs(tmin - 0.2) + 0.5 * np.abs(dmin - 1.4) + np.abs(ex.t - 0.92)
     score = np.where(ok, score, np.inf)
     i = int(np.argmin(score))
