@@ -13,6 +13,7 @@ import importlib.util
 import json
 import math
 import pathlib
+import re
 import sys
 import time
 import traceback
@@ -34,12 +35,10 @@ def discover():
     """`(name, path)` of the public experiment scripts, in running order."""
     paths = {p.stem: p for p in sorted(EXPERIMENTS.glob("*.py")) if not p.name.startswith("_")}
     names = [n for n in ORDER if n in paths] + sorted(n for n in paths if n not in ORDER)
-    out = []
-    for n in names:
-        text = paths[n].read_text()
-        if "def main(" in text:
-            out.append((n, paths[n]))
-    return out
+    # `def main(quick...`: scripts with another entry point (say `main(argv)`) are not ours
+    # to call; they are skipped without being imported
+    sig = re.compile(r"^def main\(\s*quick\b", re.M)
+    return [(n, paths[n]) for n in names if sig.search(paths[n].read_text())]
 
 
 def load(name, path):
