@@ -285,7 +285,7 @@ class Exact(AbstractMethod):
         sign_change = (f_lo <= 0) != (f_hi <= 0)
         solve = (is1[:, None] & (sigma[None, :] == 1)) | (is2[:, None] & sign_change)
         # a lane that does not solve gets a zero-width bracket: it stops after one step
-        s_lo = jnp.where(solve, lane_lo, lane_lo)
+        s_lo = lane_lo
         s_hi = jnp.where(solve, lane_hi, lane_lo)
         xtol = 2 * eps
 
