@@ -20,12 +20,10 @@ from ._base import AbstractMethod, resolve_method
 from ._types import Curves, Hit, Rays
 
 
-def _guarded_kernel(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> Hit:
-    code = geo.check_pair(o, d, tmin, tmax, points, radii)
+def _override_bad(h: Hit, code) -> Hit:
+    """A bad pair's answer: its result code, a miss, placeholders (one pair)."""
     bad = code != 0
-    args = geo.sanitize_pair(bad, o, d, tmin, tmax, points, radii)
-    h = method.kernel(*args)
-    dtype = points.dtype
+    dtype = h.s.dtype
     return Hit(
         hit=h.hit & ~bad,
         s=jnp.where(bad, jnp.asarray(jnp.inf, dtype), h.s),
@@ -38,6 +36,14 @@ def _guarded_kernel(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> 
         endpoint=jnp.where(bad, -1, h.endpoint),
         piece=jnp.where(bad, -1, h.piece),
     )
+
+
+def _guarded_batch(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> Hit:
+    """Check, sanitise, intersect and override a batch laid out batch-minor."""
+    code = _batch_minor(geo.check_pair)(o, d, tmin, tmax, points, radii)
+    args = _batch_minor(geo.sanitize_pair)(code != 0, o, d, tmin, tmax, points, radii)
+    h = method.batch_kernel(*args)
+    return _batch_minor(_override_bad)(h, code)
 
 
 def _batch_minor(f):
@@ -57,7 +63,7 @@ def _from_minor(x):
 
 @eqx.filter_jit
 def _intersect_flat(method, o, d, tmin, tmax, points, radii, chunk_size):
-    f = _batch_minor(lambda *args: _guarded_kernel(method, *args))
+    f = lambda *args: _guarded_batch(method, *args)
     args = tuple(_to_minor(a) for a in (o, d, tmin, tmax, points, radii))
     n = o.shape[0]
     if chunk_size is None or chunk_size >= n:

@@ -5,6 +5,9 @@ pick code paths). Its `kernel` intersects ONE ray with ONE curve:
 
     kernel(o (3,), d (3,), tmin (), tmax (), points (4, 3), radii (4,)) -> Hit
 
+and may override `batch_kernel`, the same on a whole batch (batch axis last), to schedule
+work across lanes.
+
 The kernel may assume the pair passed `_geometry.check_pair` (finite, non-degenerate input):
 `intersect` checks every pair first and hands bad pairs a stand-in that misses.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
+import jax
 
 from ._types import Hit
 
@@ -38,6 +42,15 @@ class AbstractMethod(eqx.Module):
     def kernel(self, o, d, tmin, tmax, points, radii) -> Hit:
         """Intersect one ray with one curve. See the module docstring."""
         raise NotImplementedError
+
+    def batch_kernel(self, o, d, tmin, tmax, points, radii) -> Hit:
+        """Intersect a batch laid out batch-minor: `o` is `(3, B)`, `points` `(4, 3, B)`,
+        `tmin` `(B,)`, and the Hit's fields carry the batch last too.
+
+        The default is `vmap(kernel)` over the last axis. Iterative methods override it to
+        schedule work across the batch (a vmapped while loop runs until its slowest lane).
+        """
+        return jax.vmap(self.kernel, in_axes=-1, out_axes=-1)(o, d, tmin, tmax, points, radii)
 
 
 def resolve_method(method, options: dict) -> AbstractMethod:

@@ -167,6 +167,7 @@ class _Loop(eqx.Module):
     s: jax.Array
     real: jax.Array
     facing: jax.Array
+    second: ConeHit  # the other endpoint's cone, for the restart
     ta: jax.Array
     fa: jax.Array
     tb: jax.Array
@@ -205,6 +206,9 @@ class Phantom(AbstractMethod):
     - `normal`: "exact" (swept-circle normal, default), "cone" or "radial".
     - `cull_backfaces`: default True; False lets a ray starting inside a cone take its far
       root, so the inner wall can be reported.
+    - `first_pass`: batch scheduling only (answers do not depend on it): steps run on the
+      whole batch before the lanes still running are gathered and finished apart.
+      Default 16.
     - `certified`: reserved for the certified mode (see the reliability issue); must be False
       in this version.
 
@@ -222,6 +226,7 @@ class Phantom(AbstractMethod):
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
     certified: bool = eqx.field(default=False, static=True)
+    first_pass: int = eqx.field(default=16, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.splits, int) and self.splits >= 1):
@@ -237,28 +242,23 @@ class Phantom(AbstractMethod):
         if self.normal not in _NORMALS:
             raise ValueError(f"normal must be one of {_NORMALS}, got {self.normal!r}")
 
-    # -- one piece ---------------------------------------------------------------------
+    # -- one piece: start, and one step of the loop ---------------------------------------
 
-    def _piece(self, q, rr, zmin, zmax, tiny, skip_all):
+    def _piece_start(self, q, rr, zmin, zmax, tiny, skip_all) -> _Loop:
         dtype = q.dtype
         zero = jnp.zeros((), dtype)
         one = jnp.ones((), dtype)
-        tol = jnp.asarray(self.tol, dtype)
-        clamp = jnp.asarray(self.clamp, dtype)
-        step = lambda t: cone_step(q, rr, t, tiny, self.cull_backfaces)
-
-        e0, e1 = step(zero), step(one)
-        rmax = jnp.max(rr)
+        e0 = cone_step(q, rr, zero, tiny, self.cull_backfaces)
+        e1 = cone_step(q, rr, one, tiny, self.cull_backfaces)
         skip = skip_all | ((e0.dt < 0) & (e1.dt > 0))
         if self.culling:
-            skip = skip | _box_misses(q, rmax, zmin, zmax)
+            skip = skip | _box_misses(q, jnp.max(rr), zmin, zmax)
         near_is_0 = q[0, 2] <= q[3, 2]
         pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(near_is_0, x, y), a, b)
         first, second = pick(e0, e1), pick(e1, e0)
-        t_first = jnp.where(near_is_0, zero, one)
-
-        state = _Loop(
-            **_cone_fields(first, t_first),
+        return _Loop(
+            **_cone_fields(first, jnp.where(near_is_0, zero, one)),
+            second=second,
             ta=zero, fa=zero, tb=zero, fb=zero, bracket=jnp.zeros((), bool),
             k=jnp.zeros((), jnp.int32),
             phase=jnp.where(skip, 2, 0).astype(jnp.int32),
@@ -267,81 +267,82 @@ class Phantom(AbstractMethod):
             found=jnp.zeros((), bool), t_hit=zero, s_hit=zero,
             endpoint=jnp.asarray(-1, jnp.int32), capped=jnp.zeros((), bool),
         )
-        cap = self.max_iterations
-        every = self.bisect_every
 
-        def cond(st):
-            return st.phase < 2
+    def _piece_step(self, st: _Loop, q, rr, zmin, zmax, tiny) -> _Loop:
+        """One ray-cone evaluation of one piece; a decided piece (phase 2) is unchanged."""
+        dtype = q.dtype
+        zero = jnp.zeros((), dtype)
+        tol = jnp.asarray(self.tol, dtype)
+        clamp = jnp.asarray(self.clamp, dtype)
+        every = max(self.bisect_every, 1)
+        running = st.phase < 2
 
-        def body(st):
-            # 1. decide on the current cone
-            small = jnp.abs(st.f) < tol
-            in_range = (st.s > zmin) & (st.s < zmax)
-            t_root = st.t + st.f
-            on_piece = (t_root >= -tol) & (t_root <= 1 + tol)
-            facing = st.facing | (not self.cull_backfaces)
-            accept = small & st.real & in_range & on_piece & facing
-            dead_end = small & ~accept  # a phantom root, or a root we may not report
+        # 1. decide on the current cone
+        small = jnp.abs(st.f) < tol
+        in_range = (st.s > zmin) & (st.s < zmax)
+        t_root = st.t + st.f
+        on_piece = (t_root >= -tol) & (t_root <= 1 + tol)
+        facing = st.facing | (not self.cull_backfaces)
+        accept = running & small & st.real & in_range & on_piece & facing
+        dead_end = small & ~accept  # a phantom root, or a root we may not report
 
-            # 2. the next parameter: regula falsi / bisection in a bracket, else a clamped step
-            bisect_now = (every > 0) & (st.k % max(every, 1) == max(every, 1) - 1)
-            den = st.fb - st.fa
-            rf = st.ta - st.fa * (st.tb - st.ta) / jnp.where(den == 0, 1, den)
-            mid = 0.5 * (st.ta + st.tb)
-            lo_b, hi_b = jnp.minimum(st.ta, st.tb), jnp.maximum(st.ta, st.tb)
-            rf_ok = (den != 0) & (rf > lo_b) & (rf < hi_b)
-            t_br = jnp.where(bisect_now | ~rf_ok, mid, rf)
-            t_free = st.t + jnp.clip(st.f, -clamp, clamp)
-            t_next = jnp.where(st.bracket, t_br, t_free)
-            leaves = ~((t_next >= 0) & (t_next <= 1))  # NaN leaves too
-            out_of_budget = st.k + 1 >= cap
-            give_up = ~accept & (dead_end | leaves | out_of_budget)
-            go_on = ~accept & ~give_up
+        # 2. the next parameter: regula falsi / bisection in a bracket, else a clamped step
+        bisect_now = (self.bisect_every > 0) & (st.k % every == every - 1)
+        den = st.fb - st.fa
+        rf = st.ta - st.fa * (st.tb - st.ta) / jnp.where(den == 0, 1, den)
+        mid = 0.5 * (st.ta + st.tb)
+        lo_b, hi_b = jnp.minimum(st.ta, st.tb), jnp.maximum(st.ta, st.tb)
+        rf_ok = (den != 0) & (rf > lo_b) & (rf < hi_b)
+        t_br = jnp.where(bisect_now | ~rf_ok, mid, rf)
+        t_free = st.t + jnp.clip(st.f, -clamp, clamp)
+        t_next = jnp.where(st.bracket, t_br, t_free)
+        leaves = ~((t_next >= 0) & (t_next <= 1))  # NaN leaves too
+        out_of_budget = st.k + 1 >= self.max_iterations
+        give_up = running & ~accept & (dead_end | leaves | out_of_budget)
+        go_on = running & ~accept & ~give_up
 
-            # 3. evaluate the next cone (computed for every lane; used where go_on)
-            t_eval = jnp.where(go_on, t_next, st.t)
-            h = step(t_eval)
-            # bracket bookkeeping: a sign change between the current and the new value
-            change = (h.dt * st.f) < 0
-            new_bracket = ~st.bracket & change
-            same_as_a = (h.dt * st.fa) > 0
-            ta = jnp.where(new_bracket, st.t, jnp.where(st.bracket & same_as_a, t_eval, st.ta))
-            fa = jnp.where(new_bracket, st.f, jnp.where(st.bracket & same_as_a, h.dt, st.fa))
-            tb = jnp.where(new_bracket | (st.bracket & ~same_as_a), t_eval, st.tb)
-            fb = jnp.where(new_bracket | (st.bracket & ~same_as_a), h.dt, st.fb)
+        # 3. evaluate the next cone (computed for every lane; used where go_on)
+        t_eval = jnp.where(go_on, t_next, st.t)
+        h = cone_step(q, rr, t_eval, tiny, self.cull_backfaces)
+        # bracket bookkeeping: a sign change between the current and the new value
+        change = (h.dt * st.f) < 0
+        new_bracket = ~st.bracket & change
+        same_as_a = (h.dt * st.fa) > 0
+        ta = jnp.where(new_bracket, st.t, jnp.where(st.bracket & same_as_a, t_eval, st.ta))
+        fa = jnp.where(new_bracket, st.f, jnp.where(st.bracket & same_as_a, h.dt, st.fa))
+        tb = jnp.where(new_bracket | (st.bracket & ~same_as_a), t_eval, st.tb)
+        fb = jnp.where(new_bracket | (st.bracket & ~same_as_a), h.dt, st.fb)
 
-            # 4. restart from the other end when this start gave up in phase 0
-            restart = give_up & (st.phase == 0)
-            stop = accept | (give_up & (st.phase == 1))
-            t_second = 1 - t_first
+        # 4. restart from the other end when the first start gave up
+        restart = give_up & (st.phase == 0)
+        stop = accept | (give_up & (st.phase == 1))
+        second = st.second
 
-            def sel(cont, rest, keep):
-                return jnp.where(go_on, cont, jnp.where(restart, rest, keep))
+        def sel(cont, rest, keep):
+            return jnp.where(go_on, cont, jnp.where(restart, rest, keep))
 
-            return _Loop(
-                t=sel(t_eval, t_second, st.t),
-                f=sel(h.dt, second.dt, st.f),
-                s=sel(h.s, second.s, st.s),
-                real=sel(h.real, second.real, st.real),
-                facing=sel(h.facing, second.facing, st.facing),
-                ta=sel(ta, zero, st.ta),
-                fa=sel(fa, zero, st.fa),
-                tb=sel(tb, zero, st.tb),
-                fb=sel(fb, zero, st.fb),
-                bracket=sel(st.bracket | new_bracket, False, st.bracket),
-                k=sel(st.k + 1, 0, st.k),
-                phase=jnp.where(stop, 2, jnp.where(restart, 1, st.phase)),
-                evals=st.evals + go_on.astype(jnp.int32),
-                phantoms=st.phantoms + (go_on & ~h.real).astype(jnp.int32),
-                found=st.found | accept,
-                t_hit=jnp.where(accept, jnp.clip(t_root, 0, 1), st.t_hit),
-                s_hit=jnp.where(accept, st.s, st.s_hit),
-                endpoint=jnp.where(accept, st.phase, st.endpoint),
-                capped=st.capped | (give_up & out_of_budget & ~dead_end & ~leaves),
-            )
-
-        st = lax.while_loop(cond, body, state)
-        return st
+        return _Loop(
+            t=sel(t_eval, 1 - st.t, st.t),
+            f=sel(h.dt, second.dt, st.f),
+            s=sel(h.s, second.s, st.s),
+            real=sel(h.real, second.real, st.real),
+            facing=sel(h.facing, second.facing, st.facing),
+            second=second,
+            ta=sel(ta, zero, st.ta),
+            fa=sel(fa, zero, st.fa),
+            tb=sel(tb, zero, st.tb),
+            fb=sel(fb, zero, st.fb),
+            bracket=sel(st.bracket | new_bracket, False, st.bracket),
+            k=sel(st.k + 1, 0, st.k),
+            phase=jnp.where(stop, 2, jnp.where(restart, 1, st.phase)),
+            evals=st.evals + go_on.astype(jnp.int32),
+            phantoms=st.phantoms + (go_on & ~h.real).astype(jnp.int32),
+            found=st.found | accept,
+            t_hit=jnp.where(accept, jnp.clip(t_root, 0, 1), st.t_hit),
+            s_hit=jnp.where(accept, st.s, st.s_hit),
+            endpoint=jnp.where(accept, st.phase, st.endpoint),
+            capped=st.capped | (give_up & out_of_budget & ~dead_end & ~leaves),
+        )
 
     # -- caps --------------------------------------------------------------------------
 
@@ -361,9 +362,10 @@ class Phantom(AbstractMethod):
         hit = (den != 0) & inside & (s > zmin) & (s < zmax) & (n_out[2] < 0)
         return hit, s
 
-    # -- one pair ----------------------------------------------------------------------
+    # -- one pair: start, step, finish -----------------------------------------------------
 
-    def kernel(self, o, d, tmin, tmax, points, radii):
+    def _start(self, o, d, tmin, tmax, points, radii):
+        """Per pair: frame, culling, pieces and their loop states."""
         if self.certified:
             raise NotImplementedError("Phantom(certified=True) is not available yet")
         dtype = points.dtype
@@ -373,24 +375,36 @@ class Phantom(AbstractMethod):
         rmax = jnp.max(radii)
         scale = jnp.max(jnp.abs(q)) + rmax
         tiny = jnp.square(jnp.finfo(dtype).eps * scale) + jnp.finfo(dtype).tiny
-
         culled = jnp.zeros((), bool)
         if self.culling:
             culled = _enclosing_cylinder_misses(q, rmax) | _box_misses(q, rmax, zmin, zmax)
-
         n = self.splits
         if n == 1:
             qs, rs = q[None], radii[None]
         else:
             qs = bz.cubic_split_uniform(q, n)
             rs = bz.cubic_split_uniform(radii, n)
-        pieces = jax.vmap(lambda qq, rr: self._piece(qq, rr, zmin, zmax, tiny, culled))(qs, rs)
+        ctx = dict(q=q, qs=qs, rs=rs, zmin=zmin, zmax=zmax, tiny=tiny, culled=culled, dlen=dlen)
+        state = jax.vmap(lambda qq, rr: self._piece_start(qq, rr, zmin, zmax, tiny, culled))(qs, rs)
+        return state, ctx
 
-        s_piece = jnp.where(pieces.found, pieces.s_hit, jnp.inf)
+    def _step(self, state, ctx):
+        f = lambda st, qq, rr: self._piece_step(st, qq, rr, ctx["zmin"], ctx["zmax"], ctx["tiny"])
+        return jax.vmap(f)(state, ctx["qs"], ctx["rs"])
+
+    @staticmethod
+    def _active(state):
+        return jnp.any(state.phase < 2)
+
+    def _finish(self, state, ctx, o, d, points, radii):
+        dtype = points.dtype
+        n = self.splits
+        q, zmin, zmax, tiny, culled = ctx["q"], ctx["zmin"], ctx["zmax"], ctx["tiny"], ctx["culled"]
+        s_piece = jnp.where(state.found, state.s_hit, jnp.inf)
         best = jnp.argmin(s_piece)
-        found = pieces.found[best]
+        found = state.found[best]
         s_best = s_piece[best]
-        t_best = (best.astype(dtype) + pieces.t_hit[best]) / n
+        t_best = (best.astype(dtype) + state.t_hit[best]) / n
         kind = jnp.asarray(geo.SIDE, jnp.int32)
         if self.endcaps:
             for at_end, k in ((False, geo.CAP0), (True, geo.CAP1)):
@@ -401,12 +415,12 @@ class Phantom(AbstractMethod):
                 s_best = jnp.where(better, cs, s_best)
                 t_best = jnp.where(better, 1.0 if at_end else 0.0, t_best).astype(dtype)
                 kind = jnp.where(better, k, kind)
-        iterations = jnp.sum(jnp.where(culled, 0, pieces.evals))
-        capped = jnp.any(pieces.capped) & ~found
+        iterations = jnp.sum(jnp.where(culled, 0, state.evals))
+        capped = jnp.any(state.capped) & ~found
         return geo.make_hit(
             hit=found,
             t=t_best,
-            s=s_best / dlen,
+            s=s_best / ctx["dlen"],
             kind=kind,
             o=o,
             d=d,
@@ -415,7 +429,41 @@ class Phantom(AbstractMethod):
             iterations=iterations,
             result=jnp.where(capped, RESULTS.max_iterations, RESULTS.successful),
             normal_mode=self.normal,
-            phantom_steps=jnp.sum(jnp.where(culled, 0, pieces.phantoms)),
-            endpoint=pieces.endpoint[best],
+            phantom_steps=jnp.sum(jnp.where(culled, 0, state.phantoms)),
+            endpoint=state.endpoint[best],
             piece=best,
         )
+
+    def kernel(self, o, d, tmin, tmax, points, radii):
+        state, ctx = self._start(o, d, tmin, tmax, points, radii)
+        state = lax.while_loop(self._active, lambda st: self._step(st, ctx), state)
+        return self._finish(state, ctx, o, d, points, radii)
+
+    def batch_kernel(self, o, d, tmin, tmax, points, radii):
+        """The batch in two stages, so that lanes do not all pay for the slowest one.
+
+        A vmapped while loop runs every lane until the slowest lane ends. Instead: stage 1
+        runs `first_pass` steps on the whole batch (a fixed trip count; finished lanes are
+        frozen); stage 2 gathers the lanes still running, at most `cap` at a time, runs
+        those to the end in a while loop, and scatters them back. Each lane sees exactly
+        the same sequence of steps as in `kernel`, so the answers are identical.
+        """
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        state, ctx = vm(self._start)(o, d, tmin, tmax, points, radii)
+        step_all = vm(self._step)
+        active_of = vm(self._active)
+        n = o.shape[-1]
+        state = lax.fori_loop(0, self.first_pass, lambda i, st: step_all(st, ctx), state)
+        cap = min(n, max(256, n // 16))
+
+        def one_round(st):
+            idx = jnp.nonzero(active_of(st), size=cap, fill_value=n)[0]
+            take = lambda x: jnp.take(x, idx, axis=-1, mode="clip")
+            sub, sub_ctx = jax.tree_util.tree_map(take, (st, ctx))
+            sub = lax.while_loop(
+                lambda s: jnp.any(active_of(s)), lambda s: step_all(s, sub_ctx), sub
+            )
+            return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y, mode="drop"), st, sub)
+
+        state = lax.while_loop(lambda st: jnp.any(active_of(st)), one_round, state)
+        return vm(self._finish)(state, ctx, o, d, points, radii)
