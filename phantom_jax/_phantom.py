@@ -209,8 +209,8 @@ class Phantom(AbstractMethod):
     - `first_pass`: batch scheduling only (answers do not depend on it): steps run on the
       whole batch before the lanes still running are gathered and finished apart.
       Default 16.
-    - `certified`: reserved for the certified mode (see the reliability issue); must be False
-      in this version.
+    - `certified`: never hide a root: a cheap certificate decides where to split further
+      (see `_certified.py`). Default False.
 
     **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts ray-cone evaluations,
     `phantom_steps` those with det <= 0, `endpoint` which start succeeded.
@@ -366,8 +366,6 @@ class Phantom(AbstractMethod):
 
     def _start(self, o, d, tmin, tmax, points, radii):
         """Per pair: frame, culling, pieces and their loop states."""
-        if self.certified:
-            raise NotImplementedError("Phantom(certified=True) is not available yet")
         dtype = points.dtype
         frame, dlen = geo.ray_frame(o, d)
         q = geo.to_ray_frame(frame, o, points)
@@ -435,6 +433,10 @@ class Phantom(AbstractMethod):
         )
 
     def kernel(self, o, d, tmin, tmax, points, radii):
+        if self.certified:
+            from ._certified import certified_kernel
+
+            return certified_kernel(self, o, d, tmin, tmax, points, radii)
         state, ctx = self._start(o, d, tmin, tmax, points, radii)
         state = lax.while_loop(self._active, lambda st: self._step(st, ctx), state)
         return self._finish(state, ctx, o, d, points, radii)
@@ -449,6 +451,8 @@ class Phantom(AbstractMethod):
         the same sequence of steps as in `kernel`, so the answers are identical.
         """
         vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        if self.certified:
+            return vm(self.kernel)(o, d, tmin, tmax, points, radii)
         state, ctx = vm(self._start)(o, d, tmin, tmax, points, radii)
         step_all = vm(self._step)
         active_of = vm(self._active)
