@@ -79,7 +79,8 @@ def main(quick: bool = False) -> dict:
     fig.tight_layout()
     style.save(fig, "accuracy_vs_thickness")
     for m in METHODS:
-        print(f"  {m}: |ds|/r p99 vs r/L {dict(zip(thick, ["%.1e" % r["ds_p99"] for r in rows_t[m]]))}", flush=True)
+        vals = ", ".join("%g: %.1e" % (t, r["ds_p99"]) for t, r in zip(thick, rows_t[m]))
+        print(f"  {m}: |ds|/r p99 vs r/L {{{vals}}}", flush=True)
     return dict(pairs=n, thickness=thick, bend=bends, vs_thickness=rows_t, vs_bend=rows_b)
 
 
