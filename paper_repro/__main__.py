@@ -1,4 +1,5 @@
-"""`python -m paper_repro [--quick] [--only name,name] [--no-readme]`: run every experiment.
+"""`python -m paper_repro [--quick] [--only name,name] [--no-readme] [--readme-only]`: run every
+experiment (or rewrite the README's generated part from the last figures/numbers.json).
 
 Discovers experiments/*.py that are not private (no leading underscore) and define
 `main(quick: bool) -> dict`, runs them in one process (so each method compiles once; see
@@ -107,7 +108,7 @@ def run_all(quick: bool, only=None):
             entry["error"] = traceback.format_exc(limit=3)
         entry["seconds"] = round(time.perf_counter() - t0, 1)
         entry["figures"] = sorted(
-            f"figures/{p.name}" for p in FIGURES.glob("*") if p.is_file() and p.stat().st_mtime >= wall0 - 1
+            f"figures/{p.name}" for p in FIGURES.glob("*") if p.is_file() and p.stat().st_mtime >= wall0
             and p.name != "numbers.json"
         )
         results[name] = entry
@@ -251,6 +252,9 @@ def write_readme(path, doc):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     quick = "--quick" in argv
+    if "--readme-only" in argv:  # regenerate the README part from figures/numbers.json
+        write_readme(README, json.loads((FIGURES / "numbers.json").read_text()))
+        return 0
     only = None
     if "--only" in argv:
         only = set(argv[argv.index("--only") + 1].split(","))
@@ -259,7 +263,8 @@ def main(argv=None):
     path = FIGURES / "numbers.json"
     old = {}
     if only and path.exists():  # a partial run updates its scripts' entries only
-        old = json.loads(path.read_text()).get("scripts", {})
+        names = {n for n, _ in discover()}
+        old = {k: v for k, v in json.loads(path.read_text()).get("scripts", {}).items() if k in names}
     doc = {
         "quick": quick,
         "device": device,
