@@ -224,7 +224,7 @@ def write_readme(path, doc):
     lines += ["", "### Claims: the paper's number and ours", "",
               "| claim | source | paper | ours | script |", "|---|---|---|---|---|"]
     for c in _claims(doc):
-        lines.append("| " + " | ".join(str(x).replace("|", "/") for x in c) + " |")
+        lines.append("| " + " | ".join(str(x).replace("\n", " ").replace("|", "\\|") for x in c) + " |")
     known = {"dt_curves", "iterations_illustrated", "curve_images", "convergence_counts", "failure_cases",
              "accuracy_vs_thickness", "speed_table"}
     others = [(n, e) for n, e in doc["scripts"].items() if n not in known and isinstance(e.get("numbers"), dict)]
