@@ -168,6 +168,7 @@ class _Loop(eqx.Module):
     real: jax.Array
     facing: jax.Array
     second: ConeHit  # the other endpoint's cone, for the restart
+    t_second: jax.Array  # and its parameter
     ta: jax.Array
     fa: jax.Array
     tb: jax.Array
@@ -259,6 +260,7 @@ class Phantom(AbstractMethod):
         return _Loop(
             **_cone_fields(first, jnp.where(near_is_0, zero, one)),
             second=second,
+            t_second=jnp.where(near_is_0, one, zero),
             ta=zero, fa=zero, tb=zero, fb=zero, bracket=jnp.zeros((), bool),
             k=jnp.zeros((), jnp.int32),
             phase=jnp.where(skip, 2, 0).astype(jnp.int32),
@@ -322,12 +324,13 @@ class Phantom(AbstractMethod):
             return jnp.where(go_on, cont, jnp.where(restart, rest, keep))
 
         return _Loop(
-            t=sel(t_eval, 1 - st.t, st.t),
+            t=sel(t_eval, st.t_second, st.t),
             f=sel(h.dt, second.dt, st.f),
             s=sel(h.s, second.s, st.s),
             real=sel(h.real, second.real, st.real),
             facing=sel(h.facing, second.facing, st.facing),
             second=second,
+            t_second=st.t_second,
             ta=sel(ta, zero, st.ta),
             fa=sel(fa, zero, st.fa),
             tb=sel(tb, zero, st.tb),

@@ -142,3 +142,22 @@ def test_iteration_counts_and_cap():
     # culled rays do no iterations
     h = one([5.0, 5.0, 5.0], [0.0, 0.0, -1.0], c, np.float64)
     assert not bool(h.hit) and int(h.iterations) == 0
+
+
+def test_batch_schedule_matches_per_pair_kernel_and_restarts_work():
+    """The two-stage batch schedule gives the answers of vmap(kernel), bit for bit, and
+    restarts from the far end (endpoint == 1) land on the exact hit."""
+    rays, curves = pj.families.make_family("bent", 600, seed=21)
+    m = pj.Phantom(first_pass=4)
+    batched = jax.jit(lambda r, c: pj.intersect(r, c, m))(rays, curves)
+    mv = lambda x: jnp.moveaxis(x, 0, -1)
+    args = [mv(jnp.asarray(x)) for x in (rays.origins, rays.directions, rays.tmin, rays.tmax, curves.points, curves.radii)]
+    plain = jax.jit(jax.vmap(m.kernel, in_axes=-1, out_axes=-1))(*args)
+    for f in ("hit", "s", "t", "iterations", "result", "phantom_steps", "endpoint"):
+        np.testing.assert_array_equal(np.asarray(getattr(batched, f)), np.moveaxis(np.asarray(getattr(plain, f)), -1, 0))
+    ex = pj.intersect(rays, curves, "exact")
+    second = np.asarray(batched.hit) & (np.asarray(batched.endpoint) == 1)
+    assert second.sum() >= 5
+    close = np.abs(np.asarray(batched.s)[second] - np.asarray(ex.s)[second]) < 1e-3
+    assert close.mean() >= 0.9
+    assert (np.asarray(batched.result) == pj.RESULTS.max_iterations).mean() < 0.01
