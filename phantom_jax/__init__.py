@@ -13,6 +13,7 @@ from ._linearized import Linearized
 from ._cylinders import Cylinders
 from ._api import intersect, intersect_pairwise
 from ._compare import Comparison, MethodStats, compare
+from ._spawn import offset_origin, spawn_rays
 from . import families
 
 __all__ = [
@@ -33,6 +34,8 @@ __all__ = [
     "Comparison",
     "MethodStats",
     "families",
+    "offset_origin",
+    "spawn_rays",
 ]
 
 __version__ = "0.1.0"

@@ -9,6 +9,7 @@ kernel on a benign stand-in so that it costs no more than a clean miss.
 from __future__ import annotations
 
 import math
+import os
 
 import equinox as eqx
 import jax
@@ -91,7 +92,61 @@ def _empty_hit(batch, dtype) -> Hit:
     )
 
 
-def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None, **options) -> Hit:
+# --- memory guard ---------------------------------------------------------------------------
+#
+# Bytes per pair, in units of the float itemsize: the flattened broadcast inputs (24 numbers:
+# origin, direction, tmin, tmax, 12 control points, 4 radii) exist about 3 times (broadcast
+# copy, batch-minor copy, chunk padding), the Hit (9 floats + 5 int32/bool) about twice; and
+# the kernels' working set per pair being intersected at once (the chunk), measured with
+# XLA's memory analysis (temp bytes of `pj.intersect` on 4096 pairs in float64, by
+# experiments/bench_scale.py: phantom 1.1 KB = 141 itemsizes, exact 7.3 KB = 918 itemsizes;
+# 1024 covers both).
+_IO_UNITS = 3 * 24 + 2 * 14
+_WORK_UNITS = 1024
+_MEMORY_FRACTION = 0.5
+
+
+def _available_bytes():
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not available on this platform
+        return None
+
+
+def estimate_bytes(n: int, itemsize: int, chunk_size=None) -> int:
+    """Estimated peak bytes of `intersect` on `n` pairs (`chunk_size` at a time)."""
+    live = n if chunk_size is None else min(n, chunk_size)
+    return itemsize * (n * _IO_UNITS + live * _WORK_UNITS)
+
+
+def _check_memory(n, itemsize, chunk_size, memory_limit):
+    if memory_limit is None:
+        env = os.environ.get("PHANTOM_JAX_MEMORY_LIMIT")
+        if env is not None:
+            memory_limit = float(env)
+        else:
+            avail = _available_bytes()
+            if avail is None:
+                return
+            memory_limit = _MEMORY_FRACTION * avail
+    need = estimate_bytes(n, itemsize, chunk_size)
+    if need > memory_limit:
+        io_only = estimate_bytes(n, itemsize, 1)
+        hint = (
+            f"pass chunk_size (e.g. chunk_size={2**16}) to bound the working set"
+            if io_only <= memory_limit
+            else "even the inputs and outputs alone do not fit: intersect fewer pairs per "
+            "call (split the batch on the host)"
+        )
+        raise MemoryError(
+            f"pj.intersect on {n} pairs needs about {need / 2**30:.2f} GiB, above the limit of "
+            f"{memory_limit / 2**30:.2f} GiB (half the available RAM, or memory_limit= / "
+            f"$PHANTOM_JAX_MEMORY_LIMIT); {hint}"
+        )
+
+
+def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
+              memory_limit=None, **options) -> Hit:
     """Intersect rays with tube curves.
 
     **Arguments:**
@@ -102,6 +157,9 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None, 
     - `method`: a name ("phantom", "exact", "cpa", "linearized", "cylinders") or a method
       object such as `pj.Phantom(splits=8)`.
     - `chunk_size`: optional int; pairs are processed `chunk_size` at a time (bounded memory).
+    - `memory_limit`: optional bytes; a batch whose estimated peak memory
+      (`estimate_bytes`) is above it raises `MemoryError` before anything is allocated.
+      Default: `$PHANTOM_JAX_MEMORY_LIMIT`, else half the available RAM.
     - `**options`: fields of the method (`splits=8` with "phantom" is `pj.Phantom(splits=8)`).
 
     **Returns:** a `pj.Hit` of the broadcast batch shape.
@@ -131,6 +189,7 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None, 
     n = math.prod(batch)
     if n == 0:
         return _empty_hit(batch, rays.dtype)
+    _check_memory(n, jnp.dtype(rays.dtype).itemsize, chunk_size, memory_limit)
     flat = lambda x, tail: jnp.broadcast_to(x, batch + tail).reshape((n,) + tail)
     h = _intersect_flat(
         m,
