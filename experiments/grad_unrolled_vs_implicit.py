@@ -10,8 +10,9 @@ What it shows (figure `figures/grad_unrolled_vs_implicit.png`):
   ray, the paper's Sec. 4 step without the bracket), next to the implicit gradient of
   `pj.intersect(..., "phantom")` and of `"exact"` (horizontal lines, independent of K);
 - right: the error of the unrolled depth s_K itself, so that one sees the gradient of the
-  unrolled iteration converge only as fast as (and behind) the primal, and carry NaN where
-  an iterate takes a phantom step through the clamp at det = 0 (sqrt'(0) = inf).
+  unrolled iteration converge only as fast as (and behind) the primal. The dotted line counts
+  non-finite unrolled gradients (possible where an iterate lands on det = 0, sqrt'(0) = inf;
+  none seen with --quick, 48 pairs).
 
 The unrolled derivative of every iterate comes from one forward-mode pass (jacfwd of a scan
 that emits s_k for k = 0..K-1), so the whole curve costs one compile.
