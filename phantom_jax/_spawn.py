@@ -2,8 +2,8 @@
 
 A hit point carries roundoff (about eps * max|coord|, Embree's and pbrt's error model) and,
 for "phantom", the iteration's stop tolerance: |dt| < 5e-5 of the curve parameter puts the
-reported point off the surface by up to ~1e-4 of the tube radius on the test families, and
-more at grazing incidence (see docs/precision.md). A secondary ray started exactly at the
+reported point off the surface by up to ~1e-3 of the tube radius (measured max on the
+"hits" family, float32 and float64; median 1e-5; docs/precision.md). A secondary ray started exactly at the
 reported point can therefore begin slightly inside the tube and, if it heads outwards,
 cross its own surface at a tiny distance: "shadow acne" on long thin curves.
 
@@ -19,9 +19,10 @@ Move the origin along the outward normal, on the side the new direction leaves t
   and the depth formula of both phantom and exact, measured);
 - `radius_fraction * r`: the hit's distance from the true surface scales with the radius
   through the stop tolerance of the iteration (phantom) and the silhouette's square-root
-  conditioning (both methods), not with the coordinates; 1e-3 r is ten times the largest
-  surface error measured on the test families (docs/precision.md) and invisible at any
-  image resolution where the tube itself is resolved.
+  conditioning (both methods), not with the coordinates; the default 5e-3 r is five times
+  the largest phantom surface error measured (1.04e-3 r; exact: 8e-4 r in float32,
+  1e-13 r in float64; docs/precision.md) and invisible at any image resolution where the
+  tube itself is resolved.
 
 `spawn_rays` applies the rule to every hit of a `Hit` and returns `pj.Rays`; pairs that
 missed get an empty interval (tmax = 0), so they never hit anything.
@@ -42,7 +43,7 @@ from ._types import Curves, Hit, Rays
 
 
 def offset_origin(point, normal, direction, radius=None, *, k: float = 64.0,
-                  radius_fraction: float = 1e-3):
+                  radius_fraction: float = 5e-3):
     """An origin for a ray leaving the surface at `point`, offset so it cannot re-hit it.
 
     **Arguments:**
@@ -71,7 +72,7 @@ def offset_origin(point, normal, direction, radius=None, *, k: float = 64.0,
 
 
 def spawn_rays(hit: Hit, directions, curves: Curves | None = None, *, k: float = 64.0,
-               radius_fraction: float = 1e-3, tmax=math.inf) -> Rays:
+               radius_fraction: float = 5e-3, tmax=math.inf) -> Rays:
     """Secondary rays from the hits of `hit` along `directions`.
 
     **Arguments:**

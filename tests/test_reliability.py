@@ -332,7 +332,7 @@ def test_offset_origin_rule():
     n = jnp.asarray([[0.0, 0.0, 1.0]], jnp.float32)
     out = pj.offset_origin(p, n, -n, 0.5)
     eps = np.finfo(np.float32).eps
-    np.testing.assert_allclose(np.asarray(out)[0, 2], -(64 * eps * 1e3 + 1e-3 * 0.5), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(out)[0, 2], -(64 * eps * 1e3 + 5e-3 * 0.5), rtol=1e-6)
     assert out.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(pj.offset_origin(p, n, n))[0, 2], 64 * eps * 1e3,
                                rtol=1e-6)

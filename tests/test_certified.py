@@ -1,0 +1,105 @@
+"""`pj.Phantom(certified=True)`: never hides a root. Agreement with "exact" on every hit of
+the seeded families (the strongly bent one included) and on a constructed hidden-root curve
+that plain phantom misses; the certificate itself; the cost accounting.
+
+All intersections are float64 batches of `N` pairs through `pj.intersect` (its internal jit
+is cached per method and shape, so each method compiles once for the module).
+"""
+
+import jax
+import numpy as np
+import pytest
+
+import phantom_jax as pj
+from phantom_jax import _certified
+
+N = 64
+CERT = pj.Phantom(certified=True)
+
+
+def hidden_root_batch(n=N):
+    """A loop that wraps around (ends near each other, middle far out): rays straight down
+    onto c(1/2). From either end the phantom steps leave [0, 1] before reaching the root."""
+    p = np.array([[0, 0, 0], [1, 2, 0], [1, -2, 0], [0, 0.3, 0.0]])
+    mid = (p[0] + 3 * p[1] + 3 * p[2] + p[3]) / 8
+    r = np.linspace(0.02, 0.2, n)
+    x = np.linspace(-0.5, 0.5, n)[:, None] * np.array([[0.0, 1.0, 0.0]]) * r[:, None]
+    o = mid + np.array([0, 0, 5.0]) + x
+    d = np.tile([0, 0, -1.0], (n, 1))
+    return pj.Rays(o, d), pj.Curves(np.tile(p, (n, 1, 1)), np.repeat(r[:, None], 4, 1))
+
+
+def agree(rays, curves):
+    he = jax.device_get(pj.intersect(rays, curves, "exact"))
+    hc = jax.device_get(pj.intersect(rays, curves, CERT))
+    return he, hc
+
+
+def check_agreement(he, hc, name):
+    np.testing.assert_array_equal(hc.hit, he.hit, err_msg=name)
+    assert (hc.result == 0).all()
+    h = he.hit
+    scale = np.linalg.norm(np.asarray(hc.point[h]), axis=-1).max() + 1
+    # phantom accepts |dt| < 5e-5: along a unit-length curve that moves s by ~1e-5 at most
+    np.testing.assert_allclose(hc.s[h], he.s[h], atol=2e-5 * scale, err_msg=name)
+    np.testing.assert_allclose(hc.t[h], he.t[h], atol=1e-4, err_msg=name)
+    np.testing.assert_allclose(hc.normal[h], he.normal[h], atol=2e-3, err_msg=name)
+
+
+def test_hidden_root_found_where_plain_phantom_misses():
+    rays, curves = hidden_root_batch()
+    he, hc = agree(rays, curves)
+    plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom()))
+    assert he.hit.all()
+    np.testing.assert_allclose(he.t, 0.5, atol=0.05)  # rays offset along the tangent
+    assert not plain.hit.any()  # the paper's "impossible curve": plain phantom hides it
+    check_agreement(he, hc, "hidden root")
+
+
+@pytest.mark.parametrize("family", ["bent", "general", "near_miss", "parallel"])
+def test_agrees_with_exact_on_families(family):
+    rays, curves = pj.families.make_family(family, N, seed=21)
+    he, hc = agree(rays, curves)
+    assert he.hit.any()
+    check_agreement(he, hc, family)
+
+
+def test_certificate_never_skips_a_piece_with_a_root():
+    """Every exact hit lies in a piece the certificate kept alive."""
+    rays, curves = pj.families.make_family("bent", N, seed=22)
+    he = jax.device_get(pj.intersect(rays, curves, "exact"))
+    live, var = jax.vmap(_certified.certificate)(rays.origins, rays.directions,
+                                                 curves.points, curves.radii)
+    live = np.asarray(live)
+    piece = np.minimum((he.t * _certified._PIECES).astype(int), _certified._PIECES - 1)
+    idx = np.nonzero(he.hit)[0]
+    # a hit on a piece boundary may belong to either neighbour
+    ok = live[idx, piece[idx]] | live[idx, np.maximum(piece[idx] - 1, 0)]
+    assert ok.all()
+    assert (np.asarray(var)[~live] == 0).all()  # a skipped piece has no sign variation
+    # misses far from the curve skip every piece: the certificate is an early out
+    assert (~live).sum() > live.sum()
+
+
+def test_iterations_count_certificate_and_cone_work():
+    rays, curves = pj.families.make_family("general", N, seed=21)
+    hc = jax.device_get(pj.intersect(rays, curves, CERT))
+    assert (hc.iterations >= _certified._PIECES).all()  # one certificate test per piece
+    assert (hc.phantom_steps <= hc.iterations).all()
+    assert set(np.unique(hc.piece[hc.hit])) <= set(range(_certified._PIECES))
+    assert (hc.endpoint[hc.hit] >= 0).all() and (hc.endpoint[~hc.hit] == -1).all()
+
+
+def test_bad_input_and_gradient():
+    rays, curves = hidden_root_batch()
+    o = np.array(rays.origins)
+    o[::3, 0] = np.nan
+    h = jax.device_get(pj.intersect(pj.Rays(o, rays.directions), curves, CERT))
+    assert (h.result[::3] == pj.RESULTS.nonfinite_input).all() and not h.hit[::3].any()
+    assert h.hit[1::3].all()
+    # the implicit derivative at the root is the exact method's
+    grad = lambda m: np.asarray(jax.grad(
+        lambda r: pj.intersect(rays, pj.Curves(curves.points, r), m).s.sum())(curves.radii))
+    g = grad(CERT)
+    assert np.isfinite(g).all()
+    np.testing.assert_allclose(g.sum(1), -1.0, atol=0.05)  # head-on: ds/dr ~ -1
