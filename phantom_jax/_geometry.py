@@ -99,7 +99,11 @@ def sanitize_pair(bad, o, d, tmin, tmax, points, radii):
     d = jnp.where(bad, jnp.asarray([0.0, 0.0, 1.0], dt), d)
     tmin = jnp.where(bad, jnp.zeros((), dt), tmin)
     tmax = jnp.where(bad, jnp.ones((), dt), tmax)
-    stand_in = jnp.asarray([[4.0, 0.0, 0.0], [4.0, 1.0, 0.0], [4.0, 2.0, 0.0], [4.0, 3.0, 0.0]], dt)
+    # Tilted towards the ray (not perpendicular to it): perpendicular, the ray would lie in
+    # the curve's normal planes, where G(t) of "exact" is a perfect square with a double
+    # root at t = 0, and its isolation would bisect to full depth (53 steps) on every bad
+    # lane. Tilted, G > 0 throughout and one sign test rejects it.
+    stand_in = jnp.asarray([[4.0, 0.0, 0.0], [4.0, 1.0, 1.0], [4.0, 2.0, 2.0], [4.0, 3.0, 3.0]], dt)
     points = jnp.where(bad, stand_in, points)
     radii = jnp.where(bad, jnp.full((4,), 0.5, dt), radii)
     return o, d, tmin, tmax, points, radii
