@@ -12,9 +12,12 @@ Usage, at the top of an experiment::
 folder (the repository's figures/, whatever the working directory).
 
 `run(rays, curves, method)` is the batched intersection every experiment shares: it feeds
-`pj.intersect` fixed-size chunks, so each (method, dtype) is compiled once per process even
-when `python -m paper_repro` runs all the scripts in one go (compilation, not running, is
-most of a quick run on a CPU).
+`pj.intersect` fixed-size chunks of `CHUNK` pairs, so each (method, dtype) is compiled once
+per process even when `python -m paper_repro` runs all the scripts in one go (compilation,
+not running, is most of a quick run on a CPU: 3-35 s of CPU per method and dtype, against
+well under a second to run a chunk). A batch smaller than `CHUNK` costs a whole chunk, so
+batch sizes are best multiples of it. `run_one` sends one pair the same way, and `timed`
+measures pairs/s on the same compiled chunk shape.
 """
 
 from __future__ import annotations
@@ -70,6 +73,12 @@ def apply() -> None:
 
 CHUNK = 2048
 
+# Equal method objects share one jit cache entry (pj.Phantom(splits=8) built in two scripts is
+# one compile). What the quick run compiles: exact, phantom, cpa, linearized, cylinders and
+# Phantom(splits=8) in float64, phantom in float32, one ablation (bisect_every=0); the full
+# run adds Phantom(splits=2), clamp=10, certified=True and the float32 baselines. A new
+# variant in quick mode costs 3-35 s of CPU: add one only where a figure needs it.
+
 
 def run(rays, curves, method="phantom", chunk: int = CHUNK):
     """`pj.intersect` of paired batches `(n,)`, in chunks of `chunk` pairs; numpy `Hit`."""
@@ -88,11 +97,50 @@ def run(rays, curves, method="phantom", chunk: int = CHUNK):
     return jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:n], *outs)
 
 
+def run_one(o, d, points, radii, method="phantom"):
+    """One pair through `run` (padded to a chunk, so no new compile): a numpy `Hit` of
+    scalars."""
+    import jax
+    import numpy as np
+
+    import phantom_jax as pj
+
+    rays = pj.Rays(np.asarray(o)[None], np.asarray(d)[None])
+    curves = pj.Curves(np.asarray(points)[None], np.asarray(radii)[None])
+    return jax.tree_util.tree_map(lambda x: x[0], run(rays, curves, method))
+
+
+def timed(rays, curves, method, repeats: int = 3, chunk: int = CHUNK):
+    """Pairs/s of `pj.intersect` on the first `chunk` pairs (the compiled chunk shape of
+    `run`): one warm-up call, then the median of `repeats` calls ended by
+    `block_until_ready`."""
+    import time
+
+    import jax
+    import numpy as np
+
+    import phantom_jax as pj
+
+    idx = np.arange(chunk) % rays.shape[0]
+    r, c = rays[idx], curves[idx]
+    jax.block_until_ready(pj.intersect(r, c, method))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(pj.intersect(r, c, method))
+        ts.append(time.perf_counter() - t0)
+    return chunk / float(np.median(ts))
+
+
+SAVED: list = []  # every path `save` wrote in this process (paper_repro attributes figures)
+
+
 def save(fig, name: str) -> pathlib.Path:
     """Write `fig` to figures/<name>.png, close it, print the path and return it."""
     FIGURES.mkdir(parents=True, exist_ok=True)
     path = FIGURES / f"{name}.png"
     fig.savefig(path)
+    SAVED.append(str(path))
     plt.close(fig)
     print(f"wrote {path}", flush=True)
     return path

@@ -6,7 +6,7 @@ evaluations for phantom, including the two endpoint evaluations of every piece a
 starts; root-finder steps for the others), over hits and over misses of a seeded "general"
 batch, float64; (c) phantom float32 vs float64; (d) ablations of the phantom iteration on
 the "bent" family: bisection every 4th bracketed step vs none (bisect_every=0), step clamp
-0.5 vs 10: mean and max iterations and the rate of exact hits it misses; (e) per-pixel
+0.5 vs 10 (the ablations in the full run only): mean and max iterations and the rate of exact hits it misses; (e) per-pixel
 phantom iteration count over an image of one curve (`curve_images.py`'s S curve); (f) the
 worst case over every family and both dtypes against the paper's 36 (the paper counts
 iterations of one start on its worst model; our count adds the endpoint evaluations and
@@ -83,11 +83,10 @@ def main(quick: bool = False) -> dict:
     # (d) ablations on the bent family
     rb, cb = pj.families.make_family("bent", n, seed=4)
     exb = style.run(rb, cb, "exact")
-    variants = {
-        "default\n(bisect 4, clamp 0.5)": pj.Phantom(),
-        "bisect_every=0": pj.Phantom(bisect_every=0),
-        "clamp=10": pj.Phantom(clamp=10.0),
-    }
+    variants = {"default\n(bisect 4, clamp 0.5)": pj.Phantom()}
+    if not quick:  # each variant is one more compile (about 12 s of CPU)
+        variants["bisect_every=0"] = pj.Phantom(bisect_every=0)
+        variants["clamp=10"] = pj.Phantom(clamp=10.0)
     ab = {}
     for lab, m in variants.items():
         h = style.run(rb, cb, m)

@@ -170,9 +170,9 @@ def configurations(bent_rays, bent_curves, bent_hit):
             np.array([[-0.5, 0.01, 2.0], [-0.17, 0.08, 2.15], [0.17, -0.05, 1.9], [0.5, 0.02, 2.0]]),
             np.full(4, 0.05), 1,
         ),
-        "reduced interval: one of 3 pre-split pieces": (
-            np.array([[-0.6, 0.02, 2.3], [-0.3, 0.5, 1.6], [0.3, -0.45, 2.4], [0.6, 0.03, 1.8]]),
-            np.array([0.03, 0.04, 0.04, 0.03]), 3,
+        "reduced interval: one of 8 pre-split pieces (the paper's 8)": (
+            np.array([[-0.68, 0.02, 2.3], [-0.38, 0.5, 1.6], [0.22, -0.45, 2.4], [0.52, 0.03, 1.8]]),
+            np.array([0.03, 0.04, 0.04, 0.03]), 8,
         ),
     }
     # a hit that needs bisections: the slowest phantom hits of the batch, first one traced
@@ -202,12 +202,16 @@ def main(quick: bool = False) -> dict:
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.2))
     numbers = {"cases": {}}
     all_match = True
-    for ax, (title, (p, r, n)) in zip(axes.ravel(), cases.items()):
+    # all cases in one batch (one chunk per method: no compile beyond the shared ones)
+    k = len(cases)
+    rays = pj.Rays(np.tile(O, (k, 1)), np.tile(D, (k, 1)))
+    curves = pj.Curves(np.stack([c[0] for c in cases.values()]), np.stack([c[1] for c in cases.values()]))
+    libs = {n: style.run(rays, curves, pj.Phantom(splits=n)) for n in sorted({c[2] for c in cases.values()})}
+    exs = style.run(rays, curves, "exact")
+    for j, (ax, (title, (p, r, n))) in enumerate(zip(axes.ravel(), cases.items())):
         mm = pj.Phantom(splits=n)
-        rays = pj.Rays(O[None], D[None])
-        curves = pj.Curves(p[None], r[None])
-        lib = jax.device_get(pj.intersect(rays, curves, mm))
-        ex = jax.device_get(pj.intersect(rays, curves, "exact"))
+        lib = jax.tree_util.tree_map(lambda x: x[j : j + 1], libs[n])
+        ex = jax.tree_util.tree_map(lambda x: x[j : j + 1], exs)
         tr = trace(O, D, p, r, mm)
         ok = _matches(tr, lib, 0)
         all_match &= ok

@@ -9,8 +9,9 @@ Caveat: the paper times scalar C++ per ray inside a BVH; here every method is a 
 kernel on a batch, where a while loop runs until its slowest lane ends, so the ratios
 measure batched JAX code on this machine, not the paper's setting.
 
-Quick mode times float32 only and uses phantom as the accuracy reference (so the exact
-method is not compiled); the full mode times float32 and float64 against exact.
+Quick mode times float64 only, on the chunk shape every other script has already compiled
+(`_style.timed`, 2048 pairs: no compile of its own); the full mode times float32 and
+float64 with `pj.compare` on 32768 pairs, with the accuracy against exact.
 
 Run: `python experiments/speed_table.py [--quick]` -> figures/speed_table.png, figures/speed_table.md.
 """
@@ -46,21 +47,23 @@ def ratios(pps):
 
 def main(quick: bool = False) -> dict:
     style.apply()
-    n = 4096 if quick else 32768
-    repeats = 3 if quick else 7
-    dtypes = (np.float32,) if quick else (np.float32, np.float64)
+    n = style.CHUNK if quick else 32768
+    repeats = 5 if quick else 7
+    dtypes = (np.float64,) if quick else (np.float32, np.float64)
     numbers = {"pairs": n, "repeats": repeats, "paper": PAPER}
     md = []
+    dev = jax.devices()[0]
+    device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     for dt in dtypes:
         rays, curves = pj.families.make_family("general", n, seed=13, dtype=dt)
         if quick:
-            cmp = pj.compare(rays, curves, METHODS, reference="phantom", repeats=repeats)
+            pps = {m: style.timed(rays, curves, m, repeats) for m in METHODS}
         else:
             cmp = pj.compare(rays, curves, ("exact",) + METHODS, reference="exact", repeats=repeats)
-        pps = {r.method: r.pairs_per_s for r in cmp.rows}
+            pps = {r.method: r.pairs_per_s for r in cmp.rows}
         name = np.dtype(dt).name
-        numbers[name] = dict(pairs_per_s=pps, ratios=ratios(pps), device=cmp.device)
-        md.append(f"### {name}, {n} 'general' pairs, device {cmp.device}, median of {repeats}\n")
+        numbers[name] = dict(pairs_per_s=pps, ratios=ratios(pps), device=device)
+        md.append(f"### {name}, {n} 'general' pairs, device {device}, median of {repeats}\n")
         md.append("| ratio | paper | ours |\n|---|---|---|\n")
         for k, v in ratios(pps).items():
             md.append(f"| {k} | {PAPER[k]:.2f}x | {v:.2f}x |\n")
@@ -70,7 +73,7 @@ def main(quick: bool = False) -> dict:
         md.append("\n")
         if not quick:
             md.append("Accuracy on the same pairs (reference exact):\n\n" + cmp.to_markdown() + "\n")
-        print(f"  {name} on {cmp.device}: pairs/s {{{', '.join(f'{m}: {v:.3g}' for m, v in pps.items())}}}", flush=True)
+        print(f"  {name} on {device}: pairs/s {{{', '.join(f'{m}: {v:.3g}' for m, v in pps.items())}}}", flush=True)
         print(f"  {name} ratios: {{{', '.join(f'{k}: {v:.2f}' for k, v in ratios(pps).items())}}} (paper {PAPER})", flush=True)
     style.FIGURES.mkdir(parents=True, exist_ok=True)
     (style.FIGURES / "speed_table.md").write_text("".join(md))
