@@ -2,9 +2,14 @@
 
 What it shows (the paper's "impossible curves" and the talk's CPA slide), each as an example
 and as a rate measured against the exact swept-circle method:
-(a) the hidden root: a strongly bent segment whose dt(t) is phantom near both ends, so both
-    starts leave [0, 1] and the root is never reached; splitting the curve (Phantom(splits=8))
-    finds it. Rate: exact hits missed by Phantom(splits=1, 2, 8) on "general" and "bent".
+(a) the hidden root (the talk's picture): a loop that wraps around too much, with a ray
+    through c(1/2). dt(t) is phantom (det <= 0) near t = 0 and t = 1, so both starts of
+    Phantom() step out of [0, 1] and the real root at t ~ 0.5 is never reached; pre-split
+    pieces (Phantom(splits=2), splits=8, the paper's) and Phantom(certified=True) find it,
+    as exact does. The case comes from a seeded search over wrapped loops
+    (`find_hidden_root`: exact hit at t in [0.4, 0.6], Phantom() misses, splits=8 hits,
+    phantom steps at both ends). Rate: exact hits missed by Phantom(splits=1, 8; full run
+    also splits=2 and certified) on "general" and "bent".
 (b) very different end radii: disagreement with exact vs the ratio r0 / r1 (1 to 100).
 (c) the CPA failure: a curve whose closest approach to the ray is at t ~ 0.2 with distance
     ~ 1.4 r while the ray enters the swept volume near t ~ 0.92 (found by a seeded search
@@ -12,7 +17,9 @@ and as a rate measured against the exact swept-circle method:
 (d) grazing rays ("near_miss" family): disagreement with exact per method vs the ray's
     closest distance to the centre line in radii.
 (e) float32 far from the origin: ray origins moved back 1 to 1e4 curve lengths along the
-    ray; float32 phantom and CPA against float64 exact.
+    ray; float32 phantom (and, full run, CPA) against float64 exact.
+
+Quick mode uses fewer sizes and variants (each variant is one more compile).
 
 Run: `python experiments/failure_cases.py [--quick]` -> figures/failure_cases.png.
 """
@@ -26,6 +33,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -68,53 +76,167 @@ def _disagree(h, ref):
     return float(np.mean(h.hit != ref.hit))
 
 
+def wrapped_candidates(rng, n):
+    """Seeded loops that wrap around too much (ends close together, the middle far out, in
+    the x-y plane) and rays coming down (-z, tilted up to ~25 degrees) onto c(1/2), offset
+    sideways by up to 0.6 r."""
+    p = np.zeros((n, 4, 3))
+    p[:, 1] = np.stack([1 + rng.uniform(-0.4, 0.4, n), 2 + rng.uniform(-0.8, 0.8, n), rng.uniform(-0.3, 0.3, n)], 1)
+    p[:, 2] = np.stack([1 + rng.uniform(-0.4, 0.4, n), -2 + rng.uniform(-0.8, 0.8, n), rng.uniform(-0.3, 0.3, n)], 1)
+    p[:, 3] = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.2, 0.6, n), rng.uniform(-0.2, 0.2, n)], 1)
+    r0 = rng.uniform(0.02, 0.2, n)
+    radii = r0[:, None] * (1 + rng.uniform(-0.3, 0.3, (n, 4)))
+    mid = (p[:, 0] + 3 * p[:, 1] + 3 * p[:, 2] + p[:, 3]) / 8
+    d = np.concatenate([rng.uniform(-0.45, 0.45, (n, 2)), -np.ones((n, 1))], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    side = fam._perp(d, rng) * (rng.uniform(0, 0.6, n) * radii.mean(1))[:, None]
+    o = mid + side - 5 * d
+    return pj.Rays(o, d), pj.Curves(p, radii)
+
+
+def find_hidden_root(quick):
+    """Seeded search for the talk's hidden-root picture: exact hits at t in [0.4, 0.6],
+    Phantom() misses, Phantom(splits=8) hits, and dt(0), dt(1) are both phantom steps
+    (det <= 0). Returns the pair closest to t = 0.5 and the search's counts."""
+    rng = np.random.default_rng(14)
+    n = style.CHUNK
+    tried = 0
+    found = []
+    for _ in range(2 if quick else 4):
+        rays, curves = wrapped_candidates(rng, n)
+        ex = style.run(rays, curves, "exact")
+        h1 = style.run(rays, curves, "phantom")
+        h8 = style.run(rays, curves, pj.Phantom(splits=8))
+        tried += n
+        cand = np.nonzero(ex.hit & (ex.t > 0.4) & (ex.t < 0.6) & ~h1.hit & h8.hit)[0]
+        for i in cand[np.argsort(np.abs(ex.t[cand] - 0.5))][:20]:
+            o, d = np.asarray(rays.origins[i]), np.asarray(rays.directions[i])
+            p, r = np.asarray(curves.points[i]), np.asarray(curves.radii[i])
+            q, rr, _, tiny = dt_curves.ray_space(o, d, p, r)
+            e0, e1 = (dt_curves._step(q, rr, jnp.asarray(t, q.dtype), tiny) for t in (0.0, 1.0))
+            if not bool(e0.real) and not bool(e1.real):
+                found.append((abs(float(ex.t[i]) - 0.5), (o, d, p, r)))
+        if found:
+            break
+    stats = dict(candidates=tried, cases=len(found))
+    return (min(found, key=lambda x: x[0])[1] if found else None), stats
+
+
 def hidden_root(ax, ax_rate, quick, numbers):
     n = 4096 if quick else 32768
+    variants = {"splits=1": pj.Phantom(), "splits=8": pj.Phantom(splits=8)}
+    if not quick:  # each is one more compile; certified alone costs ~35 s of CPU
+        variants = {"splits=1": pj.Phantom(), "splits=2": pj.Phantom(splits=2),
+                    "splits=8": pj.Phantom(splits=8), "certified": pj.Phantom(certified=True)}
     rates = {}
-    example = None
     for family in ("general", "bent"):
         rays, curves = pj.families.make_family(family, n, seed=6)
         ex = style.run(rays, curves, "exact")
-        hs = {k: style.run(rays, curves, pj.Phantom(splits=k)) for k in (1, 2, 8)}
-        rates[family] = {f"splits={k}": float(np.mean(~h.hit[ex.hit])) for k, h in hs.items()}
-        if example is None or family == "bent":
-            cand = np.nonzero(ex.hit & ~hs[1].hit & hs[8].hit)[0]
-            for i in cand[:50]:
-                o, d = np.asarray(rays.origins[i]), np.asarray(rays.directions[i])
-                p, r = np.asarray(curves.points[i]), np.asarray(curves.radii[i])
-                q, rr, _, tiny = dt_curves.ray_space(o, d, p, r)
-                t, dt, real, roots = dt_curves.dense_dt(q, rr, tiny)
-                if not real[0] and not real[-1]:  # phantom at both ends: the talk's picture
-                    example = (family, int(i), o, d, p, r, float(ex.t[i]), t, dt, real, roots)
-                    break
+        rates[family] = {}
+        for k, m in variants.items():
+            try:
+                rates[family][k] = float(np.mean(~style.run(rays, curves, m).hit[ex.hit]))
+            except Exception as e:  # certified=True is still being written
+                print(f"  {k}: skipped ({type(e).__name__}: {e})", flush=True)
         print(f"  hidden root, {family}: exact hits missed {rates[family]}", flush=True)
     numbers["hidden_root_missed_exact_hits"] = rates
+
+    example, search = find_hidden_root(quick)
+    numbers["hidden_root_search"] = search
+    print(f"  hidden-root search: {search}", flush=True)
     if example is not None:
-        family, i, o, d, p, r, t_ex, t, dt, real, roots = example
+        o, d, p, r = example
+        q, rr, _, tiny = dt_curves.ray_space(o, d, p, r)
+        t, dt, real, roots = dt_curves.dense_dt(q, rr, tiny)
         tr = dt_curves.trace(o, d, p, r)
+        ex = style.run_one(o, d, p, r, "exact")
+        res = {"pj.Phantom()": style.run_one(o, d, p, r, "phantom")}
+        checks = [("pj.Phantom(splits=8)", pj.Phantom(splits=8))]
+        if not quick:
+            checks = [("pj.Phantom(splits=2)", pj.Phantom(splits=2))] + checks
+            checks.append(("pj.Phantom(certified=True)", pj.Phantom(certified=True)))
+        for lab, m in checks:
+            try:
+                res[lab] = style.run_one(o, d, p, r, m)
+            except Exception as e:
+                res[lab] = f"raised {type(e).__name__}"
         ax.fill_between(t, 0, 1, where=~real, color=style.PHANTOM_SHADE, alpha=0.5, lw=0,
                         transform=ax.get_xaxis_transform(), label="phantom (det <= 0)")
         ax.plot(t, np.where(np.abs(dt) < 5, dt, np.nan), "k", label="dt(t)")
         ax.axhline(0, color="k", lw=0.6)
-        ax.axvline(t_ex, color=style.color("exact"), ls="--", label=f"exact hit t = {t_ex:.3f}")
-        for s in tr["pieces"][0]["steps"]:
-            ax.plot(s[0], np.clip(s[1], -1.4, 1.4), "o", color=style.color("phantom"), ms=4)
+        t_ex = float(ex.t)
+        ax.axvline(t_ex, color=style.color("exact"), ls="--", lw=0.9)
+        ax.plot(roots, np.zeros_like(roots), "o", ms=8, mfc="none", mec="tab:green", mew=1.6,
+                label="real root (dt = 0, det > 0)")
+        for ph_, mk in ((0, "-"), (1, ":")):
+            pts = [(s_[0], s_[1]) for s_ in tr["pieces"][0]["steps"] if s_[4] == ph_]
+            if pts:
+                xs, ys = zip(*pts)
+                ax.plot(xs, np.clip(ys, -1.4, 1.4), mk + "o", color=style.color("phantom"), ms=3.5, lw=0.8)
+        ax.plot([], [], "o-", color=style.color("phantom"), ms=3.5,
+                label=f"Phantom() iterates, both starts ({tr['iterations']} evals)")
+        ylim = float(np.clip(1.3 * np.nanmax(np.abs(np.where(np.abs(dt) < 5, dt, np.nan))), 0.2, 1.5))
+        for ph_, txt in ((0, "1st start"), (1, "2nd start")):
+            st = [s_ for s_ in tr["pieces"][0]["steps"] if s_[4] == ph_]
+            if st:
+                end = st[-1]
+                why = ("converges on a phantom\nzero (det <= 0), gives up" if abs(end[1]) < 5e-5 and not end[2]
+                       else "steps out of [0, 1]" if not 0 <= end[0] + end[1] <= 1 else "stops")
+                ax.annotate(f"{txt} (t = {st[0][0]:.0f}):\n{why}",
+                            (end[0], float(np.clip(end[1], -ylim, ylim))), fontsize=6, ha="center",
+                            xytext=(-10, -45) if ph_ == 0 else (0, 22), textcoords="offset points",
+                            arrowprops=dict(arrowstyle="->", lw=0.6, color=style.color("phantom")))
         for k in range(1, 8):
-            ax.axvline(k / 8, color="tab:blue", lw=0.5, alpha=0.5)
-        ax.plot([], [], "o", color=style.color("phantom"), label=f"splits=1 iterates: miss ({tr['iterations']} evals)")
-        ax.plot([], [], color="tab:blue", lw=0.5, label="splits=8 pieces: hit")
-        ax.set_ylim(-1.5, 1.5)
-        ax.set_title(f"(a) hidden root ('{family}' pair {i})")
+            ax.axvline(k / 8, color="tab:blue", lw=0.5, alpha=0.4)
+        lines = [f"exact: hit, t = {t_ex:.3f}"]
+        for lab, h in res.items():
+            if isinstance(h, str):
+                lines.append(f"{lab}: {h}")
+            else:
+                lines.append(f"{lab}: " + (f"hit, t = {float(h.t):.3f}" if bool(h.hit) else "MISS"))
+        if quick:
+            lines.append("(splits=2, certified: full run only)")
+        ax.text(0.5, 0.97, "\n".join(lines), transform=ax.transAxes, ha="center", va="top", fontsize=6.5,
+                bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9))
+        ax.set_ylim(-ylim, ylim)
+        ax.set_xlim(0, 1)
+        ax.set_title("(a) hidden root: a loop that wraps around too much;\n"
+                     "phantom ends hide the root at t ~ 0.5 (blue: the 8 pieces)", fontsize=8.5)
         ax.set_xlabel("t")
         ax.set_ylabel("dt(t)")
-        ax.legend(fontsize=6)
-        numbers["hidden_root_example"] = dict(family=family, index=i, exact_t=t_ex, phantom_splits1_hit=bool(tr["hit"]))
-    x = np.arange(3)
+        ax.legend(fontsize=6, loc="lower left")
+        # inset: the loop seen along the ray (ray-centric x-y), the ray a dot at the origin
+        ins = ax.inset_axes([0.77, 0.66, 0.22, 0.3])
+        tt = np.linspace(0, 1, 200)
+        u = 1 - tt
+        c = np.einsum("mk,kj->mj", np.stack([u**3, 3 * u * u * tt, 3 * u * tt * tt, tt**3], 1), np.asarray(q))
+        ins.plot(c[:, 0], c[:, 1], color="0.4", lw=0.8)
+        ins.plot(*c[0, :2], "o", color="0.4", ms=2)
+        ins.annotate("t=0", c[0, :2], fontsize=5)
+        ins.annotate("t=1", c[-1, :2], fontsize=5)
+        ins.plot([0], [0], "*", color=style.color("exact"), ms=6)
+        ins.set_aspect("equal")
+        ins.set_xticks([])
+        ins.set_yticks([])
+        ins.set_title("along the ray", fontsize=5.5, pad=1)
+        numbers["hidden_root_example"] = dict(
+            exact_t=t_ex, real_roots=[float(x) for x in roots],
+            phantom_end_dt=[float(dt[0]), float(dt[-1])], phantom_ends=[bool(~real[0]), bool(~real[-1])],
+            tracer_iterations=int(tr["iterations"]), tracer_matches=bool(dt_curves._matches(
+                tr, jax.tree_util.tree_map(lambda x: np.asarray(x)[None], res["pj.Phantom()"]), 0)),
+            results={lab: (h if isinstance(h, str) else dict(hit=bool(h.hit), t=float(h.t))) for lab, h in res.items()},
+            points=np.asarray(p).tolist(), radii=np.asarray(r).tolist(), origin=np.asarray(o).tolist(),
+            direction=np.asarray(d).tolist())
+        print(f"  hidden-root example: exact t={t_ex:.3f}, "
+              + ", ".join(f"{k}: {v}" for k, v in numbers["hidden_root_example"]["results"].items()), flush=True)
+    else:
+        ax.text(0.5, 0.5, "no hidden-root case found by the search", transform=ax.transAxes, ha="center")
+    x = np.arange(len(variants))
     for j, (family, rr) in enumerate(rates.items()):
-        ax_rate.bar(x + 0.4 * j - 0.2, [100 * v for v in rr.values()], 0.4, label=family)
+        ax_rate.bar(x[: len(rr)] + 0.4 * j - 0.2, [100 * v for v in rr.values()], 0.4, label=family)
         for k, v in enumerate(rr.values()):
             ax_rate.text(x[k] + 0.4 * j - 0.2, 100 * v, f"{100 * v:.2f}", ha="center", va="bottom", fontsize=6)
-    ax_rate.set_xticks(x, list(rates["general"]))
+    ax_rate.set_xticks(x[: len(rates["general"])], list(rates["general"]))
     ax_rate.set_ylabel("% of exact hits missed")
     ax_rate.set_title(f"(a) phantom misses vs pre-splitting ({n} pairs)")
     ax_rate.legend(fontsize=7)
@@ -122,7 +244,7 @@ def hidden_root(ax, ax_rate, quick, numbers):
 
 def end_radii(ax, quick, numbers):
     n = 2048 if quick else 16384
-    ratios = [1, 3, 10, 30, 100]
+    ratios = [1, 10, 100] if quick else [1, 3, 10, 30, 100]
     out = {m: [] for m in ("phantom", "cpa")}
     fm = []
     for k, ratio in enumerate(ratios):
@@ -218,24 +340,25 @@ def grazing(ax, quick, numbers):
 
 def far_float32(ax, quick, numbers):
     n = 2048 if quick else 16384
-    dists = [1, 10, 100, 1000, 10000]
+    dists = [1, 100, 10000] if quick else [1, 10, 100, 1000, 10000]
     rays, curves = pj.families.make_family("general", n, seed=11)
     o, d = np.asarray(rays.origins), np.asarray(rays.directions)
     dn = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    out = {"phantom float32": [], "cpa float32": [], "phantom float64": []}
+    f32 = ("phantom",) if quick else ("phantom", "cpa")  # cpa float32: one more compile
+    out = {**{f"{m} float32": [] for m in f32}, "phantom float64": []}
     err = []
     for D in dists:
         r64 = pj.Rays(o - D * dn, d)
         ex = style.run(r64, curves, "exact")
         r32 = pj.Rays((o - D * dn).astype(np.float32), d.astype(np.float32))
         c32 = pj.Curves(np.asarray(curves.points, np.float32), np.asarray(curves.radii, np.float32))
-        for m in ("phantom", "cpa"):
+        for m in f32:
             h = style.run(r32, c32, m)
             out[f"{m} float32"].append(_disagree(h, ex))
             if m == "phantom":
                 both = h.hit & ex.hit
                 rr = _radius_at(curves, ex.t)
-                e = np.abs(h.s.astype(float) - ex.s)[both] * np.linalg.norm(d, axis=-1)[both] / rr[both]
+                e = np.abs(h.s[both].astype(float) - ex.s[both]) * np.linalg.norm(d, axis=-1)[both] / rr[both]
                 err.append(float(np.percentile(e, 99)) if e.size else np.nan)
         out["phantom float64"].append(_disagree(style.run(r64, curves, "phantom"), ex))
     for k, v in out.items():
