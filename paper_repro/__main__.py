@@ -1,9 +1,14 @@
-"""`python -m paper_repro [--quick] [--only name,name] [--no-readme] [--readme-only]`: run every
-experiment (or rewrite the README's generated part from the last figures/numbers.json).
+"""`python -m paper_repro [--quick] [--only name,name] [--jobs N] [--no-readme] [--readme-only]`:
+run every experiment (or rewrite the README's generated part from the last
+figures/numbers.json).
 
-Discovers experiments/*.py that are not private (no leading underscore) and define
-`main(quick: bool) -> dict`, runs them in one process (so each method compiles once; see
-experiments/_style.run), collects their numbers into figures/numbers.json and rewrites the
+Discovers experiments/*.py that are not private (no leading underscore), not benchmarks
+(bench_*.py: run those on their own) and define
+`main(quick: bool) -> dict`, runs them in `--jobs` processes (default 2, or 1 on a one-core
+machine): the scripts of ORDER in one process, so each method compiles once for all of
+them (see experiments/_style.run), the others spread over the other processes by their
+last run's CPU time (compiling is single-threaded; two processes on two cores take about
+half the wall time). It collects their numbers into figures/numbers.json and rewrites the
 part of paper_repro/README.md between the GENERATED markers. A script that raises is
 reported and the others still run; the exit status is then 1.
 """
@@ -11,8 +16,10 @@ reported and the others still run; the exit status is then 1.
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import json
 import math
+import os
 import pathlib
 import re
 import sys
@@ -34,7 +41,9 @@ ORDER = ("dt_curves", "iterations_illustrated", "curve_images", "convergence_cou
 
 def discover():
     """`(name, path)` of the public experiment scripts, in running order."""
-    paths = {p.stem: p for p in sorted(EXPERIMENTS.glob("*.py")) if not p.name.startswith("_")}
+    # bench_*.py are benchmarks with their own command lines, not figures of the paper
+    paths = {p.stem: p for p in sorted(EXPERIMENTS.glob("*.py"))
+             if not p.name.startswith("_") and not p.name.startswith("bench_")}
     names = [n for n in ORDER if n in paths] + sorted(n for n in paths if n not in ORDER)
     # `def main(quick...`: scripts with another entry point (say `main(argv)`) are not ours
     # to call; they are skipped without being imported
@@ -76,7 +85,27 @@ def jsonable(x):
     return str(x)
 
 
-def run_all(quick: bool, only=None):
+def _mtimes():
+    return {p: p.stat().st_mtime_ns for p in FIGURES.glob("*") if p.is_file()} if FIGURES.exists() else {}
+
+
+def _saved():
+    """Paths written by `_style.save` in this process so far."""
+    mod = sys.modules.get("_style")
+    return getattr(mod, "SAVED", []) if mod is not None else []
+
+
+def _figures_of(name, before, n_saved, exclusive):
+    """The files a script wrote: those `_style.save` wrote while it ran, and the files of
+    figures/ that changed meanwhile, where no other process writes there (`exclusive`), else
+    only those named after the script (speed_table.md)."""
+    saved = {pathlib.Path(p).name for p in _saved()[n_saved:]}
+    changed = {p.name for p, m in _mtimes().items() if before.get(p) != m and p.name != "numbers.json"}
+    mine = saved | {f for f in changed if exclusive or f.startswith(name)}
+    return sorted(f"figures/{f}" for f in mine)
+
+
+def run_all(quick: bool, only=None, exclusive=True):
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -91,12 +120,22 @@ def run_all(quick: bool, only=None):
     for k, (name, path) in enumerate(scripts):
         print(f"[{k + 1}/{len(scripts)}] {name} ...", flush=True)
         t0 = time.perf_counter()
-        wall0 = time.time()
+        before = _mtimes()  # a figure is the script's if it was written (changed) while it ran
+        n_saved = len(_saved())
         entry = {"script": f"experiments/{path.name}"}
+        c0 = time.process_time()
         try:
             mod = load(name, path)
             if not callable(getattr(mod, "main", None)):
                 print(f"  skipped: no main()", flush=True)
+                continue
+            need = [p for p in inspect.signature(mod.main).parameters.values()
+                    if p.name != "quick" and p.default is p.empty
+                    and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+            if need:  # `main(quick, method)`: not callable as main(quick=...)
+                print(f"  skipped: main() needs {', '.join(p.name for p in need)} besides quick", flush=True)
+                results[name] = dict(entry, ok=True, skipped=f"main() needs {', '.join(p.name for p in need)}",
+                                     title=name, seconds=0.0, cpu_seconds=0.0, figures=[])
                 continue
             entry["numbers"] = jsonable(mod.main(quick=quick) or {})
             entry["ok"] = True
@@ -107,15 +146,95 @@ def run_all(quick: bool, only=None):
             entry["ok"] = False
             entry["error"] = traceback.format_exc(limit=3)
         entry["seconds"] = round(time.perf_counter() - t0, 1)
-        entry["figures"] = sorted(
-            f"figures/{p.name}" for p in FIGURES.glob("*") if p.is_file() and p.stat().st_mtime >= wall0
-            and p.name != "numbers.json"
-        )
+        entry["cpu_seconds"] = round(time.process_time() - c0, 1)
+        entry["figures"] = _figures_of(name, before, n_saved, exclusive)
         results[name] = entry
-        print(f"[{k + 1}/{len(scripts)}] {name} done in {entry['seconds']:.0f} s "
+        print(f"[{k + 1}/{len(scripts)}] {name} done in {entry['seconds']:.0f} s wall, {entry['cpu_seconds']:.0f} s CPU "
               f"({'ok' if entry['ok'] else 'FAILED'}); {time.perf_counter() - t_all:.0f} s so far", flush=True)
     total = time.perf_counter() - t_all
     return results, total, f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+
+
+def _cpu():
+    """user + sys seconds of this process and of its finished children."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _shares_kernels(name):
+    """Scripts of ORDER and any that intersect through `_style.run` / `_style.timed` share
+    compiled kernels (one chunk shape per method and dtype)."""
+    if name in ORDER:
+        return True
+    path = EXPERIMENTS / f"{name}.py"
+    return path.exists() and re.search(r"\bstyle\.(run|timed|run_one)\(", path.read_text()) is not None
+
+
+def plan(names, jobs, last):
+    """Split the scripts over `jobs` processes. The scripts that share compiled kernels
+    (`_shares_kernels`) stay in one process; the others go, longest first, to the least
+    loaded process, by their CPU seconds on the last run (`last`)."""
+    groups = [[n for n in names if _shares_kernels(n)]] + [[] for _ in range(jobs - 1)]
+    load = [sum(last.get(n, 30.0) for n in groups[0])] + [0.0] * (jobs - 1)
+    for n in sorted((n for n in names if n not in groups[0]), key=lambda n: -last.get(n, 30.0)):
+        k = min(range(jobs), key=lambda j: load[j])
+        groups[k].append(n)
+        load[k] += last.get(n, 30.0)
+    order = {n: i for i, n in enumerate(names)}
+    return [sorted(g, key=order.get) for g in groups if g]
+
+
+def run_parallel(quick, only, jobs):
+    """`run_all` in `jobs` worker processes (compilation is single-threaded, so on a
+    2-core machine two processes take about half the wall time); results merged in the
+    running order."""
+    import subprocess
+    import tempfile
+    import threading
+
+    names = [n for n, _ in discover() if not only or n in only]
+    last = {}
+    path = FIGURES / "numbers.json"
+    if path.exists():
+        try:
+            last = {k: float(v.get("cpu_seconds", v.get("seconds", 30.0)))
+                    for k, v in json.loads(path.read_text()).get("scripts", {}).items()}
+        except (ValueError, AttributeError):
+            last = {}
+    groups = plan(names, jobs, last)
+    print(f"paper_repro: {len(names)} experiments in {len(groups)} processes: "
+          + "; ".join(",".join(g) for g in groups), flush=True)
+    t0 = time.perf_counter()
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="paper_repro_"))
+    procs = []
+    for k, g in enumerate(groups):
+        out = tmp / f"worker{k}.json"
+        cmd = [sys.executable, "-m", "paper_repro", "--worker", str(out), "--only", ",".join(g)]
+        cmd += ["--quick"] if quick else []
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+
+        def pump(p=p, k=k):
+            for line in p.stdout:
+                print(f"<{k}> {line}", end="", flush=True)
+
+        th = threading.Thread(target=pump, daemon=True)
+        th.start()
+        procs.append((p, th, out, g))
+    results, device = {}, "?"
+    for p, th, out, g in procs:
+        rc = p.wait()
+        th.join()
+        if out.exists():
+            doc = json.loads(out.read_text())
+            results.update(doc["results"])
+            device = doc["device"]
+        for n in g:
+            if n not in results:
+                results[n] = {"script": f"experiments/{n}.py", "ok": False, "title": n, "seconds": 0.0,
+                              "figures": [], "error": f"worker process exited with {rc}"}
+    total = time.perf_counter() - t0
+    order = {n: i for i, n in enumerate(names)}
+    return dict(sorted(results.items(), key=lambda kv: order.get(kv[0], 1e9))), total, device
 
 
 # --- the generated part of README.md -------------------------------------------------------
@@ -146,9 +265,8 @@ def _claims(doc):
     for k, paper, src in (("phantom / cpa", "1.25x", "talk: phantom 25% faster than Budan (CPA) on CPU"),
                           ("cylinders / phantom", "1.05x", "talk: fixed cylinders about 5% faster"),
                           ("cpa / linearized", "5x", "talk: Budan 5x faster than adaptive linearization")):
-        ours = f"{_f(r32(k))}x (float32)"
-        if r64(k) is not None:
-            ours += f", {_f(r64(k))}x (float64)"
+        ours = ", ".join(f"{_f(r(k))}x ({name})" for r, name in ((r32, "float32"), (r64, "float64"))
+                         if r(k) is not None) or "n/a"
         rows.append((f"speed {k}", src, paper, ours, "speed_table"))
     w = _get(doc, "convergence_counts", "worst_hit_iterations")
     where = _get(doc, "convergence_counts", "worst_hit_where")
@@ -214,13 +332,21 @@ def _claims(doc):
 
 
 def write_readme(path, doc):
+    cpu = doc.get("total_cpu_seconds")
+    load = doc.get("load_average")
     lines = [BEGIN, "", f"Run: {'`--quick`' if doc['quick'] else 'full'}, device {doc['device']}, "
-             f"{doc['total_seconds']:.0f} s in all, {doc['generated']}. Numbers from figures/numbers.json.", ""]
-    lines += ["### Figures", "", "| script | output | seconds | what it shows |", "|---|---|---|---|"]
+             f"{doc['total_seconds']:.0f} s wall in all" + (f" ({cpu:.0f} s CPU)" if cpu is not None else "")
+             + (f" in {doc['jobs']} processes" if doc.get("jobs", 1) > 1 else "")
+             + (f", load average at the end {load[0]:.1f}" if load else "")
+             + f", {doc['generated']}. Numbers from figures/numbers.json.", ""]
+    lines += ["### Figures", "", "| script | output | seconds (wall / CPU) | what it shows |", "|---|---|---|---|"]
     for name, e in doc["scripts"].items():
         figs = ", ".join(f"[{f}](../{f})" for f in e.get("figures", [])) or "-"
         status = "" if e.get("ok") else " **(failed on this run)**"
-        lines.append(f"| [{e['script']}](../{e['script']}) | {figs} | {e.get('seconds', 0):.0f} | {e.get('title', name)}{status} |")
+        if e.get("skipped"):
+            status = f" (skipped: {e['skipped']})"
+        secs = f"{e.get('seconds', 0):.0f}" + (f" / {e['cpu_seconds']:.0f}" if "cpu_seconds" in e else "")
+        lines.append(f"| [{e['script']}](../{e['script']}) | {figs} | {secs} | {e.get('title', name)}{status} |")
     lines += ["", "### Claims: the paper's number and ours", "",
               "| claim | source | paper | ours | script |", "|---|---|---|---|---|"]
     for c in _claims(doc):
@@ -258,7 +384,18 @@ def main(argv=None):
     only = None
     if "--only" in argv:
         only = set(argv[argv.index("--only") + 1].split(","))
-    results, total, device = run_all(quick, only)
+    if "--worker" in argv:  # one of the processes of a parallel run: results to a file only
+        out = pathlib.Path(argv[argv.index("--worker") + 1])
+        results, total, device = run_all(quick, only, exclusive=False)
+        out.write_text(json.dumps({"results": results, "device": device}))
+        return 0
+    jobs = int(argv[argv.index("--jobs") + 1]) if "--jobs" in argv else min(2, os.cpu_count() or 1)
+    cpu0 = _cpu()
+    if jobs > 1:
+        results, total, device = run_parallel(quick, only, jobs)
+    else:
+        results, total, device = run_all(quick, only)
+    cpu = _cpu() - cpu0
     FIGURES.mkdir(exist_ok=True)
     path = FIGURES / "numbers.json"
     old = {}
@@ -269,6 +406,9 @@ def main(argv=None):
         "quick": quick,
         "device": device,
         "total_seconds": round(total, 1),
+        "total_cpu_seconds": round(cpu, 1),
+        "jobs": jobs,
+        "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
         "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
         "scripts": {**old, **results},
     }
@@ -277,7 +417,7 @@ def main(argv=None):
     if "--no-readme" not in argv:
         write_readme(README, doc)
         print(f"wrote {README} (generated part)", flush=True)
-    print(f"paper_repro: total {total:.0f} s", flush=True)
+    print(f"paper_repro: total {total:.0f} s wall, {cpu:.0f} s CPU (user+sys, this process and its workers)", flush=True)
     return 0 if all(r.get("ok") for r in results.values()) else 1
 
 
