@@ -354,12 +354,11 @@ def write_readme(path, doc):
     known = {"dt_curves", "iterations_illustrated", "curve_images", "convergence_counts", "failure_cases",
              "accuracy_vs_thickness", "speed_table"}
     others = [(n, e) for n, e in doc["scripts"].items() if n not in known and isinstance(e.get("numbers"), dict)]
-    if others:
+    rows = [f"| {n} | {k} | {v:.4g} |" if isinstance(v, float) else f"| {n} | {k} | {v} |"
+            for n, e in others for k, v in e["numbers"].items() if isinstance(v, (int, float, str, bool))]
+    if rows:
         lines += ["", "### Numbers of the other experiments (top-level scalars)", "", "| script | key | value |", "|---|---|---|"]
-        for n, e in others:
-            for k, v in e["numbers"].items():
-                if isinstance(v, (int, float, str, bool)):
-                    lines.append(f"| {n} | {k} | {v:.4g} |" if isinstance(v, float) else f"| {n} | {k} | {v} |")
+        lines += rows
     sp = _get(doc, "speed_table", "markdown")
     if sp:
         lines += ["", "### Speed table (experiments/speed_table.py)", "", sp.strip()]
