@@ -255,5 +255,5 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
 
     state = lax.while_loop(cond, body, init)
     _, _, _, sp, out_lo, out_hi, out_kind, count, steps = state
-    complete = (sp == 0) | (count >= max_roots)
+    complete = sp == 0  # a full output stops the search: not certified complete
     return out_lo, out_hi, out_kind, count, steps, complete

@@ -1,0 +1,80 @@
+"""The small numerical helpers: Bernstein arithmetic, subdivision, sign counts, quadratics."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from phantom_jax import _bezier as bz
+from phantom_jax import _roots
+
+rng = np.random.default_rng(0)
+
+
+def _bern_value(a, t):
+    n = len(a) - 1
+    return sum(a[i] * math.comb(n, i) * t**i * (1 - t) ** (n - i) for i in range(n + 1))
+
+
+def test_bern_mul_elevate_deriv_eval():
+    a, b = rng.normal(size=4), rng.normal(size=3)
+    ab = np.asarray(bz.bern_mul(jnp.asarray(a), jnp.asarray(b)))
+    e = np.asarray(bz.bern_elevate(jnp.asarray(a), 6))
+    da = np.asarray(bz.bern_deriv(jnp.asarray(a)))
+    for t in np.linspace(0, 1, 7):
+        np.testing.assert_allclose(_bern_value(ab, t), _bern_value(a, t) * _bern_value(b, t), atol=1e-12)
+        np.testing.assert_allclose(_bern_value(e, t), _bern_value(a, t), atol=1e-12)
+        np.testing.assert_allclose(float(bz.bern_eval(jnp.asarray(a), t)), _bern_value(a, t), atol=1e-12)
+        h = 1e-6
+        fd = (_bern_value(a, min(t + h, 1)) - _bern_value(a, max(t - h, 0))) / (min(t + h, 1) - max(t - h, 0))
+        np.testing.assert_allclose(_bern_value(da, t), fd, atol=1e-5)
+
+
+def test_bern_split_and_cubic_subsegment():
+    a = rng.normal(size=6)
+    left, right = (np.asarray(x) for x in bz.bern_split(jnp.asarray(a), 0.3))
+    for u in np.linspace(0, 1, 5):
+        np.testing.assert_allclose(_bern_value(left, u), _bern_value(a, 0.3 * u), atol=1e-12)
+        np.testing.assert_allclose(_bern_value(right, u), _bern_value(a, 0.3 + 0.7 * u), atol=1e-12)
+    p = jnp.asarray(rng.normal(size=(4, 3)))
+    q = bz.cubic_subsegment(p, 0.2, 0.7)
+    for u in (0.0, 0.4, 1.0):
+        np.testing.assert_allclose(np.asarray(bz.cubic_eval(q, u)), np.asarray(bz.cubic_eval(p, 0.2 + 0.5 * u)), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(bz.cubic_deriv(q, u)), 0.5 * np.asarray(bz.cubic_deriv(p, 0.2 + 0.5 * u)), atol=1e-12)
+    pieces = np.asarray(bz.cubic_split_uniform(p, 4))
+    np.testing.assert_allclose(pieces[:-1, 3], pieces[1:, 0], atol=1e-12)
+
+
+def test_sign_variations_bound_roots():
+    # (t - 0.2)(t - 0.5)(t - 0.9) has three roots in (0, 1): V = 3; shifted up it has fewer
+    n = 3
+    pw = np.polynomial.polynomial.polyfromroots([0.2, 0.5, 0.9])
+    b = np.array([sum(math.comb(k, i) / math.comb(n, i) * pw[i] for i in range(k + 1)) for k in range(n + 1)])
+    assert int(bz.sign_variations(jnp.asarray(b))) == 3
+    assert int(bz.sign_variations(jnp.asarray(np.abs(b) + 1))) == 0
+    assert int(bz.sign_variations(jnp.asarray([1.0, 0.0, -1.0, 0.0]))) == 1  # zeros skipped
+
+
+def test_stable_quadratic_no_cancellation():
+    # x^2 - 1e8 x + 1: roots 1e-8 and 1e8; the naive formula loses the small one entirely
+    lo, hi, ok = _roots.stable_quadratic(jnp.float64(1), jnp.float64(-1e8), jnp.float64(1))
+    assert bool(ok)
+    np.testing.assert_allclose(float(lo), 1e-8, rtol=1e-12)
+    np.testing.assert_allclose(float(hi), 1e8, rtol=1e-12)
+    lo, hi, ok = _roots.stable_quadratic(jnp.float64(0), jnp.float64(2), jnp.float64(-4))
+    assert bool(ok) and float(lo) == 2.0 and float(hi) == 2.0  # the linear case
+    assert not bool(_roots.stable_quadratic(jnp.float64(1), jnp.float64(0), jnp.float64(1))[2])
+
+
+def test_isolate_roots_finds_close_and_double_roots():
+    for roots in ([0.3, 0.3000001, 0.5, 0.7], [0.25, 0.25, 0.8]):
+        pw = np.polynomial.polynomial.polyfromroots(roots)
+        n = len(pw) - 1
+        b = np.array([sum(math.comb(k, i) / math.comb(n, i) * pw[i] for i in range(k + 1)) for k in range(n + 1)])
+        lo, hi, kind, count, steps, complete = _roots.isolate_roots(
+            jnp.asarray(b), max_roots=n + 4, max_depth=26, max_steps=400, rel_tol=1e-13
+        )
+        lo, hi, kind = np.asarray(lo), np.asarray(hi), np.asarray(kind)
+        for r in set(roots):
+            assert any((k > 0) and (l - 1e-7 <= r <= h + 1e-7) for l, h, k in zip(lo, hi, kind)), (roots, r)
+        assert bool(complete)
