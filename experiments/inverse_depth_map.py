@@ -60,7 +60,7 @@ def rel_error(y, y_true):
     return num / jnp.sqrt(jnp.sum(pt**2) + jnp.sum(rt**2))
 
 
-def main(quick: bool, method: str):
+def main(quick: bool = False, method: str = "exact"):
     t_start = time.time()
     nx, ny = (40, 22) if quick else (96, 52)
     steps = 20 if quick else 40

@@ -31,8 +31,9 @@ What the code follows (section numbers of the paper; see also reference/algorith
   dt(t1) < 0 and dt(t2) > 0 => no entry root in the piece. (On its own the rule saves
   no work: those are exactly the pieces where both starts step out of [0, 1] at once. On a
   whole, curved segment such a piece can still hold a hit, which is why the paper splits
-  into 8: measured on the "general" family, splits=1 misses 0.75% of the exact hits and
-  splits=2 none; see the README.)
+  into 8: splits=1 misses 0.85% of the exact hits of the "general" family in
+  tests/test_agreement.py (seed 11) and 1.6% in paper_repro's failure_cases run, splits=8
+  none and 0.06%; `certified=True` none. See the README.)
 
 Deliberate departures, each named:
 
