@@ -201,16 +201,9 @@ def certified_kernel(method, o, d, tmin, tmax, points, radii) -> Hit:
     fb = lax.while_loop(lambda f: jnp.any(need(f)), body, fb0)
 
     found, s_best, t_best = fb.found, fb.s, fb.t
-    kind = jnp.asarray(geo.SIDE, jnp.int32)
-    if method.endcaps:
-        for at_end, k in ((False, geo.CAP0), (True, geo.CAP1)):
-            chit, cs = method._cap(q, rad, at_end, zmin, zmax, tiny)
-            cs = cs / dlen
-            better = chit & (cs < jnp.where(found, s_best, jnp.inf))
-            found = found | chit
-            s_best = jnp.where(better, cs, s_best)
-            t_best = jnp.where(better, 1.0 if at_end else 0.0, t_best).astype(dtype)
-            kind = jnp.where(better, k, kind)
+    found, s_best, t_best, kind = method._with_caps(
+        q, rad, zmin, zmax, tiny, found, s_best, t_best, scale=1 / dlen
+    )
 
     iterations = jnp.sum(st.evals) + n + fb.steps
     # a piece whose iteration reached its cap was solved exactly: only the fallback can fail

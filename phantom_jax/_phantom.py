@@ -366,6 +366,26 @@ class Phantom(AbstractMethod):
         hit = (den != 0) & inside & (s > zmin) & (s < zmax) & (n_out[2] < 0)
         return hit, s
 
+    def _with_caps(self, q, radii, zmin, zmax, tiny, found, s_best, t_best, *, scale=1, allowed=True):
+        """Merge the flat caps (when `endcaps`) into the best side hit.
+
+        Cap depths are ray-frame distances; `scale` converts them to the units of `s_best`.
+        **Returns:** `(found, s_best, t_best, kind)`.
+        """
+        kind = jnp.asarray(geo.SIDE, jnp.int32)
+        if not self.endcaps:
+            return found, s_best, t_best, kind
+        for at_end, k in ((False, geo.CAP0), (True, geo.CAP1)):
+            chit, cs = self._cap(q, radii, at_end, zmin, zmax, tiny)
+            chit = chit & allowed
+            cs = cs * scale
+            better = chit & (cs < jnp.where(found, s_best, jnp.inf))
+            found = found | chit
+            s_best = jnp.where(better, cs, s_best)
+            t_best = jnp.where(better, 1.0 if at_end else 0.0, t_best).astype(q.dtype)
+            kind = jnp.where(better, k, kind)
+        return found, s_best, t_best, kind
+
     # -- one pair: start, step, finish -----------------------------------------------------
 
     def _start(self, o, d, tmin, tmax, points, radii):
@@ -407,16 +427,9 @@ class Phantom(AbstractMethod):
         found = state.found[best]
         s_best = s_piece[best]
         t_best = (best.astype(dtype) + state.t_hit[best]) / n
-        kind = jnp.asarray(geo.SIDE, jnp.int32)
-        if self.endcaps:
-            for at_end, k in ((False, geo.CAP0), (True, geo.CAP1)):
-                chit, cs = self._cap(q, radii, at_end, zmin, zmax, tiny)
-                chit = chit & ~culled
-                better = chit & (cs < jnp.where(found, s_best, jnp.inf))
-                found = found | chit
-                s_best = jnp.where(better, cs, s_best)
-                t_best = jnp.where(better, 1.0 if at_end else 0.0, t_best).astype(dtype)
-                kind = jnp.where(better, k, kind)
+        found, s_best, t_best, kind = self._with_caps(
+            q, radii, zmin, zmax, tiny, found, s_best, t_best, allowed=~culled
+        )
         iterations = jnp.sum(jnp.where(culled, 0, state.evals))
         capped = jnp.any(state.capped) & ~found
         return geo.make_hit(
