@@ -134,10 +134,7 @@ def hidden_root(ax, ax_rate, quick, numbers):
         ex = style.run(rays, curves, "exact")
         rates[family] = {}
         for k, m in variants.items():
-            try:
-                rates[family][k] = float(np.mean(~style.run(rays, curves, m).hit[ex.hit]))
-            except Exception as e:  # certified=True is still being written
-                print(f"  {k}: skipped ({type(e).__name__}: {e})", flush=True)
+            rates[family][k] = float(np.mean(~style.run(rays, curves, m).hit[ex.hit]))
         print(f"  hidden root, {family}: exact hits missed {rates[family]}", flush=True)
     numbers["hidden_root_missed_exact_hits"] = rates
 
@@ -156,10 +153,7 @@ def hidden_root(ax, ax_rate, quick, numbers):
             checks = [("pj.Phantom(splits=2)", pj.Phantom(splits=2))] + checks
             checks.append(("pj.Phantom(certified=True)", pj.Phantom(certified=True)))
         for lab, m in checks:
-            try:
-                res[lab] = style.run_one(o, d, p, r, m)
-            except Exception as e:
-                res[lab] = f"raised {type(e).__name__}"
+            res[lab] = style.run_one(o, d, p, r, m)
         ax.fill_between(t, 0, 1, where=~real, color=style.PHANTOM_SHADE, alpha=0.5, lw=0,
                         transform=ax.get_xaxis_transform(), label="phantom (det <= 0)")
         ax.plot(t, np.where(np.abs(dt) < 5, dt, np.nan), "k", label="dt(t)")
@@ -190,10 +184,7 @@ def hidden_root(ax, ax_rate, quick, numbers):
             ax.axvline(k / 8, color="tab:blue", lw=0.5, alpha=0.4)
         lines = [f"exact: hit, t = {t_ex:.3f}"]
         for lab, h in res.items():
-            if isinstance(h, str):
-                lines.append(f"{lab}: {h}")
-            else:
-                lines.append(f"{lab}: " + (f"hit, t = {float(h.t):.3f}" if bool(h.hit) else "MISS"))
+            lines.append(f"{lab}: " + (f"hit, t = {float(h.t):.3f}" if bool(h.hit) else "MISS"))
         if quick:
             lines.append("(splits=2, certified: full run only)")
         ax.text(0.5, 0.97, "\n".join(lines), transform=ax.transAxes, ha="center", va="top", fontsize=6.5,
@@ -224,7 +215,7 @@ def hidden_root(ax, ax_rate, quick, numbers):
             phantom_end_dt=[float(dt[0]), float(dt[-1])], phantom_ends=[bool(~real[0]), bool(~real[-1])],
             tracer_iterations=int(tr["iterations"]), tracer_matches=bool(dt_curves._matches(
                 tr, jax.tree_util.tree_map(lambda x: np.asarray(x)[None], res["pj.Phantom()"]), 0)),
-            results={lab: (h if isinstance(h, str) else dict(hit=bool(h.hit), t=float(h.t))) for lab, h in res.items()},
+            results={lab: dict(hit=bool(h.hit), t=float(h.t)) for lab, h in res.items()},
             points=np.asarray(p).tolist(), radii=np.asarray(r).tolist(), origin=np.asarray(o).tolist(),
             direction=np.asarray(d).tolist())
         print(f"  hidden-root example: exact t={t_ex:.3f}, "
