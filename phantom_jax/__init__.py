@@ -15,6 +15,8 @@ from ._api import intersect, intersect_pairwise
 from ._compare import Comparison, MethodStats, compare
 from ._spawn import offset_origin, spawn_rays
 from . import families
+from . import io
+from . import models
 
 __all__ = [
     "RESULTS",
@@ -34,6 +36,8 @@ __all__ = [
     "Comparison",
     "MethodStats",
     "families",
+    "io",
+    "models",
     "offset_origin",
     "spawn_rays",
 ]
