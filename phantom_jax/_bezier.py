@@ -20,12 +20,6 @@ import numpy as np
 # --- cubic Bezier curves ------------------------------------------------------------------
 
 
-def cubic_basis(t):
-    """Cubic Bernstein weights $B_{i,3}(t)$, stacked on the last axis: `(..., 4)`."""
-    u = 1 - t
-    return jnp.stack([u * u * u, 3 * u * u * t, 3 * u * t * t, t * t * t], axis=-1)
-
-
 def cubic_eval(p, t):
     """$c(t)$ for control points `p` of shape `(4, ...)` (de Casteljau, stable on [0, 1])."""
     u = 1 - t
@@ -82,6 +76,54 @@ def cubic_split_uniform(p, n: int):
 def cubic_bounds(p):
     """Axis-aligned box containing the curve: the control polygon's box (convex hull)."""
     return jnp.min(p, axis=0), jnp.max(p, axis=0)
+
+
+# --- batches of cubics on the host (numpy) -------------------------------------------------
+#
+# The numpy reference evaluation that the families, `compare`, the experiments and the tests
+# share: batch axes first, the control-point axis next to last (points) or last (radii), as
+# `pj.Curves` stores them; float64 unless the input is another float type.
+
+
+def _weights(t, derivative):
+    t = np.asarray(t)
+    t = t.astype(np.result_type(t, np.float64)) if t.dtype.kind not in "f" else t
+    u = 1 - t
+    if derivative:  # d/dt of the Bernstein weights
+        return (-3 * u * u, 3 * u * u - 6 * u * t, 6 * u * t - 3 * t * t, 3 * t * t)
+    return (u * u * u, 3 * u * u * t, 3 * u * t * t, t * t * t)
+
+
+def curve_at(points, t, derivative: bool = False) -> np.ndarray:
+    """$c(t)$ (or $c'(t)$) of a batch of cubics, in numpy.
+
+    **Arguments:** `points` `(..., 4, 3)`; `t` broadcasting against the batch shape `...`.
+
+    **Returns:** `(..., 3)`.
+    """
+    p = np.asarray(points)
+    w = _weights(t, derivative)
+    return sum(wi[..., None] * p[..., i, :] for i, wi in enumerate(w))
+
+
+def radius_at(radii, t, derivative: bool = False) -> np.ndarray:
+    """$r(t)$ (or $r'(t)$) of a batch of radius polynomials `(..., 4)`, in numpy; `t`
+    broadcasts against the batch shape."""
+    r = np.asarray(radii)
+    w = _weights(t, derivative)
+    return sum(wi * r[..., i] for i, wi in enumerate(w))
+
+
+def surface_distance(points, radii, t, x) -> np.ndarray:
+    """Distance of `x` `(..., 3)` from the circle of the swept surface at parameter `t`
+    (the circle of radius r(t) about c(t) in the plane normal to c'(t)), in numpy: an upper
+    bound on the distance of `x` from the surface, 0 where `x` is on that circle."""
+    w = np.asarray(x) - curve_at(points, t)
+    tan = curve_at(points, t, derivative=True)
+    tan = tan / np.linalg.norm(tan, axis=-1, keepdims=True)
+    along = np.sum(w * tan, -1)
+    rho = np.sqrt(np.maximum(np.sum(w * w, -1) - along * along, 0))
+    return np.hypot(along, rho - radius_at(radii, t))
 
 
 # --- polynomials in Bernstein form on [0, 1] -----------------------------------------------

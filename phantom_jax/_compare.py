@@ -15,11 +15,11 @@ import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ._api import intersect
-from ._base import resolve_method
+from ._base import available_methods, resolve_method
+from ._bezier import radius_at
 from ._types import Curves, Hit, Rays
 
 
@@ -87,20 +87,32 @@ def _label(method) -> str:
     return method if isinstance(method, str) else repr(method)
 
 
-def timed_intersect(rays: Rays, curves: Curves, method, repeats: int = 3) -> tuple[Hit, float]:
-    """Run the jitted batched intersection: warm-up, then the median of `repeats` timings.
+def median_seconds(f, *args, repeats: int = 3):
+    """Time `f(*args)` the one way every benchmark here does: one warm-up call (compiling),
+    then the median wall time of `repeats` calls, each ended by `jax.block_until_ready`.
 
-    **Returns:** `(hit, seconds)`.
+    **Returns:** `(result of the warm-up call, median seconds)`.
     """
-    m = resolve_method(method, {})
-    f = jax.jit(lambda r, c: intersect(r, c, m))
-    hit = jax.block_until_ready(f(rays, curves))
+    out = jax.block_until_ready(f(*args))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(f(rays, curves))
+        jax.block_until_ready(f(*args))
         times.append(time.perf_counter() - t0)
-    return hit, float(np.median(times))
+    return out, float(np.median(times))
+
+
+def device_string(dtype=None) -> str:
+    """`platform:device_kind` of the default device, and the dtype when given."""
+    dev = jax.devices()[0]
+    s = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    return s if dtype is None else f"{s}, {np.dtype(dtype).name}"
+
+
+def timed_intersect(rays: Rays, curves: Curves, method, repeats: int = 3) -> tuple[Hit, float]:
+    """`intersect` (jitted inside) timed by `median_seconds`. **Returns:** `(hit, seconds)`."""
+    m = resolve_method(method, {})
+    return median_seconds(intersect, rays, curves, m, repeats=repeats)
 
 
 def _angle_deg(a, b):
@@ -109,11 +121,8 @@ def _angle_deg(a, b):
 
 
 def _radius_at(curves: Curves, t):
-    t = np.asarray(t, np.float64)
-    r = np.broadcast_to(np.asarray(curves.radii, np.float64), t.shape + (4,))
-    u = 1 - t
-    w = np.stack([u**3, 3 * u * u * t, 3 * u * t * t, t**3], axis=-1)
-    return np.sum(w * r, axis=-1)
+    """r(t) in float64 on the broadcast batch of `curves` and `t` (numpy)."""
+    return radius_at(np.asarray(curves.radii, np.float64), np.asarray(t, np.float64))
 
 
 def stats_against(hit: Hit, ref: Hit, rays: Rays, curves: Curves, *, name: str, seconds: float) -> MethodStats:
@@ -157,7 +166,7 @@ def stats_against(hit: Hit, ref: Hit, rays: Rays, curves: Curves, *, name: str, 
 def compare(
     rays: Rays,
     curves: Curves,
-    methods=("phantom", "exact", "cpa", "linearized", "cylinders"),
+    methods=None,
     *,
     reference="exact",
     repeats: int = 3,
@@ -167,12 +176,14 @@ def compare(
     **Arguments:**
 
     - `rays`, `curves`: broadcastable batches, as for `intersect`.
-    - `methods`: names or method objects.
+    - `methods`: names or method objects; default every registered method
+      (`pj.available_methods()`).
     - `reference`: the oracle (default the exact swept-circle intersector).
     - `repeats`: timed calls per method (after one warm-up call); the median is reported.
 
     **Returns:** a `Comparison` (`.rows`, `.to_markdown()`, `.as_dict()`).
     """
+    methods = available_methods() if methods is None else methods
     ref, ref_time = timed_intersect(rays, curves, reference, repeats)
     rows = []
     for m in methods:
@@ -181,10 +192,9 @@ def compare(
         else:
             hit, secs = timed_intersect(rays, curves, m, repeats)
         rows.append(stats_against(hit, ref, rays, curves, name=_label(m), seconds=secs))
-    dev = jax.devices()[0]
     return Comparison(
         rows=rows,
         dtype=str(rays.dtype),
-        device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        device=device_string(),
         reference=_label(reference),
     )

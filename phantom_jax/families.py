@@ -19,25 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._bezier import curve_at, radius_at
 from ._types import Curves, Rays
 
 FAMILIES = ("general", "thin", "parallel", "near_miss", "bent", "hits")
-
-
-def _bezier(p, t):
-    u = 1 - t
-    return (
-        (u**3)[:, None] * p[:, 0]
-        + (3 * u * u * t)[:, None] * p[:, 1]
-        + (3 * u * t * t)[:, None] * p[:, 2]
-        + (t**3)[:, None] * p[:, 3]
-    )
-
-
-def _bezier_d(p, t):
-    u = 1 - t
-    d = p[:, 1:] - p[:, :-1]
-    return 3 * ((u * u)[:, None] * d[:, 0] + (2 * u * t)[:, None] * d[:, 1] + (t * t)[:, None] * d[:, 2])
 
 
 def _unit(v):
@@ -87,11 +72,11 @@ def aimed_rays(rng, points, radii, *, offset_range=(0.0, 2.0), direction=None, d
     radii (perpendicular to the ray and to the tangent at t_a)."""
     n = points.shape[0]
     ta = rng.uniform(0.02, 0.98, size=n) if ta is None else ta
-    c = _bezier(points, ta)
-    r = _bezier(radii[..., None], ta)[:, 0]
+    c = curve_at(points, ta)
+    r = radius_at(radii, ta)
     d = _unit(rng.normal(size=(n, 3))) if direction is None else direction
     # offset across the tube's silhouette: perpendicular to the ray and to the tangent
-    side = np.cross(d, _bezier_d(points, ta))
+    side = np.cross(d, curve_at(points, ta, derivative=True))
     side = _unit(side) * np.where(rng.uniform(size=(n, 1)) < 0.5, 1.0, -1.0)
     off = rng.uniform(*offset_range, size=(n, 1)) * r[:, None]
     dist = rng.uniform(*distance, size=(n, 1))
@@ -129,7 +114,7 @@ def make_family(name: str, n: int, seed: int = 0, dtype=np.float64):
     elif name == "parallel":
         p, r = random_curves(rng, n, bend=0.3)
         ta = rng.uniform(0.1, 0.9, size=n)
-        tang = _unit(_bezier_d(p, ta))
+        tang = _unit(curve_at(p, ta, derivative=True))
         ang = np.deg2rad(rng.uniform(2.0, 15.0, size=(n, 1)))
         d = _unit(np.cos(ang) * tang + np.sin(ang) * _perp(tang, rng))
         d = d * np.where(rng.uniform(size=(n, 1)) < 0.5, 1.0, -1.0)
