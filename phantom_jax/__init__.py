@@ -14,6 +14,7 @@ from ._cylinders import Cylinders
 from ._api import intersect, intersect_pairwise
 from ._compare import Comparison, MethodStats, compare
 from ._spawn import offset_origin, spawn_rays
+from ._scene import Scene, trace
 from . import families
 from . import io
 from . import models
@@ -40,6 +41,8 @@ __all__ = [
     "models",
     "offset_origin",
     "spawn_rays",
+    "Scene",
+    "trace",
 ]
 
 __version__ = "0.1.0"

@@ -279,6 +279,8 @@ class Hit(eqx.Module):
       of the piece, 1 = the restart from the other end, -1 = no hit. -1 for other methods.
     - `piece`: int32, index of the pre-split piece (or linear segment) that gave the hit,
       -1 on a miss.
+    - `curve`: int32, set by `pj.trace` only: the index of the curve hit in the scene's
+      curves, -1 on a miss. `None` (not a pytree leaf) everywhere else.
     """
 
     hit: Bool[Array, "*batch"]
@@ -291,6 +293,9 @@ class Hit(eqx.Module):
     phantom_steps: Int[Array, "*batch"]
     endpoint: Int[Array, "*batch"]
     piece: Int[Array, "*batch"]
+    # `pj.trace` only: int32 index of the curve hit in the scene's curves, -1 on a miss.
+    # None (no pytree leaf) for `pj.intersect`, so existing constructions keep working.
+    curve: Int[Array, "*batch"] | None = None
 
     @property
     def shape(self) -> tuple[int, ...]:

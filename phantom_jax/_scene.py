@@ -1,0 +1,268 @@
+"""Scenes: the closest hit of each ray over many curves, inside `jax.jit`.
+
+```python
+scene = pj.Scene(curves)                    # pj.Curves (M,), built on the host (numpy)
+hit = pj.trace(scene, rays, method="phantom", **options)   # Hit of rays.shape, hit.curve
+hit, stats = pj.trace(scene, rays, return_stats=True)      # stats: pair_tests, node_visits
+```
+
+A hit of `trace` means exactly what a hit of `pj.intersect` means: every candidate pair is
+intersected by `phantom_jax._api._guarded_batch` (the checked, sanitised kernel
+`pj.intersect` runs) with the ray's own `[tmin, tmax]`, and the answer is the pair with the
+smallest `s` among hits, ties to the lower curve index; all fields of the Hit are that
+pair's, and `curve` is its index (-1 on a miss). So `trace` equals the brute-force minimum
+over `pj.intersect_pairwise(rays, curves)` (tested for every method). On a miss: `s=inf`,
+zeros, `endpoint = piece = -1`, `iterations = 0`, and `result` is the ray's own code (a NaN
+origin gives `RESULTS.nonfinite_input`, a zero direction `zero_direction`, `tmin > tmax`
+`invalid_interval`) or 0.
+
+The acceleration structure and its traversal are the primitive-generic core in
+`phantom_jax._bvh` (`Bvh.build(lo, hi, prim)`, `closest_hits(bvh, o, d, tmin, tmax,
+pair_fn)`), reusable for other primitives; see its docstring for the execution model.
+This module adds the curve bounds and the chunking / sharding of rays:
+
+- **Bounds.** A segment lies in the convex hull of its control points, and its radius is at
+  most its largest radius coefficient, so the control points' box padded by that radius
+  bounds the tube. Long curved segments are loosely bounded by one box; with `split=k` each
+  segment is cut into `k` equal pieces of `t` (de Casteljau / blossoming), each piece's
+  tight box becomes its own BVH entry that names the whole segment (the kernel still runs on
+  the whole segment; a ray that reaches two pieces of one segment tests it twice, which
+  changes nothing but cost). Measured in docs/scenes.md.
+- **Rays in bounded memory.** Rays are flattened and processed `chunk_size` at a time
+  (`lax.map`, sequential), so the working set is one chunk's stacks, buffers and kernel
+  batch, whatever the number of rays.
+- **Devices.** Rays are split over the devices (`jax.shard_map` over a 1-D mesh of
+  `jax.devices()`, the scene replicated); each device traces its share independently, so the
+  answer equals the one-device answer bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+from . import _geometry as geo
+from ._api import _guarded_batch
+from ._base import resolve_method
+from ._bvh import Bvh, closest_hits
+from ._types import Curves, Hit, Rays
+
+
+def _split_matrices(k: int) -> np.ndarray:
+    """(k, 4, 4): the Bezier control points of piece i ([i/k, (i+1)/k]) from the segment's."""
+    def bern(t):
+        return np.array([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3])
+
+    # blossom b(u1, u2, u3) of a cubic in Bernstein form: symmetric products
+    def blossom(u):
+        out = np.zeros(4)
+        import itertools
+
+        for perm in itertools.product([0, 1], repeat=3):
+            w = np.prod([u[i] if perm[i] else 1 - u[i] for i in range(3)])
+            out[sum(perm)] += w
+        return out
+
+    mats = []
+    for i in range(k):
+        a, b = i / k, (i + 1) / k
+        mats.append(np.stack([blossom((a, a, a)), blossom((a, a, b)), blossom((a, b, b)), blossom((b, b, b))]))
+    del bern
+    return np.asarray(mats)
+
+
+def segment_bounds(points, radii, split: int = 1):
+    """Boxes of the segments (or of `split` pieces of each): `lo`, `hi` `(M * split, 3)` and
+    the segment id of each box. Host-side numpy, float64."""
+    p = np.asarray(points, np.float64)
+    r = np.asarray(radii, np.float64)
+    if split == 1:
+        pts, rad = p[:, None], r[:, None]
+    else:
+        mats = _split_matrices(split)
+        pts = np.einsum("kij,mjc->mkic", mats, p)  # (M, k, 4, 3)
+        rad = np.einsum("kij,mj->mki", mats, r)
+    pad = np.max(np.abs(rad), axis=-1)[..., None]
+    lo = (pts.min(axis=-2) - pad).reshape(-1, 3)
+    hi = (pts.max(axis=-2) + pad).reshape(-1, 3)
+    seg = np.repeat(np.arange(len(p), dtype=np.int32), pts.shape[1])
+    return lo, hi, seg
+
+
+class Scene(eqx.Module):
+    """Curves plus a BVH over them.
+
+    **Arguments:**
+
+    - `curves`: `pj.Curves` of batch shape `(M,)`.
+    - `split`: pieces of `t` per segment whose boxes enter the BVH (default 1); see the
+      module docstring and docs/scenes.md for when splitting pays.
+    - `width`, `leaf_size`: BVH node width and leaf size (defaults 4 and 4, measured).
+
+    Built eagerly on the host (not under `jit`); a Scene is a pytree and can be passed to
+    jitted functions.
+    """
+
+    curves: Curves
+    bvh: Bvh
+
+    def __init__(self, curves: Curves, *, split: int = 1, width: int = 4, leaf_size: int = 4):
+        if not isinstance(curves, Curves):
+            raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
+        if len(curves.shape) != 1:
+            raise ValueError(f"a Scene takes curves of batch shape (M,); got {curves.shape}")
+        if not isinstance(split, int) or split < 1:
+            raise ValueError(f"split must be a positive int, got {split!r}")
+        lo, hi, seg = segment_bounds(curves.points, curves.radii, split)
+        self.curves = curves
+        self.bvh = Bvh.build(lo, hi, seg, width=width, leaf_size=leaf_size, dtype=curves.dtype)
+
+    @property
+    def dtype(self):
+        return self.curves.dtype
+
+    def __len__(self):
+        return self.curves.shape[0]
+
+
+_BENIGN = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+
+
+def _ray_code(o, d, tmin, tmax):
+    """The ray's own result code (the curve part of `check_pair` on a benign curve)."""
+    dt = o.dtype
+    pts = jnp.asarray(_BENIGN, dt)
+    rad = jnp.ones((4,), dt)
+    return jax.vmap(lambda *a: geo.check_pair(*a, pts, rad))(o, d, tmin, tmax)
+
+
+def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax):
+    """Closest hits of flat rays (N, 3): one chunk, one device."""
+    points = scene.curves.points
+    radii = scene.curves.radii
+
+    def pair_fn(po, pd, pt0, pt1, prim):
+        h = _guarded_batch(
+            method, po, pd, pt0, pt1, jnp.moveaxis(points[prim], 0, -1), jnp.moveaxis(radii[prim], 0, -1)
+        )
+        return h.hit, h.s, h
+
+    r = closest_hits(
+        scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,
+        shrink_tmax=shrink_tmax,
+    )
+    h = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), r.payload)
+    hit = r.hit
+    z = lambda x: jnp.where(hit.reshape(hit.shape + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
+    m1 = lambda x: jnp.where(hit, x, -1)
+    code = _ray_code(o, d, tmin, tmax)
+    out = Hit(
+        hit=hit,
+        s=r.s,
+        t=z(h.t),
+        point=z(h.point),
+        normal=z(h.normal),
+        iterations=z(h.iterations),
+        result=jnp.where(hit, h.result, code).astype(jnp.int32),
+        phantom_steps=z(h.phantom_steps),
+        endpoint=m1(h.endpoint),
+        piece=m1(h.piece),
+        curve=r.prim,
+    )
+    return out, (r.pair_tests, r.node_visits)
+
+
+DEFAULT_CHUNK = 4096
+
+
+@eqx.filter_jit
+def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, ndev):
+    n = o.shape[0]
+    per = chunk * ndev
+    k = -(-n // per)
+    pad = k * per - n
+
+    def padded(a):
+        if not pad:
+            return a
+        fill = jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])
+        return jnp.concatenate([a, fill])
+
+    args = tuple(padded(a) for a in (o, d, tmin, tmax))
+
+    def local(scene, o, d, tmin, tmax):
+        nl = o.shape[0]
+        kl = nl // chunk
+        sp = lambda a: a.reshape((kl, chunk) + a.shape[1:])
+        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax)
+        out = jax.lax.map(f, tuple(sp(a) for a in (o, d, tmin, tmax)))
+        return jax.tree_util.tree_map(lambda x: x.reshape((nl,) + x.shape[2:]), out)
+
+    if ndev > 1:
+        mesh = Mesh(np.asarray(jax.devices()[:ndev]), ("rays",))
+        ray_spec = PartitionSpec("rays")
+        local = jax.shard_map(
+            local, mesh=mesh, in_specs=(PartitionSpec(),) + (ray_spec,) * 4, out_specs=ray_spec,
+            check_vma=False,
+        )
+    out = local(scene, *args)
+    return jax.tree_util.tree_map(lambda x: x[:n], out)
+
+
+def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None = None,
+          buffer: int = 16, kernel_batch: int | None = None, shrink_tmax: bool = False,
+          devices: int | None = None, return_stats: bool = False, **options):
+    """The closest hit of each ray over all curves of `scene`.
+
+    **Arguments:**
+
+    - `scene`: a `pj.Scene`.
+    - `rays`: `pj.Rays` of any batch shape, the scene's dtype.
+    - `method`, `**options`: as for `pj.intersect` (a name plus fields, or a method object).
+    - `chunk_size`: rays traced at once per device (default 4096); memory is bounded by it.
+    - `buffer`, `kernel_batch`, `shrink_tmax`: traversal settings of
+      `phantom_jax._bvh.closest_hits` (`shrink_tmax=True` is faster but may differ from
+      the brute-force answer for approximate methods; see there).
+    - `devices`: how many of `jax.devices()` to split the rays over (default all).
+    - `return_stats`: also return `{"pair_tests": (...,), "node_visits": (...,)}` per ray.
+
+    **Returns:** a `pj.Hit` of `rays.shape` with `curve` set (see the module docstring).
+    Works under `jax.jit`.
+    """
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a pj.Scene, got {type(scene).__name__}")
+    if not isinstance(rays, Rays):
+        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
+    if rays.dtype != scene.dtype:
+        raise ValueError(
+            f"rays have dtype {rays.dtype} but the scene has dtype {scene.dtype}; convert one "
+            "explicitly (phantom_jax does not upcast silently)"
+        )
+    m = resolve_method(method, options)
+    shape = rays.shape
+    n = math.prod(shape)
+    ndev = devices or len(jax.devices())
+    if ndev < 1 or ndev > len(jax.devices()):
+        raise ValueError(f"devices must be in 1..{len(jax.devices())}, got {devices}")
+    chunk = chunk_size or DEFAULT_CHUNK
+    chunk = max(1, min(chunk, -(-max(n, 1) // ndev)))
+    flat = lambda x, tail: x.reshape((n,) + tail)
+    if n == 0:
+        o = jnp.zeros((1, 3), rays.dtype)
+        args = (o, o + 1, jnp.zeros(1, rays.dtype), jnp.zeros(1, rays.dtype))
+    else:
+        args = (flat(rays.origins, (3,)), flat(rays.directions, (3,)), flat(rays.tmin, ()),
+                flat(rays.tmax, ()))
+    out, (tests, visits) = _trace_all(
+        m, scene, *args, chunk, buffer, kernel_batch, shrink_tmax, 1 if n == 0 else ndev
+    )
+    back = lambda x: x[:n].reshape(shape + x.shape[1:])
+    out = jax.tree_util.tree_map(back, out)
+    if return_stats:
+        return out, {"pair_tests": back(tests), "node_visits": back(visits)}
+    return out
