@@ -8,7 +8,7 @@ Usage, at the top of an experiment::
     ...
     style.save(fig, "dt_curves")      # -> figures/dt_curves.png, printed and returned
 
-`METHOD_COLORS` gives each intersector one colour in every figure; `FIGURES` is the output
+`color(method)` gives each intersector one colour in every figure; `FIGURES` is the output
 folder (the repository's figures/, whatever the working directory).
 
 `run(rays, curves, method)` is the batched intersection every experiment shares: it feeds
@@ -32,20 +32,27 @@ import matplotlib.pyplot as plt  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 FIGURES = ROOT / "figures"
 
-METHOD_COLORS = {
-    "exact": "#222222",
-    "phantom": "#d62728",
-    "cpa": "#1f77b4",
-    "linearized": "#2ca02c",
-    "cylinders": "#ff7f0e",
-}
+# Colours follow the method registry (`pj.available_methods()`, the one list of methods):
+# the reference (exact) is black and the paper's method (phantom) red in every figure; the
+# other registered methods take PALETTE's colours in the registry's (sorted) order.
+PINNED = {"exact": "#222222", "phantom": "#d62728"}
+PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
 PHANTOM_SHADE = "#bbbbbb"  # regions where det <= 0 (phantom cone hits)
 DPI = 120
 
 
-def color(method: str) -> str:
-    """The colour of a method, by name (unknown names get matplotlib's default cycle)."""
-    return METHOD_COLORS.get(str(method).split("(")[0].lower(), None)
+def method_colors() -> dict:
+    """Method name -> colour, for every registered method."""
+    import phantom_jax as pj
+
+    others = [m for m in pj.available_methods() if m not in PINNED]
+    return {**PINNED, **{m: PALETTE[i % len(PALETTE)] for i, m in enumerate(others)}}
+
+
+def color(method) -> str | None:
+    """The colour of a method, by name or object (`Phantom(splits=8)` is phantom's);
+    None (matplotlib's default cycle) for anything unregistered."""
+    return method_colors().get(str(method).split("(")[0].lower())
 
 
 def apply() -> None:
@@ -112,24 +119,29 @@ def run_one(o, d, points, radii, method="phantom"):
 
 def timed(rays, curves, method, repeats: int = 3, chunk: int = CHUNK):
     """Pairs/s of `pj.intersect` on the first `chunk` pairs (the compiled chunk shape of
-    `run`): one warm-up call, then the median of `repeats` calls ended by
-    `block_until_ready`."""
-    import time
-
-    import jax
+    `run`), timed by `time_call`."""
     import numpy as np
 
     import phantom_jax as pj
 
     idx = np.arange(chunk) % rays.shape[0]
-    r, c = rays[idx], curves[idx]
-    jax.block_until_ready(pj.intersect(r, c, method))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(pj.intersect(r, c, method))
-        ts.append(time.perf_counter() - t0)
-    return chunk / float(np.median(ts))
+    return chunk / time_call(pj.intersect, rays[idx], curves[idx], method, repeats=repeats).median_s
+
+
+def time_call(f, *args, repeats: int = 3):
+    """The one timing loop of the experiments and benchmarks (`phantom_jax._compare.time_call`):
+    a warm-up call, then the median of `repeats` calls, each ended by `block_until_ready`.
+    **Returns:** a `Timing` (`.result`, `.median_s`, `.first_s`)."""
+    from phantom_jax._compare import time_call as tc
+
+    return tc(f, *args, repeats=repeats)
+
+
+def device(dtype=None) -> str:
+    """`platform:device_kind[, dtype]`: what every benchmark prints with its numbers."""
+    from phantom_jax._compare import device_string
+
+    return device_string(dtype)
 
 
 SAVED: list = []  # every path `save` wrote in this process (paper_repro attributes figures)

@@ -30,7 +30,7 @@ import phantom_jax as pj  # noqa: E402
 from phantom_jax import families as fam  # noqa: E402
 from phantom_jax._compare import stats_against  # noqa: E402
 
-METHODS = ("phantom", "cpa", "linearized", "cylinders")
+METHODS = tuple(m for m in pj.available_methods() if m != "exact")  # every method against exact
 
 
 def _sweep(values, make, n):

@@ -13,44 +13,37 @@ Usage: python experiments/bench_nan.py [--quick] [--n 16384] [--dtype float32]
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import pathlib
+import sys
 
 import jax
 import numpy as np
 
-import phantom_jax as pj
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _style as style  # noqa: E402
+
+import phantom_jax as pj  # noqa: E402
 
 
-def _time(f, *args, repeats=5):
-    jax.block_until_ready(f(*args))  # warm-up (compile)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
-def main(quick: bool = False, n: int | None = None, dtype: str = "float64",
-         methods=("phantom", "exact", "cpa", "linearized", "cylinders")) -> dict:
+def main(quick: bool = False, n: int | None = None, dtype: str = "float64", methods=None) -> dict:
+    """**Arguments:** `methods`: names (default every registered method; quick: phantom and
+    exact)."""
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     n = n or (2048 if quick else 16384)
-    if quick:
-        methods = ("phantom", "exact")
+    methods = ("phantom", "exact") if quick else (methods or pj.available_methods())
     rays, curves = pj.families.make_family("general", n, seed=0, dtype=np.dtype(dtype))
     o = np.array(rays.origins)
     o[::2, 0] = np.nan  # 50% NaN rays, interleaved
     nan_rays = pj.Rays(o, rays.directions, rays.tmin, rays.tmax)
-    print(f"device: {jax.devices()[0]}  dtype: {dtype}  pairs: {n}  (median of 5 after warm-up)")
+    print(f"device: {style.device(dtype)}  pairs: {n}  (median of 5 after warm-up)")
     out = {}
     for m in methods:
-        f = jax.jit(lambda r, c, m=m: pj.intersect(r, c, m))
-        tc = _time(f, rays, curves)
-        tn = _time(f, nan_rays, curves)
-        ic = int(f(rays, curves).iterations.sum())
-        inn = int(f(nan_rays, curves).iterations.sum())
+        clean = style.time_call(pj.intersect, rays, curves, m, repeats=5)
+        nan = style.time_call(pj.intersect, nan_rays, curves, m, repeats=5)
+        tc, tn = clean.median_s, nan.median_s
+        ic = int(clean.result.iterations.sum())
+        inn = int(nan.result.iterations.sum())
         out[m] = dict(clean_s=tc, nan50_s=tn, ratio=tn / tc, iters_clean=ic, iters_nan50=inn)
         print(f"{m:11s} clean {tc * 1e3:8.2f} ms   50% NaN {tn * 1e3:8.2f} ms   ratio "
               f"{tn / tc:5.2f}   iterations {ic} -> {inn}", flush=True)

@@ -31,11 +31,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _style as style  # noqa: E402
 
 import phantom_jax as pj  # noqa: E402
-from phantom_jax._compare import _radius_at  # noqa: E402
+from phantom_jax import _bezier as bz  # noqa: E402
 
 # label -> method; "phantom" is the default Phantom() (splits=1), next to the paper's 8 pieces
-METHODS = {"phantom": "phantom", "phantom splits=8": pj.Phantom(splits=8), "cpa": "cpa",
-           "linearized": "linearized", "cylinders": "cylinders"}
+METHODS = {"phantom": "phantom", "phantom splits=8": pj.Phantom(splits=8),
+           **{m: m for m in pj.available_methods() if m not in ("exact", "phantom")}}
 
 CURVES = {
     "S curve, r 0.06 -> 0.03": (
@@ -119,7 +119,7 @@ def main(quick: bool = False) -> dict:
         axes[2 * ci + 1, 0].axis("off")
         axes[2 * ci + 1, 0].text(0, 0.5, "row 1: hit flag vs exact\n(red false miss, blue false hit)\n"
                                  "row 2: |ds| / r where both hit", fontsize=7)
-        rr = _radius_at(curves, ex.t)
+        rr = bz.radius_at(np.asarray(curves.radii, float), ex.t)
         numbers[name] = {"exact_hits": int(ex.hit.sum())}
         for mi, (m, method) in enumerate(METHODS.items()):
             h = style.run(rays, curves, method)

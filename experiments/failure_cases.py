@@ -43,7 +43,7 @@ import dt_curves  # noqa: E402
 
 import phantom_jax as pj  # noqa: E402
 from phantom_jax import families as fam  # noqa: E402
-from phantom_jax._compare import _radius_at  # noqa: E402
+from phantom_jax import _bezier as bz  # noqa: E402
 
 
 def _ray_frame_np(o, d, p):
@@ -62,10 +62,8 @@ def distance_ratio(rays, curves, m=513, absolute=False):
     minimum of the ratio, or (`absolute=True`) at the closest approach, CPA's choice."""
     q = _ray_frame_np(np.asarray(rays.origins, float), np.asarray(rays.directions, float), np.asarray(curves.points, float))
     t = np.linspace(0, 1, m)
-    u = 1 - t
-    w = np.stack([u**3, 3 * u * u * t, 3 * u * t * t, t**3], -1)  # (m, 4)
-    c = np.einsum("mk,nkj->nmj", w, q)
-    r = np.einsum("mk,nk->nm", w, np.asarray(curves.radii, float))
+    c = bz.curve_at(q[:, None], t)  # (n, m, 3)
+    r = bz.radius_at(np.asarray(curves.radii, float)[:, None], t)  # (n, m)
     dist = np.hypot(c[..., 0], c[..., 1])
     ratio = dist / r
     i = np.argmin(dist if absolute else ratio, axis=1)
@@ -198,9 +196,7 @@ def hidden_root(ax, ax_rate, quick, numbers):
         ax.legend(fontsize=6, loc="lower left")
         # inset: the loop seen along the ray (ray-centric x-y), the ray a dot at the origin
         ins = ax.inset_axes([0.77, 0.66, 0.22, 0.3])
-        tt = np.linspace(0, 1, 200)
-        u = 1 - tt
-        c = np.einsum("mk,kj->mj", np.stack([u**3, 3 * u * u * tt, 3 * u * tt * tt, tt**3], 1), np.asarray(q))
+        c = bz.curve_at(np.asarray(q), np.linspace(0, 1, 200))
         ins.plot(c[:, 0], c[:, 1], color="0.4", lw=0.8)
         ins.plot(*c[0, :2], "o", color="0.4", ms=2)
         ins.annotate("t=0", c[0, :2], fontsize=5)
@@ -315,7 +311,7 @@ def grazing(ax, quick, numbers):
     mid = 0.5 * (edges[1:] + edges[:-1])
     b = np.digitize(dmin, edges) - 1
     out = {}
-    for m in ("phantom", "cpa", "linearized", "cylinders"):
+    for m in (m for m in pj.available_methods() if m != "exact"):
         h = style.run(rays, curves, m)
         bad = h.hit != ex.hit
         rate = [float(np.mean(bad[b == k])) if np.any(b == k) else np.nan for k in range(len(mid))]
@@ -348,7 +344,7 @@ def far_float32(ax, quick, numbers):
             out[f"{m} float32"].append(_disagree(h, ex))
             if m == "phantom":
                 both = h.hit & ex.hit
-                rr = _radius_at(curves, ex.t)
+                rr = bz.radius_at(np.asarray(curves.radii, float), ex.t)
                 e = np.abs(h.s[both].astype(float) - ex.s[both]) * np.linalg.norm(d, axis=-1)[both] / rr[both]
                 err.append(float(np.percentile(e, 99)) if e.size else np.nan)
         out["phantom float64"].append(_disagree(style.run(r64, curves, "phantom"), ex))

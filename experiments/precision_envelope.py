@@ -23,14 +23,12 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import statistics
 import sys
 import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -60,16 +58,9 @@ def _stats(err, mismatch):
 
 def _surface_error(p, r, h):
     """Distance of each hit point from the circle of its reported t, over r(t)."""
-    t = jnp.asarray(h.t, jnp.float64)
-    pts = jnp.asarray(p, jnp.float64)
-    c = jax.vmap(bz.cubic_eval)(pts, t)
-    cp = jax.vmap(bz.cubic_deriv)(pts, t)
-    rr = jax.vmap(bz.cubic_eval)(jnp.asarray(r, jnp.float64), t)
-    w = jnp.asarray(h.point, jnp.float64) - c
-    cpn = cp / jnp.linalg.norm(cp, axis=-1, keepdims=True)
-    ax = jnp.sum(w * cpn, -1)
-    rho = jnp.sqrt(jnp.maximum(jnp.sum(w * w, -1) - ax * ax, 0))
-    return np.asarray(jnp.sqrt(ax * ax + (rho - rr) ** 2) / rr)[h.hit]
+    p, r = np.asarray(p, np.float64), np.asarray(r, np.float64)
+    t, x = np.asarray(h.t, np.float64), np.asarray(h.point, np.float64)
+    return (bz.surface_distance(p, r, t, x) / bz.radius_at(r, t))[h.hit]
 
 
 def envelope(methods, n, seed=0):
@@ -117,14 +108,9 @@ def certified_cost(n, repeats=3):
         row = {}
         for name, m in (("phantom", pj.Phantom()), ("phantom8", pj.Phantom(splits=8)),
                         ("certified", pj.Phantom(certified=True)), ("exact", pj.Exact())):
-            f = lambda: jax.block_until_ready(pj.intersect(rays, curves, m))
-            h = jax.device_get(f())
-            ts = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                f()
-                ts.append(time.perf_counter() - t0)
-            row[name] = dict(pairs_per_s=n / statistics.median(ts),
+            tm = style.time_call(pj.intersect, rays, curves, m, repeats=repeats)
+            h = jax.device_get(tm.result)
+            row[name] = dict(pairs_per_s=n / tm.median_s,
                              mean_iterations=float(np.mean(h.iterations)),
                              missed_exact_hits=int(np.sum(he.hit & ~h.hit)),
                              extra_hits=int(np.sum(h.hit & ~he.hit)))

@@ -34,7 +34,8 @@ import _style as style  # noqa: E402
 import phantom_jax as pj  # noqa: E402
 
 PAPER = {"phantom / cpa": 1.25, "cylinders / phantom": 1.05, "cpa / linearized": 5.0}
-METHODS = ("phantom", "cpa", "linearized", "cylinders")
+# the methods the paper's ratios compare
+METHODS = tuple(sorted({m.strip() for k in PAPER for m in k.split("/")}))
 
 
 def ratios(pps):
