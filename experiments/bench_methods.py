@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import jax
 
@@ -30,23 +29,17 @@ import numpy as np
 
 import phantom_jax as pj
 from phantom_jax import families
+from phantom_jax._compare import time_call  # the one timing loop (experiments/_style.time_call)
 
 PAPER = {"phantom / cpa": 1.25, "cylinders / phantom": 1.05, "cpa / linearized": 5.0}
 
 
 def bench(method, rays, curves, repeats):
-    f = jax.jit(lambda r, c: pj.intersect(r, c, method))
-    t0 = time.perf_counter()
-    h = jax.block_until_ready(f(rays, curves))
-    compile_s = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(rays, curves))
-        ts.append(time.perf_counter() - t0)
+    tm = time_call(pj.intersect, rays, curves, method, repeats=repeats)
+    h = tm.result
     n = int(np.prod(h.shape))
-    return dict(pairs_per_s=n / float(np.median(ts)), median_s=float(np.median(ts)),
-                compile_s=compile_s, hit_rate=float(np.mean(h.hit)),
+    return dict(pairs_per_s=n / tm.median_s, median_s=tm.median_s,
+                compile_s=tm.first_s, hit_rate=float(np.mean(h.hit)),
                 iter_mean=float(np.mean(h.iterations)), iter_max=int(np.max(h.iterations)))
 
 
@@ -57,7 +50,7 @@ def main(argv=None):
     p.add_argument("--exact-n", type=int, default=100_000,
                    help="pairs for the exact oracle (it is ~100x slower; its rate is per pair)")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--methods", default="phantom,exact,cpa,linearized,cylinders")
+    p.add_argument("--methods", default=",".join(pj.available_methods()))
     p.add_argument("--dtypes", default="float32,float64")
     a = p.parse_args(argv)
     n, exact_n, repeats = (20_000, 20_000, 2) if a.quick else (a.n, a.exact_n, a.repeats)
