@@ -249,13 +249,12 @@ class HairModel:
         pts = self.points.astype(np.float64)
         rad = self.radii().astype(np.float64)
         if ends == "extrapolate":
-            cp, cr = _gather_reflected(pts, rad, self.offsets, self.segments, strand, win)
-        else:
-            cp, cr = pts[win], rad[win]
+            pts = _pad_reflected(pts, self.offsets, self.segments)
+            rad = _pad_reflected(rad, self.offsets, self.segments)
         m = _BASES[basis]
-        bez_p = np.einsum("ij,mjk->mik", m, cp)
-        bez_r = np.maximum(np.einsum("ij,mj->mi", m, cr), 0.0)
-        curves = Curves(bez_p.astype(dtype), bez_r.astype(dtype))
+        bez_p = np.matmul(m, pts[win]).astype(dtype)  # (4, 4) @ (M, 4, 3)
+        bez_r = np.maximum(np.matmul(rad[win], m.T), 0.0).astype(dtype)  # (M, 4) @ (4, 4)
+        curves = Curves(bez_p, bez_r)
         if return_index:
             return curves, (strand.astype(np.int32), seg.astype(np.int32))
         return curves
@@ -270,7 +269,7 @@ class HairModel:
 
     def _windows(self, ends):
         """Curve -> (strand, segment, (M, 4) point indices); for "extrapolate" the indices are
-        strand-local and may be -1 or n (phantom points); for "inner" they are global."""
+        into the padded array of `_pad_reflected`, for "inner" into `points`."""
         seg = self.segments.astype(np.int64)
         H = seg.size
         if ends == "extrapolate":
@@ -283,29 +282,26 @@ class HairModel:
         if H > 1:
             np.cumsum(count[:-1], out=first[1:])
         local = np.arange(M, dtype=np.int64) - first[strand]
+        start = self.offsets[:-1]
         if ends == "extrapolate":
-            win = local[:, None] + np.arange(-1, 3)[None, :]
-        else:
-            win = (self.offsets[:-1][strand] + local)[:, None] + np.arange(4)[None, :]
+            start = start + 2 * np.arange(H, dtype=np.int64)
+        win = (start[strand] + local)[:, None] + np.arange(4)[None, :]
         return strand, local, win
 
 
-def _gather_reflected(pts, rad, offsets, segments, strand, win):
-    """Gather (M, 4) windows of strand-local indices in [-1, n], reflecting past the ends."""
-    n = (segments.astype(np.int64) + 1)[strand][:, None]
-    lo = win < 0
-    hi = win > n - 1
-    base = np.clip(win, 0, n - 1)
-    mirror = np.where(lo, 1, np.where(hi, n - 2, base))
-    start = offsets[:-1][strand][:, None]
-    gb = start + base
-    gm = start + mirror
-    out = lo | hi
-    p = pts[gb]
-    p = np.where(out[..., None], 2.0 * p - pts[gm], p)
-    r = rad[gb]
-    r = np.where(out, 2.0 * r - rad[gm], r)
-    return p, r
+def _pad_reflected(a, offsets, segments):
+    """Insert a reflected phantom value before and after every strand: strand h's n values
+    become (2 a_0 - a_1, a_0, ..., a_{n-1}, 2 a_{n-1} - a_{n-2}) and start at offsets[h] + 2h."""
+    H = segments.size
+    P = a.shape[0]
+    strand_of_point = np.repeat(np.arange(H, dtype=np.int64), segments.astype(np.int64) + 1)
+    out = np.empty((P + 2 * H,) + a.shape[1:], a.dtype)
+    out[np.arange(P, dtype=np.int64) + 2 * strand_of_point + 1] = a
+    first, last = offsets[:-1], offsets[1:] - 1
+    h2 = 2 * np.arange(H, dtype=np.int64)
+    out[first + h2] = 2.0 * a[first] - a[first + 1]
+    out[last + h2 + 2] = 2.0 * a[last] - a[last - 1]
+    return out
 
 
 # -- .hair files --------------------------------------------------------------------------
@@ -355,15 +351,16 @@ def read_hair(path) -> HairModel:
     has_seg = bool(bits & _BIT_SEGMENTS)
     if not has_seg and H > 0 and dseg == 0:
         _fail(path, "no segments array and the default segment count is 0 (zero-segment strands)")
-    sizes = [
-        ("segments", 2 * H if has_seg else 0),
-        ("points", 12 * P),
-        ("thickness", 4 * P if bits & _BIT_THICKNESS else 0),
-        ("transparency", 4 * P if bits & _BIT_TRANSPARENCY else 0),
-        ("colors", 12 * P if bits & _BIT_COLORS else 0),
+    sizes = [  # (name, present, bytes)
+        ("segments", has_seg, 2 * H),
+        ("points", True, 12 * P),
+        ("thickness", bool(bits & _BIT_THICKNESS), 4 * P),
+        ("transparency", bool(bits & _BIT_TRANSPARENCY), 4 * P),
+        ("colors", bool(bits & _BIT_COLORS), 12 * P),
     ]
+    sizes = [(n, s) for n, here, s in sizes if here]
     expected = _HEADER.size + sum(s for _, s in sizes)
-    present = ", ".join(n for n, s in sizes if s) or "none"
+    present = ", ".join(n for n, _ in sizes)
     if len(data) < expected:
         _fail(
             path,
@@ -380,10 +377,8 @@ def read_hair(path) -> HairModel:
     pos = _HEADER.size
     arrays = {}
     for name, size in sizes:
-        if not size:
-            continue
         if name == "segments":
-            arrays[name] = np.frombuffer(data, "<u2", H, pos).astype(np.int32)
+            arrays[name] = np.frombuffer(data, "<u2", H, pos).astype(np.int64)
         else:
             width = 3 if name in ("points", "colors") else 1
             a = np.frombuffer(data, "<f4", P * width, pos).astype(np.float32)
@@ -395,7 +390,7 @@ def read_hair(path) -> HairModel:
             h = int(np.flatnonzero(seg == 0)[0])
             _fail(path, f"strand {h} has zero segments (every strand needs at least one)")
     else:
-        seg = np.full(H, dseg, np.int32)
+        seg = np.full(H, dseg, np.int64)
     implied = int(seg.astype(np.int64).sum()) + H
     if implied != P:
         src = "the segments array" if has_seg else f"the default segment count {dseg}"

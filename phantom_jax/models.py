@@ -99,14 +99,22 @@ def _push_out(x: np.ndarray, r_min: float) -> np.ndarray:
     return np.where(r < r_min, x * (r_min / np.maximum(r, 1e-30)), x)
 
 
-def _grow(roots, normals, lengths, s, gravity, r_min, rng, noise):
-    """Strands grown from the roots: direction starts along the (noisy) normal and bends
-    towards -y by `gravity` radians per unit length (approximately); points inside the
-    sphere of radius r_min are pushed back onto it. Returns (H, s+1, 3)."""
+_COMB = np.array([0.0, -1.0, -0.6])  # hair is combed down and to the back (-z)
+
+
+def _grow(roots, normals, lengths, s, gravity, r_min, rng, noise, comb):
+    """Strands grown from the roots: the direction starts between the normal and the comb
+    direction (down and back, projected on the scalp's tangent plane), tilted by `comb` in
+    [0, 1], plus noise, and bends towards -y by `gravity` radians per unit length
+    (approximately); points inside the sphere of radius r_min are pushed back onto it.
+    Returns (H, s+1, 3)."""
     H = roots.shape[0]
     out = np.empty((H, s + 1, 3))
     out[:, 0] = roots
-    d = _unit(normals + noise * rng.standard_normal((H, 3)))
+    f = _COMB - np.sum(_COMB * normals, axis=-1, keepdims=True) * normals
+    fn = np.linalg.norm(f, axis=-1, keepdims=True)
+    f = np.where(fn > 1e-6, f / np.maximum(fn, 1e-30), 0.0)
+    d = _unit((1.0 - comb) * normals + comb * f + noise * rng.standard_normal((H, 3)))
     step = (lengths / s)[:, None]
     down = np.array([0.0, -1.0, 0.0])
     x = roots
@@ -152,8 +160,9 @@ def straight_hair(
     tip_ratio: float = 0.5,
     head_radius: float = 1.0,
     cap_degrees: float = 80.0,
-    gravity: float = 1.5,
+    gravity: float = 2.0,
     noise: float = 0.15,
+    comb: float = 0.7,
 ) -> HairModel:
     """Straight hair: strands from roots on a scalp, growing outward and falling with gravity.
 
@@ -166,8 +175,11 @@ def straight_hair(
     - `radius`: hair radius at the root; `tip_ratio`: tip radius / root radius (linear taper).
     - `head_radius`: radius of the head sphere at the origin; roots lie on it.
     - `cap_degrees`: roots are uniform on the cap of polar angle <= `cap_degrees` around `+y`.
+    - `comb`: the root direction is `(1 - comb) * normal + comb * f` (plus noise), `f` the
+      unit "combed" direction, down and to the back (`(0, -1, -0.6)` projected on the
+      scalp's tangent plane); 0 grows the hair straight out, 1 flat along the scalp.
     - `gravity`: bending towards `-y`, roughly radians per unit length.
-    - `noise`: standard deviation of the random tilt of the root direction off the normal.
+    - `noise`: standard deviation of the random tilt of the root direction.
 
     **Returns:** a `HairModel`. Bounds: every root is on the head sphere; every other point
     `p` has `head_radius + radius <= |p| <= head_radius + radius + length * (1 + length_jitter)`
@@ -180,7 +192,7 @@ def straight_hair(
     rng = np.random.default_rng(seed)
     roots, normals = _cap_roots(rng, H, head_radius, cap_degrees)
     lengths = length * (1.0 + length_jitter * rng.uniform(-1.0, 1.0, H))
-    strands = _grow(roots, normals, lengths, s, gravity, head_radius + radius, rng, noise)
+    strands = _grow(roots, normals, lengths, s, gravity, head_radius + radius, rng, noise, comb)
     thick = _taper(H, s, radius, tip_ratio)
     return _pack(strands, thick, seg, f"phantom_jax straight_hair n={int(n_segments)} seed={seed}")
 
@@ -195,8 +207,9 @@ def curly_hair(
     tip_ratio: float = 0.5,
     head_radius: float = 1.0,
     cap_degrees: float = 80.0,
-    gravity: float = 1.5,
+    gravity: float = 2.0,
     noise: float = 0.15,
+    comb: float = 0.7,
     curls: float = 4.0,
     curl_radius: float = 0.04,
     curl_jitter: float = 0.3,
@@ -225,7 +238,7 @@ def curly_hair(
     roots, normals = _cap_roots(rng, H, head_radius, cap_degrees)
     lengths = length * (1.0 + length_jitter * rng.uniform(-1.0, 1.0, H))
     r_min = head_radius + radius
-    centre = _grow(roots, normals, lengths, s, gravity, r_min, rng, noise)
+    centre = _grow(roots, normals, lengths, s, gravity, r_min, rng, noise, comb)
     _, nrm, bin_ = _frames(centre)
     turns = curls * (1.0 + curl_jitter * rng.uniform(-1.0, 1.0, H))
     turns *= np.where(rng.random(H) < 0.5, -1.0, 1.0)
