@@ -371,3 +371,38 @@ def yarn(
     strands = np.stack([np.broadcast_to(x, y.shape), y, z], axis=-1)
     thick = np.full((F, s + 1), 2.0 * fiber_radius)
     return _pack(strands, thick, seg, f"phantom_jax yarn n={int(n_segments)} plies={plies} seed={seed}")
+
+
+def benchmark(quick: bool = False, repeats: int = 3) -> None:
+    """Print generation and `to_curves` seconds per generator and size (median of `repeats`
+    after one warm-up run; numpy only, so no `block_until_ready` is needed except for the
+    `Curves` arrays, which are blocked on). `python -m phantom_jax.models [--quick]`."""
+    import platform
+    import time
+
+    import jax
+
+    sizes = (10**3, 10**4) if quick else (10**4, 10**5, 10**6)
+    print(f"phantom_jax.models benchmark: numpy {np.__version__}, {platform.processor() or platform.machine()}, "
+          f"jax device {jax.devices()[0].device_kind}, float32 curves, median of {repeats}")
+    print(f"{'generator':<14} {'segments':>9} {'strands':>8} {'generate s':>11} {'to_curves s':>12}")
+    for name in __all__:
+        gen = globals()[name]
+        for n in sizes:
+            gen(n, seed=0).to_curves().points.block_until_ready()  # warm-up
+            tg, tc = [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                hair = gen(n, seed=0)
+                t1 = time.perf_counter()
+                hair.to_curves().points.block_until_ready()
+                t2 = time.perf_counter()
+                tg.append(t1 - t0)
+                tc.append(t2 - t1)
+            print(f"{name:<14} {n:>9} {hair.n_strands:>8} {np.median(tg):>11.3f} {np.median(tc):>12.3f}")
+
+
+if __name__ == "__main__":
+    import sys
+
+    benchmark(quick="--quick" in sys.argv[1:])
