@@ -4,7 +4,7 @@
 # Bezier Curves", HPG 2017, DOI 10.1145/3105762.3105783 (the "Budan" intersector the phantom
 # paper compares against), in the form summarised in reference/algorithms.md:
 #
-# 1. Ray-centric frame (`_geometry.ray_frame`): the ray is the z axis, depth z is distance
+# 1. Ray-centric frame (`_frame.ray_frame`): the ray is the z axis, depth z is distance
 #    along the unit ray. The centre line's x(t), y(t) are cubics in Bernstein form.
 # 2. The squared distance of c(t) from the ray, $D(t) = x(t)^2 + y(t)^2$, has degree 6 in
 #    Bernstein form (`bern_mul`); its derivative $D'(t)$ is a quintic.
@@ -52,6 +52,7 @@ import jax.numpy as jnp
 from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
+from ._frame import ray_frame
 from ._roots import isolate_roots, newton_bisect
 
 _CONVERGE_ITERS = 40  # newton_bisect steps for refine="converge" (bisection alone: 2^-40)
@@ -158,13 +159,10 @@ class CPA(AbstractMethod):
         eps = jnp.finfo(dtype).eps
         # No derivative is attached to this method's surface (kind FIXED): the search runs on
         # constants, so jax.grad gives 0 rather than NaN from the square roots of misses.
-        o_c, d_c, tmin, tmax, points_c, radii_c = jax.lax.stop_gradient(
-            (o, d, tmin, tmax, points, radii)
-        )
-        frame, dlen = geo.ray_frame(o_c, d_c)
-        p = geo.to_ray_frame(frame, o_c, points_c)
-        zlo, zhi = tmin * dlen, tmax * dlen
-        rmax = jnp.max(radii_c)
+        fr = ray_frame(o, d, tmin, tmax, points, radii)
+        o_c, d_c, tmin, tmax, points_c = jax.lax.stop_gradient((o, d, tmin, tmax, points))
+        p, radii_c, dlen, rmax = fr.points, fr.radii, fr.dlen, fr.rmax
+        zlo, zhi = fr.zmin, fr.zmax
 
         # -- early elimination (branch-free; a culled lane leaves the isolation at once) ----
         bmin, bmax = bz.cubic_bounds(p)

@@ -6,7 +6,7 @@
 # $c(i/n)$; piece $i$ is the truncated cone whose end radii are $r(i/n)$ and $r((i+1)/n)$,
 # and each is intersected exactly.
 #
-# Ray-centric frame (`_geometry.ray_frame`): the ray is the z axis, $x(\sigma) = \sigma e_z$
+# Ray-centric frame (`_frame.ray_frame`): the ray is the z axis, $x(\sigma) = \sigma e_z$
 # with $\sigma = s |d|$. For a piece from $A$ to $B$, unit axis $a = (B - A)/L$, slope
 # $k = (r_b - r_a)/L$, the point $x$ lies on the cone where, with $h = (x - A) \cdot a$,
 #
@@ -41,13 +41,8 @@ import numpy as np
 from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
+from ._frame import flat_cap, ray_frame, unit
 from ._roots import stable_quadratic
-
-
-def _unit(v, fallback):
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = n2 > 0
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), fallback)
 
 
 def _cone_roots(a_pt, b_pt, ra, rb, cull: bool):
@@ -79,8 +74,8 @@ def _cone_roots(a_pt, b_pt, ra, rb, cull: bool):
     frac = h / safe_len
     x = sig[:, None] * jnp.asarray([0.0, 0.0, 1.0], dtype)
     radial = x - a_pt - h[:, None] * a
-    u = _unit(radial, jnp.broadcast_to(-jnp.asarray([0.0, 0.0, 1.0], dtype), (2, 3)))
-    n = _unit(u - k * a, u)
+    u = unit(radial, jnp.broadcast_to(-jnp.asarray([0.0, 0.0, 1.0], dtype), (2, 3)))
+    n = unit(u - k * a, u)
     on_piece = (frac >= 0) & (frac <= 1) & (rad >= 0) & jnp.isfinite(sig)
     ok = real & ok_len & on_piece
     if cull:
@@ -94,7 +89,7 @@ def _sphere_roots(c, r, cull: bool):
     lo, hi, real = stable_quadratic(jnp.ones((), dtype), -2 * c[2], jnp.sum(c * c) - r * r)
     sig = jnp.stack([lo, hi])
     x = sig[:, None] * jnp.asarray([0.0, 0.0, 1.0], dtype)
-    n = _unit(x - c, jnp.broadcast_to(-jnp.asarray([0.0, 0.0, 1.0], dtype), (2, 3)))
+    n = unit(x - c, jnp.broadcast_to(-jnp.asarray([0.0, 0.0, 1.0], dtype), (2, 3)))
     ok = real & (r > 0) & jnp.isfinite(sig)
     if cull:
         ok = ok & (n[:, 2] < 0)
@@ -102,16 +97,12 @@ def _sphere_roots(c, r, cull: bool):
 
 
 def _disc_root(c, axis_out, r, cull: bool):
-    """Crossing of the z axis with the flat disc of centre `c`, outward normal `axis_out`."""
+    """Crossing of the z axis with the flat disc of centre `c`, outward normal along
+    `axis_out` (`_frame.flat_cap`): `(sigma, unit outward normal, ok)`."""
     dtype = c.dtype
-    n = _unit(axis_out, -jnp.asarray([0.0, 0.0, 1.0], dtype))
-    ok_den = n[2] != 0
-    sig = jnp.sum(c * n) / jnp.where(ok_den, n[2], 1)
-    x = jnp.asarray([0.0, 0.0, 1.0], dtype) * sig
-    ok = ok_den & (jnp.sum((x - c) ** 2) <= r * r)
-    if cull:
-        ok = ok & (n[2] < 0)
-    return sig, n, ok
+    ok, u = flat_cap(c, axis_out, r, outward=1, cull=cull)
+    n = unit(axis_out, -jnp.asarray([0.0, 0.0, 1.0], dtype))
+    return c[2] + u, n, ok
 
 
 @register("cylinders")
@@ -162,11 +153,9 @@ class Cylinders(AbstractMethod):
         cull = self.cull_backfaces
         # No derivative is attached to this method's surface (kind FIXED): the search runs on
         # constants, so jax.grad gives 0 rather than NaN from the square roots of misses.
-        o_c, d_c, tmin, tmax, points_c, radii_c = jax.lax.stop_gradient(
-            (o, d, tmin, tmax, points, radii)
-        )
-        frame, dlen = geo.ray_frame(o_c, d_c)
-        p = geo.to_ray_frame(frame, o_c, points_c)
+        fr = ray_frame(o, d, tmin, tmax, points, radii)
+        tmin, tmax = jax.lax.stop_gradient((tmin, tmax))
+        p, radii_c, dlen = fr.points, fr.radii, fr.dlen
         knots = jnp.asarray(np.linspace(0.0, 1.0, n + 1), dtype)
         cs = bz.cubic_eval(p, knots[:, None])  # (n + 1, 3)
         rs = bz.cubic_eval(radii_c, knots)  # (n + 1,)
@@ -201,7 +190,7 @@ class Cylinders(AbstractMethod):
         s_key = jnp.where(valid, s_all, jnp.inf)
         best = jnp.argmin(s_key)
         hit = valid[best]
-        normal_world = nrm[best] @ frame  # rows of `frame` are the ray-frame axes
+        normal_world = fr.to_world(nrm[best])
         return geo.make_hit(
             hit=hit,
             t=tpar[best],

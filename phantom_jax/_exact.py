@@ -14,7 +14,7 @@ References
 
 The condition, in the ray-centric frame
 ---------------------------------------
-Move the ray origin to 0 and rotate the unit direction to +z (`_geometry.ray_frame`): the ray
+Move the ray origin to 0 and rotate the unit direction to +z (`_frame.ray_frame`): the ray
 is the z axis, its points p = (0, 0, s) with s the distance along the unit direction. With
 the centre line c(t) = (x, y, z), radius r(t), rho^2 = x^2 + y^2 and u = s - z, the ray
 meets the circle at t when p lies in the normal plane and on the circle:
@@ -83,6 +83,7 @@ from . import _bezier as bz
 from . import _geometry as geo
 from . import _roots
 from ._base import AbstractMethod, register
+from ._frame import flat_cap, ray_frame
 from ._types import RESULTS, Hit
 
 _DEGREE = 10  # degree of G
@@ -239,13 +240,14 @@ class Exact(AbstractMethod):
         eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
         band = jnp.asarray(self.band, dtype) * eps
         depth, max_steps, polish_iters = self._settings(dtype)
-        # No derivative through the iterations: make_hit re-attaches it at the root.
-        o_, d_, pts, rad = (jax.lax.stop_gradient(v) for v in (o, d, points, radii))
+        # No derivative through the iterations (`_frame.ray_frame`'s policy): make_hit
+        # re-attaches it at the root.
+        o_, d_, pts = jax.lax.stop_gradient((o, d, points))
 
         # --- ray frame, scaled -------------------------------------------------------------
-        frame, dlen = geo.ray_frame(o_, d_)
-        p_rf = geo.to_ray_frame(frame, o_, pts)  # (4, 3), unit ray along +z
-        scale = jnp.max(jnp.abs(p_rf[:, :2])) + jnp.max(rad)
+        fr = ray_frame(o, d, tmin, tmax, points, radii)
+        p_rf, rad, dlen = fr.points, fr.radii, fr.dlen  # (4, 3), unit ray along +z
+        scale = jnp.max(jnp.abs(p_rf[:, :2])) + fr.rmax
         scale = jnp.where(scale > 0, scale, 1)
         inv = 1 / scale
         ps = p_rf * inv
@@ -365,18 +367,14 @@ class Exact(AbstractMethod):
         if self.endcaps:
             caps_t, caps_s, caps_ok, caps_kind = [], [], [], []
             for end, k in ((0, geo.CAP0), (1, geo.CAP1)):
-                c = ps[3 * end]
                 cp = 3 * (ps[3] - ps[2]) if end else 3 * (ps[1] - ps[0])
-                r = rs[3 * end]
-                zp = cp[2]
-                q = c[0] * cp[0] + c[1] * cp[1]
-                u = q / jnp.where(zp == 0, 1, zp)
-                inside = c[0] * c[0] + c[1] * c[1] + u * u <= r * r
+                # cap normal -c'(0) / +c'(1); u = depth - c_z (scaled frame)
+                ok, u = flat_cap(
+                    ps[3 * end], cp, rs[3 * end], outward=1 if end else -1,
+                    cull=self.cull_backfaces,
+                )
                 s_world = (z_rf[3 * end] + scale * u) / dlen
-                # cap normal -c'(0) / +c'(1) faces the ray when its z component is < 0
-                facing = (zp > 0) if end == 0 else (zp < 0)
-                ok = (zp != 0) & inside & jnp.isfinite(s_world)
-                ok = ok & (facing if self.cull_backfaces else True)
+                ok = ok & jnp.isfinite(s_world)
                 caps_t.append(jnp.asarray(float(end), dtype))
                 caps_s.append(jnp.where(ok, s_world, jnp.inf))
                 caps_ok.append(ok)

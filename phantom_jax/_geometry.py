@@ -1,6 +1,6 @@
 """Geometry shared by every method, on one ray and one curve.
 
-- the ray-centric frame (origin at the ray origin, unit direction along +z);
+- (the ray-centric frame itself lives in `_frame`; `ray_frame` here is a thin alias);
 - per-pair input checks that give a result code, and the benign stand-in a bad lane gets;
 - the swept-circle normal ("bona fide" normal, cone normal, radial normal);
 - the implicit-function derivative of a hit, re-attached at the converged root;
@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _bezier as bz
+from . import _frame
 from ._types import RESULTS, Hit
 
 # kinds of root, for the residual used by implicit differentiation
@@ -23,29 +24,15 @@ CAP1 = 2  # on the flat cap at t = 1
 FIXED = 3  # a method whose surface is not the swept circle: no derivative is attached
 
 
-# --- ray-centric frame ----------------------------------------------------------------
+# --- ray-centric frame (kept for callers not yet on `_frame.ray_frame`) ---------------------
 
-
-def orthonormal_basis(n):
-    """Two unit vectors completing unit `n` to a right-handed orthonormal frame.
-
-    Duff et al., "Building an Orthonormal Basis, Revisited", JCGT 6(1), 2017 (branch-free,
-    continuous except on the plane n.z = 0 crossing, and exact at n = +-z).
-    """
-    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n.dtype)
-    a = -1.0 / (sign + n[2])
-    b = n[0] * n[1] * a
-    e1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
-    e2 = jnp.stack([b, sign + n[1] * n[1] * a, -n[1]])
-    return e1, e2
+orthonormal_basis = _frame.orthonormal_basis
 
 
 def ray_frame(o, d):
-    """Rotation to the ray-centric frame: rows `(e1, e2, d / |d|)`, and `|d|`."""
-    dlen = jnp.sqrt(jnp.sum(d * d))
-    dn = d / jnp.where(dlen > 0, dlen, 1)
-    e1, e2 = orthonormal_basis(dn)
-    return jnp.stack([e1, e2, dn]), dlen
+    """Rotation to the ray-centric frame: rows `(e1, e2, d / |d|)`, and `|d|` (no gradient
+    policy: prefer `_frame.ray_frame`, the one preamble of every method)."""
+    return _frame.rotation(d)
 
 
 def to_ray_frame(frame, o, points):
@@ -112,10 +99,7 @@ def sanitize_pair(bad, o, d, tmin, tmax, points, radii):
 # --- normals ------------------------------------------------------------------------------
 
 
-def _safe_unit(v):
-    n2 = jnp.sum(v * v)
-    ok = n2 > 0
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), jnp.zeros_like(v))
+_safe_unit = _frame.unit
 
 
 def swept_normal(points, radii, t, x, mode: str = "exact"):

@@ -7,7 +7,7 @@
 # G. Johnson, E. Tabellion, "Exploiting Local Orientation Similarity for Efficient Ray
 # Traversal of Hair and Fur", HPG 2014 (Embree 2.x: a fixed 4 or 8 linear segments).
 #
-# In the ray-centric frame (`_geometry.ray_frame`; the ray is the z axis, z the distance along
+# In the ray-centric frame (`_frame.ray_frame`; the ray is the z axis, z the distance along
 # the unit ray) the centre line and the radius are packed as one cubic with 4-vector control
 # points (x, y, z, r) and halved by de Casteljau.
 #
@@ -58,6 +58,7 @@ from jax import lax
 from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
+from ._frame import ray_frame
 
 _EZ = (0.0, 0.0, 1.0)
 
@@ -198,12 +199,10 @@ class Linearized(AbstractMethod):
 
         **Returns:** a `Hit` (kind FIXED: no implicit derivative; the radial leaf normal).
         """
-        frame, dlen = geo.ray_frame(o, d)
-        p = geo.to_ray_frame(frame, o, points)
-        zlo, zhi = tmin * dlen, tmax * dlen
         # No derivative is attached to this approximate surface (kind FIXED), and reverse mode
-        # cannot pass the DFS while loop: the search runs on constants.
-        p, radii_c, zlo, zhi = lax.stop_gradient((p, radii, zlo, zhi))
+        # cannot pass the DFS while loop: the search runs on constants (`_frame.ray_frame`).
+        fr = ray_frame(o, d, tmin, tmax, points, radii)
+        p, radii_c, dlen, zlo, zhi = fr.points, fr.radii, fr.dlen, fr.zmin, fr.zmax
         if self.fixed_depth is None:
             sig, u, n, hit, piece, iters = self._adaptive(p, radii_c, zlo, zhi)
         else:
@@ -220,7 +219,7 @@ class Linearized(AbstractMethod):
             iterations=iters,
             result=0,
             piece=piece,
-            normal=n @ frame,
+            normal=fr.to_world(n),
         )
 
     def _fixed(self, p, radii, zlo, zhi):

@@ -1,0 +1,185 @@
+"""The ray-centric frame: the one preamble every method runs, plus two small helpers that
+every method shares (a unit vector with a fallback, the flat end-cap crossing).
+
+Reference: A. Reshetov and D. Luebke, "Phantom Ray-Hair Intersector", HPG 2018, Sec. 4 (the
+ray-centric coordinates); A. Reshetov, HPG 2017 (the same frame for the Budan / CPA
+intersector); T. Duff et al., "Building an Orthonormal Basis, Revisited", JCGT 6(1), 2017.
+
+The frame
+---------
+Translate the ray origin to 0 and rotate the unit direction $\\hat d = d / |d|$ to $+z$:
+the ray becomes the $z$ axis and a point's $z$ is its distance along the unit ray ("depth").
+The rotation's rows are $(e_1, e_2, \\hat d)$ with $(e_1, e_2)$ from Duff et al.'s branch-free
+basis. A ray parameter $s$ (in units of $|d|$, as `Hit.s`) is the depth $s |d|$, so the ray
+interval $(t_{min}, t_{max})$ becomes the depth interval `(zmin, zmax) = (tmin |d|, tmax |d|)`.
+
+`ray_frame(o, d, tmin, tmax, points, radii) -> RayFrame` computes, once per pair:
+
+- `rotation` `(3, 3)`: rows $e_1, e_2, \\hat d$; `RayFrame.to_world(v)` turns a ray-frame
+  vector (a normal) back into world coordinates.
+- `dlen`: $|d|$; `points` `(4, 3)`: the control points in the frame, `(p - o) R^T`;
+  `radii` `(4,)`: the radius coefficients (unchanged by a rigid motion);
+- `zmin`, `zmax`: the ray interval as depths; `rmax`: the largest radius coefficient (a
+  bound on $r(t)$ by the convex-hull property);
+- `size`: $\\max |q_{ij}| + r_{max}$, the length scale of the pair in the frame: tolerances
+  that compare lengths use it (roundoff of a coordinate is ~ eps * size);
+- `tiny`: $(\\epsilon\\,\\mathrm{size})^2 + \\mathrm{finfo.tiny}$, the squared length below
+  which a vector (a tangent, an axis) counts as zero. The `finfo.tiny` term keeps it
+  positive for a curve at the origin.
+
+The arithmetic is the one every method used before this module existed (same operations, same
+order), so moving a method onto it leaves its answers bit-identical.
+
+The stop_gradient policy (one, for every method)
+------------------------------------------------
+`ray_frame` applies `jax.lax.stop_gradient` to all six inputs before anything else, so the
+frame, and every iteration that runs on it, carries no tangents: under `jax.jvp` /
+`jax.jacfwd` nothing is propagated through the search, and reverse mode never has to
+transpose a while loop. Derivatives are re-attached at the converged root by the implicit
+function theorem (`_geometry.make_hit` -> `_geometry.implicit_root`), which takes the
+caller's original, differentiable `o, d, points, radii`. A method whose surface is not the
+swept circle (kind FIXED) gets no derivative of `s` and `t` at all, as before; only
+`point = o + s d` moves with `o` and `d` there.
+
+Shared helpers
+--------------
+- `unit(v, fallback)`: $v / |v|$, or `fallback` (default zeros) where $|v| = 0$, with the
+  double-`where` so that no NaN (value or gradient) can come out.
+- `flat_cap(center, axis, radius, outward, cull)`: the crossing of the ray with a flat disk
+  (an end cap). It is returned as the offset $u = \\sigma - c_z$ of the crossing's depth from
+  the disk centre's depth, $u = (c_x a_x + c_y a_y) / a_z$, and the disk test
+  $c_x^2 + c_y^2 + u^2 \\le r^2$ uses $u$, not $\\sigma$: $c_z$ drops out, so a cap far along
+  the ray costs no precision (the same reason $z$ drops out of exact's $G$). The caller adds
+  its own $c_z$ (in its own units). The axis need not be unit length.
+- `box_misses(frame)`: the ray-space bounding box of the control points, padded by `rmax`,
+  does not contain the ray within `(zmin, zmax)` (the test a BVH leaf would make; most
+  random pairs fail it, and a culled lane costs nothing more).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+
+def orthonormal_basis(n):
+    """Two unit vectors completing unit `n` to a right-handed orthonormal frame.
+
+    Duff et al., "Building an Orthonormal Basis, Revisited", JCGT 6(1), 2017 (branch-free,
+    continuous except on the plane n.z = 0 crossing, and exact at n = +-z).
+    """
+    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n.dtype)
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    e1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
+    e2 = jnp.stack([b, sign + n[1] * n[1] * a, -n[1]])
+    return e1, e2
+
+
+def rotation(d):
+    """The rotation to the ray-centric frame, rows `(e1, e2, d / |d|)`, and `|d|`.
+
+    (Not stopped: `ray_frame` is the entry point that applies the gradient policy.)
+    """
+    dlen = jnp.sqrt(jnp.sum(d * d))
+    dn = d / jnp.where(dlen > 0, dlen, 1)
+    e1, e2 = orthonormal_basis(dn)
+    return jnp.stack([e1, e2, dn]), dlen
+
+
+class RayFrame(eqx.Module):
+    """One pair in the ray-centric frame (see the module docstring for every field)."""
+
+    rotation: jax.Array  # (3, 3): rows e1, e2, d / |d|
+    dlen: jax.Array  # |d|
+    points: jax.Array  # (4, 3) control points in the frame
+    radii: jax.Array  # (4,) radius coefficients
+    zmin: jax.Array  # tmin * |d|
+    zmax: jax.Array  # tmax * |d|
+    rmax: jax.Array  # max radius coefficient
+    size: jax.Array  # max |points| + rmax
+    tiny: jax.Array  # (eps * size)^2 + finfo.tiny
+
+    def to_world(self, v):
+        """A ray-frame vector `(3,)` in world coordinates (`v @ rotation`)."""
+        return v @ self.rotation
+
+
+def ray_frame(o, d, tmin, tmax, points, radii) -> RayFrame:
+    """The ray-centric frame of one pair, with the gradient policy of the module docstring.
+
+    **Arguments:** `o`, `d` `(3,)`; `tmin`, `tmax` `()` in units of `|d|`; `points`
+    `(4, 3)`; `radii` `(4,)`.
+
+    **Returns:** a `RayFrame` (all fields constant under differentiation).
+    """
+    o, d, tmin, tmax, points, radii = jax.lax.stop_gradient((o, d, tmin, tmax, points, radii))
+    dtype = points.dtype
+    rot, dlen = rotation(d)
+    q = (points - o) @ rot.T
+    rmax = jnp.max(radii)
+    size = jnp.max(jnp.abs(q)) + rmax
+    tiny = jnp.square(jnp.finfo(dtype).eps * size) + jnp.finfo(dtype).tiny
+    return RayFrame(
+        rotation=rot,
+        dlen=dlen,
+        points=q,
+        radii=radii,
+        zmin=tmin * dlen,
+        zmax=tmax * dlen,
+        rmax=rmax,
+        size=size,
+        tiny=tiny,
+    )
+
+
+def box_misses(frame: RayFrame):
+    """True where the ray (the z axis within `(zmin, zmax)`) misses the ray-space box of the
+    control points padded by `rmax`. Written so that NaN counts as a miss."""
+    q, rmax = frame.points, frame.rmax
+    lo = jnp.min(q, axis=0) - rmax
+    hi = jnp.max(q, axis=0) + rmax
+    inside = (
+        (lo[0] <= 0) & (hi[0] >= 0) & (lo[1] <= 0) & (hi[1] >= 0)
+        & (hi[2] > frame.zmin) & (lo[2] < frame.zmax)
+    )
+    return ~inside
+
+
+def unit(v, fallback=None):
+    """`v / |v|` along the last axis, or `fallback` (zeros by default) where `|v| = 0`.
+
+    No NaN in the value or the gradient (the denominator is replaced before dividing).
+    """
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = n2 > 0
+    if fallback is None:
+        fallback = jnp.zeros_like(v)
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), fallback)
+
+
+def flat_cap(center, axis, radius, *, outward: int, cull: bool):
+    """The crossing of the ray (the +z axis) with a flat disk, in the ray-centric frame.
+
+    **Arguments:**
+
+    - `center`: `(3,)` the disk's centre (ray frame); `axis`: `(3,)` its normal direction
+      (any nonzero length); `radius`: the disk's radius.
+    - `outward`: static `+1` when the outward normal is `+axis`, `-1` when it is `-axis`
+      (the cap at $t = 0$ of a curve has outward normal $-c'(0)$, at $t = 1$ $+c'(1)$).
+    - `cull`: static; also require the outward normal to face the ray (its z < 0).
+
+    **Returns:** `(ok, u)`: whether the ray crosses the disk (a ray in the disk's plane
+    never does), and the crossing's depth relative to the centre, $u = \\sigma - c_z$ (a
+    finite placeholder where not `ok`). The crossing's depth is `center[2] + u`.
+    """
+    cx, cy = center[0], center[1]
+    az = axis[2]
+    ok_den = az != 0
+    u = (cx * axis[0] + cy * axis[1]) / jnp.where(ok_den, az, 1)
+    inside = cx * cx + cy * cy + u * u <= radius * radius
+    ok = ok_den & inside
+    if cull:
+        ok = ok & ((az > 0) if outward < 0 else (az < 0))
+    return ok, u
