@@ -135,7 +135,9 @@ class HairModel:
                 f"but points has {pts.shape[0]}"
             )
         if self.basis not in _BASES:
-            raise ValueError(f"HairModel: basis must be one of {sorted(_BASES)}, got {self.basis!r}")
+            raise ValueError(
+                f"HairModel: basis must be one of {sorted(_BASES)}, got {self.basis!r}"
+            )
         P = pts.shape[0]
         set_ = object.__setattr__
         set_(self, "points", pts)
@@ -221,17 +223,18 @@ class HairModel:
           tangent $(p_{i+1} - p_{i-1})/2$ at point $i$) or `"bspline"` (uniform cubic
           B-spline, $C^2$ joins, approximating). Default: `self.basis`.
         - `ends`: how a strand's ends are treated.
-            - `"extrapolate"` (default for `"catmull_rom"`): a phantom point is added at each
-              end by reflection, $p_{-1} = 2p_0 - p_1$ and $p_n = 2p_{n-1} - p_{n-2}$, so a
-              strand of $n$ points gives $n - 1$ curves, one per polyline segment (curve $i$
-              from $p_i$ to $p_{i+1}$ for Catmull-Rom). The end tangent is $p_1 - p_0$. With
-              `"bspline"` the same padding makes the strand start exactly at $p_0$ and end
-              exactly at $p_{n-1}$ (the B-spline of $(2p_0 - p_1, p_0, p_1)$ at its knot is
-              $p_0$).
-            - `"inner"` (default for `"bspline"`): no padding; a strand of $n$ points gives
-              $n - 3$ curves, segment $i$ spanned by points $i .. i + 3$ (the Mitsuba / Embree
-              convention and that of `pj.Curves.from_bspline` / `from_catmull_rom`). Strands
-              with fewer than 4 points give no curve.
+            - `"extrapolate"` (the default unless the model's own basis is `"bspline"`): a
+              phantom point is added at each end by reflection, $p_{-1} = 2p_0 - p_1$ and
+              $p_n = 2p_{n-1} - p_{n-2}$, so a strand of $n$ points gives $n - 1$ curves, one
+              per polyline segment (curve $i$ from $p_i$ to $p_{i+1}$ for Catmull-Rom), with
+              end tangent $p_1 - p_0$. With `"bspline"` the same padding makes the strand
+              start exactly at $p_0$ and end exactly at $p_{n-1}$ (the B-spline of
+              $(2p_0 - p_1, p_0, p_1)$ at its knot is $p_0$).
+            - `"inner"` (the default for a model whose own `basis` is `"bspline"`, i.e. read
+              from a Mitsuba file, whichever `basis` is asked for here): no padding; a strand
+              of $n$ points gives $n - 3$ curves, segment $i$ spanned by points $i .. i + 3$
+              (the Mitsuba / Embree convention and that of `pj.Curves.from_bspline` /
+              `from_catmull_rom`). Strands with fewer than 4 points give no curve.
         - `dtype`: float dtype of the result (the conversion is done in float64).
         - `return_index`: also return `(strand (M,), segment (M,))` as `curve_index` does.
 
@@ -244,7 +247,7 @@ class HairModel:
         basis = self.basis if basis is None else basis
         if basis not in _BASES:
             raise ValueError(f"to_curves: basis must be one of {sorted(_BASES)}, got {basis!r}")
-        ends = self._ends(ends, basis)
+        ends = self._ends(ends)
         strand, seg, win = self._windows(ends)
         pts = self.points.astype(np.float64)
         rad = self.radii().astype(np.float64)
@@ -259,10 +262,11 @@ class HairModel:
             return curves, (strand.astype(np.int32), seg.astype(np.int32))
         return curves
 
-    def _ends(self, ends, basis=None):
-        basis = self.basis if basis is None else basis
+    def _ends(self, ends):
+        # the default follows where the points came from (self.basis), not the basis asked
+        # for, so switching the basis of a .hair model keeps one curve per segment
         if ends is None:
-            ends = "extrapolate" if basis == "catmull_rom" else "inner"
+            ends = "inner" if self.basis == "bspline" else "extrapolate"
         if ends not in _ENDS:
             raise ValueError(f"ends must be one of {_ENDS}, got {ends!r}")
         return ends
@@ -407,7 +411,10 @@ def read_hair(path) -> HairModel:
         i = int(np.flatnonzero(arrays["thickness"] < 0)[0])
         _fail(path, f"thickness of point {i} is negative")
     if "thickness" not in arrays and not (math.isfinite(dthick) and dthick >= 0):
-        _fail(path, f"no thickness array and the default thickness {dthick} is not a finite value >= 0")
+        _fail(
+            path,
+            f"no thickness array and the default thickness {dthick} is not a finite value >= 0",
+        )
     info = info_b.split(b"\0", 1)[0].decode("utf-8", errors="replace")
     return HairModel(
         points=arrays["points"],
@@ -450,11 +457,15 @@ def write_hair(path, hair: HairModel, segments_array: Optional[bool] = None) -> 
         segments_array = not (uniform and (H == 0 or int(seg[0]) == dseg))
     if not segments_array:
         if not uniform:
-            raise ValueError("write_hair: segments_array=False needs every strand to have the same segment count")
+            raise ValueError(
+                "write_hair: segments_array=False needs every strand to have the same segment count"
+            )
         if H:
             dseg = int(seg[0])
     if segments_array and H and int(seg.max()) > 0xFFFF:
-        raise ValueError(f"write_hair: a strand has {int(seg.max())} segments; .hair stores at most 65535")
+        raise ValueError(
+            f"write_hair: a strand has {int(seg.max())} segments; .hair stores at most 65535"
+        )
     if not 0 <= dseg <= 0xFFFFFFFF:
         raise ValueError(f"write_hair: default_segments {dseg} does not fit a uint32")
     info = hair.info.encode("utf-8")
@@ -515,7 +526,11 @@ def read_mitsuba_curves(path) -> HairModel:
                 continue
             tok = s.split()
             if len(tok) != 4:
-                _fail(path, f"line {lineno}: expected 4 numbers 'x y z r', got {len(tok)} fields: {s[:80]!r}")
+                _fail(
+                    path,
+                    f"line {lineno}: expected 4 numbers 'x y z r', got {len(tok)} fields: "
+                    f"{s[:80]!r}",
+                )
             try:
                 v = [float(t) for t in tok]
             except ValueError:
@@ -569,15 +584,22 @@ def write_mitsuba_curves(
         for k, s in enumerate(hair):
             s = np.asarray(s, np.float32)
             if s.ndim != 2 or s.shape[1] not in (3, 4):
-                raise ValueError(f"write_mitsuba_curves: strand {k} must have shape (n, 4) or (n, 3), got {s.shape}")
+                raise ValueError(
+                    f"write_mitsuba_curves: strand {k} must have shape (n, 4) or (n, 3), "
+                    f"got {s.shape}"
+                )
             if s.shape[1] == 3 or radius is not None:
                 if radius is None:
-                    raise ValueError(f"write_mitsuba_curves: strand {k} has no radius column and radius is None")
+                    raise ValueError(
+                        f"write_mitsuba_curves: strand {k} has no radius column and radius is None"
+                    )
                 s = np.concatenate([s[:, :3], np.full((s.shape[0], 1), radius, np.float32)], axis=1)
             strands.append(s)
     for k, s in enumerate(strands):
         if s.shape[0] < 4:
-            raise ValueError(f"write_mitsuba_curves: strand {k} has {s.shape[0]} points; Mitsuba needs >= 4")
+            raise ValueError(
+                f"write_mitsuba_curves: strand {k} has {s.shape[0]} points; Mitsuba needs >= 4"
+            )
         if not np.all(np.isfinite(s)):
             raise ValueError(f"write_mitsuba_curves: strand {k} has a non-finite value")
     with open(path, "w", encoding="utf-8") as f:

@@ -289,7 +289,8 @@ def fur_ball(
     b = _unit(b - np.sum(b * d, axis=-1, keepdims=True) * d)
     L = length * (1.0 + length_jitter * rng.uniform(-1.0, 1.0, H))
     u = (np.arange(s + 1) / s)[None, :, None]
-    strands = roots[:, None, :] + L[:, None, None] * (u * d[:, None, :] + bend * u**2 * b[:, None, :])
+    shape = u * d[:, None, :] + bend * u**2 * b[:, None, :]
+    strands = roots[:, None, :] + L[:, None, None] * shape
     thick = _taper(H, s, radius, tip_ratio)
     return _pack(strands, thick, seg, f"phantom_jax fur_ball n={int(n_segments)} seed={seed}")
 
@@ -343,7 +344,9 @@ def yarn(
         raise ValueError(f"plies must be >= 1, got {plies}")
     rmin, rmax = (float(v) for v in migration_range)
     if not 0.0 <= rmin <= rmax <= 1.0:
-        raise ValueError(f"migration_range must satisfy 0 <= r_min <= r_max <= 1, got {migration_range}")
+        raise ValueError(
+            f"migration_range must satisfy 0 <= r_min <= r_max <= 1, got {migration_range}"
+        )
     seg = _strand_counts(n_segments, segments_per_strand)
     F, s = seg.size, int(segments_per_strand)
     rng = np.random.default_rng(seed)
@@ -363,14 +366,16 @@ def yarn(
     theta_m = rng.random(F) * 2.0 * math.pi
     x = np.linspace(-0.5 * length, 0.5 * length, s + 1)
     ply_ang = 2.0 * math.pi * ply[:, None] / plies + 2.0 * math.pi * x[None, :] / ply_pitch
-    mig = rmin + (rmax - rmin) * 0.5 * (1.0 + np.cos(2.0 * math.pi * x[None, :] / migration_period + theta_m[:, None]))
+    wave = np.cos(2.0 * math.pi * x[None, :] / migration_period + theta_m[:, None])
+    mig = rmin + (rmax - rmin) * 0.5 * (1.0 + wave)
     dist = rho[:, None] * mig
     fib_ang = ply_ang + alpha0[:, None] - 2.0 * math.pi * x[None, :] / fiber_pitch
     y = Rc * np.cos(ply_ang) + dist * np.cos(fib_ang)
     z = Rc * np.sin(ply_ang) + dist * np.sin(fib_ang)
     strands = np.stack([np.broadcast_to(x, y.shape), y, z], axis=-1)
     thick = np.full((F, s + 1), 2.0 * fiber_radius)
-    return _pack(strands, thick, seg, f"phantom_jax yarn n={int(n_segments)} plies={plies} seed={seed}")
+    info = f"phantom_jax yarn n={int(n_segments)} plies={plies} seed={seed}"
+    return _pack(strands, thick, seg, info)
 
 
 def benchmark(quick: bool = False, repeats: int = 3) -> None:
@@ -383,9 +388,13 @@ def benchmark(quick: bool = False, repeats: int = 3) -> None:
     import jax
 
     sizes = (10**3, 10**4) if quick else (10**4, 10**5, 10**6)
-    print(f"phantom_jax.models benchmark: numpy {np.__version__}, {platform.processor() or platform.machine()}, "
-          f"jax device {jax.devices()[0].device_kind}, float32 curves, median of {repeats}")
-    print(f"{'generator':<14} {'segments':>9} {'strands':>8} {'generate s':>11} {'to_curves s':>12}")
+    cpu = platform.processor() or platform.machine()
+    print(
+        f"phantom_jax.models benchmark: numpy {np.__version__}, {cpu}, jax device "
+        f"{jax.devices()[0].device_kind}, float32 curves, median of {repeats}"
+    )
+    cols = ("generator", "segments", "strands", "generate s", "to_curves s")
+    print(f"{cols[0]:<14} {cols[1]:>9} {cols[2]:>8} {cols[3]:>11} {cols[4]:>12}")
     for name in __all__:
         gen = globals()[name]
         for n in sizes:
@@ -399,7 +408,10 @@ def benchmark(quick: bool = False, repeats: int = 3) -> None:
                 t2 = time.perf_counter()
                 tg.append(t1 - t0)
                 tc.append(t2 - t1)
-            print(f"{name:<14} {n:>9} {hair.n_strands:>8} {np.median(tg):>11.3f} {np.median(tc):>12.3f}")
+            print(
+                f"{name:<14} {n:>9} {hair.n_strands:>8} {np.median(tg):>11.3f} "
+                f"{np.median(tc):>12.3f}"
+            )
 
 
 if __name__ == "__main__":

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 import phantom_jax as pj
-from phantom_jax.io import HairModel, read_hair, read_mitsuba_curves, write_hair, write_mitsuba_curves
+from phantom_jax.io import (
+    HairModel,
+    read_hair,
+    read_mitsuba_curves,
+    write_hair,
+    write_mitsuba_curves,
+)
 
 
 def _model(seed=0, segments=(1, 3, 2, 5), thickness=True, transparency=True, colors=True):
@@ -282,6 +288,8 @@ def test_to_curves_counts_and_c1_joins(basis):
     hair = _model(3, (1, 2, 7, 3, 1))
     curves, (strand, seg) = hair.to_curves(basis=basis, ends="extrapolate", dtype=np.float64, return_index=True)
     assert curves.shape == (hair.n_segments,) and curves.dtype == np.float64
+    # the default ends follow the model's own basis (a .hair model): one curve per segment
+    assert hair.to_curves(basis=basis).shape == (hair.n_segments,)
     np.testing.assert_array_equal(strand, np.repeat(np.arange(5), hair.segments))
     np.testing.assert_array_equal(seg, np.concatenate([np.arange(k) for k in hair.segments]))
     a, b = _joins(curves, strand)
