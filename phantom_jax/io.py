@@ -116,6 +116,8 @@ class HairModel:
 
     def __post_init__(self):
         pts = np.ascontiguousarray(np.asarray(self.points, dtype=np.float32))
+        if pts.size == 0:
+            pts = pts.reshape(0, 3)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"HairModel: points must have shape (P, 3), got {pts.shape}")
         seg = np.asarray(self.segments)
@@ -153,6 +155,15 @@ class HairModel:
         set_(self, "default_thickness", float(self.default_thickness))
         set_(self, "default_transparency", float(self.default_transparency))
         set_(self, "info", str(self.info))
+
+    def __repr__(self) -> str:
+        arrays = [n for n in ("thickness", "transparency", "colors") if getattr(self, n) is not None]
+        lo, hi = self.bounds() if self.n_points else (None, None)
+        return (
+            f"HairModel({self.n_strands} strands, {self.n_points} points, {self.n_segments} "
+            f"segments, basis={self.basis!r}, arrays={arrays}, bounds={lo}..{hi}, "
+            f"info={self.info!r})"
+        )
 
     # -- sizes and per-strand views -------------------------------------------------------
 
