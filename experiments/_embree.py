@@ -397,6 +397,88 @@ def _exact(o, d, points, radii, chunk=8192):
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+def _median_s(f, repeats):
+    """A warm-up call, then the median wall time of `repeats` calls (f blocks until done)."""
+    f()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
+                       methods=("phantom",), packets=(16, 1), seed: int = 0) -> dict:
+    """The issue's speed setting: `n` float32 rays at one bent, tapered curve
+    (`bent_tapered_curve`, rays from `rays_at_curve`), Embree against `pj.intersect`.
+
+    Embree: one scene of one segment, `threads` pthreads, each `packets` mode
+    (rtcIntersect16 / rtcIntersect1), front-facing filter on. `pj.intersect(rays, curves,
+    method)` with the curve of batch shape `()` broadcast against the `(n,)` rays (the call a
+    user writes), jitted inside `pj.intersect`, warm. Each timing: one warm-up call, then the
+    median of `repeats`, JAX results ended by `block_until_ready`.
+
+    **Returns:** dict with `n`, `threads`, `embree` ({packet: rays/s}), `embree_best`
+    (rays/s of the faster packet mode) and `embree_best_packet`, `jax` ({method: rays/s}),
+    `ratio` ({method: rays/s / embree_best}), `agree` ({method: hit-flag agreement with
+    Embree on these rays}), `build_s`, `load` (os.getloadavg() before and after).
+    """
+    import jax
+
+    import phantom_jax as pj
+
+    load0 = os.getloadavg()
+    cp, cr = bent_tapered_curve(np.float32)
+    o, d = rays_at_curve(n, cp, cr, seed=seed, dtype=np.float32)
+    scene = EmbreeCurves(cp[None], cr[None])
+    emb_rate = {}
+    for packet in packets:
+        sec = _median_s(lambda: scene.intersect(o, d, threads=threads, packet=packet), repeats)
+        emb_rate[packet] = n / sec
+    best = max(emb_rate, key=emb_rate.get)
+    emb = scene.intersect(o, d, threads=threads, packet=best)
+    rays, curves = pj.Rays(o, d), pj.Curves(cp, cr)
+    jax_rate, agree = {}, {}
+    for m in methods:
+        out = {}
+
+        def call():
+            out["h"] = jax.block_until_ready(pj.intersect(rays, curves, m))
+
+        sec = _median_s(call, repeats)
+        jax_rate[str(m)] = n / sec
+        agree[str(m)] = float(np.mean(np.asarray(out["h"].hit) == emb["hit"]))
+    return dict(n=n, threads=threads, embree=emb_rate, embree_best=emb_rate[best],
+                embree_best_packet=best, jax=jax_rate,
+                ratio={m: v / emb_rate[best] for m, v in jax_rate.items()}, agree=agree,
+                build_s=scene.build_s, load=(load0, os.getloadavg()),
+                hit_rate=float(np.mean(emb["hit"])), version=scene.version)
+
+
+def print_single_curve(res: dict) -> None:
+    """Print `bench_single_curve`'s result as a small markdown table and the ratios."""
+    import jax
+
+    dev = jax.devices()[0]
+    print(f"\n## {res['n']} float32 rays at one bent, tapered curve: pj.intersect vs Embree "
+          f"{res['version'] // 10000}.{res['version'] // 100 % 100}.{res['version'] % 100} round Bezier curves\n")
+    print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}), dtype float32, Embree threads "
+          f"{res['threads']}, {os.cpu_count()} cores, load before {tuple(round(x, 2) for x in res['load'][0])}, "
+          f"after {tuple(round(x, 2) for x in res['load'][1])}; Embree hit rate {res['hit_rate']:.3f}, "
+          f"scene build {res['build_s'] * 1e3:.1f} ms\n")
+    print("| intersector | rays / s | / Embree | hit-flag agreement with Embree |")
+    print("|---|---|---|---|")
+    for packet, v in res["embree"].items():
+        tag = " (best)" if packet == res["embree_best_packet"] else ""
+        print(f"| Embree rtcIntersect{packet}, {res['threads']} threads{tag} | {v:.3g} | "
+              f"{v / res['embree_best']:.2f} | - |")
+    for m, v in res["jax"].items():
+        print(f"| pj.intersect {m} | {v:.3g} | {res['ratio'][m]:.2f} | {res['agree'][m]:.5f} |")
+    for m, r in res["ratio"].items():
+        print(f"ratio {m} / Embree (best packet mode): {r:.3f}")
+
+
 # bounds of the self-check. Embree is a float32 numerical intersector (cylinder subdivision,
 # then 5 Jacobian steps) and decides the facing with its cone normal, so a few rays at the
 # silhouette, grazing ones and ones near an open end flip; measured rates are in
@@ -432,6 +514,25 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
     raw = EmbreeCurves(p, r, front_facing=False).intersect(o, d, threads=threads, target=np.arange(n_general))
     inner = float(np.mean(raw["hit"] & ~emb["hit"] & ~ref["hit"]))
     back = float(np.mean(raw["hit"] & (np.sum(raw["ng"] * d, -1) >= 0)))
+
+    # 1b. the facing rule on a straight tube (x axis, radius 0.1): rays from its axis miss
+    #     (no inner wall), Embree's unfiltered answer is the inner wall at s = 0.1 / sin;
+    #     a ray from outside hits the near wall at distance 2.9
+    tube_p = np.array([[[-1, 0, 0], [-1 / 3, 0, 0], [1 / 3, 0, 0], [1, 0, 0]]], np.float32)
+    tube_r = np.full((1, 4), 0.1, np.float32)
+    ang = np.linspace(0.3, np.pi - 0.3, 16)
+    od = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1).astype(np.float32)
+    oz = np.zeros_like(od)
+    inside = EmbreeCurves(tube_p, tube_r).intersect(oz, od, threads=threads)
+    wall = EmbreeCurves(tube_p, tube_r, front_facing=False).intersect(oz, od, threads=threads)
+    outside = EmbreeCurves(tube_p, tube_r).intersect(np.array([[0.2, 0, 3]], np.float32),
+                                                     np.array([[0, 0, -1]], np.float32))
+    facing_ok = (not inside["hit"].any() and wall["hit"].all()
+                 and np.allclose(wall["s"], 0.1 / np.sin(ang), rtol=1e-4)
+                 and outside["hit"][0] and abs(outside["s"][0] - 2.9) < 1e-5 and outside["ng"][0, 2] > 0)
+    print(f"facing rule on a straight tube (rays from the axis miss, unfiltered Embree hits the "
+          f"inner wall, outside ray hits at 2.9 with Ng up): {'ok' if facing_ok else 'WRONG'}", flush=True)
+    ok &= bool(facing_ok)
 
     # 2. one bent, tapered curve, many rays
     cp, cr = bent_tapered_curve()

@@ -13,7 +13,13 @@ Quick mode times float64 only, on the chunk shape every other script has already
 (`_style.timed`, 2048 pairs: no compile of its own); the full mode times float32 and
 float64 with `pj.compare` on 32768 pairs, with the accuracy against exact.
 
-Run: `python experiments/speed_table.py [--quick]` -> figures/speed_table.png, figures/speed_table.md.
+The peer, when the optional `bench` extra is installed (docs/embree.md; `--no-embree` skips
+it): Embree 4 round Bezier curves against phantom on the same float32 rays at one bent,
+tapered curve (`experiments/_embree.py`, 2 threads; quick: the 2048-ray chunk shape), a
+table in the markdown and a bar in the throughput panel.
+
+Run: `python experiments/speed_table.py [--quick] [--no-embree]` -> figures/speed_table.png,
+figures/speed_table.md.
 """
 
 from __future__ import annotations
@@ -46,7 +52,7 @@ def ratios(pps):
     }
 
 
-def main(quick: bool = False) -> dict:
+def main(quick: bool = False, embree: bool | None = None) -> dict:
     style.apply()
     n = style.CHUNK if quick else 32768
     repeats = 5 if quick else 7
@@ -76,6 +82,10 @@ def main(quick: bool = False) -> dict:
             md.append("Accuracy on the same pairs (reference exact):\n\n" + cmp.to_markdown() + "\n")
         print(f"  {name} on {device}: pairs/s {{{', '.join(f'{m}: {v:.3g}' for m, v in pps.items())}}}", flush=True)
         print(f"  {name} ratios: {{{', '.join(f'{k}: {v:.2f}' for k, v in ratios(pps).items())}}} (paper {PAPER})", flush=True)
+    peer = embree_section(n, repeats, quick, embree)
+    if peer is not None:
+        numbers["embree"], lines = peer
+        md.extend(lines)
     style.FIGURES.mkdir(parents=True, exist_ok=True)
     (style.FIGURES / "speed_table.md").write_text("".join(md))
     numbers["markdown"] = "".join(md)
@@ -103,6 +113,8 @@ def main(quick: bool = False) -> dict:
         a2.bar(np.arange(len(ms)) + 0.4 * j - 0.2 * (len(dtypes) - 1), [pps[m] for m in ms], 0.4,
                color=[style.color(m) for m in ms], alpha=1.0 if j == 0 else 0.5, label=name)
         a2.set_xticks(np.arange(len(ms)), ms)
+    if "embree" in numbers:
+        embree_bar(a2, numbers["embree"], len(ms))
     a2.set_yscale("log")
     a2.set_ylabel("pair tests / s")
     a2.set_title(f"throughput, {n} pairs, {numbers[np.dtype(dtypes[0]).name]['device']}")
@@ -112,5 +124,42 @@ def main(quick: bool = False) -> dict:
     return numbers
 
 
+# ---- the Embree peer (docs/embree.md), kept apart from the ratio table above -------------
+
+def embree_section(n, repeats, quick, wanted):
+    """Embree 4 vs phantom on `n` float32 rays at one bent, tapered curve, when the peer runs
+    here (None otherwise). **Returns:** `(numbers, markdown lines)`."""
+    if wanted is False:
+        return None
+    import _embree
+
+    if not _embree.available():
+        print(f"  (Embree peer skipped: {_embree.why_unavailable()})", flush=True)
+        return None
+    r = _embree.bench_single_curve(n, repeats, threads=2, methods=("phantom",))
+    _embree.print_single_curve(r)
+    load = f"load {r['load'][0][0]:.2f} -> {r['load'][1][0]:.2f}"
+    lines = [f"### Embree 4 peer: {n} float32 rays at one bent, tapered curve, "
+             f"{r['threads']} threads, median of {repeats}, {load}\n\n",
+             "| intersector | rays/s | / Embree |\n|---|---|---|\n"]
+    for packet, v in r["embree"].items():
+        lines.append(f"| Embree rtcIntersect{packet} | {v:.3g} | {v / r['embree_best']:.2f} |\n")
+    for m, v in r["jax"].items():
+        lines.append(f"| {m} | {v:.3g} | {r['ratio'][m]:.2f} |\n")
+    lines.append("\n")
+    return dict(rays=n, rays_per_s=r["embree_best"], packet=r["embree_best_packet"],
+                phantom_rays_per_s=r["jax"]["phantom"], ratio=r["ratio"]["phantom"],
+                load=r["load"]), lines
+
+
+def embree_bar(ax, e, x):
+    """Embree's rays/s (one curve) as one more bar in the throughput panel."""
+    ax.bar([x], [e["rays_per_s"]], 0.4, color="0.3", label="Embree 4 (1 curve, f32)")
+    ticks = list(ax.get_xticks()) + [x]
+    labels = [t.get_text() for t in ax.get_xticklabels()] + ["embree"]
+    ax.set_xticks(ticks, labels)
+    ax.legend(fontsize=7)
+
+
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv)
+    main(quick="--quick" in sys.argv, embree=False if "--no-embree" in sys.argv else None)
