@@ -9,10 +9,22 @@ The paper's CPU claims (Reshetov & Luebke 2018, talk): phantom about 1.25x faste
 Budan (CPA) intersector, fixed cylinders about 1.05x faster than phantom, CPA about 5x
 faster than adaptive linearization (the 2017 abstract: 5-50x).
 
+The peer (optional `bench` extra, `pip install -e ".[bench]"`; docs/embree.md): Embree 4
+round Bezier curves (the same swept-circle surface, front-facing hits) through
+`experiments/_embree.py`. Where it is installed (or with `--embree`) the script also times
+the issue's setting, `--curve-n` float32 rays (2^20) at one bent, tapered curve: Embree
+(rtcIntersect16 and rtcIntersect1, `--embree-threads` threads) against `pj.intersect(...,
+method)` warm, with the rays/s ratio; and puts Embree's rays/s on one curve beside the
+float32 pair table (Embree has no "one curve per ray" mode: a BVH over 10^6 separate pairs
+would time traversal, not the intersector). `--no-embree` skips it. The load average is
+printed before and after.
+
 Usage:
     python experiments/bench_methods.py                 # 10^6 pairs (exact: 10^5), 5 repeats
     python experiments/bench_methods.py --quick         # 2*10^4 pairs, 2 repeats
     python experiments/bench_methods.py --n 1000000 --exact-n 1000000
+    python experiments/bench_methods.py --methods phantom --dtypes float32 --embree  # the peer
+    python experiments/bench_methods.py --no-embree     # without the Embree peer
 """
 
 from __future__ import annotations
@@ -52,11 +64,14 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--methods", default=",".join(pj.available_methods()))
     p.add_argument("--dtypes", default="float32,float64")
+    add_embree_args(p)
     a = p.parse_args(argv)
+    peer = embree_peer(a.embree)
     n, exact_n, repeats = (20_000, 20_000, 2) if a.quick else (a.n, a.exact_n, a.repeats)
     dev = jax.devices()[0]
     print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}), jax {jax.__version__}, "
           f"{os.cpu_count()} cores; median of {repeats} after warm-up", flush=True)
+    print(f"load before {tuple(round(x, 2) for x in os.getloadavg())}", flush=True)
     results = {}
     for dname in a.dtypes.split(","):
         dtype = np.dtype(dname).type
@@ -71,13 +86,63 @@ def main(argv=None):
             print(f"| {name} | {rr.shape[0]} | {r['pairs_per_s']:.3g} | {r['median_s']:.3f} | "
                   f"{r['compile_s']:.1f} | {r['hit_rate']:.3f} | {r['iter_mean']:.1f} | {r['iter_max']} |",
                   flush=True)
+        if peer is not None and dname == "float32":
+            embree_table_row(peer, n, repeats, a.embree_threads)
         rate = {m: results[(dname, m)]["pairs_per_s"] for m in a.methods.split(",")}
         print(f"\nspeed ratios ({dname}), ours vs paper:")
         for key, paper in PAPER.items():
             x, y = (s.strip() for s in key.split("/"))
             if x in rate and y in rate:
                 print(f"  {key}: {rate[x] / rate[y]:.2f}x (paper {paper}x)")
+    if peer is not None:
+        curve_n = (1 << 14) if a.quick else a.curve_n
+        results["embree_single_curve"] = embree_single_curve(peer, curve_n, repeats, a.embree_threads)
+    print(f"\nload after {tuple(round(x, 2) for x in os.getloadavg())}", flush=True)
     return results
+
+
+# ---- the Embree peer (docs/embree.md); kept apart from the pair benchmark above ----------
+
+def add_embree_args(p):
+    """`--embree/--no-embree` (default: on when the bench extra is installed),
+    `--embree-threads`, `--curve-n`."""
+    p.add_argument("--embree", action=argparse.BooleanOptionalAction, default=None,
+                   help="time the Embree 4 peer (default: when embreex is installed)")
+    p.add_argument("--embree-threads", type=int, default=2)
+    p.add_argument("--curve-n", type=int, default=1 << 20,
+                   help="float32 rays at one bent, tapered curve (quick: 2^14)")
+
+
+def embree_peer(wanted):
+    """The `experiments/_embree.py` module when the peer is wanted and runs here, else None
+    (with --embree given, a missing peer is an error)."""
+    if wanted is False:
+        return None
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import _embree
+
+    if _embree.available():
+        return _embree
+    if wanted:
+        raise SystemExit(f"--embree: the peer is unavailable: {_embree.why_unavailable()}")
+    print(f"(Embree peer skipped: {_embree.why_unavailable()})", flush=True)
+    return None
+
+
+def embree_table_row(peer, n, repeats, threads):
+    """One row beside the float32 pair table: Embree on `n` rays at one bent, tapered curve
+    (its rays/s, not pairs of the family)."""
+    r = peer.bench_single_curve(n, repeats, threads, methods=(), packets=(16, 1))
+    print(f"| Embree 4 (one bent curve, rtcIntersect{r['embree_best_packet']}, {threads} threads) | {n} rays | "
+          f"{r['embree_best']:.3g} | {n / r['embree_best']:.3f} | - | {r['hit_rate']:.3f} | - | - |", flush=True)
+
+
+def embree_single_curve(peer, n, repeats, threads, methods=("phantom",)):
+    """The issue's setting: `n` float32 rays at one bent, tapered curve, `pj.intersect` of
+    `methods` (warm) against Embree on the same rays; prints the table and the ratio."""
+    r = peer.bench_single_curve(n, repeats, threads, methods=methods)
+    peer.print_single_curve(r)
+    return r
 
 
 if __name__ == "__main__":
