@@ -54,9 +54,8 @@ def draw(ax, p, r, title):
     steps = tr["pieces"][0]["steps"]
     # outline of the tube in the (z, x) plane
     t = np.linspace(0, 1, 400)
-    c = np.asarray(jax.vmap(lambda u: bz.cubic_eval(q, u))(jnp.asarray(t)))
-    cd = np.asarray(jax.vmap(lambda u: bz.cubic_deriv(q, u))(jnp.asarray(t)))
-    rad = np.asarray(jax.vmap(lambda u: bz.cubic_eval(rr, u))(jnp.asarray(t)))
+    q_np, rr_np = np.asarray(q, np.float64), np.asarray(rr, np.float64)
+    c, cd, rad = bz.curve_at(q_np, t), bz.curve_at(q_np, t, derivative=True), bz.radius_at(rr_np, t)
     zx, dzx = c[:, [2, 0]], cd[:, [2, 0]]
     nrm = np.stack([_perp(v) for v in dzx])
     for sgn in (1, -1):
@@ -71,10 +70,10 @@ def draw(ax, p, r, title):
     for k, (tk, dtk, real, kind, phase) in enumerate(steps[:3]):
         col = colors[k]
         tj = jnp.asarray(tk)
-        c0 = np.asarray(bz.cubic_eval(q, tj))[[2, 0]]
-        a = np.asarray(bz.cubic_deriv(q, tj))[[2, 0]]
-        r0 = float(bz.cubic_eval(rr, tj))
-        dr = float(bz.cubic_deriv(rr, tj))
+        c0 = bz.curve_at(q_np, tk)[[2, 0]]
+        a = bz.curve_at(q_np, tk, derivative=True)[[2, 0]]
+        r0 = float(bz.radius_at(rr_np, tk))
+        dr = float(bz.radius_at(rr_np, tk, derivative=True))
         h = dt_curves._step(q, rr, tj, tiny)
         u = np.linspace(-0.6, 0.6, 2)
         n = _perp(a)
