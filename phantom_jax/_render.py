@@ -1,0 +1,363 @@
+"""Rendering a curve scene: a pinhole camera, primary rays, ambient occlusion, shading.
+
+The paper's images (Reshetov and Luebke 2018, Sec. 6) are primary rays plus 4 ambient
+occlusion (AO) rays per pixel ("1 + 4"). `render` does exactly that with any method:
+
+1. one primary ray per pixel centre (`Camera.rays`), traced against the scene
+   (`pj.trace`, the closest front-facing hit over all curves);
+2. at every hit, `ao_samples` cosine-weighted directions about the outward normal; each AO
+   ray starts at the hit point moved off the surface by the documented spawn rule
+   (`pj.offset_origin`, with the radius of the curve that was hit), so a tube never
+   occludes itself by roundoff ("speckle"), and ends at `ao_distance`;
+3. shading (a "headlight" diffuse term times AO):
+
+   $$\\mathrm{rgb} = \\mathrm{albedo} \\cdot A \\cdot (k_a + (1 - k_a) \\max(0, -\\hat n \\cdot \\hat d)),
+     \\qquad A = 1 - \\frac{\\#\\,\\text{occluded AO rays}}{\\text{ao\\_samples}},$$
+
+   with `ambient` $k_a = 0.3$, `albedo` = (0.80, 0.62, 0.42) (a light brown), and the
+   `background` colour (white) where the primary ray misses. Values lie in [0, 1].
+
+Choices where the issue is silent
+---------------------------------
+- `ao_distance=None` uses 0.1 x the diagonal of the scene's bounding box (the control
+  points' box grown by the largest radius): occlusion by the neighbouring strands, not by
+  the far side of a model; scale-free.
+- Randomness: the AO directions of pixel $i$ come from `jax.random.fold_in(key(seed), i)`,
+  so an image does not depend on the chunk size and is the same run to run.
+- Chunks: `chunk_size` pixels at a time (default 16384; with 4 AO rays a chunk traces
+  81920 rays), one jitted call per chunk, so a 1024 x 1024 render needs the memory of one
+  chunk, not of the image. A bar (`progress=True`, or a callable) reports chunks; by default
+  it turns on by itself for images of more than 2^18 pixels.
+- The camera: vertical field of view `fov_degrees`, square pixels, rays through pixel
+  centres, row 0 at the top of the image; directions are unit length, so `s` is a distance.
+
+Differentiable: `render` and `render_layers` are plain JAX (the host loop over chunks calls
+jitted functions), so `jax.grad` of an image loss with respect to the scene's control
+points and radii works for "phantom" and "exact" (implicit gradients at each hit; AO
+visibility is piecewise constant and contributes no gradient). `render_layers(...).depth`
+is the depth image for a depth loss (misses `+inf`: use `jnp.where(hit, depth, 0)`).
+
+How: the closest-hit search runs on `stop_gradient` of the scene (a BVH traversal is a
+while loop, which reverse mode cannot transpose); each pixel's winning curve is then
+intersected once more by `pj.intersect` (same kernel, same answer), which carries the
+implicit derivative. A Scene's BVH is built on the host, so differentiate with respect to
+the curves of a fixed scene (the boxes stay those of the build; fine for small steps):
+
+```python
+def loss(points, radii):
+    s = eqx.tree_at(lambda s: s.curves, scene, pj.Curves(points, radii))
+    L = pj.render_depth(s, camera, "phantom")
+    return jnp.sum(jnp.where(L.hit, L.depth, 0))
+```
+
+A scene is a `pj.Scene` (BVH, `pj.trace`) or, for tiny scenes, a `pj.Curves` of shape
+`(M,)`, traced by brute force over all curves (same meaning of a hit).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._api import intersect, intersect_pairwise
+from ._base import resolve_method
+from ._progress import reporter
+from ._scene import trace
+from ._spawn import offset_origin
+from ._types import Curves, Rays
+from . import _bezier as bz
+
+
+class Camera(eqx.Module):
+    """A pinhole camera.
+
+    **Arguments:**
+
+    - `eye`, `target`, `up`: `(3,)` position, a point it looks at, and the up direction.
+    - `fov_degrees`: vertical field of view.
+    - `width`, `height`: image size in pixels (static ints).
+    """
+
+    eye: jax.Array
+    target: jax.Array
+    up: jax.Array
+    fov_degrees: float = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+
+    def __init__(self, eye, target, up=(0.0, 1.0, 0.0), fov_degrees=40.0, width=256, height=256):
+        self.eye = np.asarray(eye, np.float64)
+        self.target = np.asarray(target, np.float64)
+        self.up = np.asarray(up, np.float64)
+        for name, v in (("eye", self.eye), ("target", self.target), ("up", self.up)):
+            if v.shape != (3,):
+                raise ValueError(f"{name} must have shape (3,), got {v.shape}")
+        if not 0 < float(fov_degrees) < 180:
+            raise ValueError(f"fov_degrees must be in (0, 180), got {fov_degrees}")
+        if int(width) < 1 or int(height) < 1:
+            raise ValueError(f"width and height must be >= 1, got {width} x {height}")
+        f = self.target - self.eye
+        if not np.linalg.norm(f) > 0 or not np.linalg.norm(np.cross(f, self.up)) > 0:
+            raise ValueError("eye, target and up must span a frame (target != eye, up not "
+                             "along the view direction)")
+        self.fov_degrees = float(fov_degrees)
+        self.width = int(width)
+        self.height = int(height)
+
+    def basis(self):
+        """`(forward, right, up)` unit vectors (numpy float64)."""
+        f = self.target - self.eye
+        f = f / np.linalg.norm(f)
+        r = np.cross(f, self.up)
+        r = r / np.linalg.norm(r)
+        return f, r, np.cross(r, f)
+
+    def directions(self):
+        """`(height, width, 3)` unit directions through the pixel centres (numpy float64)."""
+        f, r, u = self.basis()
+        h = math.tan(math.radians(self.fov_degrees) / 2)
+        a = self.width / self.height
+        x = (2 * (np.arange(self.width) + 0.5) / self.width - 1) * h * a
+        y = (1 - 2 * (np.arange(self.height) + 0.5) / self.height) * h
+        d = f + x[None, :, None] * r + y[:, None, None] * u
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def rays(self, dtype=None, flat: bool = False) -> Rays:
+        """Primary rays, `pj.Rays` of shape `(height, width)` (or `(height * width,)` with
+        `flat=True`), in `dtype` (default JAX's default float)."""
+        dtype = jnp.asarray(1.0).dtype if dtype is None else dtype
+        d = self.directions()
+        o = np.broadcast_to(self.eye, d.shape)
+        if flat:
+            d, o = d.reshape(-1, 3), o.reshape(-1, 3)
+        return Rays(jnp.asarray(o, dtype), jnp.asarray(d, dtype))
+
+
+class Layers(eqx.Module):
+    """What `render_layers` returns, each `(height, width, ...)`: `image` (3), `ao` (AO
+    factor, 1 on misses), `depth` (distance along the unit primary ray, `+inf` on a miss),
+    `hit` (bool), `normal` (3, zeros on a miss), `curve` (int32, -1 on a miss), `t`
+    (curve parameter), `iterations` (the primary ray's root-finding iterations, summed over
+    the pairs it was tested against)."""
+
+    image: jax.Array
+    ao: jax.Array
+    depth: jax.Array
+    hit: jax.Array
+    normal: jax.Array
+    curve: jax.Array
+    t: jax.Array
+    iterations: jax.Array
+
+
+# --- tracing -------------------------------------------------------------------------------
+
+
+def _scene_curves(scene) -> Curves:
+    return scene if isinstance(scene, Curves) else scene.curves
+
+
+def _brute_trace(curves: Curves, rays: Rays, method):
+    """Closest hit of rays `(N,)` over all curves `(M,)` (no BVH): `(hit, s, t, normal,
+    curve, iterations)`."""
+    h = intersect_pairwise(rays, curves, method)
+    k = jnp.argmin(h.s, axis=1)
+    g = lambda x: jnp.take_along_axis(x, k.reshape((-1,) + (1,) * (x.ndim - 1)), 1)[:, 0]
+    hit = g(h.hit)
+    return hit, g(h.s), g(h.t), g(h.normal), jnp.where(hit, k, -1).astype(jnp.int32), \
+        jnp.sum(h.iterations, axis=1)
+
+
+def _trace(scene, rays: Rays, method):
+    if isinstance(scene, Curves):
+        return _brute_trace(scene, rays, method)
+    h = trace(scene, rays, method)
+    return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
+
+
+def _bbox_diagonal(curves: Curves):
+    """Diagonal of the control points' box grown by the largest radius (no gradient)."""
+    p = jax.lax.stop_gradient(curves.points).reshape(-1, 3)
+    r = jnp.max(jax.lax.stop_gradient(curves.radii))
+    return jnp.linalg.norm(p.max(0) - p.min(0)) + 2 * r
+
+
+def _onb(n):
+    """Duff et al. (JCGT 2017) branch-free orthonormal basis around unit `n` (..., 3)."""
+    x, y, z = n[..., 0], n[..., 1], n[..., 2]
+    sign = jnp.where(z >= 0, 1.0, -1.0).astype(n.dtype)
+    a = -1 / (sign + z)
+    b = x * y * a
+    t = jnp.stack([1 + sign * x * x * a, sign * b, -sign * x], -1)
+    bt = jnp.stack([b, sign + y * y * a, -y], -1)
+    return t, bt
+
+
+def cosine_directions(normal, u):
+    """Cosine-weighted unit directions about `normal` `(..., 3)` from uniform `u` `(..., S, 2)`:
+    `(..., S, 3)` (Malley's method: a uniform disk point lifted to the hemisphere)."""
+    t, b = _onb(normal)
+    r = jnp.sqrt(u[..., 0])
+    phi = 2 * jnp.pi * u[..., 1]
+    z = jnp.sqrt(jnp.maximum(0, 1 - u[..., 0]))
+    return (r * jnp.cos(phi))[..., None] * t[..., None, :] + (r * jnp.sin(phi))[..., None] * \
+        b[..., None, :] + z[..., None] * normal[..., None, :]
+
+
+@eqx.filter_jit
+def _primary(scene, method, o, d):
+    """The closest hit of the primary rays (no derivative: the scene is stop_gradient-ed)."""
+    return _trace(scene, Rays(o, d), method)
+
+
+@eqx.filter_jit
+def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance):
+    """The AO factor per pixel: `1 - (occluded AO rays) / ao_samples` (1 on a miss)."""
+    dtype = o.dtype
+    curves = _scene_curves(scene)
+    safe = jnp.maximum(curve, 0)
+    radius = bz.cubic_eval(jnp.moveaxis(curves.radii[safe], -1, 0), t)
+    u = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i), (ao_samples, 2),
+                                               dtype))(pix)
+    p = o + jnp.where(hit, s, 0)[:, None] * d
+    dirs = cosine_directions(n, u)  # (C, S, 3)
+    org = offset_origin(p[:, None, :], n[:, None, :], dirs, radius[:, None])
+    tmax = jnp.where(hit, ao_distance, 0)
+    c = o.shape[0]
+    ao_rays = Rays(org.reshape(c * ao_samples, 3), dirs.reshape(c * ao_samples, 3), 0.0,
+                   jnp.repeat(tmax, ao_samples))
+    occ = _trace(scene, ao_rays, method)[0].reshape(c, ao_samples)
+    return jnp.where(hit, 1 - jnp.mean(occ.astype(dtype), axis=1), 1).astype(dtype)
+
+
+@jax.jit
+def _shade(d, hit, s, n, ao, albedo, ambient, background):
+    lam = jnp.maximum(0, -jnp.sum(n * d, axis=-1))
+    shade = ao * (ambient + (1 - ambient) * lam)
+    rgb = jnp.where(hit[:, None], albedo[None, :] * shade[:, None], background[None, :])
+    return rgb, jnp.where(hit, s, jnp.inf)
+
+
+def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambient, background,
+           differentiable):
+    # The closest-hit search (BVH traversal, while loops) carries no derivative; the winning
+    # pair is then intersected once more with the differentiable kernel (`pj.intersect`,
+    # implicit gradients), which gives the same hit and attaches d(hit)/d(curve). Three
+    # separate jitted stages, so a gradient recompiles only the re-intersection.
+    fixed = jax.lax.stop_gradient(scene)
+    hit, s, t, n, curve, iters = _primary(fixed, method, o, d)
+    if differentiable:
+        curves = _scene_curves(scene)
+        again = intersect(Rays(o, d), curves[jnp.maximum(curve, 0)], method)
+        ok = hit & again.hit
+        s = jnp.where(ok, again.s, s)
+        t = jnp.where(ok, again.t, t)
+        n = jnp.where(ok[:, None], again.normal, n)
+    if ao_samples > 0:
+        sg = jax.lax.stop_gradient  # AO visibility is piecewise constant: no gradient
+        ao = _occlusion(fixed, method, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
+                        ao_samples, ao_distance)
+    else:
+        ao = jnp.ones(hit.shape, o.dtype)
+    rgb, depth = _shade(d, hit, s, n, ao, albedo, ambient, background)
+    return rgb, ao, depth, hit, n, curve, t, iters
+
+
+def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, seed: int = 0,
+                  ao_distance=None, background=(1.0, 1.0, 1.0), albedo=(0.80, 0.62, 0.42),
+                  ambient: float = 0.3, chunk_size: int = 16384, progress=None,
+                  differentiable: bool = True, **options) -> Layers:
+    """Render and return every buffer (`Layers`): image, AO, depth, hit mask, normals, ...
+
+    **Arguments:** as `render`, plus `albedo`, `ambient` (see the module docstring),
+    `chunk_size` (pixels per jitted call) and `differentiable` (default True: re-intersect
+    each pixel's winning curve with the differentiable kernel, one extra pair test per pixel;
+    `False` skips it where no gradient is wanted, e.g. in benchmarks).
+
+    **Returns:** `Layers`, each field `(camera.height, camera.width, ...)`.
+    """
+    m = resolve_method(method, options)
+    curves = _scene_curves(scene)
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a pj.Camera, got {type(camera).__name__}")
+    ao_samples = int(ao_samples)
+    if ao_samples < 0:
+        raise ValueError(f"ao_samples must be >= 0, got {ao_samples}")
+    if int(chunk_size) < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    dtype = curves.dtype
+    if ao_distance is None:
+        ao_distance = 0.1 * _bbox_diagonal(curves) if ao_samples else 0.0
+    rays = camera.rays(dtype, flat=True)
+    n = rays.shape[0]
+    chunk = min(int(chunk_size), n)
+    k = -(-n // chunk)
+    pad = k * chunk - n
+    pix = jnp.arange(n + pad, dtype=jnp.uint32) % n
+    o = rays.origins[pix]
+    d = rays.directions[pix]
+    key = jax.random.key(seed)
+    col = lambda c: jnp.asarray(np.broadcast_to(np.asarray(c, np.float64), (3,)), dtype)
+    args = (ao_samples, jnp.asarray(ao_distance, dtype), col(albedo), jnp.asarray(ambient, dtype),
+            col(background), bool(differentiable))
+    if progress is None and n > 2**18:
+        progress = True
+    outs = []
+    with reporter(progress, total=n, desc="pj.render") as report:
+        for i in range(k):
+            sl = slice(i * chunk, (i + 1) * chunk)
+            outs.append(_chunk(scene, m, o[sl], d[sl], pix[sl], key, *args))
+            if progress:
+                jax.block_until_ready(outs[-1][0])
+            report(min((i + 1) * chunk, n))
+    cat = [jnp.concatenate(x, axis=0)[:n] if len(outs) > 1 else x[0][:n] for x in zip(*outs)]
+    hw = (camera.height, camera.width)
+    rgb, ao, depth, hit, nrm, curve, t, iters = (x.reshape(hw + x.shape[1:]) for x in cat)
+    return Layers(image=jnp.clip(rgb, 0, 1), ao=ao, depth=depth, hit=hit, normal=nrm,
+                  curve=curve, t=t, iterations=iters)
+
+
+def render(scene, camera: Camera, method="phantom", ao_samples: int = 4, seed: int = 0,
+           ao_distance=None, background=(1.0, 1.0, 1.0), progress=None, **options):
+    """Render `scene` as seen by `camera`: primary rays plus `ao_samples` AO rays per hit.
+
+    **Arguments:**
+
+    - `scene`: a `pj.Scene` (or a small `pj.Curves` of shape `(M,)`, traced by brute force).
+    - `camera`: a `pj.Camera`.
+    - `method`: a method name or object, as in `pj.intersect`; `**options` are its fields
+      (and `albedo`, `ambient`, `chunk_size` of `render_layers`).
+    - `ao_samples`: AO rays per hit pixel (the paper's 4); 0 turns AO off.
+    - `seed`: the AO directions' seed (`jax.random`); the same seed gives the same image.
+    - `ao_distance`: the AO rays' tmax; default 0.1 x the scene's bounding-box diagonal.
+    - `background`: RGB of pixels whose primary ray misses.
+    - `progress`: `None` (on for images above 2^18 pixels), `True`/`False`, or a callable
+      `progress(done, total)` (pixels).
+
+    **Returns:** `(height, width, 3)` float image in [0, 1] (see the module docstring for
+    the shading formula).
+    """
+    extra = {k: options.pop(k) for k in ("albedo", "ambient", "chunk_size", "differentiable")
+             if k in options}
+    return render_layers(scene, camera, method, ao_samples, seed, ao_distance, background,
+                         progress=progress, **extra, **options).image
+
+
+def render_depth(scene, camera: Camera, method="phantom", **options) -> Layers:
+    """Primary rays only (no AO): `Layers` with `depth`, `hit`, `normal`, `curve`, `t` for
+    a depth-image loss, e.g. `jnp.sum(jnp.where(L.hit, L.depth, 0))`."""
+    return render_layers(scene, camera, method, ao_samples=0, **options)
+
+
+def save_png(path, image) -> None:
+    """Write a `(H, W, 3)` (or `(H, W)`) float image in [0, 1] to `path` as PNG (matplotlib)."""
+    import matplotlib.image as mpimg
+
+    a = np.clip(np.asarray(image, np.float64), 0, 1)
+    if a.ndim not in (2, 3):
+        raise ValueError(f"image must have shape (H, W) or (H, W, 3); got {a.shape}")
+    mpimg.imsave(str(path), a, cmap="gray" if a.ndim == 2 else None, vmin=0, vmax=1)
