@@ -7,6 +7,7 @@ the baselines the paper compares against, on the same inputs, vectorised and dif
 from ._types import RESULTS, Curves, Hit, Rays
 from ._base import AbstractMethod, available_methods
 from ._phantom import Phantom
+from ._certified import CertifiedPhantom
 from ._exact import Exact
 from ._cpa import CPA
 from ._linearized import Linearized
@@ -15,11 +16,18 @@ from ._api import intersect, intersect_pairwise
 from ._compare import Comparison, MethodStats, compare
 from ._spawn import offset_origin, spawn_rays
 from ._scene import Scene, trace
+from ._render import Camera, Layers, render, render_depth, render_layers, save_png
 from . import families
 from . import io
 from . import models
 
 __all__ = [
+    "Camera",
+    "Layers",
+    "render",
+    "render_depth",
+    "render_layers",
+    "save_png",
     "RESULTS",
     "Curves",
     "Hit",
@@ -27,6 +35,7 @@ __all__ = [
     "AbstractMethod",
     "available_methods",
     "Phantom",
+    "CertifiedPhantom",
     "Exact",
     "CPA",
     "Linearized",
