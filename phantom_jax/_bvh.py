@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 EMPTY = np.iinfo(np.int32).max
+_PUSH = "scatter"  # how children are pushed: "scatter" or "select" (measured in docs/scenes.md)
 
 
 # --- build (numpy) ---------------------------------------------------------------------------
@@ -211,7 +212,8 @@ def _slab(lo, hi, o, inv, t0, t1, eps):
 
 
 def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
-                 kernel_batch: int | None = None, shrink_tmax: bool = False) -> ClosestHits:
+                 kernel_batch: int | None = None, shrink_tmax: bool = False,
+                 push: str = _PUSH) -> ClosestHits:
     """Closest hit per ray over the primitives of `bvh` (one chunk of rays, inside jit).
 
     **Arguments:**
@@ -287,13 +289,22 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
         )
         pos = sp[:, None] + jnp.sum(farther & inner[:, None, :], axis=-1)
         lpos = cnt[:, None] + jnp.cumsum(leaf, axis=1) - 1
-        for k in range(W):
-            put = inner[:, k, None] & (slot[None, :] == pos[:, k, None])
-            stack = jnp.where(put, child[:, k, None], stack)
-            stack_t = jnp.where(put, tn[:, k, None], stack_t)
-            putl = leaf[:, k, None] & (kslot[None, :] == lpos[:, k, None])
-            buf = jnp.where(putl, -(child[:, k, None] + 1), buf)
-            buf_t = jnp.where(putl, tn[:, k, None], buf_t)
+        if push == "scatter":
+            r2 = jnp.broadcast_to(rows[:, None], (n, W))
+            pos = jnp.where(inner, pos, S)
+            stack = stack.at[r2, pos].set(child, mode="drop")
+            stack_t = stack_t.at[r2, pos].set(tn, mode="drop")
+            lpos = jnp.where(leaf, lpos, K)
+            buf = buf.at[r2, lpos].set(-(child + 1), mode="drop")
+            buf_t = buf_t.at[r2, lpos].set(tn, mode="drop")
+        else:
+            for k in range(W):
+                put = inner[:, k, None] & (slot[None, :] == pos[:, k, None])
+                stack = jnp.where(put, child[:, k, None], stack)
+                stack_t = jnp.where(put, tn[:, k, None], stack_t)
+                putl = leaf[:, k, None] & (kslot[None, :] == lpos[:, k, None])
+                buf = jnp.where(putl, -(child[:, k, None] + 1), buf)
+                buf_t = jnp.where(putl, tn[:, k, None], buf_t)
         sp = sp + jnp.sum(inner, axis=1).astype(jnp.int32)
         cnt = cnt + jnp.sum(leaf, axis=1).astype(jnp.int32)
         return stack, stack_t, sp, buf, buf_t, cnt, best_s, visits

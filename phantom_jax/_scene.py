@@ -141,7 +141,7 @@ def _ray_code(o, d, tmin, tmax):
     return jax.vmap(lambda *a: geo.check_pair(*a, pts, rad))(o, d, tmin, tmax)
 
 
-def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax):
+def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax, push):
     """Closest hits of flat rays (N, 3): one chunk, one device."""
     points = scene.curves.points
     radii = scene.curves.radii
@@ -154,7 +154,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
 
     r = closest_hits(
         scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,
-        shrink_tmax=shrink_tmax,
+        shrink_tmax=shrink_tmax, push=push,
     )
     h = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), r.payload)
     hit = r.hit
@@ -181,7 +181,7 @@ DEFAULT_CHUNK = 4096
 
 
 @eqx.filter_jit
-def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, ndev):
+def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, push, ndev):
     n = o.shape[0]
     per = chunk * ndev
     k = -(-n // per)
@@ -199,7 +199,7 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
         nl = o.shape[0]
         kl = nl // chunk
         sp = lambda a: a.reshape((kl, chunk) + a.shape[1:])
-        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax)
+        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax, push)
         out = jax.lax.map(f, tuple(sp(a) for a in (o, d, tmin, tmax)))
         return jax.tree_util.tree_map(lambda x: x.reshape((nl,) + x.shape[2:]), out)
 
@@ -216,7 +216,8 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
 
 def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None = None,
           buffer: int = 16, kernel_batch: int | None = None, shrink_tmax: bool = False,
-          devices: int | None = None, return_stats: bool = False, **options):
+          devices: int | None = None, return_stats: bool = False, push: str = "scatter",
+          **options):
     """The closest hit of each ray over all curves of `scene`.
 
     **Arguments:**
@@ -259,7 +260,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
         args = (flat(rays.origins, (3,)), flat(rays.directions, (3,)), flat(rays.tmin, ()),
                 flat(rays.tmax, ()))
     out, (tests, visits) = _trace_all(
-        m, scene, *args, chunk, buffer, kernel_batch, shrink_tmax, 1 if n == 0 else ndev
+        m, scene, *args, chunk, buffer, kernel_batch, shrink_tmax, push, 1 if n == 0 else ndev
     )
     back = lambda x: x[:n].reshape(shape + x.shape[1:])
     out = jax.tree_util.tree_map(back, out)

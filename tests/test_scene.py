@@ -1,0 +1,208 @@
+"""pj.Scene / pj.trace: the closest hit over a scene equals the brute-force minimum over
+`pj.intersect_pairwise` for every method, the BVH bounds what it should, and a run split
+over two (host) devices equals the one-device run.
+
+Lean by design: one scene (300 curves, a few bad ones), one batch of 256 rays (from outside
+aimed at the scene, from inside its bounds, some with finite tmax, a few bad rays), one
+compiled shape per (method, dtype).
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import phantom_jax as pj
+from phantom_jax._bvh import EMPTY, Bvh
+from phantom_jax._scene import segment_bounds
+
+M, N = 300, 256
+
+
+def _scene_arrays(seed=0):
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(-1, 1, (M, 1, 3))
+    pts = base + np.cumsum(rng.normal(0, 0.15, (M, 4, 3)), axis=1)
+    rad = rng.uniform(0.01, 0.06, (M, 1)) * np.ones((1, 4))
+    rad[::7, 3] *= 0.3  # varying radius on some
+    pts[5] = np.nan  # bad curves: never hit, never NaN out
+    rad[9] = 0.0
+    o = rng.uniform(-1.2, 1.2, (N, 3))  # half start inside the scene's bounds
+    o[: N // 2] = 4 * o[: N // 2] / np.linalg.norm(o[: N // 2], axis=1, keepdims=True)
+    d = rng.uniform(-0.6, 0.6, (N, 3)) - o
+    d[N // 2 :] = rng.normal(size=(N // 2, 3))
+    tmax = np.where(rng.uniform(size=N) < 0.3, rng.uniform(0.3, 2.0, N), np.inf)
+    tmin = np.where(rng.uniform(size=N) < 0.1, 0.2, 0.0)
+    o[7] = np.nan  # bad rays
+    d[11] = 0.0
+    tmin[13], tmax[13] = 2.0, 1.0
+    return pts, rad, o, d, tmin, tmax
+
+
+_ARR = _scene_arrays()
+_SCENES = {}
+
+
+def _case(dtype):
+    if dtype not in _SCENES:
+        pts, rad, o, d, tmin, tmax = (a.astype(dtype) for a in _ARR)
+        curves = pj.Curves(pts, rad)
+        _SCENES[dtype] = (curves, pj.Scene(curves), pj.Rays(o, d, tmin, tmax))
+    return _SCENES[dtype]
+
+
+def _brute(rays, curves, method):
+    b = pj.intersect_pairwise(rays, curves, method)
+    s = jnp.where(b.hit, b.s, jnp.inf)
+    c = jnp.argmin(s, axis=1)  # first (lowest) index among equal minima
+    take = lambda x: jnp.take_along_axis(x, c.reshape((-1, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
+    return jax.tree_util.tree_map(take, b), jnp.any(b.hit, axis=1), c
+
+
+CASES = [(m, np.float64) for m in pj.available_methods()] + [
+    ("phantom", np.float32),
+    ("exact", np.float32),
+]
+
+
+@pytest.mark.parametrize("method,dtype", CASES, ids=[f"{m}-{np.dtype(d).name}" for m, d in CASES])
+def test_trace_equals_brute_force(method, dtype):
+    curves, scene, rays = _case(dtype)
+    h = pj.trace(scene, rays, method)
+    ref, any_hit, c = _brute(rays, curves, method)
+    assert h.hit.shape == (N,) and h.curve.dtype == jnp.int32
+    np.testing.assert_array_equal(h.hit, any_hit)
+    assert 40 < int(h.hit.sum()) < N - 40  # the case exercises both hits and misses
+    hit = np.asarray(h.hit)
+    # The kernel is the same, but XLA may round a lane differently in another batch
+    # position (vector body vs remainder, fused multiply-adds), and a method's root
+    # amplifies that by its conditioning: measured up to ~300 ulp in s ("cylinders").
+    eps = np.finfo(dtype).eps
+    tol = dict(rtol=1024 * eps, atol=1024 * eps)
+    same = np.asarray(h.curve)[hit] == np.asarray(c)[hit]
+    assert same.mean() > 0.97
+    if not same.all():  # only a near-tie may pick the other curve
+        s_all = np.asarray(jnp.where(*(lambda b: (b.hit, b.s))(pj.intersect_pairwise(rays, curves, method)), jnp.inf))
+        ix = np.nonzero(hit)[0][~same]
+        np.testing.assert_allclose(s_all[ix, np.asarray(h.curve)[ix]], s_all[ix].min(1), **tol)
+    np.testing.assert_array_equal(np.asarray(h.curve)[~hit], -1)
+    np.testing.assert_allclose(np.asarray(h.s)[hit][same], np.asarray(ref.s)[hit][same], **tol)
+    # t, point and normal amplify those ulps by the root's conditioning (measured up to
+    # ~1e4 for "cpa" normals): compared to sqrt(eps)
+    for f in ("t", "point", "normal"):
+        np.testing.assert_allclose(np.asarray(getattr(h, f))[hit][same], np.asarray(getattr(ref, f))[hit][same], err_msg=f, rtol=np.sqrt(eps), atol=np.sqrt(eps))
+    for f in ("result", "endpoint", "piece"):
+        np.testing.assert_array_equal(np.asarray(getattr(h, f))[hit][same], np.asarray(getattr(ref, f))[hit][same], err_msg=f)
+    for f in ("s", "t", "point", "normal"):
+        assert not np.any(np.isnan(np.asarray(getattr(h, f)))), f
+    assert np.all(np.isinf(np.asarray(h.s)[~hit]))
+    # bad rays: a miss with the ray's result code
+    assert not h.hit[7] and int(h.result[7]) == pj.RESULTS.nonfinite_input
+    assert not h.hit[11] and int(h.result[11]) == pj.RESULTS.zero_direction
+    assert not h.hit[13] and int(h.result[13]) == pj.RESULTS.invalid_interval
+    # bad curves are never the answer
+    assert not np.any(np.isin(np.asarray(h.curve), [5, 9]))
+
+
+def test_trace_under_jit_and_batch_shape():
+    curves, scene, rays = _case(np.float64)
+    eager = pj.trace(scene, rays, "phantom")
+    f = jax.jit(lambda sc, r: pj.trace(sc, r, "phantom"))
+    jitted = f(scene, rays)
+    for a, b in zip(jax.tree_util.tree_leaves(eager), jax.tree_util.tree_leaves(jitted)):
+        np.testing.assert_array_equal(a, b)
+    r2 = pj.Rays(rays.origins.reshape(16, 16, 3), rays.directions.reshape(16, 16, 3),
+                 rays.tmin.reshape(16, 16), rays.tmax.reshape(16, 16))
+    h2 = pj.trace(scene, r2, "phantom")  # same flat shape: no new compile of the traversal
+    assert h2.curve.shape == (16, 16)
+    np.testing.assert_array_equal(h2.curve.reshape(-1), eager.curve)
+    with pytest.raises(ValueError, match="dtype"):
+        pj.trace(scene, pj.Rays(rays.origins.astype(jnp.float32), rays.directions.astype(jnp.float32)))
+
+
+def test_split_bounds_same_answer():
+    curves, scene, rays = _case(np.float64)
+    h1, st1 = pj.trace(scene, rays, "cylinders", return_stats=True)
+    h4, st4 = pj.trace(pj.Scene(curves, split=4), rays, "cylinders", return_stats=True)
+    np.testing.assert_array_equal(h1.curve, h4.curve)
+    np.testing.assert_array_equal(h1.s, h4.s)
+    assert int(jnp.sum(st1["pair_tests"])) > 0
+
+
+def test_bvh_invariants():
+    pts, rad, *_ = _ARR
+    for split in (1, 3):
+        lo, hi, seg = segment_bounds(pts, rad, split)
+        bvh = Bvh.build(lo, hi, seg, width=4, leaf_size=4, dtype=np.float32)
+        nlo, nhi = np.asarray(bvh.node_lo, np.float64), np.asarray(bvh.node_hi, np.float64)
+        child, leaf = np.asarray(bvh.node_child), np.asarray(bvh.leaf_prim)
+        # every finite box is referenced exactly once, in a leaf whose box contains it
+        finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        leaf_box = {}
+        for nd in range(len(child)):
+            for j in range(bvh.width):
+                c = child[nd, j]
+                if c == EMPTY:
+                    continue
+                if c < 0:
+                    leaf_box[-(c + 1)] = (nlo[nd, j], nhi[nd, j])
+                else:  # a parent's slot box contains the child's boxes
+                    assert np.all(nlo[nd, j] <= nlo[c][child[c] != EMPTY])
+                    assert np.all(nhi[nd, j] >= nhi[c][child[c] != EMPTY])
+        assert sorted(leaf_box) == list(range(len(leaf)))
+        refs = leaf[leaf >= 0]
+        counts = np.bincount(refs, minlength=len(pts))
+        assert np.all(counts[finite.reshape(len(pts), split).all(1)] == split)
+        assert counts[5] == 0  # the NaN curve is left out
+        # each box of each segment piece lies in some leaf of that segment
+        for li, (blo, bhi) in leaf_box.items():
+            members = leaf[li][leaf[li] >= 0]
+            for m in members:
+                boxes = np.nonzero(seg == m)[0]
+                inside = np.all(lo[boxes] >= blo, 1) & np.all(hi[boxes] <= bhi, 1)
+                assert inside.any()
+    with pytest.raises(ValueError):
+        Bvh.build(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+_SHARDED = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np, phantom_jax as pj
+    sys.path.insert(0, sys.argv[1])
+    from test_scene import _case
+    assert len(jax.devices()) == 2
+    curves, scene, rays = _case(np.float64)
+    rays = rays[:64]
+    one = pj.trace(scene, rays, "phantom", devices=1)
+    two = pj.trace(scene, rays, "phantom", devices=2)
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(two)):
+        np.testing.assert_array_equal(a, b)
+    sh = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(jax.devices()), ("r",)),
+                                    jax.sharding.PartitionSpec("r"))
+    rs = jax.device_put(rays, sh)
+    three = pj.trace(scene, rs, "phantom")
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(three)):
+        np.testing.assert_array_equal(a, b)
+    print("OK", int(one.hit.sum()))
+    """
+)
+
+
+def test_sharded_equals_one_device():
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    r = subprocess.run(
+        [sys.executable, "-c", _SHARDED, os.path.dirname(__file__)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.startswith("OK")
