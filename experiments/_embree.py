@@ -205,12 +205,16 @@ class EmbreeCurves:
         self.version = lib.pj_device_property(h, 0)  # RTC_DEVICE_PROPERTY_VERSION, e.g. 40400
 
     def close(self):
+        """Release the Embree scene and device (also done when the object is collected)."""
         if getattr(self, "_h", None):
             self._lib.pj_scene_free(self._h)
             self._h = None
 
     def __del__(self):
-        self.close()
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: ctypes may already be torn down
+            pass
 
     def intersect(self, origins, directions, tmin=None, tmax=None, threads: int = 2, *,
                   target=None, packet: int = 16) -> dict:
@@ -334,7 +338,8 @@ def agreement(emb: dict, ref: dict, o, d, points, radii) -> dict:
     **Returns:** dict with `n`; `agree` (hit-flag agreement rate), `false_hits`,
     `false_misses` (rates over all rays); `ds_p50`, `ds_p99`, `ds_max` (|s_embree - s_ref|
     |d| / r(t_ref) over the rays both hit); `far` (rate, over all rays, of both-hit rays with
-    |ds| / r > 0.1: a different crossing); over the rays both hit at the same crossing:
+    |ds| / r > 0.1 or |dt| > 0.02: a different crossing); over the rays both hit at the same
+    crossing:
     `cos_cone_min` (smallest cosine between Embree's Ng and the cone normal at the reference
     hit), `cos_exact_min` / `cos_exact_p1` (the same against the reference's normal).
     """
@@ -347,7 +352,8 @@ def agreement(emb: dict, ref: dict, o, d, points, radii) -> dict:
     rad = np.asarray(radii, np.float64)[both]
     ds = np.abs(emb["s"][both].astype(np.float64) - np.asarray(ref["s"], np.float64)[both])
     ds = ds * dn / _radius_at(rad, tr)
-    same = ds <= 0.1  # the same crossing (a different one is counted in `far`)
+    dt = np.abs(emb["t"][both].astype(np.float64) - tr)
+    same = (ds <= 0.1) & (dt <= 0.02)  # the same crossing (a different one is counted in `far`)
     ng = emb["ng"][both][same]
     x = (np.asarray(o, np.float64)[both] + np.asarray(ref["s"], np.float64)[both, None] * d64[both])[same]
     cone = cone_normal(np.asarray(points, np.float64)[both][same], rad[same], tr[same], x)
@@ -546,7 +552,7 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
 
     print("\nEmbree front-facing hits vs pj.intersect(method='exact') in float64 (same float32 inputs)\n")
     print("| setting | rays | exact hit rate | flag agreement | false hits | false misses | "
-          "|ds|/r p50 | |ds|/r p99 | |ds|/r max | far (>0.1 r) | min cos(Ng, cone n) | cos(Ng, exact n) min / p1 |")
+          "|ds|/r p50 | |ds|/r p99 | |ds|/r max | other crossing | min cos(Ng, cone n) | cos(Ng, exact n) min / p1 |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, x, hr in rows:
         print(f"| {name} | {x['n']} | {hr:.3f} | {x['agree']:.5f} | {x['false_hits']:.5f} | {x['false_misses']:.5f} | "
