@@ -1,15 +1,35 @@
-"""`intersect` and `intersect_pairwise`: validation, broadcasting and batching.
+"""`intersect` and `intersect_pairwise`: validation, broadcasting, chunking.
 
-Batching is vmap over a flattened batch of (ray, curve) pairs, optionally in chunks
-(`lax.map(..., batch_size=chunk_size)`) to bound memory. Every pair is checked first
-(`_geometry.check_pair`); a bad pair gets its result code and `hit=False`, and runs the
-kernel on a benign stand-in so that it costs no more than a clean miss.
+A call on rays of batch shape `A` and curves of batch shape `B` intersects the `n` pairs of
+the broadcast shape `S`, `c` pairs at a time, where `c` comes from the memory budget
+(`_memory.plan_chunk`; `chunk_size=` overrides it):
+
+1. **gather**: a chunk's pairs are read from the caller's *un-broadcast* arrays by index
+   arithmetic on `S` (`_source_index`): 10^4 rays x 10^4 curves never build 10^8 copies of
+   the inputs, only one chunk's;
+2. **kernel**: every pair is checked (`_geometry.check_pair`); a bad pair gets its result
+   code and `hit=False`, and runs the kernel on a benign stand-in so that it costs no more
+   than a clean miss (`_guarded_batch`, batch-minor);
+3. **write**: the chunk's answer is written in place into the output `Hit`, which is the
+   only `n`-sized allocation.
+
+Every chunk has the same shape `c`: the last one is moved back to end at `n` (it overlaps
+the one before and rewrites those pairs with the same answers), so nothing is padded and one
+compiled kernel serves every chunk; and since the kernel is compiled separately from the
+(cheap) gather and write, it is compiled once per method, dtype and chunk, whatever the
+batch shape of the call.
+
+Called eagerly, the chunks run in a host loop (one compiled call per chunk, optional
+`progress=`). Under `jax.jit`, `jax.vmap` or autodiff (traced inputs) the same three steps
+run in a `lax.fori_loop` (or once, when one chunk holds the batch), so the call stays
+traceable.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import os
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -17,30 +37,64 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _geometry as geo
+from . import _memory
 from ._base import AbstractMethod, resolve_method
+from ._progress import reporter
 from ._types import Curves, Hit, Rays
 
+_MAX_PAIRS = 2**31 - 1  # pair indices are int32 inside the compiled gather
 
-def _override_bad(h: Hit, code) -> Hit:
-    """A bad pair's answer: its result code, a miss, placeholders (one pair)."""
-    bad = code != 0
-    dtype = h.s.dtype
+
+# --- miss placeholders (the one definition) ----------------------------------------------------
+
+
+def miss_hit(shape, dtype) -> Hit:
+    """A `Hit` of batch shape `shape` in which every pair is a miss: `hit=False`, `s=+inf`,
+    `t`, `point`, `normal` zero, `endpoint = piece = -1`, statistics zero."""
+    shape = tuple(shape)
+    z = lambda *tail: jnp.zeros(shape + tail, dtype)
+    i = lambda v: jnp.full(shape, v, jnp.int32)
     return Hit(
-        hit=h.hit & ~bad,
-        s=jnp.where(bad, jnp.asarray(jnp.inf, dtype), h.s),
-        t=jnp.where(bad, 0, h.t).astype(dtype),
-        point=jnp.where(bad, 0, h.point).astype(dtype),
-        normal=jnp.where(bad, 0, h.normal).astype(dtype),
-        iterations=h.iterations,
-        result=jnp.where(bad, code, h.result).astype(jnp.int32),
-        phantom_steps=h.phantom_steps,
-        endpoint=jnp.where(bad, -1, h.endpoint),
-        piece=jnp.where(bad, -1, h.piece),
+        hit=jnp.zeros(shape, bool), s=jnp.full(shape, jnp.inf, dtype), t=z(), point=z(3),
+        normal=z(3), iterations=i(0), result=i(0), phantom_steps=i(0), endpoint=i(-1),
+        piece=i(-1),
     )
 
 
+def mask_misses(keep, h: Hit) -> Hit:
+    """`h` where `keep`, the miss placeholders of `miss_hit` elsewhere, for ONE pair (`keep` a
+    scalar; vmap it for a batch). The answer fields (`hit`, `s`, `t`, `point`, `normal`,
+    `endpoint`, `piece`, and `curve` when present) are replaced; the statistics
+    (`iterations`, `result`, `phantom_steps`) are kept."""
+    dtype = h.s.dtype
+    zero = jnp.zeros((), dtype)
+    i32 = lambda x, v: jnp.where(keep, x, v).astype(jnp.int32)
+    fields = dict(
+        hit=h.hit & keep,
+        s=jnp.where(keep, h.s, jnp.asarray(jnp.inf, dtype)),
+        t=jnp.where(keep, h.t, zero).astype(dtype),
+        point=jnp.where(keep, h.point, zero).astype(dtype),
+        normal=jnp.where(keep, h.normal, zero).astype(dtype),
+        endpoint=i32(h.endpoint, -1),
+        piece=i32(h.piece, -1),
+    )
+    if getattr(h, "curve", None) is not None:
+        fields["curve"] = i32(h.curve, -1)
+    return dataclasses.replace(h, **fields)
+
+
+def _override_bad(h: Hit, code) -> Hit:
+    """A bad pair's answer: its result code and the miss placeholders (one pair)."""
+    h = mask_misses(code == 0, h)
+    return dataclasses.replace(h, result=jnp.where(code != 0, code, h.result).astype(jnp.int32))
+
+
+# --- the per-chunk kernel ------------------------------------------------------------------------
+
+
 def _guarded_batch(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> Hit:
-    """Check, sanitise, intersect and override a batch laid out batch-minor."""
+    """Check, sanitise, intersect and override a batch laid out batch-minor (`o` `(3, B)`,
+    `points` `(4, 3, B)`, ...; the Hit's fields carry the batch last)."""
     code = _batch_minor(geo.check_pair)(o, d, tmin, tmax, points, radii)
     args = _batch_minor(geo.sanitize_pair)(code != 0, o, d, tmin, tmax, points, radii)
     h = method.batch_kernel(*args)
@@ -62,104 +116,151 @@ def _from_minor(x):
     return jnp.moveaxis(x, -1, 0)
 
 
-@eqx.filter_jit
-def _intersect_flat(method, o, d, tmin, tmax, points, radii, chunk_size):
-    f = lambda *args: _guarded_batch(method, *args)
-    args = tuple(_to_minor(a) for a in (o, d, tmin, tmax, points, radii))
-    n = o.shape[0]
-    if chunk_size is None or chunk_size >= n:
-        return jax.tree_util.tree_map(_from_minor, f(*args))
-    # bounded memory: pad to whole chunks, map over chunks sequentially
-    k = -(-n // chunk_size)
-    pad = k * chunk_size - n
-
-    def split(a):
-        a = jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1) if pad else a
-        return jnp.moveaxis(a.reshape(a.shape[:-1] + (k, chunk_size)), -2, 0)
-
-    out = jax.lax.map(lambda xs: f(*xs), tuple(split(a) for a in args))
-    merge = lambda x: jnp.moveaxis(x, 0, -2).reshape(x.shape[1:-1] + (k * chunk_size,))[..., :n]
-    return jax.tree_util.tree_map(lambda x: _from_minor(merge(x)), out)
+# --- gathering a chunk from un-broadcast inputs ----------------------------------------------
 
 
-def _empty_hit(batch, dtype) -> Hit:
-    z = lambda *s: jnp.zeros(batch + s, dtype)
-    i = lambda: jnp.zeros(batch, jnp.int32)
-    return Hit(
-        hit=jnp.zeros(batch, bool), s=jnp.full(batch, jnp.inf, dtype), t=z(), point=z(3),
-        normal=z(3), iterations=i(), result=i(), phantom_steps=i(), endpoint=i() - 1,
-        piece=i() - 1,
-    )
+class _Sources(eqx.Module):
+    """The caller's arrays flattened to their own (un-broadcast) batch: rays `(Nr, ...)`,
+    curves `(Nc, ...)`, and the static shapes that map a pair index to a ray and a curve."""
 
+    origins: jax.Array
+    directions: jax.Array
+    tmin: jax.Array
+    tmax: jax.Array
+    points: jax.Array
+    radii: jax.Array
+    batch: tuple = eqx.field(static=True)  # the broadcast batch shape S
+    ray_shape: tuple = eqx.field(static=True)  # rays' batch shape, left-padded with 1s to len(S)
+    curve_shape: tuple = eqx.field(static=True)
 
-# --- memory guard ---------------------------------------------------------------------------
-#
-# Bytes per pair, in units of the float itemsize: the flattened broadcast inputs (24 numbers:
-# origin, direction, tmin, tmax, 12 control points, 4 radii) exist about 3 times (broadcast
-# copy, batch-minor copy, chunk padding), the Hit (9 floats + 5 int32/bool) about twice; and
-# the kernels' working set per pair being intersected at once (the chunk), measured with
-# XLA's memory analysis (temp bytes of `pj.intersect` on 4096 pairs in float64, by
-# experiments/bench_scale.py: phantom 1.1 KB = 141 itemsizes, exact 7.3 KB = 918 itemsizes;
-# 1024 covers both).
-_IO_UNITS = 3 * 24 + 2 * 14
-_WORK_UNITS = 1024
-_MEMORY_FRACTION = 0.5
-
-
-def _available_bytes():
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):  # not available on this platform
-        return None
-
-
-def estimate_bytes(n: int, itemsize: int, chunk_size=None) -> int:
-    """Estimated peak bytes of `intersect` on `n` pairs (`chunk_size` at a time)."""
-    live = n if chunk_size is None else min(n, chunk_size)
-    return itemsize * (n * _IO_UNITS + live * _WORK_UNITS)
-
-
-def _check_memory(n, itemsize, chunk_size, memory_limit):
-    if memory_limit is None:
-        env = os.environ.get("PHANTOM_JAX_MEMORY_LIMIT")
-        if env is not None:
-            memory_limit = float(env)
-        else:
-            avail = _available_bytes()
-            if avail is None:
-                return
-            memory_limit = _MEMORY_FRACTION * avail
-    need = estimate_bytes(n, itemsize, chunk_size)
-    if need > memory_limit:
-        io_only = estimate_bytes(n, itemsize, 1)
-        hint = (
-            f"pass chunk_size (e.g. chunk_size={2**16}) to bound the working set"
-            if io_only <= memory_limit
-            else "even the inputs and outputs alone do not fit: intersect fewer pairs per "
-            "call (split the batch on the host)"
+    @classmethod
+    def build(cls, rays: Rays, curves: Curves, batch: tuple) -> "_Sources":
+        pad = lambda s: (1,) * (len(batch) - len(s)) + tuple(s)
+        nr, nc = math.prod(rays.shape), math.prod(curves.shape)
+        return cls(
+            rays.origins.reshape(nr, 3), rays.directions.reshape(nr, 3),
+            rays.tmin.reshape(nr), rays.tmax.reshape(nr),
+            curves.points.reshape(nc, 4, 3), curves.radii.reshape(nc, 4),
+            tuple(batch), pad(rays.shape), pad(curves.shape),
         )
-        raise MemoryError(
-            f"pj.intersect on {n} pairs needs about {need / 2**30:.2f} GiB, above the limit of "
-            f"{memory_limit / 2**30:.2f} GiB (half the available RAM, or memory_limit= / "
-            f"$PHANTOM_JAX_MEMORY_LIMIT); {hint}"
-        )
+
+
+def _source_index(i, batch: tuple, shape: tuple):
+    """Flat index into an array of batch shape `shape` (broadcast to `batch`) of the element
+    at flat index `i` of `batch` (C order): the multi-index of `i`, with 0 on broadcast axes."""
+    if shape == batch:
+        return i
+    idx = jnp.zeros_like(i)
+    stride = 1
+    rest = i
+    for size, own in zip(reversed(batch), reversed(shape)):
+        j = rest % size
+        rest = rest // size
+        if own != 1:
+            idx = idx + j * stride
+            stride *= own
+    return idx
+
+
+def _gather_impl(src: _Sources, start, chunk: int):
+    """The batch-minor kernel arguments of pairs `start .. start + chunk - 1`."""
+    i = jnp.asarray(start, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
+    r = _source_index(i, src.batch, src.ray_shape)
+    c = _source_index(i, src.batch, src.curve_shape)
+    take = lambda x, k: _to_minor(jnp.take(x, k, axis=0, mode="clip"))
+    return (take(src.origins, r), take(src.directions, r), take(src.tmin, r),
+            take(src.tmax, r), take(src.points, c), take(src.radii, c))
+
+
+def _write_impl(out: Hit, h: Hit, start) -> Hit:
+    """`out` (batch-major, `n` pairs) with pairs `start ..` replaced by the chunk `h`
+    (batch-minor)."""
+    upd = lambda o, x: jax.lax.dynamic_update_slice_in_dim(o, _from_minor(x), start, axis=0)
+    return jax.tree_util.tree_map(upd, out, h)
+
+
+# Three compiled pieces for the eager loop: the kernel (expensive to compile; depends only on
+# the method, dtype and chunk) apart from the gather and the write (cheap; they depend on the
+# call's shapes), so a new batch shape costs no kernel compile once the chunk shape is known.
+_gather = jax.jit(_gather_impl, static_argnames="chunk")
+_kernel = eqx.filter_jit(_guarded_batch)
+_write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
+_finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
+_alloc = jax.jit(miss_hit, static_argnums=(0, 1))
+
+
+def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress) -> Hit:
+    if chunk >= n:
+        out = _finish(_kernel(method, *_gather(src, np.int32(0), chunk=n)))
+        if progress:
+            with reporter(progress, n, "pj.intersect") as report:
+                jax.block_until_ready(out)
+                report(n)
+        return out
+    out = _alloc((n,), jnp.dtype(dtype))
+    k = -(-n // chunk)
+    with reporter(progress, n, "pj.intersect") as report:
+        for j in range(k):
+            start = np.int32(min(j * chunk, n - chunk))  # the last chunk ends at n
+            h = _kernel(method, *_gather(src, start, chunk=chunk))
+            out = _write(out, h, start)
+            # one chunk in flight at a time: bounded memory, and honest progress
+            jax.block_until_ready(out.s)
+            report(min((j + 1) * chunk, n))
+    return out
+
+
+@eqx.filter_jit  # one primitive for the caller's trace: under a bare vmap or grad, the
+# kernel is not run op by op (n, chunk and dtype are static)
+def _run_traced(method, src: _Sources, n: int, chunk: int, dtype) -> Hit:
+    if chunk >= n:
+        h = _guarded_batch(method, *_gather_impl(src, 0, n))
+        return jax.tree_util.tree_map(_from_minor, h)
+
+    def body(j, out):
+        start = jnp.minimum(j * chunk, n - chunk).astype(jnp.int32)
+        h = _guarded_batch(method, *_gather_impl(src, start, chunk))
+        return _write_impl(out, h, start)
+
+    return jax.lax.fori_loop(0, -(-n // chunk), body, miss_hit((n,), dtype))
+
+
+def _is_traced(*trees) -> bool:
+    leaves = jax.tree_util.tree_leaves(trees)
+    return any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+# --- the public entry points ---------------------------------------------------------------------
+
+
+def _check_types(rays, curves):
+    if not isinstance(rays, Rays):
+        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
+    if not isinstance(curves, Curves):
+        raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
 
 
 def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
-              memory_limit=None, **options) -> Hit:
+              memory_limit=None, progress=None, **options) -> Hit:
     """Intersect rays with tube curves.
 
     **Arguments:**
 
     - `rays`: `pj.Rays` of batch shape `A`.
     - `curves`: `pj.Curves` of batch shape `B`; `A` and `B` broadcast like numpy
-      (`(N,)` with `(N,)` pairs them, `(N, 1)` with `(M,)` gives all `(N, M)` pairs).
+      (`(N,)` with `(N,)` pairs them, `(N, 1)` with `(M,)` gives all `(N, M)` pairs). The
+      broadcast inputs are never materialised: each chunk gathers its own pairs.
     - `method`: a name ("phantom", "exact", "cpa", "linearized", "cylinders") or a method
       object such as `pj.Phantom(splits=8)`.
-    - `chunk_size`: optional int; pairs are processed `chunk_size` at a time (bounded memory).
-    - `memory_limit`: optional bytes; a batch whose estimated peak memory
-      (`estimate_bytes`) is above it raises `MemoryError` before anything is allocated.
-      Default: `$PHANTOM_JAX_MEMORY_LIMIT`, else half the available RAM.
+    - `chunk_size`: optional int, pairs intersected at a time. Default: chosen from the
+      memory budget (the largest power of two that fits, at most
+      `_memory.PREFERRED_CHUNK` = 65536; the whole batch when it is smaller).
+    - `memory_limit`: optional bytes (a number, or a string such as `"4GiB"`) the call may
+      add. Default: `$PHANTOM_JAX_MEMORY_LIMIT`, else 70% of the available memory
+      (`MemAvailable`). `MemoryError` (with the numbers, before anything is allocated) only
+      when the output plus one chunk cannot fit. See docs/memory.md.
+    - `progress`: `None`/`False` (default), `True` (a text bar on stderr) or a callable
+      `progress(done, total)` called after each chunk of an eager call (not under `jax.jit`).
     - `**options`: fields of the method (`splits=8` with "phantom" is `pj.Phantom(splits=8)`).
 
     **Returns:** a `pj.Hit` of the broadcast batch shape.
@@ -167,17 +268,17 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     Works under `jax.jit` and `jax.vmap`. Wrong shapes or mixed dtypes raise `ValueError`;
     non-finite or degenerate pairs give `hit=False` and a non-zero `result`.
     """
-    if not isinstance(rays, Rays):
-        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
-    if not isinstance(curves, Curves):
-        raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
+    _check_types(rays, curves)
     m = resolve_method(method, options)
     if rays.dtype != curves.dtype:
         raise ValueError(
             f"rays have dtype {rays.dtype} but curves have dtype {curves.dtype}; convert one "
             "explicitly (phantom_jax does not upcast silently)"
         )
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+    if chunk_size is not None and (
+        isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
+        or chunk_size < 1
+    ):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     try:
         batch = tuple(np.broadcast_shapes(rays.shape, curves.shape))
@@ -187,29 +288,30 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
             "broadcast"
         ) from None
     n = math.prod(batch)
+    dtype = rays.dtype
     if n == 0:
-        return _empty_hit(batch, rays.dtype)
-    _check_memory(n, jnp.dtype(rays.dtype).itemsize, chunk_size, memory_limit)
-    flat = lambda x, tail: jnp.broadcast_to(x, batch + tail).reshape((n,) + tail)
-    h = _intersect_flat(
-        m,
-        flat(rays.origins, (3,)),
-        flat(rays.directions, (3,)),
-        flat(rays.tmin, ()),
-        flat(rays.tmax, ()),
-        flat(curves.points, (4, 3)),
-        flat(curves.radii, (4,)),
-        chunk_size,
-    )
+        return miss_hit(batch, dtype)
+    plan = _memory.plan_chunk(m, dtype, n, chunk_size=chunk_size, memory_limit=memory_limit)
+    if n > _MAX_PAIRS:
+        raise ValueError(
+            f"{n} pairs in one call is more than {_MAX_PAIRS} (pair indices are int32); "
+            "split the batch on the host"
+        )
+    src = _Sources.build(rays, curves, batch)
+    if _is_traced(rays, curves):
+        h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype))
+    else:
+        h = _run_eager(m, src, n, plan.chunk, dtype, progress)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
 
 
 def intersect_pairwise(rays: Rays, curves: Curves, method="phantom", **options) -> Hit:
-    """Every ray against every curve: batch shape `rays.shape + curves.shape`."""
-    if not isinstance(rays, Rays):
-        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
-    if not isinstance(curves, Curves):
-        raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
+    """Every ray against every curve: batch shape `rays.shape + curves.shape`.
+
+    Takes the same keyword arguments as `intersect` (`chunk_size`, `memory_limit`,
+    `progress` and the method's options); the all-pairs inputs are never materialised.
+    """
+    _check_types(rays, curves)
     k = len(curves.shape)
     expand = lambda x, tail: x.reshape(rays.shape + (1,) * k + tail)
     r = Rays(

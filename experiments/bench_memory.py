@@ -1,0 +1,239 @@
+"""Measure `pj.intersect`'s memory and fit the model of `phantom_jax/_memory.py`.
+
+What it shows: the peak memory a call adds, per method and dtype, over a range of chunk
+sizes and batch sizes, beside the model `F + W c + H n` (`_memory.estimate_bytes`), and the
+constants `(F, W)` re-fitted from these runs, printed as the `_MODEL` table to paste into
+`_memory.py` (or written there with `--write`). Re-run it after a kernel changes.
+
+Each configuration runs in a fresh subprocess (no compilation cache, so compiling is
+counted, as in a user's first call):
+
+- `peak`: the process's peak resident set during the call (`VmHWM` of /proc/self/status,
+  reset just before it through /proc/self/clear_refs), `base`: its resident set just before
+  it (JAX initialised, inputs built);
+  `measured = peak - base` is what the call added;
+- `W`: XLA's memory analysis of the one compiled chunk kernel (arguments + temporaries +
+  output bytes, per pair; exactly linear in the chunk);
+- fit: `W` = the largest per-pair XLA figure over the chunk sizes, `F` = the largest excess of
+  `measured` over `W c + H n` (`H` = the output Hit's bytes per pair), rounded up; so the
+  model is never below a measured run, and the table prints by how much it is above.
+
+The pairs are every ray of `make_family("general")` against `--curves` of its curves
+(`pj.intersect_pairwise`, so the gather from un-broadcast inputs is what is measured).
+
+Usage:
+    python experiments/bench_memory.py --quick          # phantom float32, 3 runs (~1 min)
+    python experiments/bench_memory.py                  # 5 methods x 2 dtypes (~10 min idle)
+    python experiments/bench_memory.py --write          # ... and write the table
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+CHILD = r"""
+import json, sys, time
+import numpy as np
+method, dtype, n, chunk, m_curves = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+import jax
+if dtype == "float64":
+    jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import phantom_jax as pj
+from phantom_jax import _api, _memory
+from phantom_jax._base import resolve_method
+
+def status(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+    return -1
+
+dt = np.dtype(dtype)
+n_rays = n // m_curves
+rays, _ = pj.families.make_family("general", n_rays, seed=0, dtype=dt)
+_, curves = pj.families.make_family("general", m_curves, seed=1, dtype=dt)
+jax.block_until_ready((rays, curves, jnp.zeros(8, dt) + 1))   # backend up, inputs on device
+hwm0 = status("VmHWM")
+try:  # reset the peak to the current resident set (Linux >= 4.0), so VmHWM is the call's
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+except OSError:
+    pass
+base = status("VmRSS")
+t0 = time.perf_counter()
+h = pj.intersect_pairwise(rays, curves, method, chunk_size=chunk, memory_limit="inf")
+jax.block_until_ready(h)
+wall = time.perf_counter() - t0
+peak = status("VmHWM")
+m = resolve_method(method, {})
+src = _api._Sources.build(pj.Rays(rays.origins[:, None], rays.directions[:, None],
+                                  rays.tmin[:, None], rays.tmax[:, None]), curves,
+                          (n_rays, m_curves))
+args = _api._gather(src, np.int32(0), chunk=min(chunk, n))
+compiled = _api._kernel.lower(m, *args).compile()  # cached: the call compiled it
+ma = getattr(compiled, "compiled", compiled).memory_analysis()
+print(json.dumps(dict(
+    method=method, dtype=dtype, n=n, chunk=min(chunk, n), base=base, peak=peak, hwm0=hwm0,
+    measured=peak - base, wall_s=wall, hits=int(np.asarray(h.hit).sum()),
+    xla_arg=ma.argument_size_in_bytes, xla_out=ma.output_size_in_bytes,
+    xla_temp=ma.temp_size_in_bytes, device=str(jax.devices()[0]))))
+"""
+
+
+def run_child(method, dtype, n, chunk, m_curves, timeout):
+    env = dict(os.environ)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.setdefault("PYTHONPATH", ROOT)
+    cmd = [sys.executable, "-c", CHILD, method, dtype, str(n), str(chunk), str(m_curves)]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return dict(method=method, dtype=dtype, n=n, chunk=chunk, error="timeout")
+    if r.returncode != 0:
+        tail = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode
+        return dict(method=method, dtype=dtype, n=n, chunk=chunk, error=str(tail))
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def configs(methods, dtypes, chunks, multi):
+    """(method, dtype, n, chunk): one batch at each chunk size, plus one batch of `multi`
+    chunks of the smallest size (the host loop, the gather and the in-place write)."""
+    out = []
+    for method in methods:
+        for dtype in dtypes:
+            for c in chunks:
+                out.append((method, dtype, c, c))  # one chunk: n == c
+            if multi > 1:
+                out.append((method, dtype, multi * chunks[0], chunks[0]))
+    return out
+
+
+def fit(rows, hit_bytes):
+    """Per (method, dtype): W = the larger of XLA's bytes per pair and the measured slope of
+    the one-chunk runs (peak increase per pair of chunk, less the output), F = the largest
+    excess of a run over the model without F; both rounded up."""
+    table = {}
+    for key in sorted({(r["method"], r["dtype"]) for r in rows}):
+        rs = [r for r in rows if (r["method"], r["dtype"]) == key]
+        h = hit_bytes(key[1])
+        w = max((r["xla_arg"] + r["xla_out"] + r["xla_temp"]) / r["chunk"] for r in rs)
+        one = sorted((r for r in rs if r["n"] == r["chunk"]), key=lambda r: r["chunk"])
+        if len(one) >= 2 and one[-1]["chunk"] > one[0]["chunk"]:
+            slope = (one[-1]["measured"] - one[0]["measured"]) / (
+                one[-1]["chunk"] - one[0]["chunk"]) - h
+            w = max(w, slope)
+        w = int(math.ceil(w / 16) * 16)
+        excess = max(r["measured"] - w * r["chunk"] - h * r["n"] for r in rs)
+        f = int(math.ceil(max(excess, 0) / 2**20 + 1)) << 20  # + 1 MiB, rounded up
+        table[key] = (f, w)
+    return table
+
+
+def format_table(table) -> str:
+    lines = ["_MODEL: dict[tuple[str, str], tuple[int, int]] = {"]
+    for (m, d), (f, w) in sorted(table.items()):
+        lines.append(f'    ("{m}", "{d}"): ({f >> 20} << 20, {w}),')
+    lines.append("}")
+    return "\n".join(lines)
+
+
+def write_table(table):
+    path = os.path.join(ROOT, "phantom_jax", "_memory.py")
+    src = open(path).read()
+    new, k = re.subn(r"_MODEL: dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}",
+                     format_table(table), src, count=1, flags=re.S)
+    if k != 1:
+        raise SystemExit("could not find the _MODEL table in _memory.py")
+    open(path, "w").write(new)
+    print(f"wrote the table into {path}")
+
+
+def main(quick=False, methods=None, dtypes=None, chunks=None, m_curves=256, timeout=900,
+         write=False, multi=None, refit=None) -> dict:
+    sys.path.insert(0, ROOT)
+    from phantom_jax import _memory
+
+    methods = methods or (["phantom"] if quick else
+                          ["phantom", "exact", "cpa", "linearized", "cylinders"])
+    dtypes = dtypes or (["float32"] if quick else ["float32", "float64"])
+    chunks = chunks or ([4096, 16384] if quick else [4096, 16384, 65536])
+    multi = multi or (4 if quick else 16)
+    print(f"# bench_memory: {len(methods)} methods x {len(dtypes)} dtypes, chunks {chunks}; "
+          f"load {os.getloadavg()[0]:.1f}", flush=True)
+    rows = []
+    if refit:  # the rows of an earlier run (--json), fitted again
+        with open(refit) as f:
+            rows = json.load(f)["rows"]
+        cfgs = []
+    else:
+        cfgs = configs(methods, dtypes, chunks, multi)
+    for cfg in cfgs:
+        t = time.perf_counter()
+        r = run_child(*cfg, m_curves=m_curves, timeout=timeout)
+        if "error" in r:
+            print(f"  {cfg}: ERROR {r['error']}", flush=True)
+            continue
+        rows.append(r)
+        print(f"  {r['method']:>10} {r['dtype']:>7} n={r['n']:>8} chunk={r['chunk']:>6}: "
+              f"+{r['measured'] / 2**20:7.1f} MiB (peak {r['peak'] / 2**20:7.1f}), XLA "
+              f"{(r['xla_arg'] + r['xla_out'] + r['xla_temp']) / r['chunk']:.0f} B/pair, "
+              f"{r['wall_s']:.1f} s call ({time.perf_counter() - t:.0f} s child)", flush=True)
+    if not rows:
+        return {}
+    device = rows[0]["device"]
+    table = fit(rows, _memory.hit_bytes_per_pair)
+    print(f"\ndevice {device}; fitted constants (F fixed, W per pair of a chunk), H = "
+          f"{_memory.hit_bytes_per_pair('float32')} B/pair float32, "
+          f"{_memory.hit_bytes_per_pair('float64')} float64:")
+    print(format_table(table))
+    hdr = (f"\n{'method':>10} {'dtype':>7} {'n':>8} {'chunk':>6} {'measured MiB':>12} "
+           f"{'refit MiB':>9} {'ratio':>5} {'table MiB':>9} {'ratio':>5}")
+    print(hdr)
+    worst = 0.0
+    for r in rows:
+        f, w = table[(r["method"], r["dtype"])]
+        refit = f + w * r["chunk"] + _memory.hit_bytes_per_pair(r["dtype"]) * r["n"]
+        cur = _memory.estimate_bytes(r["method"], r["dtype"], r["n"], r["chunk"])
+        ratio = refit / r["measured"]
+        worst = max(worst, ratio)
+        r.update(refit=refit, table=cur)
+        print(f"{r['method']:>10} {r['dtype']:>7} {r['n']:>8} {r['chunk']:>6} "
+              f"{r['measured'] / 2**20:12.1f} {refit / 2**20:9.1f} {ratio:5.2f} "
+              f"{cur / 2**20:9.1f} {cur / r['measured']:5.2f}")
+    print(f"\nrefit model / measured: between 1.00 and {worst:.2f} over these runs "
+          "('table' = the constants now in _memory.py)")
+    if write:
+        write_table(table)
+    return dict(rows=rows, table={f"{m}/{d}": v for (m, d), v in table.items()})
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--methods", nargs="*")
+    ap.add_argument("--dtypes", nargs="*")
+    ap.add_argument("--chunks", nargs="*", type=int)
+    ap.add_argument("--curves", type=int, default=256, help="curves per ray (pairwise)")
+    ap.add_argument("--multi", type=int, default=None,
+                    help="chunks in the multi-chunk run (default 4 quick, 16 full)")
+    ap.add_argument("--timeout", type=int, default=900)
+    ap.add_argument("--write", action="store_true", help="write the fitted table into _memory.py")
+    ap.add_argument("--json", help="also save the rows and the table to this file")
+    ap.add_argument("--refit", help="fit the rows saved by an earlier --json run (no runs)")
+    a = ap.parse_args()
+    out = main(a.quick, a.methods, a.dtypes, a.chunks, a.curves, a.timeout, a.write, a.multi, a.refit)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)

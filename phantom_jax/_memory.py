@@ -1,0 +1,267 @@
+"""Memory budget and memory model: how many pairs `pj.intersect` works on at a time.
+
+`pj.intersect` processes a batch of $n$ (ray, curve) pairs in chunks of $c$ pairs: the
+inputs are gathered chunk by chunk from the caller's un-broadcast arrays, each chunk is
+intersected by one compiled kernel, and its answer is written into the output `Hit`. The
+peak memory the call adds to the process is modelled as
+
+$$\\text{bytes}(n, c) = F + W c + H n,$$
+
+- $H$: the output `Hit`, exactly `8 * itemsize + 1 + 5 * 4` bytes per pair (s, t, point,
+  normal; the bool `hit`; five int32 fields). It exists for the whole call.
+- $W$: the working set per pair of a chunk (gathered inputs, the kernel's temporaries and
+  its batch-minor output), per method and dtype, measured (see `_MODEL`).
+- $F$: a fixed part (compiling the kernel, XLA's runtime), measured.
+
+The caller's inputs are not counted: they exist before the call, so the available memory the
+budget is taken from already excludes them, and they are never broadcast to all pairs.
+
+The budget is `memory_limit=` (bytes) when given, else `$PHANTOM_JAX_MEMORY_LIMIT`, else
+`_AVAILABLE_FRACTION` of the available memory (`available_bytes`: `MemAvailable` from
+`/proc/meminfo`, capped by a cgroup limit; `sysconf` free pages on other platforms). The
+chunk is the largest that fits, capped at `PREFERRED_CHUNK` (a larger chunk is not faster)
+and rounded down to a power of two (so that few chunk shapes are ever compiled).
+`MemoryError` is raised, before anything is allocated, only when the output plus one chunk of
+one pair cannot fit. See docs/memory.md for the measurements behind the constants.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from typing import NamedTuple
+
+import numpy as np
+
+# --- the measured model ----------------------------------------------------------------------
+#
+# (method name, dtype) -> (F fixed bytes, W working-set bytes per pair of a chunk).
+# Measured by experiments/bench_memory.py (it re-fits and prints this table; re-run it after
+# a kernel changes): W is XLA's memory analysis of one chunk's compiled kernel (arguments +
+# temporaries + output, per pair; exactly linear in the chunk), F the largest excess of the
+# measured peak-RSS increase over W c + H n, over all runs (fresh subprocess each, no
+# compilation cache). The model is then within 1.5x of every measured peak increase, on the
+# conservative side. See docs/memory.md for the table of runs.
+_MODEL: dict[tuple[str, str], tuple[int, int]] = {
+    ("phantom", "float32"): (400 << 20, 700),
+    ("phantom", "float64"): (400 << 20, 1300),
+    ("exact", "float32"): (400 << 20, 8000),
+    ("exact", "float64"): (400 << 20, 8000),
+    ("cpa", "float32"): (400 << 20, 2000),
+    ("cpa", "float64"): (400 << 20, 2000),
+    ("linearized", "float32"): (400 << 20, 4000),
+    ("linearized", "float64"): (400 << 20, 4000),
+    ("cylinders", "float32"): (400 << 20, 4000),
+    ("cylinders", "float64"): (400 << 20, 4000),
+}
+
+PREFERRED_CHUNK = 1 << 16
+"""The chunk used when memory allows (pairs): large enough that per-chunk overhead is
+negligible (one dispatch per chunk, ~0.1 ms against ~0.3 s of work), small enough that the
+working set stays in the low hundreds of MiB for every method."""
+
+_AVAILABLE_FRACTION = 0.7
+"""Share of the available memory one call may use by default: the rest is left for what the
+caller does next with the answer and for other processes."""
+
+ENV_VAR = "PHANTOM_JAX_MEMORY_LIMIT"
+
+_MEMINFO = "/proc/meminfo"
+_CGROUP_V2 = ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current")
+_CGROUP_V1 = (
+    "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+    "/sys/fs/cgroup/memory/memory.usage_in_bytes",
+)
+
+
+def hit_bytes_per_pair(dtype) -> int:
+    """Bytes of one pair's `Hit`: s, t, point (3), normal (3) in `dtype`; the bool `hit`;
+    iterations, result, phantom_steps, endpoint, piece as int32."""
+    return 8 * np.dtype(dtype).itemsize + 1 + 5 * 4
+
+
+def method_key(method) -> str:
+    """The `_MODEL` name of a method object (its registry name)."""
+    return getattr(method, "name", type(method).__name__.lower())
+
+
+def model_constants(method, dtype) -> tuple[int, int]:
+    """`(F, W)` for a method (object or registry name) and dtype. A method the table does
+    not know gets the largest constants of any measured method (conservative)."""
+    name = method if isinstance(method, str) else method_key(method)
+    dt = np.dtype(dtype).name
+    try:
+        return _MODEL[(name, dt)]
+    except KeyError:
+        return max(f for f, _ in _MODEL.values()), max(w for _, w in _MODEL.values())
+
+
+def estimate_bytes(method, dtype, n: int, chunk: int) -> int:
+    """Modelled peak bytes `F + W c + H n` that `pj.intersect` adds on `n` pairs,
+    `chunk` at a time."""
+    fixed, work = model_constants(method, dtype)
+    return int(fixed + work * min(chunk, n) + hit_bytes_per_pair(dtype) * n)
+
+
+# --- available memory ----------------------------------------------------------------------
+
+
+def _read_meminfo_available(path: str):
+    """`MemAvailable` in bytes (the kernel's estimate of memory available to a new workload
+    without swapping: free pages plus reclaimable page cache), or None."""
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    parts = line.split()
+                    scale = {"kb": 1024, "mb": 1 << 20, "gb": 1 << 30}.get(
+                        parts[2].lower() if len(parts) > 2 else "", 1
+                    )
+                    return int(parts[1]) * scale
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _read_cgroup_headroom():
+    """`limit - usage` of this process's memory cgroup, or None when unlimited/unknown."""
+    for limit_path, usage_path in (_CGROUP_V2, _CGROUP_V1):
+        try:
+            with open(limit_path) as f:
+                raw = f.read().strip()
+            if raw == "max":
+                return None
+            limit = int(raw)
+            if limit >= 1 << 60:  # v1 "unlimited" is a huge page-rounded number
+                return None
+            with open(usage_path) as f:
+                usage = int(f.read().strip())
+            return max(limit - usage, 0)
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def _sysconf_available():
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not available on this platform
+        return None
+
+
+def available_bytes():
+    """Memory available to this process now, in bytes, or None when unknown.
+
+    Linux: `MemAvailable` of `/proc/meminfo` (not free pages: page cache is reclaimable),
+    capped by the memory cgroup's `limit - usage` when there is a limit. Elsewhere:
+    `sysconf` free physical pages where the platform has them.
+    """
+    avail = _read_meminfo_available(_MEMINFO)
+    if avail is None:
+        avail = _sysconf_available()
+    cg = _read_cgroup_headroom()
+    if cg is not None:
+        avail = cg if avail is None else min(avail, cg)
+    return avail
+
+
+_UNITS = {"": 1, "b": 1, "k": 1 << 10, "kb": 1000, "kib": 1 << 10, "m": 1 << 20, "mb": 10**6,
+          "mib": 1 << 20, "g": 1 << 30, "gb": 10**9, "gib": 1 << 30, "t": 1 << 40,
+          "tb": 10**12, "tib": 1 << 40}
+
+
+def parse_bytes(value) -> float:
+    """Bytes from a number or a string such as `"8e9"`, `"512MiB"`, `"4 GiB"`, `"4G"`, `"inf"`."""
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        out = float(value)
+    else:
+        m = re.fullmatch(r"\s*([0-9.eE+\-]+|inf)\s*([a-zA-Z]*)\s*", str(value))
+        if m is None or m.group(2).lower() not in _UNITS:
+            raise ValueError(f"cannot read a memory size from {value!r} (e.g. 8e9 or '8GiB')")
+        out = float(m.group(1)) * _UNITS[m.group(2).lower()]
+    if not out > 0:
+        raise ValueError(f"a memory limit must be positive, got {value!r}")
+    return out
+
+
+def memory_budget(memory_limit=None) -> tuple[float, str]:
+    """`(bytes, where it came from)`: `memory_limit`, else `$PHANTOM_JAX_MEMORY_LIMIT`, else
+    `_AVAILABLE_FRACTION` of `available_bytes()`; `inf` when none of them is known."""
+    if memory_limit is not None:
+        return parse_bytes(memory_limit), "memory_limit="
+    env = os.environ.get(ENV_VAR)
+    if env is not None and env.strip():
+        return parse_bytes(env), f"${ENV_VAR}"
+    avail = available_bytes()
+    if avail is None:
+        return math.inf, "no limit known"
+    return _AVAILABLE_FRACTION * avail, (
+        f"{_AVAILABLE_FRACTION:.0%} of the {avail / 2**30:.2f} GiB available"
+    )
+
+
+# --- choosing the chunk ----------------------------------------------------------------------
+
+
+class Plan(NamedTuple):
+    """How a batch is run: `chunk` pairs at a time (`chunk == n`: one batch)."""
+
+    n: int
+    chunk: int
+    estimate: int  # modelled peak bytes added
+    budget: float
+    source: str
+
+
+def _gib(x) -> str:
+    return f"{x / 2**30:.2f} GiB"
+
+
+def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
+               preferred: int = PREFERRED_CHUNK, what: str = "pj.intersect") -> Plan:
+    """The chunk for `n` pairs of `method` in `dtype` under the memory budget.
+
+    **Arguments:**
+
+    - `method`: a method object (or registry name); `dtype`: the float dtype.
+    - `n`: number of pairs.
+    - `chunk_size`: an explicit chunk (checked against the budget, not changed).
+    - `memory_limit`: bytes (number or string), overriding the environment and the
+      available memory.
+    - `preferred`: the largest chunk used when memory allows.
+
+    **Returns:** a `Plan`. **Raises:** `MemoryError` (with the numbers) when the output plus
+    one chunk of one pair (or the explicit `chunk_size`) does not fit the budget.
+    """
+    budget, source = memory_budget(memory_limit)
+    fixed, work = model_constants(method, dtype)
+    out = hit_bytes_per_pair(dtype) * n
+    name = method if isinstance(method, str) else method_key(method)
+    where = (
+        f"{what} of {n} pairs ({name}, {np.dtype(dtype).name}): model {_gib(fixed)} fixed + "
+        f"{work} B per pair of a chunk + {hit_bytes_per_pair(dtype)} B per pair of output "
+        f"({_gib(out)}); budget {_gib(budget)} ({source})"
+    )
+    if chunk_size is not None:
+        chunk = min(int(chunk_size), n)
+        need = fixed + work * chunk + out
+        if need > budget:
+            raise MemoryError(
+                f"{where}: chunk_size={chunk_size} needs about {_gib(need)}; pass a smaller "
+                "chunk_size or leave it out to have the chunk chosen for you"
+            )
+        return Plan(n, chunk, int(need), budget, source)
+    room = budget - fixed - out
+    if room < work:
+        raise MemoryError(
+            f"{where}: even one pair at a time needs about {_gib(fixed + work + out)}, "
+            f"{_gib(out)} of it the output itself; split the batch on the host (fewer pairs "
+            "per call) or raise memory_limit / $PHANTOM_JAX_MEMORY_LIMIT"
+        )
+    fit = preferred if math.isinf(room) else int(min(room // work, preferred))
+    if n <= fit:
+        chunk = n
+    else:
+        chunk = 1 << (fit.bit_length() - 1)  # a power of two: few distinct compiled shapes
+    return Plan(n, chunk, int(fixed + work * chunk + out), budget, source)
