@@ -576,7 +576,7 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
         print(f"rays/s, one bent tapered curve, {n_curve} rays, rtcIntersect{packet}, {threads} threads: "
               f"{n_curve / np.median(ts):.3g} (median of {len(ts)})", flush=True)
     print(f"load after {os.getloadavg()}")
-    print(f"\nbounds: flag agreement >= {MIN_AGREE}, |ds|/r p99 <= {MAX_DS_P99}, far <= {MAX_FAR}, "
+    print(f"\nbounds: flag agreement >= {MIN_AGREE}, |ds|/r p99 <= {MAX_DS_P99}, other crossing <= {MAX_FAR}, "
           f"cos(Ng, cone n) >= {MIN_COS_CONE}, cos(Ng, exact n) > {MIN_COS_EXACT}: {'PASS' if ok else 'FAIL'}")
     return ok
 
