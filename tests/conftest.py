@@ -1,15 +1,119 @@
+"""Test-session setup: float64, a persistent compile cache, and a compile budget.
+
+Compile time dominates this suite on a 2-core CPU, so the number of distinct compiles is
+watched: every XLA compile request (`jax.monitoring`'s backend-compile event, which fires
+for a real compile and for a persistent-cache hit alike, so the count does not depend on
+how warm `.jax_cache` is) is attributed to the test module that caused it. The per-module
+counts (and seconds spent compiling or loading from the cache) are printed at the end of
+the session, and the session fails when a module exceeds its budget in `COMPILE_BUDGET`
+(or `DEFAULT_BUDGET` for a module not listed).
+
+Budgets are the count measured when the module was last tuned, plus ~25% headroom (small
+eager `jnp` ops compile too, and their number moves a little with the kernels). A new test
+module gets `DEFAULT_BUDGET`; when a module legitimately needs more, raise its entry here
+and say why in the commit. `PHANTOM_JAX_COMPILE_BUDGET=off` disables the check (the table
+is still printed); `=<factor>` scales every budget (e.g. 2 while iterating locally).
+`PHANTOM_JAX_COMPILE_LOG=<path>` appends one line per compile request (test id, function
+name, seconds) to find what compiles.
+"""
+
+import collections
 import os
+import time
 
 import jax
+import pytest
+from jax import monitoring
 
 # float64 must be available for the float64 half of every test; float32 tests pass float32
 # arrays explicitly, so enabling x64 changes nothing for them.
 jax.config.update("jax_enable_x64", True)
 
-# Compile time dominates this suite on a 2-core CPU. A persistent compilation cache lets
-# modules that jit the same computation share one compile, and makes re-runs fast.
+# A persistent compilation cache lets modules that jit the same computation share one
+# compile, and makes re-runs fast.
 _cache = os.environ.get(
     "PHANTOM_JAX_TEST_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache")
 )
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+# --- compile budget ------------------------------------------------------------------------
+
+# Compile requests per test module. Measured 2026-12-15 (H6), the five modules in one session
+# (helpers, api, reliability, agreement, gradients, in that order): api 136, reliability 266
+# (179 of them test_kernel_without_jit_matches_batch, eager by design), gradients 83, helpers
+# 76, agreement 34. A module run on its own compiles what an earlier module would have
+# shared (the 64-pair kernels of tests/_reference.run), so each budget is its count + ~30%
+# + the kernels it would share.
+COMPILE_BUDGET = {
+    "test_api.py": 190,
+    "test_reliability.py": 380,
+    "test_gradients.py": 130,
+    "test_helpers.py": 100,
+    "test_agreement.py": 50,
+}
+DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
+_BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
+
+_counts = collections.Counter()
+_seconds = collections.defaultdict(float)
+_wall = collections.defaultdict(float)
+_current = ["<collection>", "<collection>"]  # module, test id
+
+
+_log = os.environ.get("PHANTOM_JAX_COMPILE_LOG")  # a path: one line per compile request
+
+
+def _on_duration(event, duration, **kwargs):
+    if event == _BACKEND_COMPILE:
+        _counts[_current[0]] += 1
+        _seconds[_current[0]] += duration
+        if _log:
+            with open(_log, "a") as f:
+                f.write(f"{_current[1]}\t{kwargs.get('fun_name', '?')}\t{duration:.2f}\n")
+
+
+monitoring.register_event_duration_secs_listener(_on_duration)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    # setup (module fixtures included), call and teardown count for the item's module
+    _current[0], _current[1] = item.path.name, item.nodeid
+    t0 = time.perf_counter()
+    yield
+    _wall[item.path.name] += time.perf_counter() - t0
+    _current[0] = _current[1] = "<between tests>"
+
+
+def _budget_factor():
+    v = os.environ.get("PHANTOM_JAX_COMPILE_BUDGET", "1")
+    return None if v.lower() == "off" else float(v)
+
+
+def _over_budget():
+    f = _budget_factor()
+    if f is None:
+        return []
+    return [(m, n, int(f * COMPILE_BUDGET.get(m, DEFAULT_BUDGET)))
+            for m, n in sorted(_counts.items())
+            if m.startswith("test_") and n > f * COMPILE_BUDGET.get(m, DEFAULT_BUDGET)]
+
+
+def pytest_terminal_summary(terminalreporter):
+    tr = terminalreporter
+    tr.section("compile requests per test module (tests/conftest.py)")
+    for m in sorted(_counts, key=lambda m: -_counts[m]):
+        budget = COMPILE_BUDGET.get(m, DEFAULT_BUDGET) if m.startswith("test_") else "-"
+        tr.write_line(f"{m:28s} {_counts[m]:5d} compiles (budget {budget}), "
+                      f"{_seconds[m]:7.1f} s compiling, {_wall.get(m, 0.0):7.1f} s wall")
+    tr.write_line(f"{'total':28s} {sum(_counts.values()):5d} compiles, "
+                  f"{sum(_seconds.values()):7.1f} s compiling")
+    for m, n, b in _over_budget():
+        tr.write_line(f"COMPILE BUDGET EXCEEDED: {m} made {n} compile requests, budget {b} "
+                      "(tests/conftest.py COMPILE_BUDGET)", red=True)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _over_budget() and session.exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

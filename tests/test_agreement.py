@@ -23,9 +23,9 @@ What the bounds mean and why they are what they are:
   per dtype below, with a factor ~3-10 of headroom over the measured values.
 """
 
-import jax
 import numpy as np
 import pytest
+from _reference import curve_at, radius_at, run
 
 import phantom_jax as pj
 from phantom_jax import families
@@ -50,14 +50,11 @@ def _batch(dtype):
     return rays, curves
 
 
-_run = jax.jit(lambda r, c, m: pj.intersect(r, c, m), static_argnums=2)
-
-
 @pytest.fixture(scope="module", params=[np.float32, np.float64], ids=["f32", "f64"])
 def results(request):
     dtype = request.param
     rays, curves = _batch(dtype)
-    out = {m: _run(rays, curves, m) for m in (pj.Exact(), pj.Phantom(), pj.Phantom(splits=8))}
+    out = {m: run(rays, curves, m) for m in (pj.Exact(), pj.Phantom(), pj.Phantom(splits=8))}
     return dtype, rays, curves, out
 
 
@@ -66,9 +63,7 @@ def _stats(hit, ref, rays, curves, cat):
     h, e = np.asarray(hit.hit)[sl], np.asarray(ref.hit)[sl]
     both = h & e
     dlen = np.linalg.norm(np.asarray(rays.directions, np.float64)[sl], axis=-1)
-    t = np.asarray(ref.t, np.float64)[sl]
-    u = 1 - t
-    r = np.sum(np.stack([u**3, 3 * u * u * t, 3 * u * t * t, t**3], -1) * np.asarray(curves.radii, np.float64)[sl], -1)
+    r = radius_at(np.asarray(curves.radii, np.float64)[sl], np.asarray(ref.t, np.float64)[sl])
     ds = np.abs(np.asarray(hit.s, np.float64)[sl][both] - np.asarray(ref.s, np.float64)[sl][both]) * dlen[both] / r[both]
     wrong = ds > 0.5
     return dict(
@@ -110,12 +105,7 @@ def test_hit_points_lie_on_the_surface(results):
     x = np.asarray(h.point, np.float64)[m]
     p = np.asarray(curves.points, np.float64)[m]
     r = np.asarray(curves.radii, np.float64)[m]
-    u = 1 - t
-    b = np.stack([u**3, 3 * u * u * t, 3 * u * t * t, t**3], -1)
-    db = np.stack([-3 * u * u, 3 * u * u - 6 * u * t, 6 * u * t - 3 * t * t, 3 * t * t], -1)
-    c = np.einsum("ni,nij->nj", b, p)
-    cp = np.einsum("ni,nij->nj", db, p)
-    rt = np.sum(b * r, -1)
+    c, cp, rt = curve_at(p, t), curve_at(p, t, derivative=True), radius_at(r, t)
     w = x - c
     dist_err = np.abs(np.linalg.norm(w, axis=-1) - rt) / rt
     plane_err = np.abs(np.sum(w * cp, -1)) / (np.linalg.norm(cp, axis=-1) * rt)

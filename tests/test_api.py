@@ -1,52 +1,45 @@
-"""The public API of CONTRACT.md: shapes, broadcasting, dtypes, bad input, jit and vmap."""
+"""The public API of CONTRACT.md: shapes, broadcasting, dtypes, bad input, jit and vmap.
 
-import math
+Every multi-pair intersection goes through 64 pairs (`_reference.run`, or a broadcast that
+flattens to 64 pairs), the shape `pj.intersect` is compiled for once per method and dtype
+for every test module; the single-pair tests share the one-pair program.
+"""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _reference import N, down_rays, run, straight
 
 import phantom_jax as pj
 
-METHODS = ["phantom", "exact", "cpa", "linearized", "cylinders"]
-
-
-def straight(dtype=np.float64, r=0.1, n=None):
-    p = np.array([[-1, 0, 0], [-1 / 3, 0, 0], [1 / 3, 0, 0], [1, 0, 0]], dtype)
-    rad = np.full(4, r, dtype)
-    if n is not None:
-        p = np.broadcast_to(p, (n, 4, 3))
-        rad = np.broadcast_to(rad, (n, 4))
-    return pj.Curves(p, rad)
-
-
-def down_rays(xs, dtype=np.float64, z=5.0):
-    xs = np.asarray(xs, dtype)
-    o = np.stack([xs, np.zeros_like(xs), np.full_like(xs, z)], -1)
-    d = np.broadcast_to(np.array([0, 0, -1], dtype), o.shape)
-    return pj.Rays(o, d)
+METHODS = pj.available_methods()  # the registry is the one list of methods
 
 
 # --- shapes and broadcasting ------------------------------------------------------------
 
 
 def test_paired_and_all_pairs_shapes():
-    rays = down_rays([-0.5, 0.0, 0.5])
-    curves = straight(n=3)
-    assert pj.intersect(rays, curves).shape == (3,)
+    xs = np.linspace(-0.5, 0.5, 8)
+    rays = down_rays(xs)
+    curves = pj.Curves(straight().points + np.arange(8)[:, None, None] * [0, 0, 0.01],
+                       np.broadcast_to(straight().radii, (8, 4)))
+    # (8, 1) rays x (8,) curves: all (8, 8) pairs, 64 once flattened
     r2 = pj.Rays(rays.origins[:, None, :], rays.directions[:, None, :])
-    curves4 = pj.Curves(
-        np.broadcast_to(curves.points[:1], (4, 4, 3)) + np.arange(4)[:, None, None] * [0, 0, 0.0],
-        np.broadcast_to(curves.radii[:1], (4, 4)),
-    )
-    h = pj.intersect(r2, curves4)
-    assert h.shape == (3, 4)
-    assert h.point.shape == (3, 4, 3)
-    hp = pj.intersect_pairwise(rays, curves4)
-    assert hp.shape == (3, 4)
+    h = pj.intersect(r2, curves)
+    assert h.shape == (8, 8)
+    assert h.point.shape == (8, 8, 3)
+    hp = pj.intersect_pairwise(rays, curves)
+    assert hp.shape == (8, 8)
     np.testing.assert_array_equal(np.asarray(h.s), np.asarray(hp.s))
     assert bool(jnp.all(h.hit))
+    # curve j is 0.01 j higher: s = 5 - 0.1 - 0.01 j for every ray (the straight-tube top line)
+    np.testing.assert_allclose(np.asarray(h.s), np.broadcast_to(4.9 - 0.01 * np.arange(8), (8, 8)),
+                               atol=1e-6)
+    # paired (64,): the same as the flattened grid
+    hf = run(pj.Rays(np.repeat(rays.origins, 8, 0), np.repeat(rays.directions, 8, 0)),
+             pj.Curves(np.tile(curves.points, (8, 1, 1)), np.tile(curves.radii, (8, 1))))
+    np.testing.assert_array_equal(hf.s, np.asarray(h.s).ravel())
 
 
 def test_single_pair_scalar_shapes():
@@ -103,11 +96,13 @@ def test_not_rays_or_curves():
 
 
 def test_method_names_and_objects_and_options():
-    assert set(METHODS) <= set(pj.available_methods())
-    rays, curves = down_rays([0.2]), straight(n=1)
-    a = pj.intersect(rays, curves, method="phantom", splits=8)
-    b = pj.intersect(rays, curves, method=pj.Phantom(splits=8))
-    np.testing.assert_array_equal(np.asarray(a.s), np.asarray(b.s))
+    assert {"phantom", "exact"} <= set(METHODS)
+    assert all(isinstance(m, str) for m in METHODS) and METHODS == sorted(METHODS)
+    rays, curves = down_rays([0.2]), straight()
+    a = run(rays, curves, "phantom", splits=8)
+    b = run(rays, curves, pj.Phantom(splits=8))
+    np.testing.assert_array_equal(a.s, b.s)
+    assert a.hit.all()
     with pytest.raises(ValueError, match="unknown method"):
         pj.intersect(rays, curves, method="nope")
     with pytest.raises(ValueError, match="splits"):
@@ -122,11 +117,11 @@ def test_method_names_and_objects_and_options():
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("method", METHODS)
 def test_dtype_is_preserved(dtype, method):
-    h = pj.intersect(down_rays([0.0, 0.3], dtype), straight(dtype, n=2), method=method)
+    h = run(down_rays([0.0, 0.3], dtype), straight(dtype, n=2), method)
     assert h.s.dtype == dtype
     assert h.point.dtype == dtype and h.normal.dtype == dtype and h.t.dtype == dtype
-    assert h.iterations.dtype == jnp.int32
-    assert bool(jnp.all(h.hit))
+    assert h.iterations.dtype == jnp.int32 and h.result.dtype == jnp.int32
+    assert h.hit.all()
 
 
 # --- bad input: result codes, hit=False, no NaN, good pairs unaffected ------------------------
@@ -166,9 +161,9 @@ def _bad_batch(dtype):
 @pytest.mark.parametrize("method", METHODS)
 def test_bad_input_gives_result_code_and_no_nan(dtype, method):
     rays, curves, expected = _bad_batch(dtype)
-    h = jax.jit(lambda r, c: pj.intersect(r, c, method))(rays, curves)
-    np.testing.assert_array_equal(np.asarray(h.result), expected)
-    hit = np.asarray(h.hit)
+    h = run(rays, curves, method)
+    np.testing.assert_array_equal(h.result, expected)
+    hit = h.hit
     assert hit[0] and hit[-1]
     assert not hit[1:-1].any()
     for f in (h.t, h.point, h.normal):
@@ -182,9 +177,9 @@ def test_bad_input_gives_result_code_and_no_nan(dtype, method):
 @pytest.mark.parametrize("method", METHODS)
 def test_inverted_interval_is_flagged(method):
     rays = pj.Rays(np.array([[0.2, 0, 5.0]] * 2), np.array([[0, 0, -1.0]] * 2), [0.0, 6.0], [np.inf, 1.0])
-    h = pj.intersect(rays, straight(n=2), method)
-    np.testing.assert_array_equal(np.asarray(h.result), [0, pj.RESULTS.invalid_interval])
-    np.testing.assert_array_equal(np.asarray(h.hit), [True, False])
+    h = run(rays, straight(n=2), method)
+    np.testing.assert_array_equal(h.result, [0, pj.RESULTS.invalid_interval])
+    np.testing.assert_array_equal(h.hit, [True, False])
 
 
 def test_ray_interval_is_respected():
@@ -199,39 +194,41 @@ def test_ray_interval_is_respected():
 
 
 def test_jit_vmap_equals_loop():
-    rays, curves = pj.families.make_family("general", 16, seed=3)
-    batched = jax.jit(lambda r, c: pj.intersect(r, c))(rays, curves)
-    one = jax.jit(lambda o, d, p, r: pj.intersect(pj.Rays(o, d), pj.Curves(p, r)))
-    for i in range(16):
-        h = one(rays.origins[i], rays.directions[i], curves.points[i], curves.radii[i])
+    """The batched call equals a Python loop of single-pair calls (every 4th pair)."""
+    rays, curves = pj.families.make_family("general", N, seed=3)
+    batched = run(rays, curves)
+    assert 0 < batched.hit.sum() < N
+    for i in range(0, N, 4):
+        h = pj.intersect(rays[i], curves[i])
         assert bool(h.hit) == bool(batched.hit[i])
-        np.testing.assert_allclose(float(h.s), float(batched.s[i]), rtol=1e-12)
-        np.testing.assert_allclose(np.asarray(h.point), np.asarray(batched.point[i]), atol=1e-12)
+        np.testing.assert_allclose(float(h.s), batched.s[i], rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(h.point), batched.point[i], atol=1e-12)
 
 
 def test_user_vmap_over_intersect():
-    rays, curves = pj.families.make_family("general", 8, seed=4)
+    """`jax.jit(jax.vmap(...))` of single-pair calls equals the batched call. (Under a bare
+    `jax.vmap` every primitive runs and compiles on its own: ~250 compiles, 90 s.)"""
+    rays, curves = pj.families.make_family("general", N, seed=4)
     f = lambda o, d, p, r: pj.intersect(pj.Rays(o, d), pj.Curves(p, r)).s
-    vs = jax.vmap(f)(rays.origins, rays.directions, curves.points, curves.radii)
-    np.testing.assert_array_equal(np.asarray(vs), np.asarray(pj.intersect(rays, curves).s))
+    vs = jax.jit(jax.vmap(f))(rays.origins, rays.directions, curves.points, curves.radii)
+    # the same pairs, the same decisions; s to rounding (XLA may fuse the vmapped program
+    # differently from the plain batch)
+    np.testing.assert_allclose(np.asarray(vs), run(rays, curves).s, rtol=1e-12)
 
 
 def test_chunked_equals_unchunked():
-    rays, curves = pj.families.make_family("general", 50, seed=5)
-    a = pj.intersect(rays, curves)
-    b = pj.intersect(rays, curves, chunk_size=16)
-    np.testing.assert_array_equal(np.asarray(a.hit), np.asarray(b.hit))
-    np.testing.assert_allclose(np.asarray(a.point), np.asarray(b.point), atol=1e-12)
+    """64 pairs in chunks of 24 (the last chunk padded) equal the unchunked call."""
+    rays, curves = pj.families.make_family("general", N, seed=5)
+    a = run(rays, curves)
+    b = jax.device_get(pj.intersect(rays, curves, chunk_size=24))
+    np.testing.assert_array_equal(a.hit, b.hit)
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+    np.testing.assert_allclose(a.point, b.point, atol=1e-12)
     with pytest.raises(ValueError, match="chunk_size"):
         pj.intersect(rays, curves, chunk_size=0)
 
 
 # --- curve constructors ------------------------------------------------------------------------
-
-
-def _eval(p, t):
-    u = 1 - t
-    return u**3 * p[..., 0, :] + 3 * u * u * t * p[..., 1, :] + 3 * u * t * t * p[..., 2, :] + t**3 * p[..., 3, :]
 
 
 def test_from_linear_radius():

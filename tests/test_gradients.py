@@ -247,20 +247,27 @@ def test_float32_matches_float64(method):
     """Per-pair float32 gradients agree with the float64 ones to 2e-3 of their scale."""
     args64, ((_, hit64), g64) = _vmapped(method)
     one = _grad_fn(method, "one")
+    compared = 0
     for i in range(8):
         (_, hit), g32 = one(*(a[i].astype(np.float32) for a in args64))
         if not (hit and hit64[i]):
             continue
+        compared += 1
         for a, b in zip(g32, g64):
             assert a.dtype == np.float32
             b = b[i]
             np.testing.assert_array_less(np.abs(np.asarray(a) - b) / (1 + np.abs(b).max()), 2e-3)
+    assert compared >= 6  # of the 8 "hits" pairs (test_vmapped_batch_equals_per_pair: >= 6 hit)
 
 
 def test_docs_snippet_runs(capsys):
-    """docs/gradients.md: the first python block runs as written."""
+    """docs/gradients.md: the first python block runs as written and prints what its comments
+    say: s = 3 - 0.25, ds/dr = -1, ds/dz = -1 (to the 6 printed decimals)."""
     text = (ROOT / "docs" / "gradients.md").read_text()
     code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     exec(compile(code, "docs/gradients.md", "exec"), {})
     out = capsys.readouterr().out
-    assert "ds/dr" in out
+    value = lambda key: float(re.search("^" + re.escape(key) + r"\b[^=\n]*= (-?[0-9.]+)", out, re.M).group(1))
+    np.testing.assert_allclose(value("s"), 2.75, atol=1e-6)
+    np.testing.assert_allclose(value("ds/dr"), -1.0, atol=1e-6)
+    np.testing.assert_allclose(value("ds/dz"), -1.0, atol=1e-6)

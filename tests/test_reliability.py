@@ -1,33 +1,23 @@
 """Reliability: hostile input for every method, NaN lanes cost nothing, determinism, grazing
 rays, secondary-ray spawning, and the memory guard.
 
-Every intersection here is `pj.intersect` (jitted inside, cached per method, shape and dtype)
-on batches of exactly `N` pairs, so each (method, dtype) is compiled once for the module.
+Every intersection here is `_reference.run` (`pj.intersect` on batches of `N` pairs), so each
+(method, dtype) is compiled once, for this module and every other one that uses `run`.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _reference import N, STRAIGHT, radius_at, run, surface_distance
 
 import phantom_jax as pj
-from phantom_jax import _bezier as bz
 
-N = 64
-METHODS = ("phantom", "exact", "cpa", "linearized", "cylinders")
-
-
-
-def run(rays, curves, method):
-    # pj.intersect jits internally, cached per (method, shapes, dtype): every test file
-    # that calls it on N pairs shares one compile
-    assert rays.shape == (N,)
-    return jax.device_get(pj.intersect(rays, curves, method))
+METHODS = pj.available_methods()  # the registry is the one list of methods
 
 
 def straight(dtype, r=0.1):
-    p = np.array([[-1, 0, 0], [-1 / 3, 0, 0], [1 / 3, 0, 0], [1, 0, 0]], dtype)
-    return p, np.full(4, r, dtype)
+    return STRAIGHT.astype(dtype), np.full(4, r, dtype)
 
 
 # --- hostile input ---------------------------------------------------------------------------
@@ -249,8 +239,9 @@ def test_kernel_without_jit_matches_batch():
     rays, curves = pj.families.make_family("general", N, seed=12)
     a = run(rays, curves, "phantom")
     m = pj.Phantom()
-    with jax.disable_jit():
-        for i in (0, 1, 2):
+    first_hit, first_miss = int(np.argmax(a.hit)), int(np.argmax(~a.hit))
+    with jax.disable_jit():  # every op compiled on its own: two pairs (a hit, a miss) suffice
+        for i in (first_hit, first_miss):
             h = m.kernel(rays.origins[i], rays.directions[i], rays.tmin[i], rays.tmax[i],
                          curves.points[i], curves.radii[i])
             assert bool(h.hit) == bool(a.hit[i])
@@ -262,34 +253,44 @@ def test_kernel_without_jit_matches_batch():
 # --- grazing rays ----------------------------------------------------------------------------
 
 
-def _surface_distance(points, radii, t, x):
-    """Distance of x from the circle of the swept surface at parameter t (an upper bound
-    on its distance from the surface)."""
-    c = jax.vmap(bz.cubic_eval, (0, 0))(jnp.asarray(points), t)
-    cp = jax.vmap(bz.cubic_deriv, (0, 0))(jnp.asarray(points), t)
-    r = jax.vmap(bz.cubic_eval, (0, 0))(jnp.asarray(radii), t)
-    w = x - c
-    cpn = cp / jnp.linalg.norm(cp, axis=-1, keepdims=True)
-    ax = jnp.sum(w * cpn, -1)
-    rho = jnp.sqrt(jnp.maximum(jnp.sum(w * w, -1) - ax * ax, 0))
-    return np.asarray(jnp.sqrt(ax * ax + (rho - r) ** 2)), np.asarray(r)
+# Measured on these 64 pairs against float64 exact (kernels of 2026-12-15 01:30 UTC):
+# phantom float64 and float32: 3 hit flags differ (exact hits at the silhouette that phantom's
+# |dt| < 5e-5 stop misses), |ds| / r <= 6.0e-4, hit points within 3.2e-4 r of the surface;
+# exact float32: no flag differs, |ds| / r <= 1.1e-4, within 1.5e-5 r of the surface.
+# Bounds: 5 flags (of 64), |ds| / r 2e-3, surface distance 1e-3 r (~3x the measured values).
+GRAZING_FLAGS = 5
+GRAZING_DS = 2e-3
+GRAZING_SURFACE = 1e-3
 
 
 @pytest.mark.parametrize(
     "method, dtype",
-    [("phantom", np.float32), ("phantom", np.float64), ("exact", np.float32),
-     ("exact", np.float64)],
+    [("phantom", np.float32), ("phantom", np.float64), ("exact", np.float32)],
 )
-def test_grazing_rays_hit_on_the_surface(method, dtype):
+def test_grazing_rays_agree_with_exact(method, dtype):
+    """Rays aimed 0.99-1.01 r off the centre line (the silhouette band): the hit flags agree
+    with float64 exact but for a pair or two straddling the silhouette, the hits agree in s
+    and lie on the surface."""
     rng = np.random.default_rng(13)
     p, r = pj.families.random_curves(rng, N)
     o, d, _ = pj.families.aimed_rays(rng, p, r, offset_range=(0.99, 1.01))
+    ref = run(pj.Rays(o, d), pj.Curves(p, r), "exact")
     h = run(pj.Rays(o.astype(dtype), d.astype(dtype)), pj.Curves(p.astype(dtype), r.astype(dtype)),
             method)
-    assert h.hit.any() and (~h.hit).any()  # the band straddles the silhouette
-    dist, rad = _surface_distance(p[h.hit], r[h.hit], h.t[h.hit].astype(np.float64),
-                                  h.point[h.hit].astype(np.float64))
-    assert (dist <= 0.01 * rad).all(), (dist / rad).max()
+    assert ref.hit.any() and (~ref.hit).any()  # the band straddles the silhouette
+    on = surface_distance(p[ref.hit], r[ref.hit], ref.t[ref.hit], ref.point[ref.hit])
+    assert (on <= 1e-6 * radius_at(r[ref.hit], ref.t[ref.hit])).all()  # the reference itself
+    flags = int(np.sum(h.hit != ref.hit))
+    both = h.hit & ref.hit
+    rad = radius_at(r, ref.t)
+    ds = np.abs(h.s[both].astype(np.float64) - ref.s[both]) * np.linalg.norm(d[both], axis=-1) / rad[both]
+    dist = surface_distance(p[h.hit], r[h.hit], h.t[h.hit].astype(np.float64),
+                            h.point[h.hit].astype(np.float64)) / radius_at(r[h.hit], h.t[h.hit])
+    print(f"{method} {np.dtype(dtype).name}: {flags} flags differ, |ds|/r max {ds.max():.2e}, "
+          f"surface distance / r max {dist.max():.2e}")
+    assert flags <= GRAZING_FLAGS
+    assert ds.max() <= GRAZING_DS
+    assert dist.max() <= GRAZING_SURFACE
 
 
 # --- secondary rays ------------------------------------------------------------------------
@@ -318,7 +319,7 @@ def test_spawned_rays_do_not_rehit_their_surface(method, dtype):
     dirs = (cos[:, None] * n + np.sqrt(1 - cos[:, None] ** 2) * v).astype(dtype)
     sec = pj.spawn_rays(jax.tree_util.tree_map(jnp.asarray, h), dirs, curves)
     h2 = run(sec, curves, method)
-    rad = np.asarray(jax.vmap(bz.cubic_eval)(curves.radii, jnp.asarray(h.t)))
+    rad = radius_at(np.asarray(curves.radii, np.float64), h.t)
     near = h.hit & h2.hit & (h2.s * np.linalg.norm(dirs, axis=-1) < 0.01 * rad)
     assert not near.any(), (np.nonzero(near), h2.s[near] / rad[near])
     # a miss spawns an empty ray
@@ -343,17 +344,12 @@ def test_offset_origin_rule():
 
 
 def test_memory_guard_raises_before_allocating():
+    """10^11 pairs (a broadcast of 10^6 rays by 10^5 curves, nothing allocated yet) raise
+    MemoryError at once, saying to split the batch. The budget, the chunk plan and the
+    forced-limit cases are tests/test_memory.py's (the guard is `_memory.plan_chunk`)."""
     p, r = straight(np.float32)
     rays = pj.Rays(jnp.zeros((10**6, 1, 3), jnp.float32), jnp.ones((10**6, 1, 3), jnp.float32))
     curves = pj.Curves(jnp.broadcast_to(jnp.asarray(p), (10**5, 4, 3)),
                        jnp.broadcast_to(jnp.asarray(r), (10**5, 4)))
     with pytest.raises(MemoryError, match="split the batch"):
-        pj.intersect(rays, curves)  # 10^11 pairs
-    small_r = pj.Rays(np.zeros((1000, 1, 3), np.float32), np.ones((1000, 1, 3), np.float32))
-    small_c = pj.Curves(np.tile(p, (100, 1, 1)), np.tile(r, (100, 1)))
-    with pytest.raises(MemoryError, match="chunk_size"):
-        pj.intersect(small_r, small_c, memory_limit=2**26)  # 10^5 pairs above 64 MiB
-    est = pj._api.estimate_bytes(10**5, 4, chunk_size=1000)
-    assert est < 2**26  # chunking brings the same batch under 64 MiB ...
-    with pytest.raises(MemoryError):
-        pj.intersect(small_r, small_c, memory_limit=est - 1)  # ... and the guard uses it
+        pj.intersect(rays, curves)
