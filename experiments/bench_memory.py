@@ -14,9 +14,11 @@ counted, as in a user's first call):
   `measured = peak - base` is what the call added;
 - `W`: XLA's memory analysis of the one compiled chunk kernel (arguments + temporaries +
   output bytes, per pair; exactly linear in the chunk);
-- fit: `W` = the largest per-pair XLA figure over the chunk sizes, `F` = the largest excess of
-  `measured` over `W c + H n` (`H` = the output Hit's bytes per pair), rounded up; so the
-  model is never below a measured run, and the table prints by how much it is above.
+- fit: `W` = the larger of the per-pair XLA figure and the measured slope between the
+  smallest and the largest one-chunk runs (RSS grows ~5-15% faster than XLA's buffers),
+  `F` = 1.1 x the largest excess of `measured` over `W c + H n` (`H` = the output Hit's
+  bytes per pair), rounded up; so the model is above every measured run (by 10% or more on
+  the run that set `F`: repeated runs vary by ~8%), and the table prints by how much.
 
 The pairs are every ray of `make_family("general")` against `--curves` of its curves
 (`pj.intersect_pairwise`, so the gather from un-broadcast inputs is what is measured).
@@ -136,7 +138,8 @@ def fit(rows, hit_bytes):
             w = max(w, slope)
         w = int(math.ceil(w / 16) * 16)
         excess = max(r["measured"] - w * r["chunk"] - h * r["n"] for r in rs)
-        f = int(math.ceil(max(excess, 0) / 2**20 + 1)) << 20  # + 1 MiB, rounded up
+        # + 10%: runs repeat to within ~8% (phantom float32 at 4096: 253 and 274 MiB)
+        f = int(math.ceil(1.1 * max(excess, 0) / 2**20 + 1)) << 20
         table[key] = (f, w)
     return table
 
@@ -166,16 +169,18 @@ def main(quick=False, methods=None, dtypes=None, chunks=None, m_curves=256, time
     from phantom_jax import _memory
 
     methods = methods or (["phantom"] if quick else
-                          ["phantom", "exact", "cpa", "linearized", "cylinders"])
+                          ["phantom", "exact", "cpa", "linearized", "cylinders", "certified"])
     dtypes = dtypes or (["float32"] if quick else ["float32", "float64"])
     chunks = chunks or ([4096, 16384] if quick else [4096, 16384, 65536])
     multi = multi or (4 if quick else 16)
-    print(f"# bench_memory: {len(methods)} methods x {len(dtypes)} dtypes, chunks {chunks}; "
-          f"load {os.getloadavg()[0]:.1f}", flush=True)
+    what = (f"refit of {refit}" if refit else
+            f"{len(methods)} methods x {len(dtypes)} dtypes, chunks {chunks}")
+    print(f"# bench_memory: {what}; load {os.getloadavg()[0]:.1f}", flush=True)
     rows = []
     if refit:  # the rows of an earlier run (--json), fitted again
-        with open(refit) as f:
-            rows = json.load(f)["rows"]
+        for path in refit:
+            with open(path) as f:
+                rows += json.load(f)["rows"]
         cfgs = []
     else:
         cfgs = configs(methods, dtypes, chunks, multi)
@@ -201,18 +206,18 @@ def main(quick=False, methods=None, dtypes=None, chunks=None, m_curves=256, time
     hdr = (f"\n{'method':>10} {'dtype':>7} {'n':>8} {'chunk':>6} {'measured MiB':>12} "
            f"{'refit MiB':>9} {'ratio':>5} {'table MiB':>9} {'ratio':>5}")
     print(hdr)
-    worst = 0.0
+    worst, best = 0.0, math.inf
     for r in rows:
         f, w = table[(r["method"], r["dtype"])]
-        refit = f + w * r["chunk"] + _memory.hit_bytes_per_pair(r["dtype"]) * r["n"]
+        model = f + w * r["chunk"] + _memory.hit_bytes_per_pair(r["dtype"]) * r["n"]
         cur = _memory.estimate_bytes(r["method"], r["dtype"], r["n"], r["chunk"])
-        ratio = refit / r["measured"]
-        worst = max(worst, ratio)
-        r.update(refit=refit, table=cur)
+        ratio = model / r["measured"]
+        worst, best = max(worst, ratio), min(best, ratio)
+        r.update(refit=model, table=cur)
         print(f"{r['method']:>10} {r['dtype']:>7} {r['n']:>8} {r['chunk']:>6} "
-              f"{r['measured'] / 2**20:12.1f} {refit / 2**20:9.1f} {ratio:5.2f} "
+              f"{r['measured'] / 2**20:12.1f} {model / 2**20:9.1f} {ratio:5.2f} "
               f"{cur / 2**20:9.1f} {cur / r['measured']:5.2f}")
-    print(f"\nrefit model / measured: between 1.00 and {worst:.2f} over these runs "
+    print(f"\nrefit model / measured: between {best:.2f} and {worst:.2f} over these runs "
           "('table' = the constants now in _memory.py)")
     if write:
         write_table(table)
@@ -231,7 +236,8 @@ if __name__ == "__main__":
     ap.add_argument("--timeout", type=int, default=900)
     ap.add_argument("--write", action="store_true", help="write the fitted table into _memory.py")
     ap.add_argument("--json", help="also save the rows and the table to this file")
-    ap.add_argument("--refit", help="fit the rows saved by an earlier --json run (no runs)")
+    ap.add_argument("--refit", nargs="*",
+                    help="fit the rows saved by earlier --json runs (no new runs)")
     a = ap.parse_args()
     out = main(a.quick, a.methods, a.dtypes, a.chunks, a.curves, a.timeout, a.write, a.multi, a.refit)
     if a.json:

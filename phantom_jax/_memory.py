@@ -37,23 +37,27 @@ import numpy as np
 # --- the measured model ----------------------------------------------------------------------
 #
 # (method name, dtype) -> (F fixed bytes, W working-set bytes per pair of a chunk).
-# Measured by experiments/bench_memory.py (it re-fits and prints this table; re-run it after
-# a kernel changes): W is XLA's memory analysis of one chunk's compiled kernel (arguments +
-# temporaries + output, per pair; exactly linear in the chunk), F the largest excess of the
-# measured peak-RSS increase over W c + H n, over all runs (fresh subprocess each, no
-# compilation cache). The model is then within 1.5x of every measured peak increase, on the
-# conservative side. See docs/memory.md for the table of runs.
+# Measured by experiments/bench_memory.py, which re-fits and prints (or --write's) this
+# table: re-run it after a kernel changes. Each run is a fresh subprocess (no compilation
+# cache) on pairwise "general" rays x 256 curves; measured = VmHWM during the call - VmRSS
+# before it. W = max(XLA's memory analysis of the chunk kernel: arguments + temporaries +
+# output per pair, the measured RSS slope from chunk 4096 to 65536); F = 1.1 x the largest
+# excess of measured over W c + H n (F is mostly compiling the kernel with LLVM).
+# Measured 2026-12-15 on the 2-core CPU box (jax 0.10.2, load 9-16), chunks 4096 and 65536
+# in one batch plus 4 x 4096: model / measured = 1.06 .. 1.36 over all 30 runs (the table in
+# docs/memory.md). A method not listed (or non-default settings, see `method_key`) gets the
+# largest F and W of the table.
 _MODEL: dict[tuple[str, str], tuple[int, int]] = {
-    ("phantom", "float32"): (400 << 20, 700),
-    ("phantom", "float64"): (400 << 20, 1300),
-    ("exact", "float32"): (400 << 20, 8000),
-    ("exact", "float64"): (400 << 20, 8000),
-    ("cpa", "float32"): (400 << 20, 2000),
-    ("cpa", "float64"): (400 << 20, 2000),
-    ("linearized", "float32"): (400 << 20, 4000),
-    ("linearized", "float64"): (400 << 20, 4000),
-    ("cylinders", "float32"): (400 << 20, 4000),
-    ("cylinders", "float64"): (400 << 20, 4000),
+    ("cpa", "float32"): (229 << 20, 2032),
+    ("cpa", "float64"): (222 << 20, 3968),
+    ("cylinders", "float32"): (104 << 20, 1184),
+    ("cylinders", "float64"): (108 << 20, 2352),
+    ("exact", "float32"): (341 << 20, 4112),
+    ("exact", "float64"): (375 << 20, 8192),
+    ("linearized", "float32"): (127 << 20, 2544),
+    ("linearized", "float64"): (128 << 20, 4624),
+    ("phantom", "float32"): (277 << 20, 720),
+    ("phantom", "float64"): (287 << 20, 1504),
 }
 
 PREFERRED_CHUNK = 1 << 16
@@ -82,8 +86,17 @@ def hit_bytes_per_pair(dtype) -> int:
 
 
 def method_key(method) -> str:
-    """The `_MODEL` name of a method object (its registry name)."""
-    return getattr(method, "name", type(method).__name__.lower())
+    """The `_MODEL` name of a method object: its registry name when its settings are the
+    defaults the table was measured with; `"certified"` for `Phantom(certified=True)`;
+    otherwise the name with `"*"` appended (not in the table: the largest constants)."""
+    name = getattr(method, "name", type(method).__name__.lower())
+    if getattr(method, "certified", False) is True:
+        return "certified"
+    try:
+        default = type(method)()
+    except TypeError:  # a method without a default construction: nothing to compare with
+        return name + "*"
+    return name if method == default else name + "*"
 
 
 def model_constants(method, dtype) -> tuple[int, int]:
