@@ -228,7 +228,7 @@ class Plan(NamedTuple):
 
 
 def _gib(x) -> str:
-    return f"{x / 2**30:.2f} GiB"
+    return f"{x / 2**30:.2f} GiB" if x >= 2**30 else f"{x / 2**20:.1f} MiB"
 
 
 def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
@@ -267,10 +267,15 @@ def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
         return Plan(n, chunk, int(need), budget, source)
     room = budget - fixed - out
     if room < work:
+        hint = (
+            "split the batch on the host (fewer pairs per call) or raise memory_limit / "
+            f"${ENV_VAR}"
+            if fixed + work <= budget
+            else f"the fixed part alone is above the budget: raise memory_limit / ${ENV_VAR}"
+        )
         raise MemoryError(
             f"{where}: even one pair at a time needs about {_gib(fixed + work + out)}, "
-            f"{_gib(out)} of it the output itself; split the batch on the host (fewer pairs "
-            "per call) or raise memory_limit / $PHANTOM_JAX_MEMORY_LIMIT"
+            f"{_gib(out)} of it the output itself; {hint}"
         )
     fit = preferred if math.isinf(room) else int(min(room // work, preferred))
     if n <= fit:
