@@ -326,8 +326,35 @@ def _claims(doc):
     if tr:
         rows.append(("iteration as described (Python tracer vs the library)", "paper Sec. 4, Appendix A", "-",
                      f"{tr.get('tracer_agree')}/{tr.get('tracer_pairs')} pairs identical (hit, t, s, evaluations)", "dt_curves"))
-    rows.append(("phantom at ~2/3 of ray-triangle speed; GPU yarn timings", "abstract; talk", "2/3; Titan Xp table",
-                 "not reproduced (no triangle intersector, no BVH, no GPU run here)", "-"))
+    th = doc["scripts"].get("triangle_headline", {}).get("numbers")
+    if th:
+        ours = f"phantom/ribbons {_f(th.get('ratio_vs_ribbons'))}x" + "".join(
+            f", phantom/{k} {_f(v)}x" for k, v in (th.get("ratio_vs_tubes") or {}).items())
+        rows.append(("phantom at ~2/3 of ray-triangle speed", "abstract", "0.67x",
+                     f"{ours} (ratio to paper {_f(th.get('ratio_vs_ribbons', 0) / 0.67 if th.get('ratio_vs_ribbons') else None)}; "
+                     f"{th.get('n_segments')} curly segments, {th.get('rays')} primary rays, same BVH core, watertight triangles)",
+                     "triangle_headline"))
+    else:
+        rows.append(("phantom at ~2/3 of ray-triangle speed", "abstract", "0.67x", "n/a (triangle_headline not run)", "-"))
+    ss = doc["scripts"].get("scene_speed", {}).get("numbers")
+    if ss and ss.get("results"):
+        for n_seg, r in ss["results"].items():
+            peer = r.get("embree (peer)", {}).get("rays_per_s")
+            ph = r.get("phantom", {}).get("rays_per_s")
+            txt = ", ".join(f"{m} {_f(v.get('rays_per_s'), '{:.3g}')}" for m, v in r.items())
+            rows.append((f"scene rays/s, {n_seg} curly segments", "paper Sec. 6 (CPU / GPU scene timings)",
+                         "(their hardware)", txt + (f"; phantom / Embree {_f(ph / peer, '{:.3f}')}x" if ph and peer else ""),
+                         "scene_speed"))
+    hr = doc["scripts"].get("hair_renders", {}).get("numbers")
+    if hr and hr.get("results"):
+        parts = []
+        for model, r in hr["results"].items():
+            parts.append(f"{model}: " + ", ".join(
+                f"{m} FH {_pct(v.get('false_hit'))} FM {_pct(v.get('false_miss'))} p99 {_f(v.get('depth_err_p99_r'), '{:.1e}')} r"
+                for m, v in r.items() if m != "exact"))
+        rows.append(("hair images agree with the exact surface", "paper Sec. 6 (renders, 1 + 4 AO)", "(qualitative)",
+                     "; ".join(parts) + " of pixels vs exact", "hair_renders"))
+    rows.append(("GPU yarn timings", "talk", "Titan Xp table", "not reproduced (no GPU run here)", "-"))
     return rows
 
 
@@ -352,7 +379,7 @@ def write_readme(path, doc):
     for c in _claims(doc):
         lines.append("| " + " | ".join(str(x).replace("\n", " ").replace("|", "\\|") for x in c) + " |")
     known = {"dt_curves", "iterations_illustrated", "curve_images", "convergence_counts", "failure_cases",
-             "accuracy_vs_thickness", "speed_table"}
+             "accuracy_vs_thickness", "speed_table", "hair_renders", "triangle_headline", "scene_speed"}
     others = [(n, e) for n, e in doc["scripts"].items() if n not in known and isinstance(e.get("numbers"), dict)]
     rows = [f"| {n} | {k} | {v:.4g} |" if isinstance(v, float) else f"| {n} | {k} | {v} |"
             for n, e in others for k, v in e["numbers"].items() if isinstance(v, (int, float, str, bool))]
