@@ -503,7 +503,6 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
     print(f"load before {os.getloadavg()}, {os.cpu_count()} cores, threads={threads}", flush=True)
     from phantom_jax import families
 
-    ok = True
     rows = []
 
     # 1. the seeded "general" family, pairs: one scene of all curves, each ray restricted to
@@ -538,7 +537,7 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
                  and outside["hit"][0] and abs(outside["s"][0] - 2.9) < 1e-5 and outside["ng"][0, 2] > 0)
     print(f"facing rule on a straight tube (rays from the axis miss, unfiltered Embree hits the "
           f"inner wall, outside ray hits at 2.9 with Ng up): {'ok' if facing_ok else 'WRONG'}", flush=True)
-    ok &= bool(facing_ok)
+    failures = [] if facing_ok else ["facing rule on a straight tube"]
 
     # 2. one bent, tapered curve, many rays
     cp, cr = bent_tapered_curve()
@@ -558,9 +557,12 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
         print(f"| {name} | {x['n']} | {hr:.3f} | {x['agree']:.5f} | {x['false_hits']:.5f} | {x['false_misses']:.5f} | "
               f"{x['ds_p50']:.2e} | {x['ds_p99']:.2e} | {x['ds_max']:.2e} | {x['far']:.5f} | "
               f"{x['cos_cone_min']:.6f} | {x['cos_exact_min']:.3f} / {x['cos_exact_p1']:.4f} |")
-        good = (x["agree"] >= MIN_AGREE and x["ds_p99"] <= MAX_DS_P99 and x["far"] <= MAX_FAR
-                and x["cos_cone_min"] >= MIN_COS_CONE and x["cos_exact_min"] > MIN_COS_EXACT)
-        ok &= bool(good)
+        failed = [k for k, bad in (("flag agreement", not x["agree"] >= MIN_AGREE),
+                                    ("|ds|/r p99", not x["ds_p99"] <= MAX_DS_P99),
+                                    ("other crossing", not x["far"] <= MAX_FAR),
+                                    ("cos(Ng, cone n)", not x["cos_cone_min"] >= MIN_COS_CONE),
+                                    ("cos(Ng, exact n)", not x["cos_exact_min"] > MIN_COS_EXACT)) if bad]
+        failures += [f"{name}: {k}" for k in failed]
     print(f"\nwithout the filter (Embree's own rule), general: {back:.4f} of rays report a back-facing "
           f"crossing first; {inner:.4f} are hits where both the filtered Embree and exact miss "
           f"(inner wall through an open end)")
@@ -576,6 +578,9 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
         print(f"rays/s, one bent tapered curve, {n_curve} rays, rtcIntersect{packet}, {threads} threads: "
               f"{n_curve / np.median(ts):.3g} (median of {len(ts)})", flush=True)
     print(f"load after {os.getloadavg()}")
+    ok = not failures
+    if failures:
+        print("outside the bounds: " + "; ".join(failures))
     print(f"\nbounds: flag agreement >= {MIN_AGREE}, |ds|/r p99 <= {MAX_DS_P99}, other crossing <= {MAX_FAR}, "
           f"cos(Ng, cone n) >= {MIN_COS_CONE}, cos(Ng, exact n) > {MIN_COS_EXACT}: {'PASS' if ok else 'FAIL'}")
     return ok
