@@ -49,6 +49,10 @@ and the kernel's own loops multiply that). So the work is split in rounds:
    with that `s`), and candidates whose leaf box starts beyond the new best are skipped.
 3. traversal resumes with the shrunk bound; rounds repeat until every stack is empty.
 
+With `lanes < N` (persistent lanes) only `lanes` rays are in flight; a lane whose ray is
+finished writes its answer out and takes the next ray, so the step loop does not run to the
+slowest ray of all `N`.
+
 Shapes are fixed (ray chunk, stack, buffer, kernel batch), so one compile per
 (chunk size, scene shape, dtype, method).
 """
@@ -211,9 +215,9 @@ def _slab(lo, hi, o, inv, t0, t1, eps):
     return tn, tf, tn <= tf
 
 
-def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
+def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
                  kernel_batch: int | None = None, shrink_tmax: bool = False,
-                 push: str = _PUSH) -> ClosestHits:
+                 push: str = _PUSH, lanes: int | None = None) -> ClosestHits:
     """Closest hit per ray over the primitives of `bvh` (one chunk of rays, inside jit).
 
     **Arguments:**
@@ -221,28 +225,33 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
     - `o`, `d`: `(N, 3)`; `tmin`, `tmax`: `(N,)`.
     - `pair_fn`: see the module docstring.
     - `buffer`: candidate leaves per ray per round (at least `bvh.width`).
-    - `kernel_batch`: pairs per `pair_fn` call (default `N * buffer * leaf_size / 4`).
+    - `kernel_batch`: pairs per `pair_fn` call (default 4096). A round costs at least
+      one call, so a small batch wastes little on the last rounds, where few rays still
+      have candidates; 4096 with `buffer=32` measured ~4x faster than 16384 with
+      `buffer=16` on 4096 secondary rays in a 10^4-segment curly-hair scene (docs/scenes.md).
     - `shrink_tmax`: pass each pair `tmax = min(tmax, best s so far)` instead of the ray's
-      `tmax`. Faster for iterative kernels, but an approximate kernel may then return a hit
-      on a curve that it misses with the ray's full interval, so the answer can differ from
-      the brute-force minimum; off by default (the candidates are pruned by their box entry
-      distance either way, which is exact).
+      `tmax`. An approximate kernel may then return a hit on a curve that it misses with the
+      ray's full interval, so the answer can differ from the brute-force minimum; off by
+      default (the candidates are pruned by their box entry distance either way, which is
+      exact).
+    - `push`: "scatter" (default) or "select", how children enter the stack.
+    - `lanes`: with `lanes < N`, persistent lanes: `lanes` rays are traced at a time and a
+      lane whose ray is finished takes the next ray of the N, so the step loop does not
+      wait for the slowest ray of all N. Default `N` (all rays at once).
     """
     n = o.shape[0]
     dtype = o.dtype
+    nl = n if lanes is None else max(1, min(lanes, n))
+    refill = nl < n
     W, L, K, S = bvh.width, bvh.leaf_size, max(buffer, bvh.width), bvh.stack_size
-    P = n * K * L
-    cap = kernel_batch or max(1, P // 4)
-    cap = min(cap, P)
+    P = nl * K * L
+    cap = min(kernel_batch or 4096, P)
     eps = jnp.finfo(dtype).eps
     tiny = jnp.asarray(1e-30, dtype)
-    inv = 1.0 / jnp.where(jnp.abs(d) < tiny, jnp.where(d < 0, -tiny, tiny), d)
-    o3, inv3 = o[:, None, :], inv[:, None, :]
-    rows = jnp.arange(n)
-    ok_ray = jnp.all(jnp.isfinite(o) & jnp.isfinite(d), axis=1) & (tmin <= tmax)
     inf = jnp.asarray(jnp.inf, dtype)
+    big = jnp.iinfo(jnp.int32).max
+    ok_all = jnp.all(jnp.isfinite(o) & jnp.isfinite(d), axis=1) & (tmin <= tmax)
 
-    # payload structure from one abstract evaluation
     shp = jax.eval_shape(
         pair_fn,
         jax.ShapeDtypeStruct((3, cap), dtype),
@@ -251,38 +260,96 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
         jax.ShapeDtypeStruct((cap,), dtype),
         jax.ShapeDtypeStruct((cap,), jnp.int32),
     )[2]
-    payload0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape[:-1] + (n,), x.dtype), shp)
-
-    stack = jnp.zeros((n, S), jnp.int32)
-    stack_t = jnp.full((n, S), -inf, dtype)
-    sp = jnp.where(ok_ray, 1, 0).astype(jnp.int32)
-    best_s = jnp.full((n,), inf, dtype)
-    best_p = jnp.full((n,), -1, jnp.int32)
-    tests = jnp.zeros((n,), jnp.int32)
-    visits = jnp.zeros((n,), jnp.int32)
+    zeros = lambda m: jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape[:-1] + (m,), x.dtype), shp)
     slot = jnp.arange(S)
     kslot = jnp.arange(K)
+    lrows = jnp.arange(nl)
 
-    def bound(best_s):
-        return jnp.minimum(tmax, best_s)
+    def _inv(ld):
+        return 1.0 / jnp.where(jnp.abs(ld) < tiny, jnp.where(ld < 0, -tiny, tiny), ld)
+
+    fixed = (o, d, _inv(d), tmin, tmax)
+
+    def lane_rays(ray):
+        if not refill:  # lane i is ray i throughout
+            return fixed
+        r = jnp.clip(ray, 0, n - 1)
+        return o[r], d[r], _inv(d[r]), tmin[r], tmax[r]
+
+    # lane state: ray id, stack, best so far
+    ray0 = jnp.arange(nl, dtype=jnp.int32)
+    st = dict(
+        ray=ray0,
+        stack=jnp.zeros((nl, S), jnp.int32),
+        stack_t=jnp.full((nl, S), -inf, dtype),
+        sp=jnp.where(ok_all[:nl], 1, 0).astype(jnp.int32),
+        best_s=jnp.full((nl,), inf, dtype),
+        best_p=jnp.full((nl,), -1, jnp.int32),
+        payload=zeros(nl),
+        tests=jnp.zeros((nl,), jnp.int32),
+        visits=jnp.zeros((nl,), jnp.int32),
+    )
+    # outputs (refill mode only: lanes write their ray's answer when it is finished)
+    out = dict(
+        s=jnp.full((n,), inf, dtype), p=jnp.full((n,), -1, jnp.int32), payload=zeros(n),
+        tests=jnp.zeros((n,), jnp.int32), visits=jnp.zeros((n,), jnp.int32),
+    ) if refill else None
+    nxt = jnp.asarray(nl, jnp.int32)
+
+    def finish_and_refill(st, out, nxt, cnt):
+        """Lanes whose ray is done (empty stack, no pending candidates) write it out and
+        take the next ray of the queue (or go idle, ray -1)."""
+        done = (st["ray"] >= 0) & (st["sp"] == 0) & (cnt == 0)
+        tgt = jnp.where(done, st["ray"], n)
+        out = dict(
+            s=out["s"].at[tgt].set(st["best_s"], mode="drop"),
+            p=out["p"].at[tgt].set(st["best_p"], mode="drop"),
+            payload=jax.tree_util.tree_map(
+                lambda a, v: a.at[..., tgt].set(v, mode="drop"), out["payload"], st["payload"]
+            ),
+            tests=out["tests"].at[tgt].set(st["tests"], mode="drop"),
+            visits=out["visits"].at[tgt].set(st["visits"], mode="drop"),
+        )
+        new = nxt + jnp.cumsum(done).astype(jnp.int32) - 1
+        new = jnp.where(new < n, new, -1)
+        ray = jnp.where(done, new, st["ray"])
+        nxt = nxt + jnp.sum(done).astype(jnp.int32)
+        fresh = done & (ray >= 0)
+        ok = fresh & ok_all[jnp.clip(ray, 0, n - 1)]
+        st = dict(
+            ray=ray,
+            stack=jnp.where(fresh[:, None], 0, st["stack"]),
+            stack_t=jnp.where(fresh[:, None], -inf, st["stack_t"]),
+            sp=jnp.where(fresh, ok.astype(jnp.int32), st["sp"]),
+            best_s=jnp.where(fresh, inf, st["best_s"]),
+            best_p=jnp.where(fresh, -1, st["best_p"]),
+            payload=jax.tree_util.tree_map(
+                lambda a: jnp.where(fresh, jnp.zeros((), a.dtype), a), st["payload"]
+            ),
+            tests=jnp.where(fresh, 0, st["tests"]),
+            visits=jnp.where(fresh, 0, st["visits"]),
+        )
+        return st, out, nxt
 
     def step(c):
-        stack, stack_t, sp, buf, buf_t, cnt, best_s, visits = c
+        st, out, nxt, buf, buf_t, cnt = c
+        if refill:
+            st, out, nxt = finish_and_refill(st, out, nxt, cnt)
+        lo_, ld, inv, t0, t1 = lane_rays(st["ray"])
+        stack, stack_t, sp = st["stack"], st["stack_t"], st["sp"]
         active = (sp > 0) & (cnt <= K - W)
         top = jnp.maximum(sp - 1, 0)
         node = jnp.take_along_axis(stack, top[:, None], axis=1)[:, 0]
         nt = jnp.take_along_axis(stack_t, top[:, None], axis=1)[:, 0]
-        t1 = bound(best_s)
-        act = active & (nt <= t1)
+        ub = jnp.minimum(t1, st["best_s"])
+        act = active & (nt <= ub)
         sp = sp - active.astype(jnp.int32)
-        visits = visits + act.astype(jnp.int32)
         node = jnp.where(act, node, 0)
         child = bvh.node_child[node]
-        tn, tf, h = _slab(bvh.node_lo[node], bvh.node_hi[node], o3, inv3, tmin, t1, eps)
+        tn, tf, h = _slab(bvh.node_lo[node], bvh.node_hi[node], lo_[:, None, :], inv[:, None, :], t0, ub, eps)
         h = h & act[:, None] & (child != EMPTY)
         leaf = h & (child < 0)
         inner = h & (child >= 0)
-        # inner children: nearest on top (pushed last); ties by slot
         j = jnp.arange(W)
         farther = (tn[:, None, :] > tn[:, :, None]) | (
             (tn[:, None, :] == tn[:, :, None]) & (j[None, None, :] < j[None, :, None])
@@ -290,7 +357,7 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
         pos = sp[:, None] + jnp.sum(farther & inner[:, None, :], axis=-1)
         lpos = cnt[:, None] + jnp.cumsum(leaf, axis=1) - 1
         if push == "scatter":
-            r2 = jnp.broadcast_to(rows[:, None], (n, W))
+            r2 = jnp.broadcast_to(lrows[:, None], (nl, W))
             pos = jnp.where(inner, pos, S)
             stack = stack.at[r2, pos].set(child, mode="drop")
             stack_t = stack_t.at[r2, pos].set(tn, mode="drop")
@@ -305,20 +372,27 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
                 putl = leaf[:, k, None] & (kslot[None, :] == lpos[:, k, None])
                 buf = jnp.where(putl, -(child[:, k, None] + 1), buf)
                 buf_t = jnp.where(putl, tn[:, k, None], buf_t)
-        sp = sp + jnp.sum(inner, axis=1).astype(jnp.int32)
+        st = dict(st, stack=stack, stack_t=stack_t,
+                  sp=sp + jnp.sum(inner, axis=1).astype(jnp.int32),
+                  visits=st["visits"] + act.astype(jnp.int32))
         cnt = cnt + jnp.sum(leaf, axis=1).astype(jnp.int32)
-        return stack, stack_t, sp, buf, buf_t, cnt, best_s, visits
+        return st, out, nxt, buf, buf_t, cnt
 
     def traverse_cond(c):
-        sp, cnt = c[2], c[5]
-        return jnp.any((sp > 0) & (cnt <= K - W))
+        st, out, nxt, buf, buf_t, cnt = c
+        go = jnp.any((st["sp"] > 0) & (cnt <= K - W))
+        if refill:  # a finished lane with rays left in the queue
+            go = go | jnp.any((st["ray"] >= 0) & (st["sp"] == 0) & (cnt == 0))
+        return go
 
-    def kernels(buf, buf_t, cnt, best_s, best_p, payload, tests):
-        prim = bvh.leaf_prim[buf]  # (n, K, L)
+    def kernels(st, buf, buf_t, cnt):
+        ray_l = jnp.clip(st["ray"], 0, n - 1)
+        prim = bvh.leaf_prim[buf]  # (nl, K, L)
+        ub = jnp.minimum(tmax[ray_l], st["best_s"])
         valid = (kslot[None, :] < cnt[:, None])[..., None] & (prim >= 0)
-        valid = valid & (buf_t <= bound(best_s)[:, None])[..., None]
+        valid = valid & (buf_t <= ub[:, None])[..., None]
         prim = prim.reshape(-1)
-        pt = jnp.broadcast_to(buf_t[..., None], (n, K, L)).reshape(-1)
+        pt = jnp.broadcast_to(buf_t[..., None], (nl, K, L)).reshape(-1)
         valid = valid.reshape(-1)
         count = jnp.sum(valid)
         (idx,) = jnp.nonzero(valid, size=P, fill_value=0)
@@ -327,28 +401,26 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
         def one(c):
             i, best_s, best_p, payload, tests = c
             sl = jax.lax.dynamic_slice(idx, (i * cap,), (cap,))
-            ray = (sl // (K * L)).astype(jnp.int32)
+            lane = (sl // (K * L)).astype(jnp.int32)
+            ray = ray_l[lane]
             pr = prim[sl]
-            m = (i * cap + jnp.arange(cap)) < count
-            m = m & (pt[sl] <= bound(best_s)[ray])
-            hi_ = bound(best_s)[ray] if shrink_tmax else tmax[ray]
-            lo_ = tmin[ray]
-            # padding lanes: an empty interval
-            lo_ = jnp.where(m, lo_, jnp.ones((), dtype))
+            ubl = jnp.minimum(tmax[ray], best_s[lane])
+            m = ((i * cap + jnp.arange(cap)) < count) & (pt[sl] <= ubl)
+            hi_ = ubl if shrink_tmax else tmax[ray]
+            lo_ = jnp.where(m, tmin[ray], jnp.ones((), dtype))  # padding lanes: empty interval
             hi_ = jnp.where(m, hi_, jnp.zeros((), dtype))
             hit, s, pl = pair_fn(o[ray].T, d[ray].T, lo_, hi_, jnp.where(m, pr, 0))
             hit = hit & m
-            tests = tests.at[ray].add(m.astype(jnp.int32))
+            tests = tests.at[lane].add(m.astype(jnp.int32))
             sh = jnp.where(hit, s, inf)
-            new_s = best_s.at[ray].min(sh)
-            cand = hit & (sh == new_s[ray])
-            big = jnp.iinfo(jnp.int32).max
+            new_s = best_s.at[lane].min(sh)
+            cand = hit & (sh == new_s[lane])
             keep_old = best_s == new_s
             cur = jnp.where(keep_old, best_p, big)
-            cur = cur.at[ray].min(jnp.where(cand, pr, big))
+            cur = cur.at[lane].min(jnp.where(cand, pr, big))
             old_wins = keep_old & (best_p == cur)
-            win = cand & (pr == cur[ray]) & ~old_wins[ray]
-            tgt = jnp.where(win, ray, n)
+            win = cand & (pr == cur[lane]) & ~old_wins[lane]
+            tgt = jnp.where(win, lane, nl)
             payload = jax.tree_util.tree_map(
                 lambda a, v: a.at[..., tgt].set(v, mode="drop"), payload, pl
             )
@@ -357,23 +429,40 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 16,
 
         nchunks = (count + cap - 1) // cap
         _, best_s, best_p, payload, tests = jax.lax.while_loop(
-            lambda c: c[0] < nchunks, one, (0, best_s, best_p, payload, tests)
+            lambda c: c[0] < nchunks, one,
+            (0, st["best_s"], st["best_p"], st["payload"], st["tests"]),
         )
-        return best_s, best_p, payload, tests
+        return dict(st, best_s=best_s, best_p=best_p, payload=payload, tests=tests)
 
     def round_(c):
-        stack, stack_t, sp, best_s, best_p, payload, tests, visits = c
-        buf = jnp.zeros((n, K), jnp.int32)
-        buf_t = jnp.full((n, K), inf, dtype)
-        cnt = jnp.zeros((n,), jnp.int32)
-        stack, stack_t, sp, buf, buf_t, cnt, best_s, visits = jax.lax.while_loop(
-            traverse_cond, step, (stack, stack_t, sp, buf, buf_t, cnt, best_s, visits)
+        st, out, nxt = c
+        buf = jnp.zeros((nl, K), jnp.int32)
+        buf_t = jnp.full((nl, K), inf, dtype)
+        cnt = jnp.zeros((nl,), jnp.int32)
+        st, out, nxt, buf, buf_t, cnt = jax.lax.while_loop(
+            traverse_cond, step, (st, out, nxt, buf, buf_t, cnt)
         )
-        best_s, best_p, payload, tests = kernels(buf, buf_t, cnt, best_s, best_p, payload, tests)
-        return stack, stack_t, sp, best_s, best_p, payload, tests, visits
+        st = kernels(st, buf, buf_t, cnt)
+        return st, out, nxt
 
-    c = (stack, stack_t, sp, best_s, best_p, payload0, tests, visits)
-    c = jax.lax.while_loop(lambda c: jnp.any(c[2] > 0), round_, c)
-    _, _, _, best_s, best_p, payload, tests, visits = c
-    hit = best_p >= 0
-    return ClosestHits(hit, best_s, best_p, payload, tests, visits)
+    def outer_cond(c):
+        st = c[0]
+        if refill:
+            return jnp.any(st["ray"] >= 0)
+        return jnp.any(st["sp"] > 0)
+
+    if refill:
+        # a last pass writes out the lanes that finished in the final round
+        def outer(c):
+            c = round_(c)
+            st, out, nxt = c
+            st, out, nxt = finish_and_refill(st, out, nxt, jnp.zeros((nl,), jnp.int32))
+            return st, out, nxt
+
+        st, out, nxt = jax.lax.while_loop(outer_cond, outer, (st, out, nxt))
+        best_s, best_p, payload, tests, visits = out["s"], out["p"], out["payload"], out["tests"], out["visits"]
+    else:
+        st, _, _ = jax.lax.while_loop(outer_cond, round_, (st, out, nxt))
+        best_s, best_p, payload = st["best_s"], st["best_p"], st["payload"]
+        tests, visits = st["tests"], st["visits"]
+    return ClosestHits(best_p >= 0, best_s, best_p, payload, tests, visits)

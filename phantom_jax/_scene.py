@@ -38,6 +38,7 @@ This module adds the curve bounds and the chunking / sharding of rays:
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import equinox as eqx
@@ -53,26 +54,22 @@ from ._bvh import Bvh, closest_hits
 from ._types import Curves, Hit, Rays
 
 
+def _blossom(u) -> np.ndarray:
+    """Bernstein weights of the blossom b(u1, u2, u3) of a cubic: the control point
+    b(u1, u2, u3) = sum_k w_k P_k, w_k summing the products with k factors u_i."""
+    w = np.zeros(4)
+    for bits in itertools.product([0, 1], repeat=3):
+        w[sum(bits)] += np.prod([u[i] if bits[i] else 1 - u[i] for i in range(3)])
+    return w
+
+
 def _split_matrices(k: int) -> np.ndarray:
-    """(k, 4, 4): the Bezier control points of piece i ([i/k, (i+1)/k]) from the segment's."""
-    def bern(t):
-        return np.array([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3])
-
-    # blossom b(u1, u2, u3) of a cubic in Bernstein form: symmetric products
-    def blossom(u):
-        out = np.zeros(4)
-        import itertools
-
-        for perm in itertools.product([0, 1], repeat=3):
-            w = np.prod([u[i] if perm[i] else 1 - u[i] for i in range(3)])
-            out[sum(perm)] += w
-        return out
-
+    """(k, 4, 4): the Bezier control points of piece i ([i/k, (i+1)/k]) from the segment's
+    (rows b(a,a,a), b(a,a,b), b(a,b,b), b(b,b,b))."""
     mats = []
     for i in range(k):
         a, b = i / k, (i + 1) / k
-        mats.append(np.stack([blossom((a, a, a)), blossom((a, a, b)), blossom((a, b, b)), blossom((b, b, b))]))
-    del bern
+        mats.append([_blossom((a, a, a)), _blossom((a, a, b)), _blossom((a, b, b)), _blossom((b, b, b))])
     return np.asarray(mats)
 
 
@@ -85,8 +82,10 @@ def segment_bounds(points, radii, split: int = 1):
         pts, rad = p[:, None], r[:, None]
     else:
         mats = _split_matrices(split)
-        pts = np.einsum("kij,mjc->mkic", mats, p)  # (M, k, 4, 3)
-        rad = np.einsum("kij,mj->mki", mats, r)
+        m = len(p)
+        flat = mats.reshape(4 * split, 4)  # one matmul: (4k, 4) @ (4, M * 3)
+        pts = (flat @ p.transpose(1, 0, 2).reshape(4, -1)).reshape(split, 4, m, 3).transpose(2, 0, 1, 3)
+        rad = (flat @ r.T).reshape(split, 4, m).transpose(2, 0, 1)
     pad = np.max(np.abs(rad), axis=-1)[..., None]
     lo = (pts.min(axis=-2) - pad).reshape(-1, 3)
     hi = (pts.max(axis=-2) + pad).reshape(-1, 3)
@@ -141,7 +140,7 @@ def _ray_code(o, d, tmin, tmax):
     return jax.vmap(lambda *a: geo.check_pair(*a, pts, rad))(o, d, tmin, tmax)
 
 
-def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax, push):
+def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax, push, lanes):
     """Closest hits of flat rays (N, 3): one chunk, one device."""
     points = scene.curves.points
     radii = scene.curves.radii
@@ -154,7 +153,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
 
     r = closest_hits(
         scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,
-        shrink_tmax=shrink_tmax, push=push,
+        shrink_tmax=shrink_tmax, push=push, lanes=lanes,
     )
     h = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), r.payload)
     hit = r.hit
@@ -181,7 +180,7 @@ DEFAULT_CHUNK = 4096
 
 
 @eqx.filter_jit
-def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, push, ndev):
+def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, push, lanes, ndev):
     n = o.shape[0]
     per = chunk * ndev
     k = -(-n // per)
@@ -199,7 +198,7 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
         nl = o.shape[0]
         kl = nl // chunk
         sp = lambda a: a.reshape((kl, chunk) + a.shape[1:])
-        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax, push)
+        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax, push, lanes)
         out = jax.lax.map(f, tuple(sp(a) for a in (o, d, tmin, tmax)))
         return jax.tree_util.tree_map(lambda x: x.reshape((nl,) + x.shape[2:]), out)
 
@@ -215,8 +214,9 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
 
 
 def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None = None,
-          buffer: int = 16, kernel_batch: int | None = None, shrink_tmax: bool = False,
+          buffer: int = 32, kernel_batch: int | None = None, shrink_tmax: bool = False,
           devices: int | None = None, return_stats: bool = False, push: str = "scatter",
+          lanes: int | None = None,
           **options):
     """The closest hit of each ray over all curves of `scene`.
 
@@ -231,6 +231,11 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
       the brute-force answer for approximate methods; see there).
     - `devices`: how many of `jax.devices()` to split the rays over (default all).
     - `return_stats`: also return `{"pair_tests": (...,), "node_visits": (...,)}` per ray.
+    - `lanes`: persistent lanes per chunk (`closest_hits(lanes=...)`): `lanes` rays of a
+      chunk are traced at a time, a finished lane taking the next ray. Default None (all
+      rays of the chunk at once).
+    - `push`: how the traversal pushes children, "scatter" (default, measured ~2x faster
+      on 2 CPU cores) or "select".
 
     **Returns:** a `pj.Hit` of `rays.shape` with `curve` set (see the module docstring).
     Works under `jax.jit`.
@@ -260,7 +265,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
         args = (flat(rays.origins, (3,)), flat(rays.directions, (3,)), flat(rays.tmin, ()),
                 flat(rays.tmax, ()))
     out, (tests, visits) = _trace_all(
-        m, scene, *args, chunk, buffer, kernel_batch, shrink_tmax, push, 1 if n == 0 else ndev
+        m, scene, *args, chunk, buffer, kernel_batch, shrink_tmax, push, lanes, 1 if n == 0 else ndev
     )
     back = lambda x: x[:n].reshape(shape + x.shape[1:])
     out = jax.tree_util.tree_map(back, out)

@@ -109,18 +109,24 @@ def test_trace_equals_brute_force(method, dtype):
     assert not np.any(np.isin(np.asarray(h.curve), [5, 9]))
 
 
+# "cylinders" where any method would do: the cheapest to compile
 def test_trace_under_jit_and_batch_shape():
     curves, scene, rays = _case(np.float64)
-    eager = pj.trace(scene, rays, "phantom")
-    f = jax.jit(lambda sc, r: pj.trace(sc, r, "phantom"))
+    eager = pj.trace(scene, rays, "cylinders")
+    f = jax.jit(lambda sc, r: pj.trace(sc, r, "cylinders"))
     jitted = f(scene, rays)
     for a, b in zip(jax.tree_util.tree_leaves(eager), jax.tree_util.tree_leaves(jitted)):
         np.testing.assert_array_equal(a, b)
     r2 = pj.Rays(rays.origins.reshape(16, 16, 3), rays.directions.reshape(16, 16, 3),
                  rays.tmin.reshape(16, 16), rays.tmax.reshape(16, 16))
-    h2 = pj.trace(scene, r2, "phantom")  # same flat shape: no new compile of the traversal
+    h2 = pj.trace(scene, r2, "cylinders")  # same flat shape: no new compile of the traversal
     assert h2.curve.shape == (16, 16)
     np.testing.assert_array_equal(h2.curve.reshape(-1), eager.curve)
+    # persistent lanes (64 lanes take the 256 rays in turn): the same answers
+    h3 = pj.trace(scene, rays, "cylinders", lanes=64)
+    np.testing.assert_array_equal(h3.curve, eager.curve)
+    np.testing.assert_array_equal(h3.result, eager.result)
+    np.testing.assert_allclose(h3.s, eager.s, rtol=1e-12)
     with pytest.raises(ValueError, match="dtype"):
         pj.trace(scene, pj.Rays(rays.origins.astype(jnp.float32), rays.directions.astype(jnp.float32)))
 
@@ -182,16 +188,24 @@ _SHARDED = textwrap.dedent(
     assert len(jax.devices()) == 2
     curves, scene, rays = _case(np.float64)
     rays = rays[:64]
-    one = pj.trace(scene, rays, "phantom", devices=1)
-    two = pj.trace(scene, rays, "phantom", devices=2)
-    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(two)):
-        np.testing.assert_array_equal(a, b)
+    # the same chunks of rays on one device and on two: the same hits, curves, codes and
+    # counts; floats equal up to the rounding of a differently compiled program (XLA fuses
+    # the 1-device and the 2-device programs differently: measured 6e-14 relative in s)
+    def same(a, b):
+        for f in ("hit", "curve", "result", "iterations", "endpoint", "piece"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+        np.testing.assert_allclose(a.s, b.s, rtol=1e-12)
+        for f in ("t", "point", "normal"):  # amplified by the root's conditioning
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-8, atol=1e-8, err_msg=f)
+    one = pj.trace(scene, rays, "cylinders", devices=1, chunk_size=32)
+    two = pj.trace(scene, rays, "cylinders", devices=2, chunk_size=32)
+    same(one, two)
     sh = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(jax.devices()), ("r",)),
                                     jax.sharding.PartitionSpec("r"))
     rs = jax.device_put(rays, sh)
-    three = pj.trace(scene, rs, "phantom")
-    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(three)):
-        np.testing.assert_array_equal(a, b)
+    three = pj.trace(scene, rs, "cylinders", chunk_size=32)
+    same(one, three)
+    assert 10 < int(one.hit.sum()) < 60
     print("OK", int(one.hit.sum()))
     """
 )
