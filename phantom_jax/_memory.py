@@ -44,10 +44,12 @@ import numpy as np
 # output per pair, the measured RSS slope from chunk 4096 to 65536); F = 1.1 x the largest
 # excess of measured over W c + H n (F is mostly compiling the kernel with LLVM).
 # Measured 2026-12-15 on the 2-core CPU box (jax 0.10.2, load 9-16), chunks 4096 and 65536
-# in one batch plus 4 x 4096: model / measured = 1.06 .. 1.36 over all 30 runs (the table in
-# docs/memory.md). A method not listed (or non-default settings, see `method_key`) gets the
+# in one batch plus a loop of 4 (certified: 16) x 4096: model / measured = 1.06 .. 1.48 over
+# all 36 runs (the table in docs/memory.md). A method not listed (or non-default settings, see `method_key`) gets the
 # largest F and W of the table.
 _MODEL: dict[tuple[str, str], tuple[int, int]] = {
+    ("certified", "float32"): (1053 << 20, 7776),
+    ("certified", "float64"): (1280 << 20, 11872),
     ("cpa", "float32"): (229 << 20, 2032),
     ("cpa", "float64"): (222 << 20, 3968),
     ("cylinders", "float32"): (104 << 20, 1184),
