@@ -170,4 +170,15 @@ def test_bvh_trace_equals_brute_force():
     he = jax.device_get(pj.intersect(rays, curves, "exact"))
     both = he.hit & hv.hit
     assert both.sum() > 0.9 * he.hit.sum()
-    assert np.max(np.abs(hv.s - he.s)[both]) < 0.5 * 0.12
+    assert np.max(np.abs(hv.s[both] - he.s[both])) < 0.5 * 0.12
+
+
+def test_edge_function_is_exactly_antisymmetric():
+    """Watertightness rests on a shared edge's function being the exact negation in the two
+    triangles. XLA may fuse `a*b - c*d` into an FMA, which breaks that for the plain
+    formula; `_edge` orders the pair canonically, so it holds bit for bit under jit."""
+    rng = np.random.default_rng(11)
+    px, py, qx, qy = (jnp.asarray(rng.standard_normal(4096).astype(np.float32)) for _ in range(4))
+    f = jax.jit(lambda px, py, qx, qy: (tri._edge(px, py, qx, qy), tri._edge(qx, qy, px, py)))
+    a, b = jax.device_get(f(px, py, qx, qy))
+    np.testing.assert_array_equal(a, -b)
