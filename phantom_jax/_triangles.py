@@ -441,7 +441,8 @@ def _trace_tris(tscene, o, d, tmin, tmax, chunk, cull_backfaces, buffer):
     f = pair_fn(tscene.tris, cull_backfaces)
 
     def one(xs):
-        r = closest_hits(tscene.bvh, *xs, f, buffer=buffer)
+        kw = {} if buffer is None else {"buffer": buffer}  # default: pj.trace's
+        r = closest_hits(tscene.bvh, *xs, f, **kw)
         return r.hit, r.s, r.prim, r.payload[0], r.payload[1], r.pair_tests, r.node_visits
 
     def sp(a):
@@ -454,9 +455,11 @@ def _trace_tris(tscene, o, d, tmin, tmax, chunk, cull_backfaces, buffer):
 
 
 def trace_triangles(tscene: TriangleScene, rays: Rays, *, cull_backfaces: bool = True,
-                    chunk_size: int = 4096, buffer: int = 16, return_stats: bool = False):
+                    chunk_size: int = 4096, buffer: int | None = None,
+                    return_stats: bool = False):
     """Closest triangle hit of each ray through the BVH (`pj.trace`'s execution model:
-    rays in chunks of `chunk_size`, box traversal rounds, compacted pair batches).
+    rays in chunks of `chunk_size` (4096, as `pj.trace`), box traversal rounds, compacted
+    pair batches; `buffer` and the other traversal settings default to `pj.trace`'s).
 
     **Returns:** `TriangleHit` of `rays.shape` (and, with `return_stats`, a dict of
     `pair_tests` and `node_visits` per ray).
@@ -471,7 +474,7 @@ def trace_triangles(tscene: TriangleScene, rays: Rays, *, cull_backfaces: bool =
     fl = lambda x, tail: x.reshape((-1,) + tail)
     h, tests, visits = _trace_tris(tscene, fl(rays.origins, (3,)), fl(rays.directions, (3,)),
                                    fl(rays.tmin, ()), fl(rays.tmax, ()), min(int(chunk_size), n),
-                                   bool(cull_backfaces), int(buffer))
+                                   bool(cull_backfaces), None if buffer is None else int(buffer))
     back = lambda x: x.reshape(shape + x.shape[1:])
     h = jax.tree_util.tree_map(back, h)
     if return_stats:
