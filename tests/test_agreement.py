@@ -94,6 +94,10 @@ def test_phantom_split8_agrees_with_exact(results, cat):
     assert st["false_hit"] <= 1e-3
     assert st["false_miss"] <= 0.003
     assert st["wrong"] <= 0.002
+    # the pieces' hits are as accurate as the whole segment's (measured p99: float64 <= 1.2e-5,
+    # float32 <= 1.2e-3 on 'thin', <= 6.2e-5 elsewhere)
+    p50, p99 = DS_BOUNDS[dtype][cat]
+    assert st["p50"] <= p50 and st["p99"] <= p99
 
 
 def test_hit_points_lie_on_the_surface(results):
