@@ -32,8 +32,9 @@ This module adds the curve bounds and the chunking / sharding of rays:
   (`lax.map`, sequential), so the working set is one chunk's stacks, buffers and kernel
   batch, whatever the number of rays.
 - **Devices.** Rays are split over the devices (`jax.shard_map` over a 1-D mesh of
-  `jax.devices()`, the scene replicated); each device traces its share independently, so the
-  answer equals the one-device answer bit for bit.
+  `jax.devices()`, the scene replicated); each device traces its share independently, so
+  hits, curves and result codes equal the one-device answer, and floats agree up to the
+  rounding of a differently compiled program (docs/scenes.md).
 """
 
 from __future__ import annotations
