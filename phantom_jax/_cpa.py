@@ -84,15 +84,18 @@ def _ridders_step(f, lo, hi):
 
 
 def _narrow(f, lo, hi, steps: int):
-    """`steps` bisections of a bracket of `f` by the sign at the midpoint (static count)."""
-    flo = f(lo)
+    """`steps` bisections of a bracket on which `f` rises through zero (f(lo) <= 0 <= f(hi):
+    a minimum of D, the only brackets CPA keeps), by the sign at the midpoint (static count).
+
+    The orientation is known, so the side is chosen from f(m) alone: an exact zero at an end
+    of the bracket (D'(0) = 0 where c'(0) = 0, i.e. w1 == w0) does not decide the side, as it
+    did when the side was chosen from the sign of f(m) f(lo) (every step then kept [lo, m]
+    and the interior minimum was lost: a straight tube with w1 == w0 missed)."""
     for _ in range(steps):
         m = 0.5 * (lo + hi)
-        fm = f(m)
-        left = (fm * flo) <= 0  # the sign change is in [lo, m]
+        left = f(m) >= 0  # the rise through zero is in [lo, m]
         hi = jnp.where(left, m, hi)
         lo = jnp.where(left, lo, m)
-        flo = jnp.where(left, flo, fm)
     return lo, hi
 
 
@@ -193,7 +196,7 @@ class CPA(AbstractMethod):
                 lo_n, hi_n = _narrow(f, lo, hi, self.bisections)
                 t = _ridders_step(f, lo_n, hi_n)
             else:
-                t, _ = newton_bisect(fd, lo, hi, _CONVERGE_ITERS)
+                t, _, _ = newton_bisect(fd, lo, hi, max_iters=_CONVERGE_ITERS)
             # a cluster (near-double root, no certified sign change): its midpoint
             t = jnp.where(kind == 1, t, 0.5 * (lo + hi))
             return t, is_min

@@ -78,16 +78,18 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from . import _bezier as bz
 from . import _geometry as geo
 from . import _roots
 from ._base import AbstractMethod, register
-from ._frame import flat_cap, ray_frame
+from ._frame import box_misses, flat_cap, ray_frame
 from ._types import RESULTS, Hit
 
 _DEGREE = 10  # degree of G
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
+_ISO_FIRST_PASS = 8  # isolation steps on the whole batch before the stragglers are compacted
 
 
 def _is_double(dtype) -> bool:
@@ -146,6 +148,94 @@ def _lane_value(ps, rs, t, mode):
     return jnp.where(mode == 0, g, jnp.where(mode == 1, v["q"] + zh, v["q"] - zh))
 
 
+def _candidate(pair: _Pair, band_units, t, sg, k1, certified):
+    """The crossing of one branch at a polished root `t` (sg = +1 front, -1 back): its ray
+    parameter (world units, inf where invalid) and whether it lies on the tube and its
+    branch (see the module docstring for the error estimates)."""
+    ps, rs, z_rf, scale, dlen, coord = pair.ps, pair.rs, pair.z_rf, pair.scale, pair.dlen, pair.coord
+    dtype = ps.dtype
+    eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
+    band = jnp.asarray(band_units, dtype) * eps
+    v = _local(ps, rs, t)
+    h = _safe_sqrt_pos(v["a"])
+    sgf = sg.astype(dtype)
+    f_this = v["q"] + sgf * v["zp"] * h
+    f_other = v["q"] - sgf * v["zp"] * h
+    rho2 = v["x"] * v["x"] + v["y"] * v["y"]
+    rho = jnp.sqrt(rho2)
+    # x, y, z' carry an absolute error ~ eps * coord (the rotation into the ray
+    # frame), however small they are themselves
+    size2 = v["r"] * v["r"] + rho2 + coord * (rho + v["r"])  # scale of h^2
+    size_f = (  # scale of F = q -+ z' h
+        jnp.abs(v["x"] * v["xp"]) + jnp.abs(v["y"] * v["yp"])
+        + jnp.abs(v["zp"]) * (jnp.abs(v["r"]) + rho)
+        + coord * v["cpn"] * (1 + v["r"] + rho)
+    )
+    tol2 = 4 * eps * size2  # on the tube: tight, the silhouette is located to this
+    tol_f = band * size_f  # branch tests: generous
+    on_tube = -v["a"] <= tol2
+    branch_ok = jnp.where(
+        k1,
+        jnp.abs(f_this) <= jnp.abs(f_other) + tol_f,
+        certified | (jnp.abs(f_this) <= tol_f),
+    )
+    # error estimates of the two forms of u: q / z' and -+sqrt(h^2), where h^2 is
+    # known to tol2 (sqrt(h^2 + e) - h <= min(e / h, sqrt(e)))
+    # the division also passes on the error of t, amplified by (q' z' - q z'') / z'^2;
+    # weighting it 16x (measured on random cases: float64 max error 8e-16 instead
+    # of 1.3e-15, float32 6e-7 instead of 1.1e-6) accounts for that
+    err_div = 64 * eps * size_f / jnp.abs(v["zp"])
+    err_sqrt = jnp.minimum(tol2 / jnp.where(h > 0, h, 1), jnp.sqrt(tol2))
+    err_sqrt = jnp.where(h > 0, err_sqrt, jnp.sqrt(tol2))
+    use_div = err_div < err_sqrt
+    u = jnp.where(
+        use_div, v["q"] / jnp.where(v["zp"] == 0, 1, v["zp"]), -sgf * h
+    )
+    s_world = (bz.cubic_eval(z_rf, t) + scale * u) / dlen
+    ok = on_tube & branch_ok & jnp.isfinite(s_world)
+    return jnp.where(ok, s_world, jnp.inf), ok
+
+
+
+def _caps(pair: _Pair, cull: bool):
+    """The two flat end caps (`_frame.flat_cap` in the scaled frame): `(s, ok)` each `(2,)`,
+    s in world units."""
+    ps, rs = pair.ps, pair.rs
+    out_s, out_ok = [], []
+    for end in (0, 1):
+        cp = 3 * (ps[3] - ps[2]) if end else 3 * (ps[1] - ps[0])
+        # cap normal -c'(0) / +c'(1); u = depth - c_z (scaled frame)
+        ok, u = flat_cap(ps[3 * end], cp, rs[3 * end], outward=1 if end else -1, cull=cull)
+        s_world = (pair.z_rf[3 * end] + pair.scale * u) / pair.dlen
+        ok = ok & jnp.isfinite(s_world)
+        out_s.append(jnp.where(ok, s_world, jnp.inf))
+        out_ok.append(ok)
+    return jnp.stack(out_s), jnp.stack(out_ok)
+
+
+def _facing_side(pts, rad, o_, d_, t, s):
+    """The world-frame swept-circle normal at the crossing faces the ray."""
+    x = o_ + s * d_
+    n = geo.swept_normal(pts, rad, t, x)
+    return jnp.sum(n * d_) < 0
+
+
+class _Pair(eqx.Module):
+    """One pair prepared for the exact solve (scaled ray frame; batch axis last in
+    `batch_kernel`)."""
+
+    ps: jax.Array  # (4, 3) ray-frame control points / scale
+    rs: jax.Array  # (4,) radii / scale
+    z_rf: jax.Array  # (4,) unscaled ray-frame z, for s = z + scale * u
+    scale: jax.Array  # max |x|, |y| of the control points + max r
+    dlen: jax.Array  # |d|
+    coord: jax.Array  # size of the unscaled coordinates, in units of scale (>= 1)
+    g: jax.Array  # (11,) Bernstein coefficients of G
+    tol: jax.Array  # absolute roundoff band of g
+    rel_tol: jax.Array  # the same relative to max |g|
+    culled: jax.Array  # the ray misses the padded ray-space box
+
+
 @register("exact")
 class Exact(AbstractMethod):
     """Exact intersection with the swept-circle tube (the oracle for the other methods).
@@ -170,6 +260,14 @@ class Exact(AbstractMethod):
       float64, 40 for float32).
     - `band`: roundoff band, in units of eps times the size of the terms of G, within which
       a coefficient counts as possibly zero.
+
+    Culling: a pair whose ray misses the ray-space box of the control points padded by the
+    max radius (`_frame.box_misses`) is decided before the isolation (it counts 1
+    iteration). Batches run the staged schedule of `batch_kernel` (the cost follows each
+    pair's own isolation and polishing work); `kernel` is that schedule on a batch of one.
+    `solve_piece` is the per-piece entry point for methods that compose with the exact
+    solve (ray-frame control points in, nearest front-facing `(t, depth)` out), and
+    `candidates` lists every crossing of one pair.
 
     ```bibtex
     @inproceedings{reshetov2017budan,
@@ -197,6 +295,12 @@ class Exact(AbstractMethod):
         iters = self.polish_iters if self.polish_iters is not None else (64 if double else 40)
         return int(depth), int(steps), int(iters)
 
+    def __check_init__(self):
+        if self.max_depth is not None and not (
+            isinstance(self.max_depth, int) and 1 <= self.max_depth <= 30
+        ):
+            raise ValueError(f"Exact: max_depth must be None or an int in [1, 30], got {self.max_depth!r}")
+
     def kernel(self, o, d, tmin, tmax, points, radii) -> Hit:
         """Intersect one ray with one curve.
 
@@ -207,44 +311,25 @@ class Exact(AbstractMethod):
         - `points`: `(4, 3)` control points; `radii`: `(4,)` radius coefficients.
 
         **Returns:** a `Hit` (see `_geometry.make_hit`) with kind SIDE, CAP0 or CAP1.
-        """
-        c = self.candidates(o, d, tmin, tmax, points, radii)
-        s_key = jnp.where(c["accept"], c["s"], jnp.inf)
-        best = jnp.argmin(s_key)
-        hit = jnp.any(c["accept"])
-        result = jnp.where(c["complete"], RESULTS.successful, RESULTS.max_iterations)
-        return geo.make_hit(
-            hit=hit,
-            t=c["t"][best],
-            s=jnp.where(c["accept"], c["s"], 0)[best],
-            kind=c["kind"][best],
-            o=o,
-            d=d,
-            points=points,
-            radii=radii,
-            iterations=c["iterations"],
-            result=result,
-            piece=0,
-        )
 
-    def candidates(self, o, d, tmin, tmax, points, radii) -> dict:
-        """Every candidate crossing of one pair, before the first one is chosen (for tests
-        and diagnostics; `kernel` is the method).
-
-        **Returns:** a dict of arrays: `t`, `s` (world units, inf where invalid), `kind`,
-        `valid` (on the surface, on its branch), `accept` (also in (tmin, tmax) and facing),
-        one entry per candidate (2 per isolated bracket, then the caps); and the scalars
-        `iterations`, `complete`, plus the isolation output `brackets = (lo, hi, kind)`.
+        This is `batch_kernel` on a batch of two copies of the pair, so one pair and a batch
+        give the same answer bit for bit: XLA CPU compiles a one-lane batch to scalar code
+        whose last-bit rounding differs from the vector code of larger batches, and the
+        polishing's step count is sensitive to it (measured: 34 vs 69 steps on one pair of
+        tests/test_exact.py); two lanes take the vector path (measured equal to 256).
         """
+        pad = lambda x: jnp.stack([x, x], axis=-1)
+        args = jax.tree_util.tree_map(pad, (o, d, tmin, tmax, points, radii))
+        h = self.batch_kernel(*args)
+        return jax.tree_util.tree_map(lambda x: x[..., 0], h)
+
+    # -- one pair, in three stages: prepare, isolate, candidates --------------------------------
+
+    def _prepare(self, o, d, tmin, tmax, points, radii) -> _Pair:
+        """The pair in the scaled ray frame, G in Bernstein form, its roundoff band, culling."""
         dtype = points.dtype
         eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
         band = jnp.asarray(self.band, dtype) * eps
-        depth, max_steps, polish_iters = self._settings(dtype)
-        # No derivative through the iterations (`_frame.ray_frame`'s policy): make_hit
-        # re-attaches it at the root.
-        o_, d_, pts = jax.lax.stop_gradient((o, d, points))
-
-        # --- ray frame, scaled -------------------------------------------------------------
         fr = ray_frame(o, d, tmin, tmax, points, radii)
         p_rf, rad, dlen = fr.points, fr.radii, fr.dlen  # (4, 3), unit ray along +z
         scale = jnp.max(jnp.abs(p_rf[:, :2])) + fr.rmax
@@ -252,19 +337,220 @@ class Exact(AbstractMethod):
         inv = 1 / scale
         ps = p_rf * inv
         rs = rad * inv
-        z_rf = p_rf[:, 2]  # unscaled ray-frame z, for s = z + scale * u
         # size of the coordinates behind the scaled ones: their roundoff is ~ eps * coord
         coord = jnp.maximum(jnp.max(jnp.abs(p_rf)) * inv, 1)
-
-        # --- isolation ---------------------------------------------------------------------
         g, mag = _g_bernstein(ps, rs)
         gmax = jnp.max(jnp.abs(g))
         tol = band * coord * jnp.max(mag)
         rel_tol = tol / jnp.where(gmax > 0, gmax, 1)
-        lo, hi, kind, _, iso_steps, complete = _roots.isolate_roots(
-            g, max_roots=_DEGREE, max_depth=depth, max_steps=max_steps, rel_tol=rel_tol
+        return _Pair(
+            ps=ps, rs=rs, z_rf=p_rf[:, 2], scale=scale, dlen=dlen, coord=coord, g=g,
+            tol=rel_tol * gmax, rel_tol=rel_tol, culled=box_misses(fr),
         )
 
+    def _isolate(self, pair: _Pair):
+        depth, max_steps, _ = self._settings(pair.g.dtype)
+        return _roots.isolate_roots(
+            pair.g, max_roots=_DEGREE, max_depth=depth, max_steps=max_steps,
+            rel_tol=pair.rel_tol, skip=pair.culled,
+        )
+
+    def batch_kernel(self, o, d, tmin, tmax, points, radii) -> Hit:
+        """The batch (batch axis last) in stages whose cost follows each pair's own work.
+
+        1. Every pair is prepared (frame, G, its band, the box cull) with no loop.
+        2. Isolation: `_roots.isolation_step` on the whole batch for `_ISO_FIRST_PASS` steps,
+           then the pairs still running compacted (`_roots.compacted_loop`).
+        3. The simple brackets (kind 1) of all pairs are gathered into one flat batch, one
+           bracket per lane, and polished and tested there (in rounds of at most B).
+        4. Pairs with a cluster (kind 2, rare: a ray in a normal plane) are gathered and run
+           through `_from_brackets`, the per-pair path, in rounds.
+        The arithmetic per bracket is the per-pair path's, so the answers are those of
+        `candidates` (same brackets, same polish, same tests).
+        """
+        dtype = points.dtype
+        n = o.shape[-1]
+        depth, max_steps, polish_iters = self._settings(dtype)
+        eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        o_, d_, pts, rad, tmin_, tmax_ = jax.lax.stop_gradient((o, d, points, radii, tmin, tmax))
+
+        # 1. prepare
+        pair = vm(self._prepare)(o, d, tmin, tmax, points, radii)
+
+        # 2. isolate
+        st = vm(lambda g, c: _roots.isolation_start(g, _DEGREE, c))(pair.g, pair.culled)
+        step = vm(
+            lambda s_, ctx: _roots.isolation_step(
+                s_, ctx[0], ctx[1], max_depth=depth, max_steps=max_steps
+            )
+        )
+        running = vm(lambda s_: _roots.isolation_running(s_, max_steps))
+        st = _roots.compacted_loop(
+            step, running, st, (pair.g, pair.tol), first_pass=min(_ISO_FIRST_PASS, max_steps)
+        )
+        lo, hi, kind = st.lo, st.hi, st.kind  # (K, B)
+        has_cluster = jnp.any(kind == 2, axis=0)
+
+        # 3. simple brackets, one per lane
+        nk = _DEGREE
+        flat_kind = kind.reshape(-1)  # slot-major: index = slot * n + pair
+        pair_of = jnp.tile(jnp.arange(n, dtype=jnp.int32), nk)
+        slot_of = jnp.repeat(jnp.arange(nk, dtype=jnp.int32), n)
+        todo0 = (flat_kind == 1) & ~has_cluster[pair_of]
+        flat_lo, flat_hi = lo.reshape(-1), hi.reshape(-1)
+        xtol = 2 * eps
+        inf = jnp.asarray(jnp.inf, dtype)
+
+        def solve_bracket(a, b, pr: _Pair, ow, dw, pw, rw, tlo, thi):
+            # mode 0 (G) as data, not a constant: the same program as the per-pair path,
+            # so the same rounding (a constant lets XLA simplify the selects differently)
+            mode = (a > 2).astype(jnp.int32)
+            val = lambda t: _lane_value(pr.ps, pr.rs, t, mode)
+            fd = lambda t: jax.jvp(val, (t,), (jnp.ones_like(t),))
+            t, _, k = _roots.newton_bisect_tol(fd, a, b, max_iters=polish_iters, xtol=xtol)
+            t = jnp.clip(t, 0, 1)
+            out = []
+            for sg in (1, -1):
+                s_c, ok = _candidate(pr, self.band, t, jnp.int32(sg), True, True)
+                s_fin = jnp.where(ok, s_c, 0)
+                acc = ok & (s_fin > tlo) & (s_fin < thi)
+                if self.cull_backfaces:
+                    acc = acc & _facing_side(pw, rw, ow, dw, t, s_fin)
+                out.append(jnp.where(acc, s_c, inf))
+            return t, out[0], out[1], k
+
+        cap = n
+        take = lambda x, i: jnp.take(x, i, axis=-1, mode="clip")
+
+        def one_round(carry):
+            todo, s_slot, t_slot, psteps = carry
+            idx = jnp.nonzero(todo, size=cap, fill_value=nk * n)[0]
+            live = idx < nk * n
+            pi = take(pair_of, idx)
+            si = take(slot_of, idx)
+            sub = jax.tree_util.tree_map(lambda x: take(x, pi), (pair, o_, d_, pts, rad, tmin_, tmax_))
+            t, s_f, s_b, k = jax.vmap(solve_bracket, in_axes=(0, 0, -1, -1, -1, -1, -1, -1, -1))(
+                take(flat_lo, idx), take(flat_hi, idx), *sub
+            )
+            pi_w = jnp.where(live, pi, n)  # out of range: dropped
+            t_slot = t_slot.at[si, pi_w].set(t, mode="drop")
+            s_slot = s_slot.at[0, si, pi_w].set(s_f, mode="drop")
+            s_slot = s_slot.at[1, si, pi_w].set(s_b, mode="drop")
+            psteps = psteps.at[pi_w].add(k.astype(jnp.int32), mode="drop")
+            todo = todo.at[jnp.where(live, idx, nk * n)].set(False, mode="drop")
+            return todo, s_slot, t_slot, psteps
+
+        carry0 = (
+            todo0,
+            jnp.full((2, nk, n), inf),
+            jnp.zeros((nk, n), dtype),
+            jnp.zeros((n,), jnp.int32),
+        )
+        carry = lax.while_loop(lambda c: jnp.any(c[0]), one_round, carry0)
+        _, s_slot, t_slot, psteps = carry
+        # the first minimal candidate in the per-pair order (slot, then front before back)
+        key = jnp.transpose(s_slot, (1, 0, 2)).reshape(2 * nk, n)
+        best_ord = jnp.argmin(key, axis=0)
+        best_s = jnp.take_along_axis(key, best_ord[None], axis=0)[0]
+        found = jnp.isfinite(best_s)
+        best_t = jnp.take_along_axis(t_slot, (best_ord // 2)[None], axis=0)[0]
+        best_kind = jnp.full((n,), geo.SIDE, jnp.int32)
+
+        # 4. pairs with a cluster: the per-pair path
+        cap_c = min(n, max(64, n // 64))
+
+        def cluster_round(carry):
+            todo, found, best_s, best_t, best_kind, psteps = carry
+            idx = jnp.nonzero(todo, size=cap_c, fill_value=n)[0]
+            live = idx < n
+            sub = jax.tree_util.tree_map(
+                lambda x: take(x, idx), (pair, lo, hi, kind, o_, d_, pts, rad, tmin_, tmax_)
+            )
+            c = vm(lambda *a: self._from_brackets(*a))(*sub)
+            key = jnp.where(c["accept"], c["s"], jnp.inf)  # (C, n_sub)
+            j = jnp.argmin(key, axis=0)
+            pick = lambda x: jnp.take_along_axis(x, j[None], axis=0)[0]
+            i_w = jnp.where(live, idx, n)
+            found = found.at[i_w].set(jnp.any(c["accept"], axis=0), mode="drop")
+            best_s = best_s.at[i_w].set(pick(key), mode="drop")
+            best_t = best_t.at[i_w].set(pick(c["t"]), mode="drop")
+            best_kind = best_kind.at[i_w].set(pick(c["kind"]), mode="drop")
+            psteps = psteps.at[i_w].set(c["polish_steps"], mode="drop")
+            todo = todo.at[i_w].set(False, mode="drop")
+            return todo, found, best_s, best_t, best_kind, psteps
+
+        carry = (has_cluster, found, best_s, best_t, best_kind, psteps)
+        carry = lax.while_loop(lambda c: jnp.any(c[0]), cluster_round, carry)
+        _, found, best_s, best_t, best_kind, psteps = carry
+
+        # end caps (after the side candidates in the per-pair order: ties go to the side)
+        if self.endcaps:
+            caps_s, caps_ok = vm(lambda pr: _caps(pr, self.cull_backfaces))(pair)
+            cap_done = has_cluster  # the per-pair path already merged its caps
+            for end, kcap in ((0, geo.CAP0), (1, geo.CAP1)):
+                cs = caps_s[end]
+                acc = caps_ok[end] & (cs > tmin_) & (cs < tmax_) & ~cap_done
+                better = acc & (cs < best_s)
+                found = found | acc
+                best_s = jnp.where(better, cs, best_s)
+                best_t = jnp.where(better, jnp.asarray(float(end), dtype), best_t)
+                best_kind = jnp.where(better, kcap, best_kind)
+
+        # a pair culled by its box costs 1 (the box test), as in CPA
+        iterations = st.steps + psteps + pair.culled.astype(jnp.int32)
+        result = jnp.where(st.done, RESULTS.successful, RESULTS.max_iterations)
+        return vm(
+            lambda hit, t, s_, kd, o1, d1, p1, r1, it, res: geo.make_hit(
+                hit=hit, t=t, s=jnp.where(hit, s_, 0), kind=kd, o=o1, d=d1, points=p1, radii=r1,
+                iterations=it, result=res, piece=0,
+            )
+        )(found, best_t, best_s, best_kind, o, d, points, radii, iterations, result)
+
+    def candidates(self, o, d, tmin, tmax, points, radii) -> dict:
+        """Every candidate crossing of one pair, before the first one is chosen (for tests,
+        diagnostics and `solve_piece`; `kernel` is the method).
+
+        **Returns:** a dict of arrays: `t`, `s` (world units, inf where invalid), `kind`,
+        `valid` (on the surface, on its branch), `accept` (also in (tmin, tmax) and facing),
+        one entry per candidate (2 per isolated bracket, then the caps); and the scalars
+        `iterations`, `complete`, plus the isolation output `brackets = (lo, hi, kind)`.
+        """
+        o_, d_, pts, rad, tmin, tmax = jax.lax.stop_gradient((o, d, points, radii, tmin, tmax))
+        pair = self._prepare(o, d, tmin, tmax, points, radii)
+        lo, hi, kind, _, iso_steps, complete = self._isolate(pair)
+        c = self._from_brackets(pair, lo, hi, kind, o_, d_, pts, rad, tmin, tmax)
+        c["iterations"] = iso_steps + c["polish_steps"] + pair.culled.astype(jnp.int32)
+        c["complete"] = complete
+        return c
+
+    def solve_piece(self, q, rr, zmin, zmax):
+        """The exact solve of one piece given in the ray-centric frame (the ray is the +z axis
+        from 0, unit speed): for methods that compose with exact per piece (the certified
+        phantom).
+
+        **Arguments:** `q` `(4, 3)` control points in the ray frame, `rr` `(4,)` radius
+        coefficients, the depth interval `(zmin, zmax)`.
+
+        **Returns:** `(found, t, depth, iterations, complete)`: the nearest front-facing
+        crossing with zmin < depth < zmax (end caps included when `endcaps`), its curve
+        parameter on the piece, and the work done. Facing is decided in the ray frame.
+        """
+        dtype = q.dtype
+        zero3 = jnp.zeros(3, dtype)
+        ez = jnp.asarray([0.0, 0.0, 1.0], dtype)
+        c = self.candidates(zero3, ez, zmin, zmax, q, rr)
+        key = jnp.where(c["accept"], c["s"], jnp.inf)
+        best = jnp.argmin(key)
+        return jnp.any(c["accept"]), c["t"][best], key[best], c["iterations"], c["complete"]
+
+    def _from_brackets(self, pair: _Pair, lo, hi, kind, o_, d_, pts, rad, tmin, tmax) -> dict:
+        """The candidates of one pair from its isolated brackets (every slot; the clusters'
+        path of `batch_kernel`, and `candidates`)."""
+        dtype = pair.g.dtype
+        eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
+        depth, _, polish_iters = self._settings(dtype)
+        ps, rs = pair.ps, pair.rs
         # --- polishing: two lanes per bracket, (front, back) -----------------------------
         # kind 1: lane 0 polishes G on [lo, hi], lane 1 reuses its root.
         # kind 2: lane b polishes F_front / F_back on the widened bracket when it changes
@@ -315,44 +601,7 @@ class Exact(AbstractMethod):
 
         # --- candidates ----------------------------------------------------------------------
         def candidate(t, sg, k1, certified):
-            v = _local(ps, rs, t)
-            h = _safe_sqrt_pos(v["a"])
-            sgf = sg.astype(dtype)
-            f_this = v["q"] + sgf * v["zp"] * h
-            f_other = v["q"] - sgf * v["zp"] * h
-            rho2 = v["x"] * v["x"] + v["y"] * v["y"]
-            rho = jnp.sqrt(rho2)
-            # x, y, z' carry an absolute error ~ eps * coord (the rotation into the ray
-            # frame), however small they are themselves
-            size2 = v["r"] * v["r"] + rho2 + coord * (rho + v["r"])  # scale of h^2
-            size_f = (  # scale of F = q -+ z' h
-                jnp.abs(v["x"] * v["xp"]) + jnp.abs(v["y"] * v["yp"])
-                + jnp.abs(v["zp"]) * (jnp.abs(v["r"]) + rho)
-                + coord * v["cpn"] * (1 + v["r"] + rho)
-            )
-            tol2 = 4 * eps * size2  # on the tube: tight, the silhouette is located to this
-            tol_f = band * size_f  # branch tests: generous
-            on_tube = -v["a"] <= tol2
-            branch_ok = jnp.where(
-                k1,
-                jnp.abs(f_this) <= jnp.abs(f_other) + tol_f,
-                certified | (jnp.abs(f_this) <= tol_f),
-            )
-            # error estimates of the two forms of u: q / z' and -+sqrt(h^2), where h^2 is
-            # known to tol2 (sqrt(h^2 + e) - h <= min(e / h, sqrt(e)))
-            # the division also passes on the error of t, amplified by (q' z' - q z'') / z'^2;
-            # weighting it 16x (measured on random cases: float64 max error 8e-16 instead
-            # of 1.3e-15, float32 6e-7 instead of 1.1e-6) accounts for that
-            err_div = 64 * eps * size_f / jnp.abs(v["zp"])
-            err_sqrt = jnp.minimum(tol2 / jnp.where(h > 0, h, 1), jnp.sqrt(tol2))
-            err_sqrt = jnp.where(h > 0, err_sqrt, jnp.sqrt(tol2))
-            use_div = err_div < err_sqrt
-            u = jnp.where(
-                use_div, v["q"] / jnp.where(v["zp"] == 0, 1, v["zp"]), -sgf * h
-            )
-            s_world = (bz.cubic_eval(z_rf, t) + scale * u) / dlen
-            ok = on_tube & branch_ok & jnp.isfinite(s_world)
-            return jnp.where(ok, s_world, jnp.inf), ok
+            return _candidate(pair, self.band, t, sg, k1, certified)
 
         sg_grid = jnp.broadcast_to(sigma[None, :], lane_mode.shape)
         k1_grid = jnp.broadcast_to(is1[:, None], lane_mode.shape)
@@ -365,35 +614,17 @@ class Exact(AbstractMethod):
         kind_all = jnp.full(t_all.shape, geo.SIDE, jnp.int32)
 
         if self.endcaps:
-            caps_t, caps_s, caps_ok, caps_kind = [], [], [], []
-            for end, k in ((0, geo.CAP0), (1, geo.CAP1)):
-                cp = 3 * (ps[3] - ps[2]) if end else 3 * (ps[1] - ps[0])
-                # cap normal -c'(0) / +c'(1); u = depth - c_z (scaled frame)
-                ok, u = flat_cap(
-                    ps[3 * end], cp, rs[3 * end], outward=1 if end else -1,
-                    cull=self.cull_backfaces,
-                )
-                s_world = (z_rf[3 * end] + scale * u) / dlen
-                ok = ok & jnp.isfinite(s_world)
-                caps_t.append(jnp.asarray(float(end), dtype))
-                caps_s.append(jnp.where(ok, s_world, jnp.inf))
-                caps_ok.append(ok)
-                caps_kind.append(k)
-            t_all = jnp.concatenate([t_all, jnp.stack(caps_t)])
-            s_all = jnp.concatenate([s_all, jnp.stack(caps_s)])
-            ok_all = jnp.concatenate([ok_all, jnp.stack(caps_ok)])
-            kind_all = jnp.concatenate([kind_all, jnp.asarray(caps_kind, jnp.int32)])
+            caps_s, caps_ok = _caps(pair, self.cull_backfaces)
+            t_all = jnp.concatenate([t_all, jnp.asarray([0.0, 1.0], dtype)])
+            s_all = jnp.concatenate([s_all, caps_s])
+            ok_all = jnp.concatenate([ok_all, caps_ok])
+            kind_all = jnp.concatenate([kind_all, jnp.asarray([geo.CAP0, geo.CAP1], jnp.int32)])
 
-        # --- facing and interval, then the first one -------------------------------------
-        def facing_side(t, s):
-            x = o_ + s * d_
-            n = geo.swept_normal(pts, rad, t, x)
-            return jnp.sum(n * d_) < 0
-
+        # --- facing and interval ---------------------------------------------------------
         s_fin = jnp.where(ok_all, s_all, 0)
         accept = ok_all & (s_fin > tmin) & (s_fin < tmax)
         if self.cull_backfaces:
-            face = jax.vmap(facing_side)(t_all, s_fin)
+            face = jax.vmap(lambda t, s: _facing_side(pts, rad, o_, d_, t, s))(t_all, s_fin)
             accept = accept & jnp.where(kind_all == geo.SIDE, face, True)
         return dict(
             t=t_all,
@@ -401,7 +632,6 @@ class Exact(AbstractMethod):
             kind=kind_all,
             valid=ok_all,
             accept=accept,
-            iterations=iso_steps + polish_steps,
-            complete=complete,
+            polish_steps=polish_steps,
             brackets=(lo, hi, kind),
         )

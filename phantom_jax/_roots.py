@@ -6,8 +6,8 @@ Mourrain, Rouillier and Roy, "The Bernstein basis and real root isolation", 2005
 number of sign variations V of the Bernstein coefficients on an interval bounds the number
 of roots there, and V = 0 or 1 is exact. Intervals with V >= 2 are halved.
 
-Static-shape design for jit / vmap: a depth-first stack of fixed size in a bounded
-`lax.while_loop`. Roots come out in increasing t. Intervals whose coefficients all lie
+Static-shape design for jit / vmap: a stackless depth-first walk of the dyadic intervals in
+a bounded `lax.while_loop` (see "the bounded depth-first traversal" below). Roots come out in increasing t. Intervals whose coefficients all lie
 within a roundoff band `tol` of zero without a certified sign change (a double root, or two
 roots closer than `min_width`) are subdivided down to `min_width` and then reported as
 *clusters* (kind 2), contiguous clusters merged, so that a grazing double root is never
@@ -16,6 +16,7 @@ silently dropped.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -46,90 +47,83 @@ def stable_quadratic(a, b, c):
     return lo, hi, real
 
 
-def newton_bisect(f, lo, hi, iters: int):
-    """Bracketed Newton-bisection for a root of scalar `f` in `[lo, hi]`, fixed `iters` steps.
+def _newton_bisect_body(f, xtol):
+    """One step of bracketed Newton-bisection on state `(a, b, t, done, k)`: `a` the side with
+    f <= 0, `b` the other; Newton from `t`, bisection when the Newton point leaves the
+    bracket (pbrt-v4 `NewtonBisection`). A lane that is `done` is unchanged."""
 
-    `f(t) -> (value, derivative)`. The bracket must have a sign change (or a zero at an end).
-    Each step tries Newton from the current best point and falls back to bisection when the
-    Newton point leaves the bracket (pbrt-v4 `NewtonBisection`). Returns `(t, value)`.
-    """
-    flo, _ = f(lo)
-    fhi, _ = f(hi)
-    # orient so that f(a) <= 0 <= f(b)
-    swap = flo > 0
-    a = jnp.where(swap, hi, lo)
-    b = jnp.where(swap, lo, hi)
-    t0 = 0.5 * (lo + hi)
-
-    def body(_, state):
-        a, b, t = state
+    def body(state):
+        a, b, t, done, k = state
         ft, dft = f(t)
-        a = jnp.where(ft <= 0, t, a)
-        b = jnp.where(ft > 0, t, b)
+        a_n = jnp.where(ft <= 0, t, a)
+        b_n = jnp.where(ft > 0, t, b)
         safe = jnp.where(dft == 0, 1, dft)
         tn = t - ft / safe
-        inside = (dft != 0) & (tn > jnp.minimum(a, b)) & (tn < jnp.maximum(a, b))
-        tn = jnp.where(inside, tn, 0.5 * (a + b))
-        return a, b, tn
+        inside = (dft != 0) & (tn > jnp.minimum(a_n, b_n)) & (tn < jnp.maximum(a_n, b_n))
+        tn = jnp.where(inside, tn, 0.5 * (a_n + b_n))
+        if xtol is None:
+            conv = jnp.zeros((), bool)
+        else:
+            conv = (ft == 0) | (jnp.abs(tn - t) <= xtol) | (jnp.abs(b_n - a_n) <= xtol)
+            tn = jnp.where(ft == 0, t, tn)
+        keep = lambda new, old: jnp.where(done, old, new)
+        return (keep(a_n, a), keep(b_n, b), keep(tn, t), done | conv,
+                k + (~done).astype(jnp.int32))
 
-    a, b, t = lax.fori_loop(0, iters, body, (a, b, t0))
-    ft, _ = f(t)
-    # an exact zero at an end of the bracket wins
-    t = jnp.where(flo == 0, lo, jnp.where(fhi == 0, hi, t))
-    return t, ft
+    return body
 
 
-def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
-    """Bracketed Newton-bisection that stops when converged, with a step count.
+def newton_bisect(f, lo, hi, *, max_iters: int, xtol=None):
+    """Bracketed Newton-bisection for a root of scalar `f` in `[lo, hi]`: one loop for both
+    uses, a fixed number of steps (`xtol=None`) or until converged.
 
-    Like `newton_bisect`, but a bounded `lax.while_loop` that ends once the Newton step or
-    the bracket is below `xtol`, or `f` is exactly 0 (write `xtol` in the dtype of `lo`). A
-    NaN value makes every comparison false, so such a lane simply runs to `max_iters`. An
-    exact zero at an end of the bracket is treated as the positive side, so a sign change
-    inside the bracket is still found; a bracket with no sign change at its ends converges
-    towards the end where `|f|` is smaller (a root within roundoff of that end).
+    Each step tries Newton from the current point and falls back to bisection when the
+    Newton point leaves the bracket (pbrt-v4 `NewtonBisection`). With `xtol`, a bounded
+    `lax.while_loop` that ends once the Newton step or the bracket is below `xtol`, or `f`
+    is exactly 0 (write `xtol` in the dtype of `lo`); a NaN value makes every comparison
+    false, so such a lane simply runs to `max_iters`. Without, `max_iters` steps in a
+    `lax.fori_loop`, and an exact zero at an end of the bracket wins.
+
+    Orientation: an exact zero at an end of the bracket is treated as the positive side, so
+    a sign change inside the bracket is still found; a bracket with no sign change at its
+    ends converges towards the end where `|f|` is smaller (a root within roundoff of it).
 
     **Arguments:**
 
     - `f`: `t -> (value, derivative)`, scalar.
     - `lo`, `hi`: the bracket.
-    - `max_iters`: static cap on the number of steps.
-    - `xtol`: absolute tolerance on `t`.
+    - `max_iters`: static number (cap) of steps.
+    - `xtol`: absolute tolerance on `t`, or None for the fixed count.
 
     **Returns:** `(t, value, steps)`, `steps` int32.
     """
     flo, _ = f(lo)
     fhi, _ = f(hi)
-    same = (flo > 0) == (fhi > 0)
-    # a: the side with f <= 0; without a sign change all steps move one end, so put the
-    # end nearer zero where the iterates converge (a if f > 0 throughout, b otherwise)
-    swap = jnp.where(
-        same, jnp.where(flo > 0, fhi < flo, fhi > flo), flo > 0
-    )
+    if xtol is None:
+        swap = flo > 0
+    else:
+        same = (flo > 0) == (fhi > 0)
+        # a: the side with f <= 0; without a sign change all steps move one end, so put the
+        # end nearer zero where the iterates converge (a if f > 0 throughout, b otherwise)
+        swap = jnp.where(same, jnp.where(flo > 0, fhi < flo, fhi > flo), flo > 0)
     a = jnp.where(swap, hi, lo)
     b = jnp.where(swap, lo, hi)
     t0 = 0.5 * (lo + hi)
-
-    def cond(state):
-        _, _, _, done, k = state
-        return (~done) & (k < max_iters)
-
-    def body(state):
-        a, b, t, _, k = state
-        ft, dft = f(t)
-        a = jnp.where(ft <= 0, t, a)
-        b = jnp.where(ft > 0, t, b)
-        safe = jnp.where(dft == 0, 1, dft)
-        tn = t - ft / safe
-        inside = (dft != 0) & (tn > jnp.minimum(a, b)) & (tn < jnp.maximum(a, b))
-        tn = jnp.where(inside, tn, 0.5 * (a + b))
-        done = (ft == 0) | (jnp.abs(tn - t) <= xtol) | (jnp.abs(b - a) <= xtol)
-        tn = jnp.where(ft == 0, t, tn)
-        return a, b, tn, done, k + 1
-
-    _, _, t, _, k = lax.while_loop(cond, body, (a, b, t0, jnp.asarray(False), jnp.int32(0)))
+    body = _newton_bisect_body(f, xtol)
+    init = (a, b, t0, jnp.zeros((), bool), jnp.int32(0))
+    if xtol is None:
+        _, _, t, _, k = lax.fori_loop(0, max_iters, lambda i, s: body(s), init)
+        t = jnp.where(flo == 0, lo, jnp.where(fhi == 0, hi, t))
+    else:
+        cond = lambda s: (~s[3]) & (s[4] < max_iters)
+        _, _, t, _, k = lax.while_loop(cond, body, init)
     ft, _ = f(t)
     return t, ft, k
+
+
+def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
+    """`newton_bisect` until converged (kept as the name callers use)."""
+    return newton_bisect(f, lo, hi, max_iters=max_iters, xtol=xtol)
 
 
 def _pick(arr, i):
@@ -147,18 +141,174 @@ def _put(arr, i, value, pred):
     return jnp.where(hot, jnp.asarray(value, arr.dtype), arr)
 
 
-def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol):
+# --- the bounded depth-first traversal of dyadic intervals -------------------------------
+#
+# One discipline for every subdivision search in the package (root isolation here, the
+# adaptive linearization's boxes): a depth-first walk of the binary tree of dyadic intervals
+# [k 2^-d, (k + 1) 2^-d] WITHOUT a stack. The state is two integers, (k, d). Splitting goes
+# to the first child, (2k, d + 1) (or, with an order bit, the nearer one); leaving a node
+# goes to its successor in depth-first order: k + 1, then up one level per trailing zero
+# bit of k + 1 (a right child finished means its parent is finished). The walk ends when it
+# climbs back to depth 0. The data of a node (Bernstein coefficients, control points) are
+# recomputed from the root's by de Casteljau restriction to the node's interval instead of
+# being kept on a stack: under vmap a stack of coefficients is (depth x n) live values per
+# lane that every step reads and rewrites (a memory pass each), while the restriction is
+# ~n^2 flops in registers. Measured (XLA CPU, float64, exact's degree-10 isolation on the
+# "general" family): see `_exact.py`.
+
+
+def trailing_zeros(x):
+    """Number of trailing zero bits of a positive int32 `x`."""
+    return lax.population_count((x & -x) - 1)
+
+
+def dfs_successor(k, depth, split, flip=None):
+    """The next node of the stackless depth-first walk (see above).
+
+    **Arguments:** `k`, `depth`: int32 node; `split`: go to the first child; `flip`: optional
+    bool, the first child is the right one (2k + 1) and the walk visits it first; the
+    caller then keeps the order bits (see `_linearized.py`).
+
+    **Returns:** `(k, depth, done)`: `done` when the walk has left the root.
+    """
+    if flip is None:
+        child = 2 * k
+    else:
+        child = 2 * k + flip.astype(k.dtype)
+    nxt = k + 1
+    tz = trailing_zeros(nxt)
+    up_k = nxt >> tz
+    up_d = depth - tz
+    k_new = jnp.where(split, child, up_k)
+    d_new = jnp.where(split, depth + 1, up_d)
+    done = ~split & (up_d <= 0)
+    return k_new, d_new, done
+
+
+def bern_restrict(c, lo, width):
+    """Bernstein coefficients of `c` (on [0, 1]) restricted to `[lo, lo + width]`: the right
+    piece of a de Casteljau split at `lo`, then the left piece of that at
+    `width / (1 - lo)`. Exact (no rounding of the parameter) when `lo = 0`."""
+    _, right = bz.bern_split(c, lo)
+    tau = width / jnp.where(lo < 1, 1 - lo, 1)
+    left, _ = bz.bern_split(right, tau)
+    return left
+
+
+class Isolation(eqx.Module):
+    """State of `isolate_roots`' walk, per lane (batch axis last under vmap)."""
+
+    k: jax.Array  # int32 node index at `depth`
+    depth: jax.Array  # int32
+    done: jax.Array  # the walk is over (every interval decided)
+    count: jax.Array  # brackets recorded
+    steps: jax.Array  # intervals examined
+    lo: jax.Array  # (max_roots,) brackets
+    hi: jax.Array
+    kind: jax.Array  # (max_roots,) int32: 1 simple, 2 cluster, 0 unused
+
+
+def isolation_start(coeffs, max_roots: int, skip=False) -> Isolation:
+    """The walk's initial state (at the root); `skip` marks a lane decided in advance (no
+    root: a culled pair), which then costs no step."""
+    dtype = coeffs.dtype
+    z = jnp.zeros((), jnp.int32)
+    return Isolation(
+        k=z, depth=z, done=jnp.asarray(skip, bool), count=z, steps=z,
+        lo=jnp.zeros((max_roots,), dtype), hi=jnp.zeros((max_roots,), dtype),
+        kind=jnp.zeros((max_roots,), jnp.int32),
+    )
+
+
+def isolation_running(st: Isolation, max_steps: int):
+    max_roots = st.lo.shape[0]
+    return (~st.done) & (st.steps < max_steps) & (st.count < max_roots)
+
+
+def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int) -> Isolation:
+    """One interval of `isolate_roots` (a lane that is no longer running is unchanged).
+
+    `tol` is the absolute roundoff band (`rel_tol * max |coeffs|`).
+    """
+    dtype = coeffs.dtype
+    running = isolation_running(st, max_steps)
+    width = jnp.ldexp(jnp.ones((), dtype), -st.depth)
+    lo = st.k.astype(dtype) * width
+    hi = lo + width
+    c = bern_restrict(coeffs, lo, width)
+    scale_zero = jnp.max(jnp.abs(coeffs)) == 0
+    v = bz.sign_variations(c)
+    cmin = jnp.min(c)
+    cmax = jnp.max(c)
+    identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
+    certain_sign = (cmin > tol) | (cmax < -tol)
+    # V = 0 inside the roundoff band: a root is possible only near a local extremum
+    # (a near-double root); a monotone piece without a sign change holds none.
+    monotone = bz.sign_variations(bz.bern_deriv(c)) == 0
+    no_root = certain_sign | identically_zero | scale_zero | ((v == 0) & monotone)
+    simple = (~no_root) & (v == 1)
+    undecided = (~no_root) & (~simple)
+    can_split = undecided & (st.depth < max_depth)
+    cluster = undecided & (st.depth >= max_depth)
+
+    # A monotone in-band piece can still end at a (near-)double root: one that sits on a
+    # split point (e.g. t = 1/2 exactly) is an end of both neighbouring pieces and the
+    # interior extremum of neither. The end value c_0 (or c_n) is the polynomial there and
+    # n (c_1 - c_0) / width its derivative, so both lying in the band marks the end as a
+    # possible double root; an exact zero there is a root whatever its multiplicity
+    # (Descartes counts the open interval only). Such an end becomes a point cluster,
+    # merged with the neighbour's.
+    dropped = (v == 0) & monotone & ~certain_sign & ~identically_zero & ~scale_zero
+    end_lo = dropped & ((c[0] == 0) | ((jnp.abs(c[0]) <= tol) & (jnp.abs(c[1] - c[0]) <= tol)))
+    end_hi = dropped & (
+        (c[-1] == 0) | ((jnp.abs(c[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
+    )
+    point = end_lo | end_hi
+    cl_lo = jnp.where(cluster | end_lo, lo, hi)
+    cl_hi = jnp.where(cluster | end_hi, hi, lo)
+    cluster = cluster | point
+
+    # record a simple bracket or a cluster (merging with a contiguous previous cluster)
+    count = st.count
+    prev = jnp.maximum(count - 1, 0)
+    prev_lo, prev_hi = _pick(st.lo, prev), _pick(st.hi, prev)
+    merge = cluster & (count > 0) & (_pick(st.kind, prev) == 2) & (prev_hi >= cl_lo)
+    record = (simple | cluster) & ~merge & running
+    merge = merge & running
+    slot = jnp.where(record, count, prev)
+    write = record | merge
+    new_lo = jnp.where(merge, prev_lo, jnp.where(simple, lo, cl_lo))
+    new_hi = jnp.where(simple, hi, jnp.maximum(cl_hi, jnp.where(merge, prev_hi, cl_hi)))
+    out_lo = _put(st.lo, slot, new_lo, write)
+    out_hi = _put(st.hi, slot, new_hi, write)
+    out_kind = _put(st.kind, slot, jnp.where(simple, 1, 2).astype(jnp.int32), write)
+
+    k, depth, done = dfs_successor(st.k, st.depth, can_split)
+    keep = lambda new, old: jnp.where(running, new, old)
+    return Isolation(
+        k=keep(k, st.k), depth=keep(depth, st.depth), done=st.done | (running & done),
+        count=count + record.astype(jnp.int32), steps=st.steps + running.astype(jnp.int32),
+        lo=out_lo, hi=out_hi, kind=out_kind,
+    )
+
+
+def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol, skip=False):
     """Isolate the real roots in [0, 1] of a polynomial given by Bernstein coefficients.
+
+    The stackless depth-first walk above, left half first, in a bounded `lax.while_loop`
+    (`isolation_start` / `isolation_step` are the same walk, one interval at a time, for
+    callers that schedule lanes themselves).
 
     **Arguments:**
 
     - `coeffs`: `(n + 1,)` Bernstein coefficients on [0, 1].
     - `max_roots`: static capacity of the output (n is a safe choice).
-    - `max_depth`: static maximum bisection depth; intervals narrower than `2**-max_depth`
-      that are still undecided are reported as clusters.
+    - `max_depth`: static maximum bisection depth (at most 30); intervals narrower than
+      `2**-max_depth` that are still undecided are reported as clusters.
     - `max_steps`: static cap on the number of intervals examined.
     - `rel_tol`: roundoff band relative to `max |coeffs|`; coefficients within it count as
       possibly zero when deciding that an interval holds no root.
+    - `skip`: the lane is known to hold no root (examines nothing).
 
     **Returns:** `(lo, hi, kind, count, steps, complete)`: brackets `(max_roots,)` in
     increasing order, `kind` 1 = one certified simple root (sign change), 2 = a cluster
@@ -166,94 +316,51 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     sits on a split point), 0 = unused slot; `count` roots found; `steps` intervals
     examined; and `complete` False when `max_steps` or `max_roots` cut the search short.
     """
-    n1 = coeffs.shape[0]
-    dtype = coeffs.dtype
-    scale = jnp.max(jnp.abs(coeffs))
-    tol = rel_tol * scale
-    depth_cap = max_depth + 2  # DFS stack: at most one pending right child per level + 1
+    if not 0 <= max_depth <= 30:
+        raise ValueError(f"isolate_roots: max_depth must be in [0, 30], got {max_depth}")
+    tol = rel_tol * jnp.max(jnp.abs(coeffs))
+    st = isolation_start(coeffs, max_roots, skip)
+    st = lax.while_loop(
+        lambda s: isolation_running(s, max_steps),
+        lambda s: isolation_step(s, coeffs, tol, max_depth=max_depth, max_steps=max_steps),
+        st,
+    )
+    return st.lo, st.hi, st.kind, st.count, st.steps, st.done
 
-    stack_c = jnp.zeros((depth_cap, n1), dtype).at[0].set(coeffs)
-    stack_lo = jnp.zeros((depth_cap,), dtype)
-    stack_d = jnp.zeros((depth_cap,), jnp.int32)
-    out_lo = jnp.zeros((max_roots,), dtype)
-    out_hi = jnp.zeros((max_roots,), dtype)
-    out_kind = jnp.zeros((max_roots,), jnp.int32)
 
-    init = (stack_c, stack_lo, stack_d, jnp.int32(1), out_lo, out_hi, out_kind, jnp.int32(0),
-            jnp.int32(0))
+# --- scheduling lanes of a batch ------------------------------------------------------------
 
-    def cond(state):
-        _, _, _, sp, _, _, _, count, steps = state
-        return (sp > 0) & (steps < max_steps) & (count < max_roots)
 
-    def body(state):
-        stack_c, stack_lo, stack_d, sp, out_lo, out_hi, out_kind, count, steps = state
-        top = sp - 1
-        c = _pick(stack_c, top)
-        lo = _pick(stack_lo, top)
-        d = _pick(stack_d, top)
-        width = jnp.ldexp(jnp.ones((), dtype), -d)
-        hi = lo + width
-        v = bz.sign_variations(c)
-        cmin = jnp.min(c)
-        cmax = jnp.max(c)
-        identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
-        certain_sign = (cmin > tol) | (cmax < -tol)
-        # V = 0 inside the roundoff band: a root is possible only near a local extremum
-        # (a near-double root); a monotone piece without a sign change holds none.
-        monotone = bz.sign_variations(bz.bern_deriv(c)) == 0
-        no_root = certain_sign | identically_zero | (scale == 0) | ((v == 0) & monotone)
-        simple = (~no_root) & (v == 1)
-        undecided = (~no_root) & (~simple)
-        can_split = undecided & (d < max_depth)
-        cluster = undecided & (d >= max_depth)
+def compacted_loop(step, running, state, ctx, *, first_pass: int, cap: int | None = None):
+    """Run `step` on a batch until no lane is `running`, at a cost that follows each lane's
+    own step count.
 
-        # A monotone in-band piece can still end at a (near-)double root: one that sits on a
-        # split point (e.g. t = 1/2 exactly) is an end of both neighbouring pieces and the
-        # interior extremum of neither. The end value c_0 (or c_n) is the polynomial there and
-        # n (c_1 - c_0) / width its derivative, so both lying in the band marks the end as a
-        # possible double root; an exact zero there is a root whatever its multiplicity
-        # (Descartes counts the open interval only). Such an end becomes a point cluster,
-        # merged with the neighbour's.
-        dropped = (v == 0) & monotone & ~certain_sign & ~identically_zero & (scale > 0)
-        end_lo = dropped & ((c[0] == 0) | ((jnp.abs(c[0]) <= tol) & (jnp.abs(c[1] - c[0]) <= tol)))
-        end_hi = dropped & (
-            (c[-1] == 0) | ((jnp.abs(c[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
-        )
-        point = end_lo | end_hi
-        cl_lo = jnp.where(cluster | end_lo, lo, hi)
-        cl_hi = jnp.where(cluster | end_hi, hi, lo)
-        cluster = cluster | point
+    A vmapped while loop runs every lane until the slowest one ends. Instead: `first_pass`
+    steps run on the whole batch (a fixed trip count: no per-step reduction), then the lanes
+    still running are gathered, at most `cap` at a time (default `max(256, B // 16)`), run
+    to the end in a while loop, and scattered back, until none is left.
 
-        # record a simple bracket or a cluster (merging with a contiguous previous cluster)
-        prev = jnp.maximum(count - 1, 0)
-        prev_lo, prev_hi = _pick(out_lo, prev), _pick(out_hi, prev)
-        merge = cluster & (count > 0) & (_pick(out_kind, prev) == 2) & (prev_hi >= cl_lo)
-        record = (simple | cluster) & ~merge
-        slot = jnp.where(record, count, prev)
-        write = record | merge
-        new_lo = jnp.where(merge, prev_lo, jnp.where(simple, lo, cl_lo))
-        new_hi = jnp.where(simple, hi, jnp.maximum(cl_hi, jnp.where(merge, prev_hi, cl_hi)))
-        out_lo = _put(out_lo, slot, new_lo, write)
-        out_hi = _put(out_hi, slot, new_hi, write)
-        out_kind = _put(out_kind, slot, jnp.where(simple, 1, 2).astype(jnp.int32), write)
-        count = count + record.astype(jnp.int32)
+    **Arguments:**
 
-        # pop, and push the two halves (right first so the left is examined next)
-        left, right = bz.bern_split(c, 0.5)
-        half = 0.5 * width
-        sp_pop = sp - 1
-        stack_c = _put(stack_c, sp_pop, right, can_split)
-        stack_lo = _put(stack_lo, sp_pop, lo + half, can_split)
-        stack_d = _put(stack_d, sp_pop, d + 1, can_split)
-        idx = jnp.minimum(sp, depth_cap - 1)
-        stack_c = _put(stack_c, idx, left, can_split)
-        stack_lo = _put(stack_lo, idx, lo, can_split)
-        stack_d = _put(stack_d, idx, d + 1, can_split)
-        sp = jnp.where(can_split, sp + 1, sp_pop)
-        return stack_c, stack_lo, stack_d, sp, out_lo, out_hi, out_kind, count, steps + 1
+    - `step(state, ctx) -> state`: batch-minor (batch axis last on every leaf); a lane that
+      is not running must come out unchanged.
+    - `running(state) -> (B,) bool`.
+    - `state`, `ctx`: pytrees, batch axis last; `ctx` is read-only per-lane data.
+    - `first_pass`: static number of steps on the whole batch.
 
-    state = lax.while_loop(cond, body, init)
-    _, _, _, sp, out_lo, out_hi, out_kind, count, steps = state
-    complete = sp == 0  # a full output stops the search: not certified complete
-    return out_lo, out_hi, out_kind, count, steps, complete
+    Each lane sees exactly the sequence of steps it would in its own loop, so the answers
+    do not depend on `first_pass` or `cap`.
+    """
+    n = jax.tree_util.tree_leaves(state)[0].shape[-1]
+    if first_pass > 0:
+        state = lax.fori_loop(0, first_pass, lambda i, st: step(st, ctx), state)
+    cap = min(n, max(256, n // 16)) if cap is None else min(n, cap)
+
+    def one_round(st):
+        idx = jnp.nonzero(running(st), size=cap, fill_value=n)[0]
+        take = lambda x: jnp.take(x, idx, axis=-1, mode="clip")
+        sub, sub_ctx = jax.tree_util.tree_map(take, (st, ctx))
+        sub = lax.while_loop(lambda s: jnp.any(running(s)), lambda s: step(s, sub_ctx), sub)
+        return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y, mode="drop"), st, sub)
+
+    return lax.while_loop(lambda st: jnp.any(running(st)), one_round, state)

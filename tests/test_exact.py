@@ -435,4 +435,10 @@ def test_iteration_cap_reports_max_iterations():
             jnp.asarray(jnp.inf), P, R)
     h = jax.jit(pj.Exact(max_steps=2).kernel)(*args)
     assert int(h.result) == pj.RESULTS.max_iterations
-    assert not np.isnan(float(h.s)) and int(h.iterations) >= 2
+    # the ray lies in a normal plane (a double root at t = 0.65): [0, 1] and [0, 1/2] are
+    # examined and split, then the cap stops the walk with no bracket found, so nothing is
+    # polished and exactly the 2 capped steps are counted
+    assert not bool(h.hit) and np.isinf(float(h.s)) and int(h.iterations) == 2
+    full = jax.jit(pj.Exact().kernel)(*args)
+    assert int(full.result) == 0 and bool(full.hit) and int(full.iterations) > 2
+    np.testing.assert_allclose(float(full.s), 5 - 0.25, rtol=1e-12)

@@ -110,16 +110,9 @@ def test_hostile_input_every_method(method, dtype):
     assert hd.iterations.max() <= hc.iterations.max()
 
 
-_CPA_W1_BUG = (
-    "CPA misses interior hits of a straight tube when w1 == w0 (found by this test; "
-    "reported, _cpa.py is not ours)"
-)
-
-
 @pytest.mark.parametrize(
     "method, dtype",
-    [(m, np.float64) for m in METHODS if m != "cpa"]
-    + [pytest.param("cpa", np.float64, marks=pytest.mark.xfail(reason=_CPA_W1_BUG, strict=True))]
+    [(m, np.float64) for m in METHODS]  # cpa included: its w1 == w0 miss is fixed (_cpa._narrow)
     + [("phantom", np.float32), ("exact", np.float32)],
 )
 def test_zero_length_end_tangents_use_the_chord(method, dtype):
