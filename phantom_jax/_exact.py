@@ -366,7 +366,13 @@ class Exact(AbstractMethod):
         4. Pairs with a cluster (kind 2, rare: a ray in a normal plane) are gathered and run
            through `_from_brackets`, the per-pair path, in rounds.
         The arithmetic per bracket is the per-pair path's, so the answers are those of
-        `candidates` (same brackets, same polish, same tests).
+        `candidates` (same brackets, same polish, same tests) up to the last-bit rounding of
+        the compiled program.
+
+        Measured against the previous kernel (vmap of the per-pair path with a coefficient
+        stack), same process, alternating, 2-core CPU at load ~13 (ratios only), 16384 pairs
+        of the "general" family: float64 996 -> 16 560 pairs/s (16.6x), float32
+        1056 -> 6601 pairs/s (6.3x); hit flags identical, max |ds|/s 1.3e-14 (float64).
         """
         dtype = points.dtype
         n = o.shape[-1]
