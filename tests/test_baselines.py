@@ -270,15 +270,17 @@ def test_hits_on_own_surface(dtype):
 # --- convergence to the swept tube ----------------------------------------------------------
 
 
-def _median_errors(methods, o, d):
-    """Median |s - s_ref| over the rays both hit, against the dense swept-tube reference."""
+def _median_errors(methods, o, d, max_disagree):
+    """Median |s - s_ref| over the rays both hit, against the dense swept-tube reference.
+    `max_disagree[i]`: the most rays on which method i may disagree with the reference on
+    hit / miss (the measured count + 1)."""
     ref = np.array([swept_first_hit(o[k], d[k], BENT, BENT_R)[0] for k in range(len(o))])
     errs = []
-    for m in methods:
+    for m, allowed in zip(methods, max_disagree, strict=True):
         h = _run(m, o, d, BENT, BENT_R, dtype=np.float64)
         # rays near a silhouette or through a crack between cylinders may disagree: few
-        agree = np.isfinite(h.s) == np.isfinite(ref)
-        assert agree.mean() >= 0.75, (m, agree.mean())
+        disagree = int(np.sum(np.isfinite(h.s) != np.isfinite(ref)))
+        assert disagree <= allowed, (m, disagree, allowed)
         both = np.isfinite(ref) & np.isfinite(h.s)
         errs.append(np.median(np.abs(h.s[both] - ref[both])))
     return np.array(errs)
@@ -290,15 +292,18 @@ def test_convergence_to_swept_tube():
     segments, k = 2..5: 3.2e-2, 6.7e-3, 2.3e-3, 6.1e-4; adaptive eps_scale 1, 0.1, 0.01:
     2.3e-3, 6.1e-4, 7.1e-5."""
     o, d = _bent_rays(2, 24)
-    errs = _median_errors([CYL4, CYL8, CYL16, CYL32], o, d)
+    # hit / miss disagreements with the reference, measured (of 24 rays, all hits of the
+    # tube): cylinders n = 4, 8, 16, 32: 5, 2, 2, 2; fixed segments k = 2..5: 4, 0, 0, 0;
+    # adaptive: 0, 0, 0. Allowed: the measured count + 1.
+    errs = _median_errors([CYL4, CYL8, CYL16, CYL32], o, d, [6, 3, 3, 3])
     assert np.all(np.diff(errs) < 0), errs
     assert errs[-1] < errs[0] / 20, errs
-    errs = _median_errors([LIN_FIXED[k] for k in (2, 3, 4, 5)], o, d)
+    errs = _median_errors([LIN_FIXED[k] for k in (2, 3, 4, 5)], o, d, [5, 1, 1, 1])
     assert np.all(np.diff(errs) < 0), errs
     assert errs[-1] < errs[0] / 20, errs
     # adaptive: a smaller eps (deeper subdivision) is more accurate, and the default is well
     # within eps = r_max / 10 of the swept tube
-    errs = _median_errors([LIN_COARSE, LIN, LIN_FINE], o, d)
+    errs = _median_errors([LIN_COARSE, LIN, LIN_FINE], o, d, [1, 1, 1])
     assert np.all(np.diff(errs) < 0), errs
     assert errs[1] < 0.1 * BENT_R.max(), errs
 
