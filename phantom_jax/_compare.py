@@ -87,19 +87,27 @@ def _label(method) -> str:
     return method if isinstance(method, str) else repr(method)
 
 
-def median_seconds(f, *args, repeats: int = 3):
-    """Time `f(*args)` the one way every benchmark here does: one warm-up call (compiling),
-    then the median wall time of `repeats` calls, each ended by `jax.block_until_ready`.
+@dataclasses.dataclass
+class Timing:
+    """What `time_call` measured."""
 
-    **Returns:** `(result of the warm-up call, median seconds)`.
-    """
+    result: object  # the warm-up call's return value
+    median_s: float  # median wall seconds of the timed calls
+    first_s: float  # wall seconds of the warm-up call (compile included)
+
+
+def time_call(f, *args, repeats: int = 3) -> Timing:
+    """Time `f(*args)` the one way every benchmark here does: one warm-up call (compiling),
+    then the median wall time of `repeats` calls, each ended by `jax.block_until_ready`."""
+    t0 = time.perf_counter()
     out = jax.block_until_ready(f(*args))
+    first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(f(*args))
         times.append(time.perf_counter() - t0)
-    return out, float(np.median(times))
+    return Timing(out, float(np.median(times)), first)
 
 
 def device_string(dtype=None) -> str:
@@ -110,9 +118,9 @@ def device_string(dtype=None) -> str:
 
 
 def timed_intersect(rays: Rays, curves: Curves, method, repeats: int = 3) -> tuple[Hit, float]:
-    """`intersect` (jitted inside) timed by `median_seconds`. **Returns:** `(hit, seconds)`."""
-    m = resolve_method(method, {})
-    return median_seconds(intersect, rays, curves, m, repeats=repeats)
+    """`intersect` (jitted inside) timed by `time_call`. **Returns:** `(hit, seconds)`."""
+    tm = time_call(intersect, rays, curves, resolve_method(method, {}), repeats=repeats)
+    return tm.result, tm.median_s
 
 
 def _angle_deg(a, b):
