@@ -58,9 +58,13 @@ Shared helpers
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+
+from . import _lanes as lanes
 
 
 def orthonormal_basis(n):
@@ -77,15 +81,39 @@ def orthonormal_basis(n):
     return e1, e2
 
 
+def frame_scalars(o, d, points):
+    """The frame as nested tuples of scalars: `(rows, dlen, q)` with `rows` the rotation's
+    rows `(e1, e2, d / |d|)` (3 tuples of 3), `q` the control points in the frame (4 tuples
+    of 3). The same arithmetic as `rotation` / `ray_frame`, which stack these; kernels that
+    vmap into structure-of-arrays use the scalars directly (a stacked per-lane `(4, 3)` array
+    costs layout copies on XLA CPU). Not stopped: `ray_frame` applies the gradient policy.
+    """
+    dlen = jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    inv = jnp.where(dlen > 0, dlen, 1)
+    n = (d[0] / inv, d[1] / inv, d[2] / inv)
+    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(d.dtype)
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    e1 = (1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0])
+    e2 = (b, sign + n[1] * n[1] * a, -n[1])
+    rows = (e1, e2, n)
+    q = tuple(
+        tuple(
+            (points[i][0] - o[0]) * r[0] + (points[i][1] - o[1]) * r[1] + (points[i][2] - o[2]) * r[2]
+            for r in rows
+        )
+        for i in range(4)
+    )
+    return rows, dlen, q
+
+
 def rotation(d):
     """The rotation to the ray-centric frame, rows `(e1, e2, d / |d|)`, and `|d|`.
 
     (Not stopped: `ray_frame` is the entry point that applies the gradient policy.)
     """
-    dlen = jnp.sqrt(jnp.sum(d * d))
-    dn = d / jnp.where(dlen > 0, dlen, 1)
-    e1, e2 = orthonormal_basis(dn)
-    return jnp.stack([e1, e2, dn]), dlen
+    rows, dlen, _ = frame_scalars(jnp.zeros_like(d), d, jnp.zeros((4, 3), d.dtype))
+    return jnp.stack([jnp.stack(r) for r in rows]), dlen
 
 
 class RayFrame(eqx.Module):
@@ -116,10 +144,11 @@ def ray_frame(o, d, tmin, tmax, points, radii) -> RayFrame:
     """
     o, d, tmin, tmax, points, radii = jax.lax.stop_gradient((o, d, tmin, tmax, points, radii))
     dtype = points.dtype
-    rot, dlen = rotation(d)
-    q = (points - o) @ rot.T
-    rmax = jnp.max(radii)
-    size = jnp.max(jnp.abs(q)) + rmax
+    rows, dlen, q = frame_scalars(o, d, points)
+    rot = jnp.stack([jnp.stack(r) for r in rows])
+    q = jnp.stack([jnp.stack(p) for p in q])
+    rmax = lanes.amax(radii)
+    size = lanes.amax(jnp.abs(q)) + rmax
     tiny = jnp.square(jnp.finfo(dtype).eps * size) + jnp.finfo(dtype).tiny
     return RayFrame(
         rotation=rot,
@@ -138,8 +167,8 @@ def box_misses(frame: RayFrame):
     """True where the ray (the z axis within `(zmin, zmax)`) misses the ray-space box of the
     control points padded by `rmax`. Written so that NaN counts as a miss."""
     q, rmax = frame.points, frame.rmax
-    lo = jnp.min(q, axis=0) - rmax
-    hi = jnp.max(q, axis=0) + rmax
+    lo = lanes.column_min(q) - rmax
+    hi = lanes.column_max(q) + rmax
     inside = (
         (lo[0] <= 0) & (hi[0] >= 0) & (lo[1] <= 0) & (hi[1] >= 0)
         & (hi[2] > frame.zmin) & (lo[2] < frame.zmax)
@@ -152,7 +181,7 @@ def unit(v, fallback=None):
 
     No NaN in the value or the gradient (the denominator is replaced before dividing).
     """
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    n2 = functools.reduce(jnp.add, [v[..., i] * v[..., i] for i in range(v.shape[-1])])[..., None]
     ok = n2 > 0
     if fallback is None:
         fallback = jnp.zeros_like(v)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _bezier as bz
+from . import _lanes as lanes
 from . import _frame
 from ._types import RESULTS, Hit
 
@@ -46,17 +47,17 @@ def to_ray_frame(frame, o, points):
 def check_pair(o, d, tmin, tmax, points, radii):
     """Result code for one pair: 0 when the pair can be intersected."""
     finite = (
-        jnp.all(jnp.isfinite(o))
-        & jnp.all(jnp.isfinite(d))
-        & jnp.all(jnp.isfinite(points))
-        & jnp.all(jnp.isfinite(radii))
+        lanes.all_(jnp.isfinite(o))
+        & lanes.all_(jnp.isfinite(d))
+        & lanes.all_(jnp.isfinite(points))
+        & lanes.all_(jnp.isfinite(radii))
     )
-    zero_dir = ~(jnp.sum(d * d) > 0)
-    negative = jnp.any(radii < 0)
-    extent = jnp.max(jnp.abs(points - points[0]))
-    coord = jnp.max(jnp.abs(points))
+    zero_dir = ~(lanes.norm2(d) > 0)
+    negative = lanes.any_(radii < 0)
+    extent = lanes.amax(jnp.abs(points - points[0]))
+    coord = lanes.amax(jnp.abs(points))
     eps = jnp.finfo(points.dtype).eps
-    degenerate = (~(extent > 4 * eps * coord)) | ~(jnp.max(radii) > 0)
+    degenerate = (~(extent > 4 * eps * coord)) | ~(lanes.amax(radii) > 0)
     bad_interval = jnp.isnan(tmin) | jnp.isnan(tmax) | (tmin > tmax)
     code = jnp.where(
         ~finite,
@@ -113,9 +114,9 @@ def swept_normal(points, radii, t, x, mode: str = "exact"):
     cp = bz.cubic_deriv(points, t)
     r = bz.cubic_eval(radii, t)
     rp = bz.cubic_deriv(radii, t)
-    cp2 = jnp.sum(cp * cp)
+    cp2 = lanes.norm2(cp)
     w = x - c
-    w = w - cp * (jnp.sum(w * cp) / jnp.where(cp2 > 0, cp2, 1))
+    w = w - cp * (lanes.dot(w, cp) / jnp.where(cp2 > 0, cp2, 1))
     o1 = _safe_unit(w) * r
     if mode == "radial":
         n = o1
@@ -123,7 +124,7 @@ def swept_normal(points, radii, t, x, mode: str = "exact"):
         n = cp2 * o1 - r * rp * cp
     elif mode == "exact":
         cpp = bz.cubic_deriv2(points, t)
-        n = (cp2 - jnp.sum(cpp * o1)) * o1 - r * rp * cp
+        n = (cp2 - lanes.dot(cpp, o1)) * o1 - r * rp * cp
     else:
         raise ValueError(f"normal must be 'exact', 'cone' or 'radial', got {mode!r}")
     return _safe_unit(n)
@@ -171,9 +172,9 @@ def _residual(ts, kind, o, d, points, radii):
     c = bz.cubic_eval(points, t)
     cp = bz.cubic_deriv(points, t)
     w = x - c
-    f1 = jnp.sum(w * cp)
+    f1 = lanes.dot(w, cp)
     r = bz.cubic_eval(radii, t)
-    f2 = jnp.sum(w * w) - r * r
+    f2 = lanes.norm2(w) - r * r
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
     side = kind == SIDE
     return jnp.stack([jnp.where(side, f2, t - tc), f1])
