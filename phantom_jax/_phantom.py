@@ -59,135 +59,220 @@ Bibtex:
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import _bezier as bz
 from . import _geometry as geo
+from . import _lanes as lanes
 from ._base import AbstractMethod, register
+from ._frame import flat_cap, frame_scalars
+from ._schedule import run_lanes
 from ._types import RESULTS
 
 _NORMALS = ("exact", "cone", "radial")
 
-
-class ConeHit(eqx.Module):
-    """One ray-cone evaluation in the ray-centric frame."""
-
-    s: jax.Array  # ray depth of the (near or phantom) cone hit
-    dt: jax.Array  # signed distance from the base plane, in units of t
-    real: jax.Array  # det > 0: the ray meets the cone (not a phantom step)
-    facing: jax.Array  # the cone normal at the hit faces the ray
+# -- the ray-cone evaluation ------------------------------------------------------------------
 
 
-def cone_step(q, rr, t, tiny, near_only: bool = True):
-    """Intersect the ray (the +z axis) with the tangential cone of the piece `q`, `rr` at `t`.
+def _bezier3(p0, p1, p2, p3, t):
+    """Value and derivative of a cubic Bezier at `t` by de Casteljau (works on scalars or rows)."""
+    u = 1 - t
+    a = u * p0 + t * p1
+    b = u * p1 + t * p2
+    c = u * p2 + t * p3
+    a = u * a + t * b
+    b = u * b + t * c
+    return u * a + t * b, 3 * (b - a)
+
+
+class ConeEval(eqx.Module):
+    """One ray-cone evaluation in the ray-centric frame (the ray is the +z axis)."""
+
+    s: jax.Array  # ray-frame depth of the (near or phantom) cone hit
+    dt: jax.Array  # signed distance of that hit from the cone's base plane, in units of t
+    det: jax.Array  # discriminant b^2 - a c: > 0 where the ray meets the cone
+    real: jax.Array  # det > 0: a real hit, not a phantom one
+    facing: jax.Array  # the cone's outward normal at the hit faces the ray
+
+
+def cone_eval(q, rr, t, tiny, near_only: bool = True) -> ConeEval:
+    """Intersect the ray (the +z axis) with the tangential cone of the curve `q`, `rr` at `t`.
+
+    Paper, Appendix A, written on scalars: every quantity below is one number per lane, so
+    under `vmap` it is one contiguous vector and XLA fuses the whole evaluation.
 
     **Arguments:**
 
-    - `q`: `(4, 3)` control points in the ray-centric frame; `rr`: `(4,)` radius coefficients.
+    - `q`: `(4, 3)` control points in the ray-centric frame (an array, or 4 tuples of 3
+      scalars as the batch kernel keeps them); `rr`: `(4,)` radius coefficients.
     - `t`: the curve parameter of the cone's base.
     - `tiny`: a squared length below which a tangent counts as zero.
     - `near_only`: False lets a ray that starts inside the cone take the far root
       (used with `cull_backfaces=False`).
 
-    **Returns:** a `ConeHit`.
+    **Returns:** a `ConeEval`.
     """
-    c0 = bz.cubic_eval(q, t)
-    cd = bz.cubic_deriv(q, t)
-    chord = q[3] - q[0]
-    cd = jnp.where(jnp.sum(cd * cd) > tiny, cd, chord)
-    r = bz.cubic_eval(rr, t)
-    dr = bz.cubic_deriv(rr, t)
+    c0x, cdx = _bezier3(q[0][0], q[1][0], q[2][0], q[3][0], t)
+    c0y, cdy = _bezier3(q[0][1], q[1][1], q[2][1], q[3][1], t)
+    c0z, cdz = _bezier3(q[0][2], q[1][2], q[2][2], q[3][2], t)
+    # a zero tangent (w1 == w0 at t = 0, say) is replaced by the chord, as pbrt-v4 does
+    zero_tangent = ~(cdx * cdx + cdy * cdy + cdz * cdz > tiny)
+    cdx = jnp.where(zero_tangent, q[3][0] - q[0][0], cdx)
+    cdy = jnp.where(zero_tangent, q[3][1] - q[0][1], cdy)
+    cdz = jnp.where(zero_tangent, q[3][2] - q[0][2], cdz)
+    r, dr = _bezier3(rr[0], rr[1], rr[2], rr[3], t)
 
-    ddd = cd[0] * cd[0] + cd[1] * cd[1]
-    dp = c0[0] * c0[0] + c0[1] * c0[1]
-    cdd = c0[0] * cd[0] + c0[1] * cd[1]
-    cxd = c0[0] * cd[1] - c0[1] * cd[0]
-    cd2 = ddd + cd[2] * cd[2]
+    ddd = cdx * cdx + cdy * cdy
+    dp = c0x * c0x + c0y * c0y
+    cdd = c0x * cdx + c0y * cdy
+    cxd = c0x * cdy - c0y * cdx
+    cd2 = ddd + cdz * cdz
     c = ddd
-    b = cd[2] * (r * dr - cdd)
-    a = 2 * r * dr * cdd + cxd * cxd - cd2 * r * r + dp * cd[2] * cd[2]
+    b = cdz * (r * dr - cdd)
+    a = 2 * r * dr * cdd + cxd * cxd - cd2 * r * r + dp * cdz * cdz
     det = b * b - a * c
     real = det > 0
     sq = jnp.sqrt(jnp.maximum(det, 0))
     safe_c = jnp.maximum(c, tiny)
-    # near root without cancellation; far root likewise
+    # the near root without cancellation (the paper's (b - sq) / c loses every digit in
+    # float32 when the ray is nearly parallel to the axis, c -> 0); the far root likewise
     den_p = jnp.where(b + sq == 0, 1, b + sq)
-    den_m = jnp.where(b - sq == 0, -1, b - sq)
     s_near = jnp.where(b > 0, a / den_p, (b - sq) / safe_c)
-    s_far = jnp.where(b > 0, (b + sq) / safe_c, a / den_m)
-    s_phantom = b / safe_c
     if near_only:
         s = s_near
     else:
+        den_m = jnp.where(b - sq == 0, -1, b - sq)
+        s_far = jnp.where(b > 0, (b + sq) / safe_c, a / den_m)
         # origin inside the cone (near root behind it): the far root is the first crossing
-        s = jnp.where(c0[2] + s_near > 0, s_near, s_far)
-    s = jnp.where(real, s, s_phantom)
-    dt = (s * cd[2] - cdd) / jnp.maximum(cd2, tiny)
+        s = jnp.where(c0z + s_near > 0, s_near, s_far)
+    s = jnp.where(real, s, b / safe_c)  # phantom: where the padded cone touches the ray
+    cd2_safe = jnp.maximum(cd2, tiny)
+    dt = (s * cdz - cdd) / cd2_safe
+    # cone normal at the hit: w = hit - c0 = (-c0x, -c0y, s); its part off the axis is
+    # w - dt cd, and n . z = cd2 (w - dt cd)_z / |w - dt cd| - dr cd_z (a positive factor
+    # dropped). Facing the ray (which runs along +z) means n_z < 0.
+    wx, wy, wz = -c0x - dt * cdx, -c0y - dt * cdy, s - dt * cdz
+    wl = jnp.maximum(jnp.sqrt(wx * wx + wy * wy + wz * wz), jnp.sqrt(tiny))
+    facing = cd2 * wz < dr * cdz * wl
+    return ConeEval(s=c0z + s, dt=dt, det=det, real=real, facing=facing)
 
-    # cone normal at the hit: the offset from the axis, minus the slant term
-    w = jnp.stack([-c0[0], -c0[1], s])  # hit point minus c0
-    w_ax = w - cd * (jnp.sum(w * cd) / jnp.maximum(cd2, tiny))
-    wl = jnp.sqrt(jnp.sum(w_ax * w_ax))
-    n_z = cd2 * w_ax[2] / jnp.maximum(wl, jnp.sqrt(tiny)) - dr * cd[2]
-    return ConeHit(s=c0[2] + s, dt=dt, real=real, facing=n_z < 0)
+
+# -- early-outs --------------------------------------------------------------------------------
 
 
 def _enclosing_cylinder_misses(q, rmax):
-    """The slides' early-out: does the ray line miss the curve's enclosing cylinder?"""
-    axis = q[3] - q[0]
-    mid = bz.cubic_eval(q, jnp.asarray(0.5, q.dtype))
-    p = 0.5 * (0.5 * (q[0] + q[3]) + mid)
-    a2 = jnp.sum(axis * axis)
+    """The slides' early-out: does the ray line miss the curve's enclosing cylinder?
+
+    Axis through ((w0 + w3)/2 + c(1/2))/2 along w3 - w0; radius the largest distance of a
+    control point from the axis (which bounds the curve's, by the convex hull) plus `rmax`.
+    Written on scalars (no small matrix products: under vmap they become slow batched dots).
+    """
+    ax, ay, az = q[3][0] - q[0][0], q[3][1] - q[0][1], q[3][2] - q[0][2]
+    a2 = ax * ax + ay * ay + az * az
     ok_axis = a2 > 0
-    axis = axis / jnp.sqrt(jnp.where(ok_axis, a2, 1))
-    # distance of each control point from the axis bounds the curve's (convex hull)
-    rel = q - p
-    along = rel @ axis
-    perp2 = jnp.sum(rel * rel, axis=-1) - along * along
-    rcyl = jnp.sqrt(jnp.max(jnp.maximum(perp2, 0))) + rmax
+    inv = 1 / jnp.sqrt(jnp.where(ok_axis, a2, 1))
+    ax, ay, az = ax * inv, ay * inv, az * inv
+    p = []
+    for j in range(3):
+        mid, _ = _bezier3(q[0][j], q[1][j], q[2][j], q[3][j], 0.5)
+        p.append(0.5 * (0.5 * (q[0][j] + q[3][j]) + mid))
+    perp2 = []
+    for i in range(4):
+        rx, ry, rz = q[i][0] - p[0], q[i][1] - p[1], q[i][2] - p[2]
+        along = rx * ax + ry * ay + rz * az
+        perp2.append(rx * rx + ry * ry + rz * rz - along * along)
+    perp2 = jnp.maximum(jnp.maximum(perp2[0], perp2[1]), jnp.maximum(perp2[2], perp2[3]))
+    rcyl = jnp.sqrt(jnp.maximum(perp2, 0)) + rmax
     # ray line (z axis through 0) vs axis line: |(0 - p) . (ez x axis)| / |ez x axis|
-    dxc = jnp.stack([-axis[1], axis[0], jnp.zeros((), q.dtype)])
-    dl = -jnp.sum(p * dxc)
-    misses = dl * dl > rcyl * rcyl * jnp.sum(dxc * dxc)
-    return ok_axis & misses
+    dl = p[0] * ay - p[1] * ax
+    return ok_axis & (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
 
 
 def _box_misses(q, rmax, zmin, zmax):
     """Ray-space bounding box of the control points, padded by the max radius."""
-    lo = jnp.min(q, axis=0) - rmax
-    hi = jnp.max(q, axis=0) + rmax
+    lo = [_fold(jnp.minimum, [q[i][j] for i in range(4)]) - rmax for j in range(3)]
+    hi = [_fold(jnp.maximum, [q[i][j] for i in range(4)]) + rmax for j in range(3)]
     return (lo[0] > 0) | (hi[0] < 0) | (lo[1] > 0) | (hi[1] < 0) | (hi[2] <= zmin) | (lo[2] >= zmax)
 
 
-class _Loop(eqx.Module):
+def _fold(op, xs):
+    return functools.reduce(op, xs)
+
+
+# -- the iteration state of one piece ----------------------------------------------------------
+#
+# Few fields is speed: under vmap every field of the state is one vector that each step
+# reads and writes (XLA on CPU emits about one loop fusion per updated field). So the state
+# holds only what the next step cannot derive:
+#
+# - the last cone evaluated, as its base parameter `t` and its step `dt`; the depth of its hit
+#   is recomputed once when the loop ends (one evaluation instead of a field per step);
+# - the other end of the bracket, `t_far` / `dt_far` (the current point is always one end of
+#   a regula-falsi bracket, so the bracket is two numbers, not four);
+# - two int32 bit fields, `status` and `counts`, laid out below.
+#
+# The start at the other endpoint re-evaluates that endpoint's cone when it begins instead of
+# carrying it through the first start (bit-identical: the same evaluation of the same input).
+
+_K_BITS = 12  # steps taken in the current start: bits 0-11 (max_iterations < 4096)
+_K_MASK = (1 << _K_BITS) - 1
+_PHASE_SHIFT = 12  # bits 12-13: 0 = start at the nearer end, 1 = at the other end, 2 = decided
+_BRACKETED = 1 << 14  # a sign change of dt has been seen: regula falsi / bisection
+_CUR_IS_B = 1 << 15  # the current point is the bracket's second end (the order of the formula)
+_DEAD = 1 << 16  # the last cone has |dt| < tol but may not be reported: give up next step
+_FOUND = 1 << 17  # decided with a hit at (t + dt, cone depth at t)
+_SECOND = 1 << 18  # the hit came from the start at the other end
+_CAPPED = 1 << 19  # a start ended on the iteration cap
+_PHANTOM_SHIFT = 16  # counts: evaluations in bits 0-15, phantom evaluations in bits 16-31
+
+
+def _phase(status):
+    return (status >> _PHASE_SHIFT) & 3
+
+
+def _flag(status, bit):
+    return (status & bit) != 0
+
+
+def _set(status, bit, on):
+    return jnp.where(on, status | bit, status & ~bit)
+
+
+class _Iterate(eqx.Module):
+    """The phantom iteration of one piece (one lane under vmap); see the comment above."""
+
     t: jax.Array
-    f: jax.Array
-    s: jax.Array
-    real: jax.Array
-    facing: jax.Array
-    second: ConeHit  # the other endpoint's cone, for the restart
-    t_second: jax.Array  # and its parameter
-    ta: jax.Array
-    fa: jax.Array
-    tb: jax.Array
-    fb: jax.Array
-    bracket: jax.Array
-    k: jax.Array
-    phase: jax.Array  # 0: from the nearer end, 1: from the other end, 2: decided
-    evals: jax.Array
-    phantoms: jax.Array
+    dt: jax.Array
+    t_far: jax.Array
+    dt_far: jax.Array
+    status: jax.Array
+    counts: jax.Array
+
+
+class _Piece(eqx.Module):
+    """What a piece's iteration reads and never writes (one lane under vmap)."""
+
+    q: tuple  # control points in the ray frame: 4 tuples (x, y, z) of scalars
+    rr: tuple  # 4 radius coefficients
+    zmin: jax.Array  # the ray interval in ray-frame depth
+    zmax: jax.Array
+    tiny: jax.Array  # squared length below which a tangent counts as zero
+
+
+class _PieceResult(eqx.Module):
     found: jax.Array
-    t_hit: jax.Array
-    s_hit: jax.Array
-    endpoint: jax.Array
+    t: jax.Array  # on the piece, in [0, 1]
+    s: jax.Array  # ray-frame depth
+    second: jax.Array
+    evaluations: jax.Array
+    phantoms: jax.Array
     capped: jax.Array
-
-
-def _cone_fields(h: ConeHit, t):
-    return dict(t=t, f=h.dt, s=h.s, real=h.real, facing=h.facing)
 
 
 @register("phantom")
@@ -198,7 +283,7 @@ class Phantom(AbstractMethod):
 
     - `splits`: pre-split each curve into this many pieces (de Casteljau) and skip the pieces
       whose endpoint steps show no entry root. The paper uses 8. Default 1.
-    - `max_iterations`: cap on ray-cone evaluations per endpoint start. Default 40.
+    - `max_iterations`: cap on ray-cone evaluations per endpoint start (< 4096). Default 40.
     - `tol`: accept when |dt| < tol (in units of the piece's t). Default 5e-5 (the paper's).
     - `clamp`: steps are clamped to [-clamp, clamp]. Default 0.5.
     - `bisect_every`: inside a bracket, every n-th step bisects instead of regula falsi.
@@ -208,11 +293,12 @@ class Phantom(AbstractMethod):
     - `normal`: "exact" (swept-circle normal, default), "cone" or "radial".
     - `cull_backfaces`: default True; False lets a ray starting inside a cone take its far
       root, so the inner wall can be reported.
-    - `first_pass`: batch scheduling only (answers do not depend on it): steps run on the
-      whole batch before the lanes still running are gathered and finished apart.
-      Default 16.
-    - `certified`: never hide a root: a cheap certificate decides where to split further
-      (see `_certified.py`). Default False.
+    - `first_pass`: batch scheduling only (answers do not depend on it): steps per round
+      between two gatherings of the lanes still running (`_schedule.run_lanes`). Default 6.
+    - `block`: batch scheduling only: lanes are stepped `block` at a time, so a block's
+      state stays in cache. Default 16384.
+    - `certified`: never hide a root: the `CertifiedPhantom` method (`_certified.py`) with
+      these settings. Default False.
 
     **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts ray-cone evaluations,
     `phantom_steps` those with det <= 0, `endpoint` which start succeeded.
@@ -228,13 +314,16 @@ class Phantom(AbstractMethod):
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
     certified: bool = eqx.field(default=False, static=True)
-    first_pass: int = eqx.field(default=16, static=True)
+    first_pass: int = eqx.field(default=6, static=True)
+    block: int = eqx.field(default=16384, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.splits, int) and self.splits >= 1):
             raise ValueError(f"splits must be an int >= 1, got {self.splits!r}")
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
-            raise ValueError(f"max_iterations must be an int >= 1, got {self.max_iterations!r}")
+        if not (isinstance(self.max_iterations, int) and 1 <= self.max_iterations <= _K_MASK):
+            raise ValueError(
+                f"max_iterations must be an int in [1, {_K_MASK}], got {self.max_iterations!r}"
+            )
         if not self.tol > 0:
             raise ValueError(f"tol must be > 0, got {self.tol!r}")
         if not self.clamp > 0:
@@ -243,128 +332,163 @@ class Phantom(AbstractMethod):
             raise ValueError(f"bisect_every must be an int >= 0, got {self.bisect_every!r}")
         if self.normal not in _NORMALS:
             raise ValueError(f"normal must be one of {_NORMALS}, got {self.normal!r}")
+        if not (isinstance(self.first_pass, int) and self.first_pass >= 0):
+            raise ValueError(f"first_pass must be an int >= 0, got {self.first_pass!r}")
+        if not (isinstance(self.block, int) and self.block >= 1):
+            raise ValueError(f"block must be an int >= 1, got {self.block!r}")
 
-    # -- one piece: start, and one step of the loop ---------------------------------------
+    # -- one piece: the public per-piece interface (also used by CertifiedPhantom) ------------
 
-    def _piece_start(self, q, rr, zmin, zmax, tiny, skip_all) -> _Loop:
-        dtype = q.dtype
-        zero = jnp.zeros((), dtype)
-        one = jnp.ones((), dtype)
-        e0 = cone_step(q, rr, zero, tiny, self.cull_backfaces)
-        e1 = cone_step(q, rr, one, tiny, self.cull_backfaces)
-        skip = skip_all | ((e0.dt < 0) & (e1.dt > 0))
-        if self.culling:
-            skip = skip | _box_misses(q, jnp.max(rr), zmin, zmax)
-        near_is_0 = q[0, 2] <= q[3, 2]
-        pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(near_is_0, x, y), a, b)
-        first, second = pick(e0, e1), pick(e1, e0)
-        return _Loop(
-            **_cone_fields(first, jnp.where(near_is_0, zero, one)),
-            second=second,
-            t_second=jnp.where(near_is_0, one, zero),
-            ta=zero, fa=zero, tb=zero, fb=zero, bracket=jnp.zeros((), bool),
-            k=jnp.zeros((), jnp.int32),
-            phase=jnp.where(skip, 2, 0).astype(jnp.int32),
-            evals=jnp.asarray(2, jnp.int32),
-            phantoms=(~e0.real).astype(jnp.int32) + (~e1.real).astype(jnp.int32),
-            found=jnp.zeros((), bool), t_hit=zero, s_hit=zero,
-            endpoint=jnp.asarray(-1, jnp.int32), capped=jnp.zeros((), bool),
+    def _cone(self, piece: _Piece, t) -> ConeEval:
+        return cone_eval(piece.q, piece.rr, t, piece.tiny, self.cull_backfaces)
+
+    def _accepts(self, piece: _Piece, t, h: ConeEval):
+        """The stopping rule: a real, facing cone hit within tol of its base, in range."""
+        tol = self.tol
+        t_root = t + h.dt
+        return (
+            (jnp.abs(h.dt) < tol)
+            & h.real
+            & ((h.facing | (not self.cull_backfaces)))
+            & (h.s > piece.zmin)
+            & (h.s < piece.zmax)
+            & (t_root >= -tol)
+            & (t_root <= 1 + tol)
         )
 
-    def _piece_step(self, st: _Loop, q, rr, zmin, zmax, tiny) -> _Loop:
-        """One ray-cone evaluation of one piece; a decided piece (phase 2) is unchanged."""
-        dtype = q.dtype
-        zero = jnp.zeros((), dtype)
-        tol = jnp.asarray(self.tol, dtype)
+    def piece_start(self, piece: _Piece, skip, skip_rule: bool = True) -> _Iterate:
+        """Evaluate both endpoint cones, apply the skip rule and decide on the nearer end.
+
+        `skip` (bool) marks a piece decided beforehand (culled, or certified empty);
+        `skip_rule` (static) False runs every piece not so marked (the certified mode,
+        whose certificate replaces the paper's heuristic rule and the piece bounds).
+        """
+        dtype = piece.zmin.dtype
+        e0 = self._cone(piece, jnp.zeros((), dtype))
+        e1 = self._cone(piece, jnp.ones((), dtype))
+        if skip_rule:
+            skip = skip | ((e0.dt < 0) & (e1.dt > 0))  # the paper's rule: no entry root here
+        if self.culling and skip_rule:
+            skip = skip | _box_misses(piece.q, _fold(jnp.maximum, piece.rr), piece.zmin, piece.zmax)
+        near_is_0 = piece.q[0][2] <= piece.q[3][2]
+        t = jnp.where(near_is_0, 0, 1).astype(dtype)
+        first = jax.tree_util.tree_map(lambda a, b: jnp.where(near_is_0, a, b), e0, e1)
+        accept = ~skip & self._accepts(piece, t, first)
+        dead = jnp.abs(first.dt) < self.tol
+        phase = jnp.where(skip | accept, 2, 0).astype(jnp.int32)
+        status = (phase << _PHASE_SHIFT) | jnp.where(accept, _FOUND, 0) | jnp.where(dead & ~accept, _DEAD, 0)
+        phantoms = (~e0.real).astype(jnp.int32) + (~e1.real).astype(jnp.int32)
+        counts = (2 + (phantoms << _PHANTOM_SHIFT)).astype(jnp.int32)
+        return _Iterate(t=t, dt=first.dt, t_far=t, dt_far=first.dt, status=status.astype(jnp.int32), counts=counts)
+
+    def piece_step(self, it: _Iterate, piece: _Piece) -> _Iterate:
+        """One ray-cone evaluation of one piece; a decided piece is returned unchanged.
+
+        Order within the step: (1) the next parameter from the bracket or the clamped step,
+        (2) give up this start when the last cone was a root we may not report, the next t
+        leaves [0, 1], or the cap is reached, and then begin the start at the other end,
+        (3) evaluate the cone there, (4) decide on it and update the bracket.
+        """
+        dtype = it.t.dtype
         clamp = jnp.asarray(self.clamp, dtype)
         every = max(self.bisect_every, 1)
-        running = st.phase < 2
+        status = it.status
+        phase = _phase(status)
+        k = status & _K_MASK
+        running = phase < 2
+        bracketed = _flag(status, _BRACKETED)
+        cur_is_b = _flag(status, _CUR_IS_B)
 
-        # 1. decide on the current cone
-        small = jnp.abs(st.f) < tol
-        in_range = (st.s > zmin) & (st.s < zmax)
-        t_root = st.t + st.f
-        on_piece = (t_root >= -tol) & (t_root <= 1 + tol)
-        facing = st.facing | (not self.cull_backfaces)
-        accept = running & small & st.real & in_range & on_piece & facing
-        dead_end = small & ~accept  # a phantom root, or a root we may not report
+        # 1. the next parameter: regula falsi / bisection in a bracket, else a clamped step
+        ta = jnp.where(cur_is_b, it.t_far, it.t)
+        fa = jnp.where(cur_is_b, it.dt_far, it.dt)
+        tb = jnp.where(cur_is_b, it.t, it.t_far)
+        fb = jnp.where(cur_is_b, it.dt, it.dt_far)
+        den = fb - fa
+        rf = ta - fa * (tb - ta) / jnp.where(den == 0, 1, den)
+        mid = 0.5 * (ta + tb)
+        rf_ok = (den != 0) & (rf > jnp.minimum(ta, tb)) & (rf < jnp.maximum(ta, tb))
+        bisect_now = (self.bisect_every > 0) & (k % every == every - 1)
+        t_bracket = jnp.where(bisect_now | ~rf_ok, mid, rf)
+        t_free = it.t + jnp.clip(it.dt, -clamp, clamp)
+        t_next = jnp.where(bracketed, t_bracket, t_free)
 
-        # 2. the next parameter: regula falsi / bisection in a bracket, else a clamped step
-        bisect_now = (self.bisect_every > 0) & (st.k % every == every - 1)
-        den = st.fb - st.fa
-        rf = st.ta - st.fa * (st.tb - st.ta) / jnp.where(den == 0, 1, den)
-        mid = 0.5 * (st.ta + st.tb)
-        lo_b, hi_b = jnp.minimum(st.ta, st.tb), jnp.maximum(st.ta, st.tb)
-        rf_ok = (den != 0) & (rf > lo_b) & (rf < hi_b)
-        t_br = jnp.where(bisect_now | ~rf_ok, mid, rf)
-        t_free = st.t + jnp.clip(st.f, -clamp, clamp)
-        t_next = jnp.where(st.bracket, t_br, t_free)
+        # 2. give up this start?
+        dead = _flag(status, _DEAD)
         leaves = ~((t_next >= 0) & (t_next <= 1))  # NaN leaves too
-        out_of_budget = st.k + 1 >= self.max_iterations
-        give_up = running & ~accept & (dead_end | leaves | out_of_budget)
-        go_on = running & ~accept & ~give_up
+        out_of_budget = k + 1 >= self.max_iterations
+        give_up = running & (dead | leaves | out_of_budget)
+        go_on = running & ~give_up
+        restart = give_up & (phase == 0)
+        stop = give_up & (phase == 1)
+        t_other = jnp.where(piece.q[0][2] <= piece.q[3][2], 1, 0).astype(dtype)
 
-        # 3. evaluate the next cone (computed for every lane; used where go_on)
-        t_eval = jnp.where(go_on, t_next, st.t)
-        h = cone_step(q, rr, t_eval, tiny, self.cull_backfaces)
-        # bracket bookkeeping: a sign change between the current and the new value
-        change = (h.dt * st.f) < 0
-        new_bracket = ~st.bracket & change
-        same_as_a = (h.dt * st.fa) > 0
-        ta = jnp.where(new_bracket, st.t, jnp.where(st.bracket & same_as_a, t_eval, st.ta))
-        fa = jnp.where(new_bracket, st.f, jnp.where(st.bracket & same_as_a, h.dt, st.fa))
-        tb = jnp.where(new_bracket | (st.bracket & ~same_as_a), t_eval, st.tb)
-        fb = jnp.where(new_bracket | (st.bracket & ~same_as_a), h.dt, st.fb)
+        # 3. evaluate (every lane computes; the result is used where go_on | restart)
+        t_eval = jnp.where(go_on, t_next, jnp.where(restart, t_other, it.t))
+        h = self._cone(piece, t_eval)
+        evaluated = go_on | restart
 
-        # 4. restart from the other end when the first start gave up
-        restart = give_up & (st.phase == 0)
-        stop = accept | (give_up & (st.phase == 1))
-        second = st.second
+        # 4. decide on the new cone; keep the bracket
+        accept = evaluated & self._accepts(piece, t_eval, h)
+        dead_now = (jnp.abs(h.dt) < self.tol) & ~accept
+        change = h.dt * it.dt < 0
+        new_bracket = go_on & ~bracketed & change
+        same_as_a = h.dt * fa > 0  # in a bracket the new point replaces the end of its sign
+        replaces_far = bracketed & (same_as_a == cur_is_b)
+        far_is_cur = new_bracket | (go_on & replaces_far)
+        cur_is_b_new = jnp.where(new_bracket, True, jnp.where(go_on & bracketed, ~same_as_a, cur_is_b))
 
-        def sel(cont, rest, keep):
-            return jnp.where(go_on, cont, jnp.where(restart, rest, keep))
-
-        return _Loop(
-            t=sel(t_eval, st.t_second, st.t),
-            f=sel(h.dt, second.dt, st.f),
-            s=sel(h.s, second.s, st.s),
-            real=sel(h.real, second.real, st.real),
-            facing=sel(h.facing, second.facing, st.facing),
-            second=second,
-            t_second=st.t_second,
-            ta=sel(ta, zero, st.ta),
-            fa=sel(fa, zero, st.fa),
-            tb=sel(tb, zero, st.tb),
-            fb=sel(fb, zero, st.fb),
-            bracket=sel(st.bracket | new_bracket, False, st.bracket),
-            k=sel(st.k + 1, 0, st.k),
-            phase=jnp.where(stop, 2, jnp.where(restart, 1, st.phase)),
-            evals=st.evals + go_on.astype(jnp.int32),
-            phantoms=st.phantoms + (go_on & ~h.real).astype(jnp.int32),
-            found=st.found | accept,
-            t_hit=jnp.where(accept, jnp.clip(t_root, 0, 1), st.t_hit),
-            s_hit=jnp.where(accept, st.s, st.s_hit),
-            endpoint=jnp.where(accept, st.phase, st.endpoint),
-            capped=st.capped | (give_up & out_of_budget & ~dead_end & ~leaves),
+        new_phase = jnp.where(accept | stop, 2, jnp.where(restart, 1, phase))
+        new_k = jnp.where(go_on, k + 1, jnp.where(restart, 0, k))
+        s = (new_phase << _PHASE_SHIFT) | new_k
+        s = s | jnp.where(jnp.where(restart, False, bracketed | new_bracket), _BRACKETED, 0)
+        s = s | jnp.where(cur_is_b_new, _CUR_IS_B, 0)
+        s = s | jnp.where(jnp.where(evaluated, dead_now, dead), _DEAD, 0)
+        s = s | (status & (_FOUND | _SECOND | _CAPPED))
+        s = s | jnp.where(accept, _FOUND, 0) | jnp.where(accept & (restart | (phase == 1)), _SECOND, 0)
+        s = s | jnp.where(give_up & out_of_budget & ~dead & ~leaves, _CAPPED, 0)
+        counts = it.counts + jnp.where(go_on, 1 + ((~h.real).astype(jnp.int32) << _PHANTOM_SHIFT), 0)
+        return _Iterate(
+            t=jnp.where(evaluated, t_eval, it.t),
+            dt=jnp.where(evaluated, h.dt, it.dt),
+            t_far=jnp.where(far_is_cur, it.t, it.t_far),
+            dt_far=jnp.where(far_is_cur, it.dt, it.dt_far),
+            status=s.astype(jnp.int32),
+            counts=counts.astype(jnp.int32),
         )
+
+    def piece_result(self, it: _Iterate, piece: _Piece) -> _PieceResult:
+        """The answer of a decided piece (the hit's depth is its last cone's, recomputed)."""
+        found = _flag(it.status, _FOUND)
+        h = self._cone(piece, it.t)
+        return _PieceResult(
+            found=found,
+            t=jnp.clip(it.t + it.dt, 0, 1),
+            s=h.s,
+            second=_flag(it.status, _SECOND),
+            evaluations=it.counts & 0xFFFF,
+            phantoms=it.counts >> _PHANTOM_SHIFT,
+            capped=_flag(it.status, _CAPPED),
+        )
+
+    @staticmethod
+    def piece_running(it: _Iterate):
+        return _phase(it.status) < 2
 
     # -- caps --------------------------------------------------------------------------
 
     @staticmethod
     def _cap(q, rr, at_end: bool, zmin, zmax, tiny):
-        """Flat disk at t = 0 or 1 in the ray-centric frame: (hit, s)."""
+        """Flat disk at t = 0 or 1 in the ray-centric frame: (hit, ray-frame depth)."""
+        q = jnp.stack([jnp.stack(p) for p in q]) if isinstance(q, tuple) else q
+        rr = jnp.stack(rr) if isinstance(rr, tuple) else rr
         t = jnp.ones((), q.dtype) if at_end else jnp.zeros((), q.dtype)
         c = bz.cubic_eval(q, t)
         n = bz.cubic_deriv(q, t)
-        n = jnp.where(jnp.sum(n * n) > tiny, n, q[3] - q[0])
-        n_out = n if at_end else -n
-        r = bz.cubic_eval(rr, t)
-        den = n[2]
-        s = jnp.sum(c * n) / jnp.where(den == 0, 1, den)
-        w = jnp.stack([-c[0], -c[1], s - c[2]])
-        inside = jnp.sum(w * w) <= r * r
-        hit = (den != 0) & inside & (s > zmin) & (s < zmax) & (n_out[2] < 0)
-        return hit, s
+        n = jnp.where(lanes.norm2(n) > tiny, n, q[3] - q[0])
+        ok, u = flat_cap(c, n, bz.cubic_eval(rr, t), outward=1 if at_end else -1, cull=True)
+        s = c[2] + u
+        return ok & (s > zmin) & (s < zmax), s
 
     def _with_caps(self, q, radii, zmin, zmax, tiny, found, s_best, t_best, *, scale=1, allowed=True):
         """Merge the flat caps (when `endcaps`) into the best side hit.
@@ -382,109 +506,159 @@ class Phantom(AbstractMethod):
             better = chit & (cs < jnp.where(found, s_best, jnp.inf))
             found = found | chit
             s_best = jnp.where(better, cs, s_best)
-            t_best = jnp.where(better, 1.0 if at_end else 0.0, t_best).astype(q.dtype)
+            t_best = jnp.where(better, 1.0 if at_end else 0.0, t_best).astype(tiny.dtype)
             kind = jnp.where(better, k, kind)
         return found, s_best, t_best, kind
 
-    # -- one pair: start, step, finish -----------------------------------------------------
+    # -- one pair: frame, pieces, and the reduction over pieces -------------------------------
 
-    def _start(self, o, d, tmin, tmax, points, radii):
-        """Per pair: frame, culling, pieces and their loop states."""
+    def pair_pieces(self, o, d, tmin, tmax, points, radii):
+        """Per pair: the ray frame, the culling tests and the `splits` pieces.
+
+        **Returns:** `(pieces, culled, frame)` with `pieces` a `_Piece` whose leaves have a
+        leading axis of length `splits`, and `frame = (q, dlen, zmin, zmax, tiny)` for the finish.
+        """
         dtype = points.dtype
-        frame, dlen = geo.ray_frame(o, d)
-        q = geo.to_ray_frame(frame, o, points)
+        # the gradient policy of _frame.ray_frame: no derivative through the search
+        o, d, tmin, tmax, points, radii = lax.stop_gradient((o, d, tmin, tmax, points, radii))
+        _, dlen, q = frame_scalars(o, d, points)
+        rr = tuple(radii[i] for i in range(4))
+        rmax = _fold(jnp.maximum, rr)
+        size = _fold(jnp.maximum, [jnp.abs(c) for p in q for c in p]) + rmax
+        tiny = jnp.square(jnp.finfo(dtype).eps * size) + jnp.finfo(dtype).tiny
         zmin, zmax = tmin * dlen, tmax * dlen
-        rmax = jnp.max(radii)
-        scale = jnp.max(jnp.abs(q)) + rmax
-        tiny = jnp.square(jnp.finfo(dtype).eps * scale) + jnp.finfo(dtype).tiny
         culled = jnp.zeros((), bool)
         if self.culling:
             culled = _enclosing_cylinder_misses(q, rmax) | _box_misses(q, rmax, zmin, zmax)
         n = self.splits
         if n == 1:
-            qs, rs = q[None], radii[None]
+            qs, rs = jax.tree_util.tree_map(lambda x: x[None], (q, rr))
         else:
-            qs = bz.cubic_split_uniform(q, n)
-            rs = bz.cubic_split_uniform(radii, n)
-        ctx = dict(q=q, qs=qs, rs=rs, zmin=zmin, zmax=zmax, tiny=tiny, culled=culled, dlen=dlen)
-        state = jax.vmap(lambda qq, rr: self._piece_start(qq, rr, zmin, zmax, tiny, culled))(qs, rs)
-        return state, ctx
+            knots = np.linspace(0.0, 1.0, n + 1)
 
-    def _step(self, state, ctx):
-        f = lambda st, qq, rr: self._piece_step(st, qq, rr, ctx["zmin"], ctx["zmax"], ctx["tiny"])
-        return jax.vmap(f)(state, ctx["qs"], ctx["rs"])
+            def split(p):  # 4 scalars -> 4 arrays of the n pieces' coefficients
+                blossoms = [
+                    [bz.cubic_blossom(p, *u) for u in ((a, a, a), (a, a, b), (a, b, b), (b, b, b))]
+                    for a, b in zip(knots[:-1].tolist(), knots[1:].tolist())
+                ]
+                return tuple(jnp.stack([piece[k] for piece in blossoms]) for k in range(4))
 
-    @staticmethod
-    def _active(state):
-        return jnp.any(state.phase < 2)
+            cols = [split([q[i][j] for i in range(4)]) for j in range(3)]
+            qs = tuple(tuple(cols[j][i] for j in range(3)) for i in range(4))
+            rs = split(list(rr))
+        bc = lambda x: jnp.broadcast_to(x, (n,))
+        pieces = _Piece(q=qs, rr=rs, zmin=bc(zmin), zmax=bc(zmax), tiny=bc(tiny))
+        return pieces, culled, (q, dlen, zmin, zmax, tiny)
 
-    def _finish(self, state, ctx, o, d, points, radii):
+    def pair_finish(self, res: _PieceResult, culled, frame, o, d, points, radii):
+        """Reduce a pair's `splits` piece results to its Hit."""
         dtype = points.dtype
+        q, dlen, zmin, zmax, tiny = frame
         n = self.splits
-        q, zmin, zmax, tiny, culled = ctx["q"], ctx["zmin"], ctx["zmax"], ctx["tiny"], ctx["culled"]
-        s_piece = jnp.where(state.found, state.s_hit, jnp.inf)
-        best = jnp.argmin(s_piece)
-        found = state.found[best]
-        s_best = s_piece[best]
-        t_best = (best.astype(dtype) + state.t_hit[best]) / n
+        s_piece = jnp.where(res.found, res.s, jnp.inf)
+        best = lanes.argmin(s_piece)
+        found = lanes.pick(res.found, best)
+        s_best = lanes.pick(s_piece, best)
+        t_best = (best.astype(dtype) + lanes.pick(res.t, best)) / n
         found, s_best, t_best, kind = self._with_caps(
-            q, radii, zmin, zmax, tiny, found, s_best, t_best, allowed=~culled
+            q, lax.stop_gradient(radii), zmin, zmax, tiny, found, s_best, t_best, allowed=~culled
         )
-        iterations = jnp.sum(jnp.where(culled, 0, state.evals))
-        capped = jnp.any(state.capped) & ~found
+        capped = lanes.any_(res.capped) & ~found
         return geo.make_hit(
             hit=found,
             t=t_best,
-            s=s_best / ctx["dlen"],
+            s=s_best / dlen,
             kind=kind,
             o=o,
             d=d,
             points=points,
             radii=radii,
-            iterations=iterations,
+            iterations=jnp.where(culled, 0, lanes.total(res.evaluations)),
             result=jnp.where(capped, RESULTS.max_iterations, RESULTS.successful),
             normal_mode=self.normal,
-            phantom_steps=jnp.sum(jnp.where(culled, 0, state.phantoms)),
-            endpoint=state.endpoint[best],
+            phantom_steps=jnp.where(culled, 0, lanes.total(res.phantoms)),
+            endpoint=lanes.pick(res.second, best).astype(jnp.int32),
             piece=best,
         )
 
+    # -- kernels ---------------------------------------------------------------------------
+
+    def _as_certified(self):
+        from ._certified import CertifiedPhantom
+
+        return CertifiedPhantom.from_phantom(self)
+
     def kernel(self, o, d, tmin, tmax, points, radii):
         if self.certified:
-            from ._certified import certified_kernel
+            return self._as_certified().kernel(o, d, tmin, tmax, points, radii)
+        pieces, culled, frame = self.pair_pieces(o, d, tmin, tmax, points, radii)
+        over = lambda f: jax.vmap(f)
+        it = over(self.piece_start)(pieces, jnp.broadcast_to(culled, (self.splits,)))
+        it = lax.while_loop(
+            lambda it: jnp.any(over(self.piece_running)(it)),
+            lambda it: over(self.piece_step)(it, pieces),
+            it,
+        )
+        res = over(self.piece_result)(it, pieces)
+        return self.pair_finish(res, culled, frame, o, d, points, radii)
 
-            return certified_kernel(self, o, d, tmin, tmax, points, radii)
-        state, ctx = self._start(o, d, tmin, tmax, points, radii)
-        state = lax.while_loop(self._active, lambda st: self._step(st, ctx), state)
-        return self._finish(state, ctx, o, d, points, radii)
+    def iterates(self, o, d, tmin, tmax, points, radii, *, steps: int = 64, piece: int = 0):
+        """The iteration of one pair's piece as the kernel runs it, step by step.
+
+        **Returns:** a dict of `(steps + 1,)` arrays: `t` (cone base), `dt`, `det`, `s`
+        (ray-frame depth of the cone hit), `phase` (0 / 1 start, 2 decided), `found`,
+        `running`; row 0 is the state after the start, row i after step i. Rows after the
+        piece is decided repeat its final state. For figures (experiments/dt_curves.py):
+        the sequence the library computes, from one source.
+        """
+        pieces, culled, _ = self.pair_pieces(o, d, tmin, tmax, points, radii)
+        pc = jax.tree_util.tree_map(lambda x: x[piece], pieces)
+
+        def row(it):
+            h = self._cone(pc, it.t)
+            return dict(
+                t=it.t, dt=it.dt, det=h.det, s=h.s, phase=_phase(it.status),
+                found=_flag(it.status, _FOUND), running=self.piece_running(it),
+            )
+
+        it0 = self.piece_start(pc, culled)
+
+        def body(it, _):
+            it = self.piece_step(it, pc)
+            return it, row(it)
+
+        _, rows = lax.scan(body, it0, None, length=steps)
+        first = row(it0)
+        return {k: jnp.concatenate([first[k][None], rows[k]]) for k in first}
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
-        """The batch in two stages, so that lanes do not all pay for the slowest one.
+        """The batch as lanes of pieces, scheduled so a lane's cost follows its own steps.
 
-        A vmapped while loop runs every lane until the slowest lane ends. Instead: stage 1
-        runs `first_pass` steps on the whole batch (a fixed trip count; finished lanes are
-        frozen); stage 2 gathers the lanes still running, at most `cap` at a time, runs
-        those to the end in a while loop, and scatters them back. Each lane sees exactly
-        the same sequence of steps as in `kernel`, so the answers are identical.
+        Every (pair, piece) is one lane. All lanes start at once (culling, the skip rule,
+        the decision on the nearer endpoint); then `_schedule.run_lanes` steps only the
+        lanes still running, in rounds of `first_pass` steps, `block` lanes at a time,
+        gathering the running lanes to the front before each round. Each lane sees exactly
+        the steps of `kernel`, so the answers are those of `vmap(kernel)`.
         """
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         if self.certified:
-            return vm(self.kernel)(o, d, tmin, tmax, points, radii)
-        state, ctx = vm(self._start)(o, d, tmin, tmax, points, radii)
-        step_all = vm(self._step)
-        active_of = vm(self._active)
-        n = o.shape[-1]
-        state = lax.fori_loop(0, self.first_pass, lambda i, st: step_all(st, ctx), state)
-        cap = min(n, max(256, n // 16))
+            return self._as_certified().batch_kernel(o, d, tmin, tmax, points, radii)
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        pieces, culled, frame = vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
+        n_pairs = o.shape[-1]
+        n = self.splits
+        # lanes: piece-major within the flattened (splits, pairs) axis
+        lanes = jax.tree_util.tree_map(lambda x: _to_lanes(x), pieces)
+        culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
+        lm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        it = lm(self.piece_start)(lanes, culled_l)
+        it = run_lanes(lm(self.piece_step), lm(self.piece_running), it, lanes,
+                       first_pass=self.first_pass, block=self.block)
+        res = lm(self.piece_result)(it, lanes)
+        res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
+        return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
 
-        def one_round(st):
-            idx = jnp.nonzero(active_of(st), size=cap, fill_value=n)[0]
-            take = lambda x: jnp.take(x, idx, axis=-1, mode="clip")
-            sub, sub_ctx = jax.tree_util.tree_map(take, (st, ctx))
-            sub = lax.while_loop(
-                lambda s: jnp.any(active_of(s)), lambda s: step_all(s, sub_ctx), sub
-            )
-            return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y, mode="drop"), st, sub)
 
-        state = lax.while_loop(lambda st: jnp.any(active_of(st)), one_round, state)
-        return vm(self._finish)(state, ctx, o, d, points, radii)
+def _to_lanes(x):
+    """`(splits, *shape, pairs)` -> `(*shape, splits * pairs)`: every piece of every pair a lane."""
+    x = jnp.moveaxis(x, 0, -2)
+    return x.reshape(x.shape[:-2] + (x.shape[-2] * x.shape[-1],))

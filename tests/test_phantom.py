@@ -153,8 +153,13 @@ def test_batch_schedule_matches_per_pair_kernel_and_restarts_work():
     mv = lambda x: jnp.moveaxis(x, 0, -1)
     args = [mv(jnp.asarray(x)) for x in (rays.origins, rays.directions, rays.tmin, rays.tmax, curves.points, curves.radii)]
     plain = jax.jit(jax.vmap(m.kernel, in_axes=-1, out_axes=-1))(*args)
-    for f in ("hit", "s", "t", "iterations", "result", "phantom_steps", "endpoint"):
+    # every lane takes exactly the same steps (the integer fields and hit flags are equal bit
+    # for bit); the floats may differ in the last bits, because XLA fuses (and contracts into
+    # FMAs) the same expression differently in the two compiled programs: measured 1 ulp
+    for f in ("hit", "iterations", "result", "phantom_steps", "endpoint"):
         np.testing.assert_array_equal(np.asarray(getattr(batched, f)), np.moveaxis(np.asarray(getattr(plain, f)), -1, 0))
+    for f in ("s", "t"):
+        np.testing.assert_allclose(np.asarray(getattr(batched, f)), np.moveaxis(np.asarray(getattr(plain, f)), -1, 0), rtol=8 * np.finfo(np.float64).eps, atol=0)
     ex = pj.intersect(rays, curves, "exact")
     second = np.asarray(batched.hit) & (np.asarray(batched.endpoint) == 1)
     assert second.sum() >= 5

@@ -1,0 +1,103 @@
+"""Batch schedules for lanes of unequal cost: compaction of the live lanes into blocks.
+
+XLA runs a vmapped `lax.while_loop` until its slowest lane ends, and a select-heavy step
+costs its memory passes on every lane, live or finished. The two helpers here make a batch
+cost follow the work of its live lanes instead:
+
+- `run_lanes(step, running, state, inputs)`: lanes of an iteration, in rounds. Each round
+  gathers the running lanes to the front and steps them a fixed number of times, `block`
+  lanes at a time (a block's state stays in cache); rounds repeat while any lane runs, so
+  only as many blocks run as there are live lanes, and a lane that has finished stops
+  costing anything at the next round.
+- `map_live(f, live, args, fill)`: a function applied only to the live entries of a batch,
+  gathered into blocks; the others get `fill`.
+
+Every array is laid out batch-minor (the lane axis last), as `AbstractMethod.batch_kernel`
+receives it. A lane sees exactly the computation it would see alone, so the schedule never
+changes an answer.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=-1, mode="clip"), tree)
+
+
+def _put(tree, idx, sub):
+    return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y, mode="drop"), tree, sub)
+
+
+def _blocks(live, block: int):
+    """Indices of the live lanes first (padded with `n`), the block size and block count."""
+    n = live.shape[-1]
+    blk = min(block, n)
+    order = jnp.nonzero(live, size=n + blk, fill_value=n)[0]
+    count = jnp.sum(live.astype(jnp.int32))
+    return order, blk, (count + blk - 1) // blk
+
+
+def _over_live_blocks(live, block: int, carry, body):
+    """`carry = body(idx, carry)` for each block `idx` of live lane indices (index n = none)."""
+    order, blk, nblocks = _blocks(live, block)
+
+    def one(b, carry):
+        return body(lax.dynamic_slice(order, (b * blk,), (blk,)), carry)
+
+    return lax.fori_loop(0, nblocks, one, carry)
+
+
+def run_lanes(step, running, state, inputs, *, first_pass: int, block: int):
+    """Step the lanes of `state` until none is running (see the module docstring).
+
+    **Arguments:**
+
+    - `step(state, inputs) -> state` and `running(state) -> bool (L,)` on batch-minor pytrees;
+      a lane that is not running must come out of `step` unchanged.
+    - `state`, `inputs`: pytrees whose leaves have the lane axis last.
+    - `first_pass`: steps per round: each round gathers the running lanes into blocks of
+      `block` lanes and steps each block `first_pass` times (a lane that finishes inside a
+      round wastes at most `first_pass - 1` steps); rounds repeat while any lane runs.
+      0 runs one round of blocks that each step until their own lanes are done.
+
+    **Returns:** the final state.
+    """
+
+    def one_round(state, inner):
+        def body(idx, state):
+            return _put(state, idx, inner(_take(state, idx), _take(inputs, idx)))
+
+        return _over_live_blocks(running(state), block, state, body)
+
+    if first_pass == 0:
+        until_done = lambda s, x: lax.while_loop(
+            lambda s: jnp.any(running(s)), lambda s: step(s, x), s
+        )
+        return one_round(state, until_done)
+    fixed = lambda s, x: lax.fori_loop(0, first_pass, lambda i, s: step(s, x), s)
+    return lax.while_loop(lambda s: jnp.any(running(s)), lambda s: one_round(s, fixed), state)
+
+
+def map_live(f, live, args, fill, *, block: int = 4096):
+    """`f(*args)` on the live lanes only, gathered `block` at a time; `fill` elsewhere.
+
+    **Arguments:** `f` maps batch-minor args to a batch-minor pytree; `live` `(L,)` bool;
+    `fill` a pytree of scalars (one per output leaf) for the lanes that are not live.
+
+    **Returns:** the outputs, `(..., L)` per leaf.
+    """
+    n = live.shape[-1]
+    blk = min(block, n)
+    shapes = jax.eval_shape(f, *_take(args, jnp.zeros((blk,), jnp.int32)))
+    out = jax.tree_util.tree_map(
+        lambda sd, v: jnp.full(sd.shape[:-1] + (n,), v, sd.dtype), shapes, fill
+    )
+
+    def body(idx, out):
+        return _put(out, idx, f(*_take(args, idx)))
+
+    return _over_live_blocks(live, blk, out, body)
