@@ -24,12 +24,23 @@ from ._types import Hit
 _REGISTRY: dict[str, type] = {}
 
 
-def register(name: str):
-    """Class decorator: make a method available as `pj.intersect(..., method=name)`."""
+_VARIANTS: dict[str, str] = {}  # a variant's name -> the method it is a mode of
+
+
+def register(name: str, *, variant_of: str | None = None):
+    """Class decorator: make a method available as `pj.intersect(..., method=name)`.
+
+    `variant_of` names the method this one is a mode of (the certified phantom is
+    `Phantom(certified=True)`): it is intersectable by name like any method, but the
+    default method list (`available_methods()`) leaves it out, so loops over "every
+    method" (comparisons, figures, the API tests) run each algorithm once.
+    """
 
     def deco(cls):
         cls.name = name
         _REGISTRY[name] = cls
+        if variant_of is not None:
+            _VARIANTS[name] = variant_of
         return cls
 
     return deco
@@ -81,5 +92,7 @@ def resolve_method(method, options: dict) -> AbstractMethod:
     )
 
 
-def available_methods() -> list[str]:
-    return sorted(_REGISTRY)
+def available_methods(variants: bool = False) -> list[str]:
+    """The registered method names, sorted: the one list of methods. `variants=True` also
+    lists the modes registered with `variant_of` (e.g. "certified")."""
+    return sorted(k for k in _REGISTRY if variants or k not in _VARIANTS)

@@ -85,7 +85,12 @@ def test_certificate_never_skips_a_piece_with_a_root():
 def test_iterations_count_certificate_and_cone_work():
     rays, curves = pj.families.make_family("general", N, seed=21)
     hc = jax.device_get(pj.intersect(rays, curves, CERT))
-    assert (hc.iterations >= _certified._PIECES).all()  # one certificate test per piece
+    plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom()))
+    culled = plain.iterations == 0  # the enclosing cylinder / box rule out any hit
+    assert culled.any() and (~culled).any()
+    assert (hc.iterations[culled] == 0).all() and not hc.hit[culled].any()
+    # one certificate test per piece of every pair the bounds do not cull
+    assert (hc.iterations[~culled] >= _certified._PIECES).all()
     assert (hc.phantom_steps <= hc.iterations).all()
     assert set(np.unique(hc.piece[hc.hit])) <= set(range(_certified._PIECES))
     assert (hc.endpoint[hc.hit] >= 0).all() and (hc.endpoint[~hc.hit] == -1).all()
