@@ -35,7 +35,13 @@ import sys
 
 import jax
 
-jax.config.update("jax_enable_x64", True)
+# float64 needs x64; a float32-only run leaves it off (JAX's default mode), because with x64 on
+# XLA CPU compiles the float32 kernels behind pj.intersect's input guard up to ~4x slower
+# (measured on this 2-core CPU: phantom 1.8e6 vs 4.0e5 pairs/s; see the README's speed notes).
+_X64 = not any(a.startswith("--dtypes") and "float64" not in (a.split("=", 1)[1] if "=" in a else
+               (sys.argv[sys.argv.index(a) + 1] if sys.argv.index(a) + 1 < len(sys.argv) else ""))
+               for a in sys.argv[1:])
+jax.config.update("jax_enable_x64", _X64)
 
 import numpy as np
 
