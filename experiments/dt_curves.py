@@ -2,16 +2,17 @@
 
 What it shows (the talk's "this is dt(t) function" slides): for one ray and one curve, the
 signed distance dt(t) from the base plane of the tangential cone at t to the ray-cone hit,
-evaluated densely with `phantom_jax._phantom.cone_step` in the ray-centric frame. Regions
+evaluated densely with `phantom_jax._phantom.cone_eval` in the ray-centric frame. Regions
 where the ray misses the cone (det <= 0, phantom values) are shaded; the zero crossings of
 dt(t) with det > 0 (real roots) are marked, with the hit of the exact swept-circle method;
 the iterates of the phantom method are drawn on the curve. Four configurations: ray nearly
 parallel to the curve, ray perpendicular, a reduced interval (one of the pre-split pieces),
 and a case that needs bisections (the slowest converging hit of a seeded "bent" batch).
 
-The iterates come from `trace`, a plain-Python mirror of `Phantom._piece` (nearer endpoint
-first, t += clamp(dt), regula falsi once dt changes sign, bisection every 4th bracketed
-step, restart from the other end); the script checks that its answer (hit, t, s, number of
+The iterates come from `trace`, which reads them from the kernel itself (`Phantom.iterates`,
+the same start and step functions `pj.intersect` runs: nearer endpoint first, t +=
+clamp(dt), regula falsi once dt changes sign, bisection every 4th bracketed step, restart
+from the other end); the script checks that its answer (hit, t, s, number of
 cone evaluations) equals `pj.intersect`'s on these cases and on a seeded batch.
 
 Run: `python experiments/dt_curves.py [--quick]` -> figures/dt_curves.png.
@@ -19,6 +20,7 @@ Run: `python experiments/dt_curves.py [--quick]` -> figures/dt_curves.png.
 
 from __future__ import annotations
 
+import functools
 import pathlib
 import sys
 
@@ -38,8 +40,8 @@ from phantom_jax import _bezier as bz  # noqa: E402
 from phantom_jax import _geometry as geo  # noqa: E402
 from phantom_jax import _phantom as ph  # noqa: E402
 
-_step = jax.jit(ph.cone_step)
-_steps = jax.jit(jax.vmap(ph.cone_step, in_axes=(None, None, 0, None)))
+_step = jax.jit(ph.cone_eval)
+_steps = jax.jit(jax.vmap(ph.cone_eval, in_axes=(None, None, 0, None)))
 
 
 def ray_space(o, d, points, radii):
@@ -64,76 +66,55 @@ def dense_dt(q, rr, tiny, n=1501):
     return t, dt, real, roots
 
 
-def trace_piece(q, rr, zmin, zmax, tiny, m: pj.Phantom, skip_all=False):
-    """The phantom iteration on one piece, step by step (mirrors `Phantom._piece`).
+_KINDS = {0: "start", 1: "step", 2: "regula falsi", 3: "bisection"}
 
-    **Returns:** a dict with `found`, `t_hit`, `s_hit`, `evals`, `phase` and `steps`, a list
-    of `(t, dt, real, kind, phase)` for every cone evaluated, `kind` one of "start",
-    "step", "regula falsi", "bisection".
+
+@functools.lru_cache(maxsize=None)
+def _iterates_fn(m: pj.Phantom):
+    steps = 2 * m.max_iterations + 2  # enough rows for both starts to end
+    return jax.jit(lambda o, d, tmin, tmax, p, r, piece: m.iterates(o, d, tmin, tmax, p, r, steps=steps, piece=piece))
+
+
+@functools.lru_cache(maxsize=None)
+def _culled_fn(m: pj.Phantom):
+    return jax.jit(lambda *a: m.pair_pieces(*a)[1])
+
+
+def trace_piece(o, d, tmin, tmax, points, radii, m: pj.Phantom, piece: int):
+    """The phantom iteration on one piece of one pair, step by step, as the library runs it
+    (`Phantom.iterates`, the kernel's own start and step functions).
+
+    **Returns:** a dict with `found`, `t_hit`, `s_hit` (ray-frame depth), `evals`, `phase`
+    (the start that found the hit) and `steps`, a list of `(t, dt, real, kind, phase)` for
+    every cone evaluated, `kind` one of "start", "step", "regula falsi", "bisection".
     """
-    step = lambda t: _step(q, rr, jnp.asarray(t, q.dtype), tiny)
-    get = lambda h: (float(h.dt), bool(h.real), float(h.s), bool(h.facing))
-    e0, e1 = get(step(0.0)), get(step(1.0))
-    skip = skip_all or (e0[0] < 0 and e1[0] > 0)
-    if m.culling:
-        skip = skip or bool(ph._box_misses(q, jnp.max(rr), zmin, zmax))
-    near0 = bool(q[0, 2] <= q[3, 2])
-    t_first = 0.0 if near0 else 1.0
-    first, second = (e0, e1) if near0 else (e1, e0)
-    out = dict(found=False, t_hit=np.nan, s_hit=np.inf, evals=2, phase=-1, steps=[])
-    if skip:
+    r = jax.device_get(_iterates_fn(m)(o, d, tmin, tmax, points, radii, piece))
+    out = dict(found=False, t_hit=np.nan, s_hit=np.inf, evals=int(r["evaluations"]), phase=-1, steps=[])
+    if bool(r["skipped"]):
         return out
-    steps = out["steps"]
-    for phase, t, cur in ((0, t_first, first), (1, 1 - t_first, second)):
-        f, real, s, facing = cur
-        steps.append((t, f, real, "start", phase))
-        bracket, ta, fa, tb, fb, k = False, 0.0, 0.0, 0.0, 0.0, 0
-        while True:
-            small = abs(f) < m.tol
-            t_root = t + f
-            accept = (
-                small and real and zmin < s < zmax and -m.tol <= t_root <= 1 + m.tol
-                and (facing or not m.cull_backfaces)
-            )
-            if accept:
-                out.update(found=True, t_hit=min(max(t_root, 0.0), 1.0), s_hit=s, phase=phase)
-                return out
-            every = max(m.bisect_every, 1)
-            bisect_now = m.bisect_every > 0 and k % every == every - 1
-            if bracket:
-                den = fb - fa
-                rf = ta - fa * (tb - ta) / (den if den != 0 else 1.0)
-                rf_ok = den != 0 and min(ta, tb) < rf < max(ta, tb)
-                kind = "bisection" if (bisect_now or not rf_ok) else "regula falsi"
-                t_next = 0.5 * (ta + tb) if kind == "bisection" else rf
-            else:
-                kind, t_next = "step", t + min(max(f, -m.clamp), m.clamp)
-            if small or not (0 <= t_next <= 1) or k + 1 >= m.max_iterations:
-                break
-            h = get(step(t_next))
-            out["evals"] += 1
-            steps.append((t_next, h[0], h[1], kind, phase))
-            if not bracket and h[0] * f < 0:
-                bracket, ta, fa, tb, fb = True, t, f, t_next, h[0]
-            elif bracket:
-                if h[0] * fa > 0:
-                    ta, fa = t_next, h[0]
-                else:
-                    tb, fb = t_next, h[0]
-            t, (f, real, s, facing), k = t_next, h, k + 1
+    prev_phase = 0
+    for i in range(len(r["t"])):
+        kind = int(r["kind"][i])
+        if kind >= 0:
+            phase = 1 if (kind == 0 and i > 0) else prev_phase
+            out["steps"].append((float(r["t"][i]), float(r["dt"][i]), bool(r["det"][i] > 0), _KINDS[kind], phase))
+            if bool(r["found"][i]) and out["phase"] < 0:
+                out["phase"] = phase
+        prev_phase = min(int(r["phase"][i]), 1) if int(r["phase"][i]) < 2 else prev_phase
+    if bool(r["found"][-1]):
+        out.update(found=True, t_hit=float(r["t_hit"]), s_hit=float(r["s_hit"]))
     return out
 
 
 def trace(o, d, points, radii, m: pj.Phantom = pj.Phantom(), tmin=0.0, tmax=np.inf):
     """The traced phantom answer for one pair: hit, t, s (world units of |d|), iterations,
     and the trace of the piece that gave the answer (or of every piece on a miss)."""
-    q, rr, dlen, tiny = ray_space(o, d, points, radii)
-    zmin, zmax = tmin * dlen, tmax * dlen
-    culled = bool(ph._enclosing_cylinder_misses(q, jnp.max(rr)) | ph._box_misses(q, jnp.max(rr), zmin, zmax)) if m.culling else False
+    o, d, points, radii = (jnp.asarray(x) for x in (o, d, points, radii))
+    tmin, tmax = jnp.asarray(tmin, o.dtype), jnp.asarray(tmax, o.dtype)
+    dlen = float(jnp.sqrt(jnp.sum(d * d)))
+    culled = bool(_culled_fn(m)(o, d, tmin, tmax, points, radii))
     n = m.splits
-    qs = q[None] if n == 1 else bz.cubic_split_uniform(q, n)
-    rs = rr[None] if n == 1 else bz.cubic_split_uniform(rr, n)
-    pieces = [trace_piece(qs[i], rs[i], zmin, zmax, tiny, m, culled) for i in range(n)]
+    pieces = [trace_piece(o, d, tmin, tmax, points, radii, m, i) for i in range(n)]
     s = [p["s_hit"] if p["found"] else np.inf for p in pieces]
     best = int(np.argmin(s))
     found = pieces[best]["found"]

@@ -39,7 +39,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 import phantom_jax as pj  # noqa: E402
 from phantom_jax import _geometry as geo  # noqa: E402
-from phantom_jax._phantom import cone_step  # noqa: E402
+from phantom_jax._phantom import cone_eval  # noqa: E402
 
 SEED = 4
 
@@ -63,7 +63,7 @@ def unrolled_depths(x, k_max: int, clamp=0.5):
     t0 = jnp.where(q[0, 2] <= q[3, 2], 0.0, 1.0).astype(x.dtype)
 
     def body(t, _):
-        h = cone_step(q, r, t, tiny)
+        h = cone_eval(q, r, t, tiny)
         t_next = jnp.clip(t + jnp.clip(h.dt, -clamp, clamp), 0, 1)
         return t_next, h.s / dlen
 

@@ -383,6 +383,13 @@ class Phantom(AbstractMethod):
 
     def piece_step(self, it: _Iterate, piece: _Piece) -> _Iterate:
         """One ray-cone evaluation of one piece; a decided piece is returned unchanged.
+        (`_step` below, without the kind of step it took.)"""
+        return self._step(it, piece)[0]
+
+    def _step(self, it: _Iterate, piece: _Piece):
+        """`piece_step`, also returning the kind of the step: -1 no evaluation (decided, or
+        only given up), 0 the start at the other end, 1 a clamped step, 2 regula falsi,
+        3 bisection.
 
         Order within the step: (1) the next parameter from the bracket or the clamped step,
         (2) give up this start when the last cone was a root we may not report, the next t
@@ -448,6 +455,10 @@ class Phantom(AbstractMethod):
         s = s | jnp.where(accept, _FOUND, 0) | jnp.where(accept & (restart | (phase == 1)), _SECOND, 0)
         s = s | jnp.where(give_up & out_of_budget & ~dead & ~leaves, _CAPPED, 0)
         counts = it.counts + jnp.where(go_on, 1 + ((~h.real).astype(jnp.int32) << _PHANTOM_SHIFT), 0)
+        kind = jnp.where(
+            restart, 0,
+            jnp.where(go_on, jnp.where(bracketed, jnp.where(bisect_now | ~rf_ok, 3, 2), 1), -1),
+        ).astype(jnp.int32)
         return _Iterate(
             t=jnp.where(evaluated, t_eval, it.t),
             dt=jnp.where(evaluated, h.dt, it.dt),
@@ -455,7 +466,7 @@ class Phantom(AbstractMethod):
             dt_far=jnp.where(far_is_cur, it.dt, it.dt_far),
             status=s.astype(jnp.int32),
             counts=counts.astype(jnp.int32),
-        )
+        ), kind
 
     def piece_result(self, it: _Iterate, piece: _Piece) -> _PieceResult:
         """The answer of a decided piece (the hit's depth is its last cone's, recomputed)."""
@@ -607,29 +618,35 @@ class Phantom(AbstractMethod):
 
         **Returns:** a dict of `(steps + 1,)` arrays: `t` (cone base), `dt`, `det`, `s`
         (ray-frame depth of the cone hit), `phase` (0 / 1 start, 2 decided), `found`,
-        `running`; row 0 is the state after the start, row i after step i. Rows after the
-        piece is decided repeat its final state. For figures (experiments/dt_curves.py):
+        `running`, `kind` (the step that led to the row: 0 a start at an endpoint, 1 a
+        clamped step, 2 regula falsi, 3 bisection, -1 no evaluation), `skipped` (the piece
+        was decided at its start: culled or by the skip rule); row 0 is the state after the
+        start (kind 0), row i after step i. Rows after the piece is decided repeat its final
+        state with kind -1. `t_hit` / `s_hit`: the answer of the piece (where `found`). For figures (experiments/dt_curves.py):
         the sequence the library computes, from one source.
         """
         pieces, culled, _ = self.pair_pieces(o, d, tmin, tmax, points, radii)
         pc = jax.tree_util.tree_map(lambda x: x[piece], pieces)
 
-        def row(it):
+        def row(it, kind):
             h = self._cone(pc, it.t)
             return dict(
                 t=it.t, dt=it.dt, det=h.det, s=h.s, phase=_phase(it.status),
-                found=_flag(it.status, _FOUND), running=self.piece_running(it),
+                found=_flag(it.status, _FOUND), running=self.piece_running(it), kind=kind,
             )
 
         it0 = self.piece_start(pc, culled)
 
         def body(it, _):
-            it = self.piece_step(it, pc)
-            return it, row(it)
+            it, kind = self._step(it, pc)
+            return it, row(it, kind)
 
-        _, rows = lax.scan(body, it0, None, length=steps)
-        first = row(it0)
-        return {k: jnp.concatenate([first[k][None], rows[k]]) for k in first}
+        last, rows = lax.scan(body, it0, None, length=steps)
+        first = row(it0, jnp.asarray(0, jnp.int32))
+        out = {k: jnp.concatenate([first[k][None], rows[k]]) for k in first}
+        res = self.piece_result(last, pc)
+        skipped = (_phase(it0.status) == 2) & ~_flag(it0.status, _FOUND)
+        return dict(out, skipped=skipped, t_hit=res.t, s_hit=res.s, evaluations=res.evaluations)
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
         """The batch as lanes of pieces, scheduled so a lane's cost follows its own steps.
