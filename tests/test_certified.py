@@ -108,4 +108,7 @@ def test_bad_input_and_gradient():
         lambda r: pj.intersect(rays, pj.Curves(curves.points, r), m).s.sum())(curves.radii))
     g = grad(CERT)
     assert np.isfinite(g).all()
-    np.testing.assert_allclose(g.sum(1), -1.0, atol=0.05)  # head-on: ds/dr ~ -1
+    np.testing.assert_allclose(g.sum(1), -1.0, atol=0.05)  # head-on: ds/dr ~ -1 (curve bent)
+    # both derivatives are the implicit one at the same root: equal up to the phantom
+    # tolerance's effect on the root (measured below 1e-9)
+    np.testing.assert_allclose(g, grad(pj.Exact()), rtol=1e-7, atol=1e-9)

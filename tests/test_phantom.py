@@ -103,14 +103,18 @@ def test_tangent_ray(dtype):
     c = tube(dtype, r)
     # exactly tangent: either a miss or a hit on the surface at the tangent point
     h = one([0.2, r, 5.0], [0.0, 0.0, -1.0], c, dtype)
-    if bool(h.hit):
-        np.testing.assert_allclose(np.asarray(h.point), [0.2, r, 0.0], atol=2e-2)
+    if bool(h.hit):  # (measured: a miss in both dtypes)
+        # roundoff of ~eps * |origin| in the ray's distance to the axis moves a tangent point
+        # by ~sqrt(2 r eps |o|) along z; 10x that
+        eps = np.finfo(dtype).eps
+        np.testing.assert_allclose(np.asarray(h.point), [0.2, r, 0.0], atol=10 * np.sqrt(r * eps * 5))
     # just outside: miss; just inside: hit near z = sqrt(r^2 - y^2)
     assert not bool(one([0.2, r * (1 + 1e-3), 5.0], [0.0, 0.0, -1.0], c, dtype).hit)
     y = r * (1 - 1e-3)
     h = one([0.2, y, 5.0], [0.0, 0.0, -1.0], c, dtype)
     assert bool(h.hit)
-    np.testing.assert_allclose(float(h.s), 5.0 - np.sqrt(r * r - y * y), atol=1e-3)
+    # measured |ds|: 2.8e-7 (float32), 0 (float64)
+    np.testing.assert_allclose(float(h.s), 5.0 - np.sqrt(r * r - y * y), atol=TOL[dtype]["s"] * 5e-2)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
