@@ -152,7 +152,7 @@ class CertifiedPhantom(AbstractMethod):
     endcaps: bool = eqx.field(default=False, static=True)
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
-    first_pass: int = eqx.field(default=12, static=True)
+    first_pass: int = eqx.field(default=6, static=True)
     block: int = eqx.field(default=16384, static=True)
     band: float = eqx.field(default=64.0, static=True)
 

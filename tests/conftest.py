@@ -29,13 +29,17 @@ from jax import monitoring
 # arrays explicitly, so enabling x64 changes nothing for them.
 jax.config.update("jax_enable_x64", True)
 
-# A persistent compilation cache lets modules that jit the same computation share one
-# compile, and makes re-runs fast.
-_cache = os.environ.get(
-    "PHANTOM_JAX_TEST_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache")
-)
-jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# A persistent compilation cache makes local re-runs fast (modules share compiles through the
+# in-process jit caches either way). CI (CI=true) starts from a fresh clone with an empty
+# cache, where writing it only costs time, and one fresh-clone run aborted inside jax's
+# cache write (compilation_cache.put_executable_and_time, test_scene); so CI runs without
+# it unless PHANTOM_JAX_TEST_CACHE names a directory.
+_cache = os.environ.get("PHANTOM_JAX_TEST_CACHE")
+if _cache is None and os.environ.get("CI", "").lower() not in ("true", "1"):
+    _cache = os.path.join(os.path.dirname(__file__), "..", ".jax_cache")
+if _cache:
+    jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # --- compile budget ------------------------------------------------------------------------
 
