@@ -204,11 +204,10 @@ class CertifiedPhantom(AbstractMethod):
         # --- the phantom iteration on the live pieces (the certificate replaces the
         # paper's skip rule and the piece bounds) ------------------------------------------
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
-        lm = vm
-        it = lm(lambda p, skip: ph.piece_start(p, skip, skip_rule=False))(lanes, ~live.reshape(-1))
-        it = run_lanes(lm(ph.piece_step), lm(ph.piece_running), it, lanes,
+        it = vm(lambda p, skip: ph.piece_start(p, skip, skip_rule=False))(lanes, ~live.reshape(-1))
+        it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block)
-        res = lm(ph.piece_result)(it, lanes)
+        res = vm(ph.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         evals = jnp.where(live, res.evaluations, 0)
         phantoms = jnp.where(live, res.phantoms, 0)
@@ -217,7 +216,6 @@ class CertifiedPhantom(AbstractMethod):
         best = jnp.argmin(s_ph, axis=0)
         pick = lambda a: jnp.take_along_axis(a, best[None], axis=0)[0]
         ph_found = pick(found_ph)
-        piece_idx = jnp.arange(n, dtype=dtype)[:, None]
 
         # --- exact fallback, nearest doubtful piece first, only where it may beat the best --
         exact = Exact(cull_backfaces=self.cull_backfaces)

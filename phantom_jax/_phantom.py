@@ -240,10 +240,6 @@ def _flag(status, bit):
     return (status & bit) != 0
 
 
-def _set(status, bit, on):
-    return jnp.where(on, status | bit, status & ~bit)
-
-
 class _Iterate(eqx.Module):
     """The phantom iteration of one piece (one lane under vmap); see the comment above."""
 
@@ -664,13 +660,12 @@ class Phantom(AbstractMethod):
         n_pairs = o.shape[-1]
         n = self.splits
         # lanes: piece-major within the flattened (splits, pairs) axis
-        lanes = jax.tree_util.tree_map(lambda x: _to_lanes(x), pieces)
+        lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
-        lm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
-        it = lm(self.piece_start)(lanes, culled_l)
-        it = run_lanes(lm(self.piece_step), lm(self.piece_running), it, lanes,
+        it = vm(self.piece_start)(lanes, culled_l)
+        it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block)
-        res = lm(self.piece_result)(it, lanes)
+        res = vm(self.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
 
