@@ -28,6 +28,7 @@ traceable.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from functools import partial
 
@@ -300,8 +301,17 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     src = _Sources.build(rays, curves, batch)
     if _is_traced(rays, curves):
         h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype))
-    else:
-        h = _run_eager(m, src, n, plan.chunk, dtype, progress)
+        return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
+    h = _run_eager(m, src, n, plan.chunk, dtype, progress)
+    if len(batch) == 1:
+        return h
+    # eagerly a reshape is a new buffer: donated, the output is reshaped in place instead of
+    # held twice (measured: 10^8 pairs peaked at twice the output without it)
+    return _reshape_out(h, batch)
+
+
+@functools.partial(jax.jit, static_argnums=1, donate_argnums=0)
+def _reshape_out(h: Hit, batch: tuple) -> Hit:
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
 
 
