@@ -18,6 +18,7 @@ name, seconds) to find what compiles.
 """
 
 import collections
+import gc
 import os
 import time
 
@@ -88,6 +89,42 @@ def pytest_runtest_protocol(item, nextitem):
     yield
     _wall[item.path.name] += time.perf_counter() - t0
     _current[0] = _current[1] = "<between tests>"
+    if nextitem is None or nextitem.path != item.path:
+        _release_executables_if_needed()
+
+
+# Every compiled executable keeps a few memory mappings of its code. The whole suite compiles
+# ~1500 programs in one process; two fresh-clone runs aborted inside XLA (one in a compile, one
+# in the compile-cache write) at the same place late in the suite, the kind of failure an
+# exhausted vm.max_map_count (65530 by default) gives. So between modules, when the process
+# holds more than half that many mappings, the jit caches are cleared (later modules
+# recompile what they need; results do not change).
+def _map_count():
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
+def _map_limit():
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+_maps = {"peak": 0, "clears": 0}
+
+
+def _release_executables_if_needed():
+    n = _map_count()
+    _maps["peak"] = max(_maps["peak"], n)
+    if n > _map_limit() // 2:
+        jax.clear_caches()
+        gc.collect()
+        _maps["clears"] += 1
 
 
 def _budget_factor():
@@ -105,6 +142,10 @@ def _over_budget():
 
 
 def pytest_terminal_summary(terminalreporter):
+    terminalreporter.write_line(
+        f"memory mappings between modules: peak {_maps['peak']} (vm.max_map_count "
+        f"{_map_limit()}); jit caches cleared {_maps['clears']} times"
+    )
     tr = terminalreporter
     tr.section("compile requests per test module (tests/conftest.py)")
     for m in sorted(_counts, key=lambda m: -_counts[m]):
