@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from . import _bezier as bz
 from . import _lanes as lanes
 from . import _frame
-from ._types import RESULTS, Hit
+from ._types import RESULTS, Hit, mask_misses
 
 # kinds of root, for the residual used by implicit differentiation
 SIDE = 0  # on the swept circle
@@ -282,15 +282,9 @@ def make_hit(
     else:
         n = normal
     i32 = lambda v, default: jnp.asarray(default if v is None else v, jnp.int32)
-    return Hit(
-        hit=hit,
-        s=jnp.where(hit, s_h, jnp.asarray(jnp.inf, dtype)),
-        t=jnp.where(hit, jnp.clip(t_h, 0, 1), zero),
-        point=jnp.where(hit, x, jnp.zeros(3, dtype)),
-        normal=jnp.where(hit, n, jnp.zeros(3, dtype)),
-        iterations=i32(iterations, 0),
-        result=i32(result, 0),
-        phantom_steps=i32(phantom_steps, 0),
-        endpoint=jnp.where(hit, i32(endpoint, -1), -1),
-        piece=jnp.where(hit, i32(piece, -1), -1),
+    h = Hit(
+        hit=hit, s=s_h, t=jnp.clip(t_h, 0, 1), point=x, normal=n,
+        iterations=i32(iterations, 0), result=i32(result, 0),
+        phantom_steps=i32(phantom_steps, 0), endpoint=i32(endpoint, -1), piece=i32(piece, -1),
     )
+    return mask_misses(hit, h)

@@ -12,6 +12,7 @@ mixing float32 and float64 raises `ValueError` rather than upcasting silently.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -300,3 +301,41 @@ class Hit(eqx.Module):
     @property
     def shape(self) -> tuple[int, ...]:
         return tuple(self.hit.shape)
+
+
+# --- miss placeholders (the one definition: `intersect`, `make_hit` and `trace` use them) ---
+
+
+def miss_hit(shape, dtype) -> Hit:
+    """A `Hit` of batch shape `shape` in which every pair is a miss: `hit=False`, `s=+inf`,
+    `t`, `point`, `normal` zero, `endpoint = piece = -1`, statistics zero."""
+    shape = tuple(shape)
+    z = lambda *tail: jnp.zeros(shape + tail, dtype)
+    i = lambda v: jnp.full(shape, v, jnp.int32)
+    return Hit(
+        hit=jnp.zeros(shape, bool), s=jnp.full(shape, jnp.inf, dtype), t=z(), point=z(3),
+        normal=z(3), iterations=i(0), result=i(0), phantom_steps=i(0), endpoint=i(-1),
+        piece=i(-1),
+    )
+
+
+def mask_misses(keep, h: Hit) -> Hit:
+    """`h` where `keep`, the miss placeholders of `miss_hit` elsewhere, for ONE pair (`keep` a
+    scalar; vmap it for a batch). The answer fields (`hit`, `s`, `t`, `point`, `normal`,
+    `endpoint`, `piece`, and `curve` when present) are replaced; the statistics
+    (`iterations`, `result`, `phantom_steps`) are kept."""
+    dtype = h.s.dtype
+    zero = jnp.zeros((), dtype)
+    i32 = lambda x, v: jnp.where(keep, x, v).astype(jnp.int32)
+    fields = dict(
+        hit=h.hit & keep,
+        s=jnp.where(keep, h.s, jnp.asarray(jnp.inf, dtype)),
+        t=jnp.where(keep, h.t, zero).astype(dtype),
+        point=jnp.where(keep, h.point, zero).astype(dtype),
+        normal=jnp.where(keep, h.normal, zero).astype(dtype),
+        endpoint=i32(h.endpoint, -1),
+        piece=i32(h.piece, -1),
+    )
+    if getattr(h, "curve", None) is not None:
+        fields["curve"] = i32(h.curve, -1)
+    return dataclasses.replace(h, **fields)
