@@ -482,7 +482,7 @@ class Exact(AbstractMethod):
             best_s = best_s.at[i_w].set(pick(key), mode="drop")
             best_t = best_t.at[i_w].set(pick(c["t"]), mode="drop")
             best_kind = best_kind.at[i_w].set(pick(c["kind"]), mode="drop")
-            psteps = psteps.at[i_w].set(c["polish_steps"], mode="drop")
+            psteps = psteps.at[i_w].set(c["polish_steps"].astype(jnp.int32), mode="drop")
             todo = todo.at[i_w].set(False, mode="drop")
             return todo, found, best_s, best_t, best_kind, psteps
 
