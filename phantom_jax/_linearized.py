@@ -58,7 +58,10 @@ from jax import lax
 from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
+from . import _lanes as lanes
 from ._frame import ray_frame
+from ._roots import bern_restrict, dfs_successor
+from ._schedule import run_lanes
 
 _EZ = (0.0, 0.0, 1.0)
 
@@ -71,7 +74,9 @@ def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bo
     depth interval `(zlo, zhi)`.
 
     **Returns:** `(sigma, u, normal, valid)`: ray depth of the hit, curve parameter, unit
-    normal (ray frame), and whether the leaf is hit inside the interval.
+    normal (ray frame), and whether the leaf is hit inside the interval. The DFS step uses
+    only `sigma` and `valid` (XLA drops the rest); the normal is computed once, for the
+    chosen leaf.
     """
     dtype = p0.dtype
     ez = jnp.asarray(_EZ, dtype)
@@ -86,9 +91,10 @@ def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bo
     u = u0 + wc * width
     r = bz.cubic_eval(radii, u)
     inside = dist2 <= r * r
+    v2 = lanes.norm2(v)
     if surface:
         half = jnp.sqrt(jnp.maximum(r * r - dist2, 0))
-        vlen = jnp.sqrt(jnp.sum(v * v))
+        vlen = jnp.sqrt(v2)
         sin_t = jnp.sqrt(vv) / jnp.where(vlen > 0, vlen, 1)
         interior = ok_v & (w > 0) & (w < 1)
         shift = jnp.where(interior, half / jnp.where(interior, sin_t, 1), half)
@@ -105,10 +111,9 @@ def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bo
     valid = inside & (sig > zlo) & (sig < zhi)
     x = sig * ez
     n = x - pt
-    v2 = jnp.sum(v * v)
-    n = n - v * (jnp.sum(n * v) / jnp.where(v2 > 0, v2, 1))
-    n2 = jnp.sum(n * n)
-    ok_n = n2 > (jnp.finfo(dtype).eps ** 2) * jnp.maximum(jnp.sum(pt * pt), sig * sig)
+    n = n - v * (lanes.dot(n, v) / jnp.where(v2 > 0, v2, 1))
+    n2 = lanes.norm2(n)
+    ok_n = n2 > (jnp.finfo(dtype).eps ** 2) * jnp.maximum(lanes.norm2(pt), sig * sig)
     n = jnp.where(ok_n, n / jnp.sqrt(jnp.where(ok_n, n2, 1)), -ez)
     return sig, u, n, valid
 
@@ -116,12 +121,41 @@ def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bo
 def _depth(p, radii, eps_scale, max_depth: int):
     """pbrt-v4's subdivision depth from the largest second difference in the ray frame."""
     dd = p[:2] - 2 * p[1:3] + p[2:]
-    l0 = jnp.max(jnp.abs(dd))
-    eps = eps_scale * jnp.max(radii)
+    l0 = lanes.amax(jnp.abs(dd))
+    eps = eps_scale * lanes.amax(radii)
     arg = math.sqrt(2.0) * 6.0 * l0 / (8.0 * jnp.where(eps > 0, eps, 1))
     arg = jnp.where(jnp.isfinite(arg), jnp.maximum(arg, 1), 1)
     depth = jnp.ceil(0.5 * jnp.log2(arg))
     return jnp.clip(depth, 0, max_depth).astype(jnp.int32)
+
+
+class _Curve(eqx.Module):
+    """One pair's DFS inputs (per lane; batch axis last under vmap): the ray-frame cubic as
+    4-vectors (x, y, z, r), the radius coefficients, the ray depth interval and the pair's
+    subdivision depth."""
+
+    q: jax.Array  # (4, 4)
+    radii: jax.Array  # (4,)
+    zlo: jax.Array
+    zhi: jax.Array
+    depth: jax.Array  # int32 leaf depth (`_depth`)
+
+
+class _Walk(eqx.Module):
+    """State of the stackless DFS, one lane (all scalars).
+
+    The node is `node` at depth `level` (the dyadic interval [node 2^-level, (node + 1)
+    2^-level]); `order` holds one bit per level of the path, aligned with `node`'s bits: set
+    where the nearer child (visited first) was the right one. `node ^ order` is then the
+    node's index in visiting order, the `k` of `_roots.dfs_successor`. `level` is -1 once
+    the walk has left the root."""
+
+    node: jax.Array  # int32
+    order: jax.Array  # int32
+    level: jax.Array  # int32
+    steps: jax.Array  # int32: boxes visited
+    best_s: jax.Array  # ray depth of the nearest leaf hit so far (inf: none)
+    best_node: jax.Array  # int32: that leaf's node index (-1: none)
 
 
 @register("linearized")
@@ -173,6 +207,8 @@ class Linearized(AbstractMethod):
     surface: bool = eqx.field(static=True, default=True)
     cull_backfaces: bool = eqx.field(static=True, default=True)
     endcaps: bool = eqx.field(static=True, default=False)
+    first_pass: int = eqx.field(static=True, default=8)
+    block: int = eqx.field(static=True, default=16384)
 
     def __check_init__(self):
         if not isinstance(self.max_depth, int) or not 0 <= self.max_depth <= 16:
@@ -202,15 +238,40 @@ class Linearized(AbstractMethod):
         # No derivative is attached to this approximate surface (kind FIXED), and reverse mode
         # cannot pass the DFS while loop: the search runs on constants (`_frame.ray_frame`).
         fr = ray_frame(o, d, tmin, tmax, points, radii)
-        p, radii_c, dlen, zlo, zhi = fr.points, fr.radii, fr.dlen, fr.zmin, fr.zmax
-        if self.fixed_depth is None:
-            sig, u, n, hit, piece, iters = self._adaptive(p, radii_c, zlo, zhi)
+        if self.fixed_depth is not None:
+            leaf = self._fixed(fr.points, fr.radii, fr.zmin, fr.zmax)
         else:
-            sig, u, n, hit, piece, iters = self._fixed(p, radii_c, zlo, zhi)
+            cv = self._curve(fr)
+            st = lax.while_loop(self._running, lambda st: self._step(st, cv), self._start(cv))
+            leaf = self._result(st, cv)
+        return self._hit(leaf, fr, o, d, points, radii)
+
+    def batch_kernel(self, o, d, tmin, tmax, points, radii):
+        """The batch as lanes of the DFS, scheduled so a lane's cost follows its own boxes.
+
+        Every pair is one lane (structure of arrays: each per-lane scalar of `_Walk` and
+        `_Curve` a `(B,)` array); `_schedule.run_lanes` steps only the lanes still walking,
+        in rounds of `first_pass` steps, `block` lanes at a time, gathering the walking lanes
+        to the front before each round. Each lane sees exactly the steps of `kernel`, so the
+        answers are those of `vmap(kernel)`. `fixed_depth` has no loop: `vmap(kernel)`.
+        """
+        if self.fixed_depth is not None:
+            return super().batch_kernel(o, d, tmin, tmax, points, radii)
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        fr = vm(ray_frame)(o, d, tmin, tmax, points, radii)
+        cv = vm(self._curve)(fr)
+        st = vm(self._start)(cv)
+        st = run_lanes(vm(self._step), vm(self._running), st, cv,
+                       first_pass=self.first_pass, block=self.block)
+        leaf = vm(self._result)(st, cv)
+        return vm(self._hit)(leaf, fr, o, d, points, radii)
+
+    def _hit(self, leaf, fr, o, d, points, radii):
+        sig, u, n, hit, piece, iters = leaf
         return geo.make_hit(
             hit=hit,
             t=u,
-            s=sig / dlen,
+            s=sig / fr.dlen,
             kind=geo.FIXED,
             o=o,
             d=d,
@@ -220,6 +281,84 @@ class Linearized(AbstractMethod):
             result=0,
             piece=piece,
             normal=fr.to_world(n),
+        )
+
+    # -- the adaptive DFS, one lane --------------------------------------------------------
+
+    def _curve(self, fr) -> _Curve:
+        p, radii = fr.points, fr.radii
+        return _Curve(
+            q=jnp.concatenate([p, radii[:, None]], axis=1),  # (4, 4): x, y, z, r
+            radii=radii, zlo=fr.zmin, zhi=fr.zmax,
+            depth=_depth(p, radii, self.eps_scale, self.max_depth),
+        )
+
+    def _start(self, cv: _Curve) -> _Walk:
+        z = jnp.zeros((), jnp.int32)
+        return _Walk(node=z, order=z, level=z, steps=z,
+                     best_s=jnp.asarray(jnp.inf, cv.q.dtype), best_node=z - 1)
+
+    def _running(self, st: _Walk):
+        # the whole tree has 2**(max_depth + 1) - 1 nodes: the cap is never reached
+        return (st.level >= 0) & (st.steps < 2 ** (self.max_depth + 1))
+
+    def _piece(self, cv: _Curve, node, level):
+        """The piece of node `node` at depth `level`: its parameter range and its (4, 4)
+        control points, restricted from the whole curve's (`_roots.bern_restrict`)."""
+        width = jnp.ldexp(jnp.ones((), cv.q.dtype), -level)
+        u0 = node.astype(cv.q.dtype) * width
+        return u0, width, bern_restrict(cv.q, u0, width)
+
+    def _leaf(self, c, u0, width, cv, zcap):
+        rpad = lanes.column_max(c)[3]
+        return _leaf_test(c[0, :3], c[3, :3], u0, width, rpad, cv.radii, cv.zlo, zcap,
+                          self.surface, self.cull_backfaces)
+
+    def _step(self, st: _Walk, cv: _Curve) -> _Walk:
+        """One box of the DFS (a lane that is no longer running comes out unchanged)."""
+        running = self._running(st)
+        u0, width, c = self._piece(cv, st.node, st.level)
+        zcap = jnp.minimum(cv.zhi, st.best_s)
+        lo = lanes.column_min(c)
+        hi = lanes.column_max(c)
+        rpad = hi[3]
+        # written as "overlap" tests so that NaN rejects
+        overlap = (
+            (lo[0] <= rpad) & (hi[0] >= -rpad) & (lo[1] <= rpad) & (hi[1] >= -rpad)
+            & (hi[2] + rpad > cv.zlo) & (lo[2] - rpad < zcap)
+        )
+        leaf = overlap & (st.level >= cv.depth)
+        split = overlap & (st.level < cv.depth)
+        sig, _, _, valid = self._leaf(c, u0, width, cv, zcap)
+        take = running & leaf & valid
+
+        # the nearer child (smaller least control-point depth; the left one on a tie) first
+        z_left, z_right = bz.bern_split(c[:, 2], 0.5)
+        right_first = (lanes.amin(z_left) > lanes.amin(z_right)).astype(jnp.int32)
+        k, level, done = dfs_successor(st.node ^ st.order, st.level, split)
+        order = jnp.where(split, (st.order << 1) | right_first,
+                          st.order >> jnp.maximum(st.level - level, 0))
+        keep = lambda new, old: jnp.where(running, new, old)
+        return _Walk(
+            node=keep(k ^ order, st.node),
+            order=keep(order, st.order),
+            level=keep(jnp.where(done, -1, level), st.level),
+            steps=st.steps + running.astype(jnp.int32),
+            best_s=jnp.where(take, sig, st.best_s),
+            best_node=jnp.where(take, st.node, st.best_node),
+        )
+
+    def _result(self, st: _Walk, cv: _Curve):
+        """The chosen leaf's test again, now with its u and normal (the same arithmetic on
+        the same inputs as in the walk, so the same sigma)."""
+        hit = st.best_node >= 0
+        node = jnp.maximum(st.best_node, 0)
+        u0, width, c = self._piece(cv, node, cv.depth)
+        sig, u, n, _ = self._leaf(c, u0, width, cv, cv.zhi)
+        dtype = cv.q.dtype
+        return (
+            jnp.where(hit, sig, jnp.inf), jnp.where(hit, u, 0), jnp.where(hit, n, -jnp.asarray(_EZ, dtype)),
+            hit, st.best_node, st.steps,
         )
 
     def _fixed(self, p, radii, zlo, zhi):
@@ -238,79 +377,3 @@ class Linearized(AbstractMethod):
         sig, u, n, valid = jax.vmap(test)(cs[:-1], cs[1:], knots[:-1], rpad)
         best = jnp.argmin(jnp.where(valid, sig, jnp.inf))
         return sig[best], u[best], n[best], valid[best], best.astype(jnp.int32), nseg
-
-    def _adaptive(self, p, radii, zlo, zhi):
-        dtype = p.dtype
-        max_depth = self.max_depth
-        depth = _depth(p, radii, self.eps_scale, max_depth)
-        q = jnp.concatenate([p, radii[:, None]], axis=1)  # (4, 4): x, y, z, r
-        cap = max_depth + 2
-        max_steps = 2 ** (max_depth + 1)
-
-        stack_q = jnp.zeros((cap, 4, 4), dtype).at[0].set(q)
-        stack_u = jnp.zeros((cap,), dtype)
-        stack_d = jnp.zeros((cap,), jnp.int32)
-        inf = jnp.asarray(jnp.inf, dtype)
-        zero = jnp.zeros((), dtype)
-        best = (inf, zero, -jnp.asarray(_EZ, dtype), jnp.asarray(False), jnp.int32(-1))
-        init = (stack_q, stack_u, stack_d, jnp.int32(1), best, jnp.int32(0))
-
-        def cond(state):
-            sp, steps = state[3], state[5]
-            return (sp > 0) & (steps < max_steps)
-
-        def body(state):
-            stack_q, stack_u, stack_d, sp, best, steps = state
-            b_sig, b_u, b_n, b_hit, b_piece = best
-            top = sp - 1
-            c = stack_q[top]
-            u0 = stack_u[top]
-            dep = stack_d[top]
-            width = jnp.ldexp(jnp.ones((), dtype), -dep)
-            zcap = jnp.minimum(zhi, b_sig)
-            lo = jnp.min(c, axis=0)
-            hi = jnp.max(c, axis=0)
-            rpad = hi[3]
-            # written as "overlap" tests so that NaN rejects
-            overlap = (
-                (lo[0] <= rpad) & (hi[0] >= -rpad) & (lo[1] <= rpad) & (hi[1] >= -rpad)
-                & (hi[2] + rpad > zlo) & (lo[2] - rpad < zcap)
-            )
-            leaf = overlap & (dep >= depth)
-            split = overlap & (dep < depth)
-
-            sig, u, n, valid = _leaf_test(
-                c[0, :3], c[3, :3], u0, width, rpad, radii, zlo, zcap, self.surface,
-                self.cull_backfaces,
-            )
-            take = leaf & valid
-            piece = jnp.floor(u0 / width + 0.5).astype(jnp.int32)
-            best = (
-                jnp.where(take, sig, b_sig),
-                jnp.where(take, u, b_u),
-                jnp.where(take, n, b_n),
-                b_hit | take,
-                jnp.where(take, piece, b_piece),
-            )
-
-            left, right = bz.bern_split(c, 0.5)
-            half = 0.5 * width
-            left_first = jnp.min(left[:, 2]) <= jnp.min(right[:, 2])
-            near_q = jnp.where(left_first, left, right)
-            far_q = jnp.where(left_first, right, left)
-            near_u = jnp.where(left_first, u0, u0 + half)
-            far_u = jnp.where(left_first, u0 + half, u0)
-            # the far child replaces the popped piece, the near child goes on top
-            stack_q = stack_q.at[top].set(jnp.where(split, far_q, c))
-            stack_u = stack_u.at[top].set(jnp.where(split, far_u, u0))
-            stack_d = stack_d.at[top].set(jnp.where(split, dep + 1, dep))
-            nxt = jnp.minimum(sp, cap - 1)
-            stack_q = stack_q.at[nxt].set(jnp.where(split, near_q, stack_q[nxt]))
-            stack_u = stack_u.at[nxt].set(jnp.where(split, near_u, stack_u[nxt]))
-            stack_d = stack_d.at[nxt].set(jnp.where(split, dep + 1, stack_d[nxt]))
-            sp = jnp.where(split, sp + 1, sp - 1)
-            return stack_q, stack_u, stack_d, sp, best, steps + 1
-
-        state = lax.while_loop(cond, body, init)
-        b_sig, b_u, b_n, b_hit, b_piece = state[4]
-        return b_sig, b_u, b_n, b_hit, b_piece, state[5]
