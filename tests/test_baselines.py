@@ -355,11 +355,8 @@ def test_cpa_failure_case(dtype):
 
 
 def test_cpa_failure_case_exact():
-    """The exact swept-tube method hits where CPA misses (skipped until "exact" exists)."""
-    try:
-        h = _run(pj.Exact(), FAIL_O, FAIL_D, FAIL_P, FAIL_R)
-    except NotImplementedError:
-        pytest.skip("method 'exact' is not implemented yet")
+    """The exact swept-tube method hits where CPA misses, at the numpy reference's root."""
+    h = _run(pj.Exact(), FAIL_O, FAIL_D, FAIL_P, FAIL_R)
     s_ref, t_ref = swept_first_hit(FAIL_O, FAIL_D, FAIL_P, FAIL_R)
     assert h.hit[0]
     np.testing.assert_allclose([h.s[0], h.t[0]], [s_ref, t_ref], atol=1e-6)
