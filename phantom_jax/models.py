@@ -150,6 +150,24 @@ def _check_pos(name, v):
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
 
 
+def _start(n_segments, segments_per_strand, seed, **positive):
+    """Every generator's preamble: check the `positive` arguments; returns `(seg, H, s, rng)`,
+    the strand sizes (`_strand_counts`), H strands of s segments (full), the seeded rng."""
+    for name, v in positive.items():
+        _check_pos(name, v)
+    seg = _strand_counts(n_segments, segments_per_strand)
+    return seg, seg.size, int(segments_per_strand), np.random.default_rng(seed)
+
+
+def _scalp_strands(rng, H, s, head_radius, cap_degrees, length, length_jitter, gravity, r_min,
+                   noise, comb):
+    """Roots on the scalp cap and the strands `_grow`n from them (the draws in this order:
+    roots, lengths, root directions). Returns `(roots, strands)`."""
+    roots, normals = _cap_roots(rng, H, head_radius, cap_degrees)
+    lengths = length * (1.0 + length_jitter * rng.uniform(-1.0, 1.0, H))
+    return roots, _grow(roots, normals, lengths, s, gravity, r_min, rng, noise, comb)
+
+
 def straight_hair(
     n_segments: int = 10**4,
     seed: int = 0,
@@ -185,14 +203,10 @@ def straight_hair(
     `p` has `head_radius + radius <= |p| <= head_radius + radius + length * (1 + length_jitter)`
     (points are kept outside the head by one root radius).
     """
-    for n, v in (("length", length), ("radius", radius), ("head_radius", head_radius)):
-        _check_pos(n, v)
-    seg = _strand_counts(n_segments, segments_per_strand)
-    H, s = seg.size, int(segments_per_strand)
-    rng = np.random.default_rng(seed)
-    roots, normals = _cap_roots(rng, H, head_radius, cap_degrees)
-    lengths = length * (1.0 + length_jitter * rng.uniform(-1.0, 1.0, H))
-    strands = _grow(roots, normals, lengths, s, gravity, head_radius + radius, rng, noise, comb)
+    seg, H, s, rng = _start(n_segments, segments_per_strand, seed, length=length,
+                            radius=radius, head_radius=head_radius)
+    _, strands = _scalp_strands(rng, H, s, head_radius, cap_degrees, length, length_jitter,
+                                gravity, head_radius + radius, noise, comb)
     thick = _taper(H, s, radius, tip_ratio)
     return _pack(strands, thick, seg, f"phantom_jax straight_hair n={int(n_segments)} seed={seed}")
 
@@ -229,16 +243,11 @@ def curly_hair(
     `head_radius + radius <= |p| <= head_radius + radius + length * (1 + length_jitter) +
     curl_radius * (1 + curl_jitter)`.
     """
-    for n, v in (("length", length), ("radius", radius), ("head_radius", head_radius),
-                 ("curl_radius", curl_radius)):
-        _check_pos(n, v)
-    seg = _strand_counts(n_segments, segments_per_strand)
-    H, s = seg.size, int(segments_per_strand)
-    rng = np.random.default_rng(seed)
-    roots, normals = _cap_roots(rng, H, head_radius, cap_degrees)
-    lengths = length * (1.0 + length_jitter * rng.uniform(-1.0, 1.0, H))
+    seg, H, s, rng = _start(n_segments, segments_per_strand, seed, length=length,
+                            radius=radius, head_radius=head_radius, curl_radius=curl_radius)
     r_min = head_radius + radius
-    centre = _grow(roots, normals, lengths, s, gravity, r_min, rng, noise, comb)
+    roots, centre = _scalp_strands(rng, H, s, head_radius, cap_degrees, length, length_jitter,
+                                   gravity, r_min, noise, comb)
     _, nrm, bin_ = _frames(centre)
     turns = curls * (1.0 + curl_jitter * rng.uniform(-1.0, 1.0, H))
     turns *= np.where(rng.random(H) < 0.5, -1.0, 1.0)
@@ -278,11 +287,8 @@ def fur_ball(
     Strands with a large `noise` may dip below the ball's surface (the ball is not part of the
     model).
     """
-    for n, v in (("length", length), ("radius", radius), ("ball_radius", ball_radius)):
-        _check_pos(n, v)
-    seg = _strand_counts(n_segments, segments_per_strand)
-    H, s = seg.size, int(segments_per_strand)
-    rng = np.random.default_rng(seed)
+    seg, H, s, rng = _start(n_segments, segments_per_strand, seed, length=length,
+                            radius=radius, ball_radius=ball_radius)
     roots, normals = _sphere_roots(rng, H, ball_radius)
     d = _unit(normals + noise * rng.standard_normal((H, 3)))
     b = rng.standard_normal((H, 3))
@@ -335,10 +341,11 @@ def yarn(
     With 3 plies and the defaults a fibre turn around its ply spans 8 points and a ply turn
     32.
     """
-    for n, v in (("length", length), ("yarn_radius", yarn_radius), ("ply_pitch", ply_pitch),
-                 ("fiber_pitch", fiber_pitch), ("migration_period", migration_period),
-                 ("packing", packing)):
-        _check_pos(n, v)
+    seg, F, s, rng = _start(
+        n_segments, segments_per_strand, seed, length=length, yarn_radius=yarn_radius,
+        ply_pitch=ply_pitch, fiber_pitch=fiber_pitch, migration_period=migration_period,
+        packing=packing,
+    )
     plies = int(plies)
     if plies < 1:
         raise ValueError(f"plies must be >= 1, got {plies}")
@@ -347,9 +354,6 @@ def yarn(
         raise ValueError(
             f"migration_range must satisfy 0 <= r_min <= r_max <= 1, got {migration_range}"
         )
-    seg = _strand_counts(n_segments, segments_per_strand)
-    F, s = seg.size, int(segments_per_strand)
-    rng = np.random.default_rng(seed)
     if plies == 1:
         Rc, Rp = 0.0, yarn_radius
     else:
