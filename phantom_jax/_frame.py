@@ -166,12 +166,16 @@ def ray_frame(o, d, tmin, tmax, points, radii) -> RayFrame:
 def box_misses(frame: RayFrame):
     """True where the ray (the z axis within `(zmin, zmax)`) misses the ray-space box of the
     control points padded by `rmax`. Written so that NaN counts as a miss."""
-    q, rmax = frame.points, frame.rmax
-    lo = lanes.column_min(q) - rmax
-    hi = lanes.column_max(q) + rmax
+    return box_misses_scalars(frame.points, frame.rmax, frame.zmin, frame.zmax)
+
+
+def box_misses_scalars(q, rmax, zmin, zmax):
+    """`box_misses` on the fields themselves: `q` the 4 ray-frame control points as a `(4, 3)`
+    array or the nested tuples of `frame_scalars` (`q[i][j]`, point i, coordinate j)."""
+    lo = [functools.reduce(jnp.minimum, [q[i][j] for i in range(4)]) - rmax for j in range(3)]
+    hi = [functools.reduce(jnp.maximum, [q[i][j] for i in range(4)]) + rmax for j in range(3)]
     inside = (
-        (lo[0] <= 0) & (hi[0] >= 0) & (lo[1] <= 0) & (hi[1] >= 0)
-        & (hi[2] > frame.zmin) & (lo[2] < frame.zmax)
+        (lo[0] <= 0) & (hi[0] >= 0) & (lo[1] <= 0) & (hi[1] >= 0) & (hi[2] > zmin) & (lo[2] < zmax)
     )
     return ~inside
 

@@ -71,7 +71,7 @@ from . import _bezier as bz
 from . import _geometry as geo
 from . import _lanes as lanes
 from ._base import AbstractMethod, register
-from ._frame import flat_cap, frame_scalars
+from ._frame import box_misses_scalars as _box_misses, flat_cap, frame_scalars
 from ._schedule import run_lanes
 from ._types import RESULTS
 
@@ -192,13 +192,6 @@ def _enclosing_cylinder_misses(q, rmax):
     # ray line (z axis through 0) vs axis line: |(0 - p) . (ez x axis)| / |ez x axis|
     dl = p[0] * ay - p[1] * ax
     return ok_axis & (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
-
-
-def _box_misses(q, rmax, zmin, zmax):
-    """Ray-space bounding box of the control points, padded by the max radius."""
-    lo = [_fold(jnp.minimum, [q[i][j] for i in range(4)]) - rmax for j in range(3)]
-    hi = [_fold(jnp.maximum, [q[i][j] for i in range(4)]) + rmax for j in range(3)]
-    return (lo[0] > 0) | (hi[0] < 0) | (lo[1] > 0) | (hi[1] < 0) | (hi[2] <= zmin) | (lo[2] >= zmax)
 
 
 def _fold(op, xs):
