@@ -233,6 +233,45 @@ def _gib(x) -> str:
     return f"{x / 2**30:.2f} GiB" if x >= 2**30 else f"{x / 2**20:.1f} MiB"
 
 
+def _plan(n: int, fixed: int, work: int, out_each: int, *, chunk_size, memory_limit,
+          preferred: int, where_prefix: str, unit: str) -> Plan:
+    """The chunk for `n` items under the budget, given the model `fixed + work * c +
+    out_each * n` (see `plan_chunk`, `plan_trace`)."""
+    budget, source = memory_budget(memory_limit)
+    out = out_each * n
+    where = (
+        f"{where_prefix}: model {_gib(fixed)} fixed + {work} B per {unit} of a chunk + "
+        f"{out_each} B per {unit} of output ({_gib(out)}); budget {_gib(budget)} ({source})"
+    )
+    if chunk_size is not None:
+        chunk = min(int(chunk_size), n)
+        need = fixed + work * chunk + out
+        if need > budget:
+            raise MemoryError(
+                f"{where}: chunk_size={chunk_size} needs about {_gib(need)}; pass a smaller "
+                "chunk_size or leave it out to have the chunk chosen for you"
+            )
+        return Plan(n, chunk, int(need), budget, source)
+    room = budget - fixed - out
+    if room < work:
+        hint = (
+            f"split the batch on the host (fewer {unit}s per call) or raise memory_limit / "
+            f"${ENV_VAR}"
+            if fixed + work <= budget
+            else f"the fixed part alone is above the budget: raise memory_limit / ${ENV_VAR}"
+        )
+        raise MemoryError(
+            f"{where}: even one {unit} at a time needs about {_gib(fixed + work + out)}, "
+            f"{_gib(out)} of it the output itself; {hint}"
+        )
+    fit = preferred if math.isinf(room) else int(min(room // work, preferred))
+    if n <= fit:
+        chunk = n
+    else:
+        chunk = 1 << (fit.bit_length() - 1)  # a power of two: few distinct compiled shapes
+    return Plan(n, chunk, int(fixed + work * chunk + out), budget, source)
+
+
 def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
                preferred: int = PREFERRED_CHUNK, what: str = "pj.intersect") -> Plan:
     """The chunk for `n` pairs of `method` in `dtype` under the memory budget.
@@ -249,39 +288,75 @@ def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
     **Returns:** a `Plan`. **Raises:** `MemoryError` (with the numbers) when the output plus
     one chunk of one pair (or the explicit `chunk_size`) does not fit the budget.
     """
-    budget, source = memory_budget(memory_limit)
     fixed, work = model_constants(method, dtype)
-    out = hit_bytes_per_pair(dtype) * n
     name = method if isinstance(method, str) else method_key(method)
-    where = (
-        f"{what} of {n} pairs ({name}, {np.dtype(dtype).name}): model {_gib(fixed)} fixed + "
-        f"{work} B per pair of a chunk + {hit_bytes_per_pair(dtype)} B per pair of output "
-        f"({_gib(out)}); budget {_gib(budget)} ({source})"
-    )
-    if chunk_size is not None:
-        chunk = min(int(chunk_size), n)
-        need = fixed + work * chunk + out
-        if need > budget:
-            raise MemoryError(
-                f"{where}: chunk_size={chunk_size} needs about {_gib(need)}; pass a smaller "
-                "chunk_size or leave it out to have the chunk chosen for you"
-            )
-        return Plan(n, chunk, int(need), budget, source)
-    room = budget - fixed - out
-    if room < work:
-        hint = (
-            "split the batch on the host (fewer pairs per call) or raise memory_limit / "
-            f"${ENV_VAR}"
-            if fixed + work <= budget
-            else f"the fixed part alone is above the budget: raise memory_limit / ${ENV_VAR}"
-        )
-        raise MemoryError(
-            f"{where}: even one pair at a time needs about {_gib(fixed + work + out)}, "
-            f"{_gib(out)} of it the output itself; {hint}"
-        )
-    fit = preferred if math.isinf(room) else int(min(room // work, preferred))
-    if n <= fit:
-        chunk = n
-    else:
-        chunk = 1 << (fit.bit_length() - 1)  # a power of two: few distinct compiled shapes
-    return Plan(n, chunk, int(fixed + work * chunk + out), budget, source)
+    return _plan(n, fixed, work, hit_bytes_per_pair(dtype), chunk_size=chunk_size,
+                 memory_limit=memory_limit, preferred=preferred, unit="pair",
+                 where_prefix=f"{what} of {n} pairs ({name}, {np.dtype(dtype).name})")
+
+
+# --- pj.trace ----------------------------------------------------------------------------------
+#
+# A trace of n rays, c rays at a time per device on `ndev` devices, adds
+#
+#     bytes(n, c) = F_t + W_t * c * ndev + H_t * n
+#
+# - F_t: fixed, mostly compiling the one traversal program with the method's kernel inside
+#   (measured up to 2x the method's own compile in `_MODEL`: exact 690 MiB against 341 MiB);
+#   it includes the kernel's working set on slices of `kernel_batch` = 4096 candidate pairs
+#   (a larger `kernel_batch` adds the method's `W` per extra pair);
+# - W_t: the traversal's working set per ray of a chunk (stack, candidate buffer, the
+#   compacted candidate list of `buffer * leaf_size` pairs per ray, the lanes' state and
+#   payload; measured at the defaults `buffer=32`, `leaf_size=4`);
+# - H_t: the output Hit per ray plus `curve` (int32), plus 8 B of `return_stats` counts.
+#
+# (method, dtype) -> (F_t, W_t), measured by `experiments/bench_memory.py --trace` (fresh
+# subprocesses, a 10^4-segment curly-hair scene, secondary rays; W_t = max(XLA's growth per
+# ray of chunk, the measured RSS growth less H_t), F_t = 1.1 x the largest excess over
+# W_t c + H_t n); a method not listed gets the largest of the table.
+_TRACE_MODEL: dict[tuple[str, str], tuple[int, int]] = {
+    ("cylinders", "float32"): (217 << 20, 2560),
+    ("cylinders", "float64"): (233 << 20, 4864),
+    ("exact", "float32"): (788 << 20, 8448),
+    ("exact", "float64"): (799 << 20, 3584),
+    ("phantom", "float32"): (298 << 20, 10496),
+    ("phantom", "float64"): (397 << 20, 12800),
+}
+
+PREFERRED_TRACE_CHUNK = 4096
+"""Rays per device traced at once when memory allows (the chunk the traversal settings were
+measured with, docs/scenes.md)."""
+
+
+def trace_out_bytes_per_ray(dtype, stats: bool = False) -> int:
+    """Bytes of one ray's answer: its `Hit`, the `curve` index, and the two int32 counts of
+    `return_stats=True`."""
+    return hit_bytes_per_pair(dtype) + 4 + (8 if stats else 0)
+
+
+def trace_constants(method, dtype, kernel_batch: int = 4096, ndev: int = 1) -> tuple[int, int]:
+    """`(fixed, per ray of a chunk)` bytes of the trace model for `ndev` devices."""
+    name = method if isinstance(method, str) else method_key(method)
+    try:
+        ft, wt = _TRACE_MODEL[(name, np.dtype(dtype).name)]
+    except KeyError:
+        ft = max(f for f, _ in _TRACE_MODEL.values())
+        wt = max(w for _, w in _TRACE_MODEL.values())
+    wm = model_constants(method, dtype)[1]
+    return int(ft + wm * max((kernel_batch or 4096) - 4096, 0)), int(wt * ndev)
+
+
+def plan_trace(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
+               kernel_batch=None, ndev: int = 1, stats: bool = False,
+               preferred: int = PREFERRED_TRACE_CHUNK) -> Plan:
+    """The ray chunk (per device) of `pj.trace` on `n` rays under the memory budget: as
+    `plan_chunk`, with the trace model above. `MemoryError` (with the numbers) when the output
+    plus one ray per device cannot fit (or the explicit `chunk_size` does not)."""
+    fixed, work = trace_constants(method, dtype, kernel_batch or 4096, ndev)
+    name = method if isinstance(method, str) else method_key(method)
+    per_dev = -(-n // ndev)  # the output counted for per_dev * ndev >= n rays (padding)
+    plan = _plan(per_dev, fixed, work, trace_out_bytes_per_ray(dtype, stats) * ndev,
+                 chunk_size=chunk_size, memory_limit=memory_limit, preferred=preferred,
+                 unit="ray", where_prefix=f"pj.trace of {n} rays ({name}, "
+                 f"{np.dtype(dtype).name}, {ndev} device{'s' if ndev > 1 else ''})")
+    return plan._replace(n=n)

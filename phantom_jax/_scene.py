@@ -49,9 +49,11 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from . import _geometry as geo
-from ._api import _guarded_batch
+from . import _memory
+from ._api import _guarded_batch, _reshape_out
 from ._base import resolve_method
 from ._bvh import Bvh, closest_hits
+from ._progress import reporter
 from ._types import Curves, Hit, Rays
 
 
@@ -177,7 +179,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
     return out, (r.pair_tests, r.node_visits)
 
 
-DEFAULT_CHUNK = 4096
+DEFAULT_CHUNK = _memory.PREFERRED_TRACE_CHUNK  # rays per device, when memory allows
 
 
 @eqx.filter_jit
@@ -214,11 +216,52 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
     return jax.tree_util.tree_map(lambda x: x[:n], out)
 
 
+# The eager host loop over chunks of `per = chunk * ndev` rays: a chunk's rays are sliced from
+# the caller's flat rays at a traced start (one compile for every chunk), traced by
+# `_trace_all` (compiled once for the chunk shape), and written in place into the output
+# (donated); the last chunk is moved back to end at `n` (it rewrites the pairs it overlaps with
+# the same answers), so nothing is padded.
+_slice_rays = jax.jit(
+    lambda args, start, size: tuple(jax.lax.dynamic_slice_in_dim(a, start, size) for a in args),
+    static_argnames="size",
+)
+_write_rows = jax.jit(
+    lambda out, part, start: jax.tree_util.tree_map(
+        lambda o, x: jax.lax.dynamic_update_slice_in_dim(o, x, start, axis=0), out, part),
+    donate_argnums=0,
+)
+
+
+def _alloc_rows(shapes, n):
+    return jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), shapes)
+
+
+def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
+    per = chunk * ndev
+    run = lambda a: _trace_all(m, scene, *a, chunk, *settings, ndev)
+    keep = (lambda r: r) if stats else (lambda r: (r[0], None))
+    if per >= n:  # one batch (padded to a multiple of ndev inside _trace_all)
+        with reporter(progress, n, "pj.trace") as report:
+            out = keep(run(args))
+            if report.active:
+                jax.block_until_ready(out)
+                report(n)
+        return out
+    shapes = jax.eval_shape(lambda a: keep(run(a)), _slice_rays(args, np.int32(0), size=per))
+    out = _alloc_rows(shapes, n)
+    with reporter(progress, n, "pj.trace") as report:
+        for j in range(-(-n // per)):
+            start = np.int32(min(j * per, n - per))
+            out = _write_rows(out, keep(run(_slice_rays(args, start, size=per))), start)
+            jax.block_until_ready(out[0].s)  # one chunk in flight: bounded memory, honest progress
+            report(min((j + 1) * per, n))
+    return out
+
+
 def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None = None,
-          buffer: int = 32, kernel_batch: int | None = None, shrink_tmax: bool = False,
-          devices: int | None = None, return_stats: bool = False, push: str = "scatter",
-          lanes: int | None = None,
-          **options):
+          memory_limit=None, progress=None, buffer: int = 32, kernel_batch: int | None = None,
+          shrink_tmax: bool = False, devices: int | None = None, return_stats: bool = False,
+          push: str = "scatter", lanes: int | None = None, **options):
     """The closest hit of each ray over all curves of `scene`.
 
     **Arguments:**
@@ -226,7 +269,15 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     - `scene`: a `pj.Scene`.
     - `rays`: `pj.Rays` of any batch shape, the scene's dtype.
     - `method`, `**options`: as for `pj.intersect` (a name plus fields, or a method object).
-    - `chunk_size`: rays traced at once per device (default 4096); memory is bounded by it.
+    - `chunk_size`: rays traced at once per device. Default: chosen from the memory budget
+      (`_memory.plan_trace`: the largest power of two that fits, at most 4096; all rays when
+      fewer). An explicit value is used as given but checked against the budget.
+    - `memory_limit`: optional bytes (a number or a string such as `"4GiB"`) the call may add;
+      default `$PHANTOM_JAX_MEMORY_LIMIT`, else 70% of the available memory. `MemoryError`
+      (with the numbers, before anything runs) only when the output plus one ray per device
+      cannot fit. See docs/memory.md.
+    - `progress`: `None`/`False` (default), `True` (a bar on stderr) or a callable
+      `progress(done, total)` called after each chunk of an eager call (not under `jax.jit`).
     - `buffer`, `kernel_batch`, `shrink_tmax`: traversal settings of
       `phantom_jax._bvh.closest_hits` (`shrink_tmax=True` is faster but may differ from
       the brute-force answer for approximate methods; see there).
@@ -239,7 +290,9 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
       on 2 CPU cores) or "select".
 
     **Returns:** a `pj.Hit` of `rays.shape` with `curve` set (see the module docstring).
-    Works under `jax.jit`.
+    Works under `jax.jit` (there the chunks run in a `lax.map` inside the caller's program).
+    Called eagerly, the chunks run in a host loop, one compiled call per chunk, written in
+    place into the output, so the call adds the output plus one chunk's working set.
     """
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a pj.Scene, got {type(scene).__name__}")
@@ -250,26 +303,44 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
             f"rays have dtype {rays.dtype} but the scene has dtype {scene.dtype}; convert one "
             "explicitly (phantom_jax does not upcast silently)"
         )
+    if chunk_size is not None and (
+        isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
+        or chunk_size < 1
+    ):
+        raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     m = resolve_method(method, options)
     shape = rays.shape
     n = math.prod(shape)
     ndev = devices or len(jax.devices())
     if ndev < 1 or ndev > len(jax.devices()):
         raise ValueError(f"devices must be in 1..{len(jax.devices())}, got {devices}")
-    chunk = chunk_size or DEFAULT_CHUNK
-    chunk = max(1, min(chunk, -(-max(n, 1) // ndev)))
-    flat = lambda x, tail: x.reshape((n,) + tail)
     if n == 0:
+        ndev = 1
         o = jnp.zeros((1, 3), rays.dtype)
         args = (o, o + 1, jnp.zeros(1, rays.dtype), jnp.zeros(1, rays.dtype))
+        chunk = 1
     else:
+        flat = lambda x, tail: x.reshape((n,) + tail)
         args = (flat(rays.origins, (3,)), flat(rays.directions, (3,)), flat(rays.tmin, ()),
                 flat(rays.tmax, ()))
-    out, (tests, visits) = _trace_all(
-        m, scene, *args, chunk, buffer, kernel_batch, shrink_tmax, push, lanes, 1 if n == 0 else ndev
-    )
-    back = lambda x: x[:n].reshape(shape + x.shape[1:])
-    out = jax.tree_util.tree_map(back, out)
+        chunk = _memory.plan_trace(
+            m, rays.dtype, n, chunk_size=chunk_size, memory_limit=memory_limit,
+            kernel_batch=kernel_batch, ndev=ndev, stats=return_stats,
+        ).chunk
+    settings = (buffer, kernel_batch, shrink_tmax, push, lanes)
+    if n == 0 or _is_traced(scene, rays):
+        out, stats = _trace_all(m, scene, *args, chunk, *settings, ndev)
+        back = lambda x: x[:n].reshape(shape + x.shape[1:])
+        out, stats = jax.tree_util.tree_map(back, (out, stats))
+    else:
+        out, stats = _trace_eager(m, scene, args, n, chunk, ndev, settings, return_stats, progress)
+        if len(shape) != 1:  # donated: reshaped in place, not held twice
+            out, stats = _reshape_out((out, stats), shape)
     if return_stats:
-        return out, {"pair_tests": back(tests), "node_visits": back(visits)}
+        tests, visits = stats
+        return out, {"pair_tests": tests, "node_visits": visits}
     return out
+
+
+def _is_traced(*trees) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))

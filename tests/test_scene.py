@@ -220,3 +220,25 @@ def test_sharded_equals_one_device():
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.startswith("OK")
+
+
+def test_trace_chunks_from_memory_limit(monkeypatch):
+    """A memory_limit that fits a quarter of the rays per chunk: the trace runs in chunks (a
+    host loop, progress after each) and equals the one-batch trace; a limit below one ray
+    per chunk raises MemoryError with the numbers, before anything runs."""
+    from phantom_jax import _memory
+
+    monkeypatch.delenv(_memory.ENV_VAR, raising=False)
+    curves, scene, rays = _case(np.float64)
+    whole = pj.trace(scene, rays, "cylinders")  # the shape of test_trace_under_jit_and_batch_shape
+    fixed, per_ray = _memory.trace_constants("cylinders", np.float64)
+    out = _memory.trace_out_bytes_per_ray(np.float64) * N
+    limit = fixed + out + 1.5 * per_ray * (N // 4)  # room for 96 rays: chunks of 64
+    assert _memory.plan_trace("cylinders", np.float64, N, memory_limit=limit).chunk == N // 4
+    seen = []
+    h = pj.trace(scene, rays, "cylinders", memory_limit=limit, progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(64 * (k + 1), N) for k in range(4)]
+    for f in ("hit", "curve", "result", "s", "t", "point", "normal", "iterations", "endpoint", "piece"):
+        np.testing.assert_array_equal(getattr(h, f), getattr(whole, f), err_msg=f)
+    with pytest.raises(MemoryError, match=r"pj\.trace of 256 rays .*MiB.*budget .*memory_limit=.*one ray"):
+        pj.trace(scene, rays, "cylinders", memory_limit=fixed + out)
