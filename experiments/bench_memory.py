@@ -27,6 +27,7 @@ Usage:
     python experiments/bench_memory.py --quick          # phantom float32, 3 runs (~1 min)
     python experiments/bench_memory.py                  # 5 methods x 2 dtypes (~10 min idle)
     python experiments/bench_memory.py --write          # ... and write the table
+    python experiments/bench_memory.py --trace --write  # pj.trace's model (_TRACE_MODEL)
 """
 
 from __future__ import annotations
@@ -36,15 +37,15 @@ import json
 import math
 import os
 import re
-import subprocess
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _rss  # noqa: E402
+from _rss import ROOT  # noqa: E402
 
 CHILD = r"""
-import json, sys, time
+import sys
 import numpy as np
 method, dtype, n, chunk, m_curves = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 import jax
@@ -52,15 +53,9 @@ if dtype == "float64":
     jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import phantom_jax as pj
-from phantom_jax import _api, _memory
+from phantom_jax import _api
 from phantom_jax._base import resolve_method
-
-def status(key):
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) * 1024
-    return -1
+from _rss import emit, measure, status
 
 dt = np.dtype(dtype)
 n_rays = n // m_curves
@@ -68,17 +63,8 @@ rays, _ = pj.families.make_family("general", n_rays, seed=0, dtype=dt)
 _, curves = pj.families.make_family("general", m_curves, seed=1, dtype=dt)
 jax.block_until_ready((rays, curves, jnp.zeros(8, dt) + 1))   # backend up, inputs on device
 hwm0 = status("VmHWM")
-try:  # reset the peak to the current resident set (Linux >= 4.0), so VmHWM is the call's
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
-except OSError:
-    pass
-base = status("VmRSS")
-t0 = time.perf_counter()
-h = pj.intersect_pairwise(rays, curves, method, chunk_size=chunk, memory_limit="inf")
-jax.block_until_ready(h)
-wall = time.perf_counter() - t0
-peak = status("VmHWM")
+h, meas = measure(lambda: pj.intersect_pairwise(rays, curves, method, chunk_size=chunk,
+                                                memory_limit="inf"))
 m = resolve_method(method, {})
 src = _api._Sources.build(pj.Rays(rays.origins[:, None], rays.directions[:, None],
                                   rays.tmin[:, None], rays.tmax[:, None]), curves,
@@ -86,27 +72,57 @@ src = _api._Sources.build(pj.Rays(rays.origins[:, None], rays.directions[:, None
 args = _api._gather(src, np.int32(0), chunk=min(chunk, n))
 compiled = _api._kernel.lower(m, *args).compile()  # cached: the call compiled it
 ma = getattr(compiled, "compiled", compiled).memory_analysis()
-print(json.dumps(dict(
-    method=method, dtype=dtype, n=n, chunk=min(chunk, n), base=base, peak=peak, hwm0=hwm0,
-    measured=peak - base, wall_s=wall, hits=int(np.asarray(h.hit).sum()),
-    xla_arg=ma.argument_size_in_bytes, xla_out=ma.output_size_in_bytes,
-    xla_temp=ma.temp_size_in_bytes, device=str(jax.devices()[0]))))
+emit(dict(meas, method=method, dtype=dtype, n=n, chunk=min(chunk, n), hwm0=hwm0,
+          hits=int(np.asarray(h.hit).sum()), xla_arg=ma.argument_size_in_bytes,
+          xla_out=ma.output_size_in_bytes, xla_temp=ma.temp_size_in_bytes,
+          device=str(jax.devices()[0])))
+"""
+
+# pj.trace on a small curly-hair scene: n rays (secondary: random origins in the scene's
+# box, random directions), `chunk` rays at a time; XLA's memory analysis of the one-chunk
+# traversal program (_scene._trace_all) beside the measured peak.
+TRACE_CHILD = r"""
+import sys
+import numpy as np
+method, dtype, n, chunk, m_seg = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+import jax
+if dtype == "float64":
+    jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+import phantom_jax as pj
+from phantom_jax import _scene
+from phantom_jax._base import resolve_method
+from _rss import emit, measure, status
+
+dt = np.dtype(dtype)
+curves = pj.models.curly_hair(n_segments=m_seg, seed=0).to_curves(dtype=dt)
+scene = pj.Scene(curves)
+pts = np.asarray(curves.points, np.float64).reshape(-1, 3)
+rng = np.random.default_rng(1)
+o = rng.uniform(pts.min(0), pts.max(0), (n, 3))
+d = rng.normal(size=(n, 3))
+rays = pj.Rays(jnp.asarray(o, dt), jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), dt))
+jax.block_until_ready((rays, scene, jnp.zeros(8, dt) + 1))
+hwm0 = status("VmHWM")
+h, meas = measure(lambda: pj.trace(scene, rays, method, chunk_size=chunk, memory_limit="inf"))
+m = resolve_method(method, {})
+c = min(chunk, n)
+args = tuple(x[:c] for x in (rays.origins, rays.directions, rays.tmin, rays.tmax))
+settings = (32, None, False, "scatter", None)
+compiled = _scene._trace_all.lower(m, scene, *args, c, *settings, 1).compile()  # cached
+ma = getattr(compiled, "compiled", compiled).memory_analysis()
+emit(dict(meas, method=method, dtype=dtype, n=n, chunk=c, hwm0=hwm0, segments=len(scene),
+          hits=int(np.asarray(h.hit).sum()), xla_arg=ma.argument_size_in_bytes,
+          xla_out=ma.output_size_in_bytes, xla_temp=ma.temp_size_in_bytes,
+          device=str(jax.devices()[0])))
 """
 
 
-def run_child(method, dtype, n, chunk, m_curves, timeout):
-    env = dict(os.environ)
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    env.setdefault("PYTHONPATH", ROOT)
-    cmd = [sys.executable, "-c", CHILD, method, dtype, str(n), str(chunk), str(m_curves)]
-    try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    except subprocess.TimeoutExpired:
-        return dict(method=method, dtype=dtype, n=n, chunk=chunk, error="timeout")
-    if r.returncode != 0:
-        tail = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode
-        return dict(method=method, dtype=dtype, n=n, chunk=chunk, error=str(tail))
-    return json.loads(r.stdout.strip().splitlines()[-1])
+def run_child(method, dtype, n, chunk, m_curves, timeout, code=None):
+    r = _rss.run_child(code or CHILD, [method, dtype, n, chunk, m_curves], timeout)
+    if "error" in r:
+        r.update(method=method, dtype=dtype, n=n, chunk=chunk)
+    return r
 
 
 def configs(methods, dtypes, chunks, multi):
@@ -224,6 +240,88 @@ def main(quick=False, methods=None, dtypes=None, chunks=None, m_curves=256, time
     return dict(rows=rows, table={f"{m}/{d}": v for (m, d), v in table.items()})
 
 
+def fit_trace(rows, memory):
+    """Per (method, dtype): `W_t` = the larger of XLA's and the measured growth per ray of
+    chunk between the smallest and largest one-chunk runs (less the output per ray), `F_t` =
+    1.1 x the largest excess of a run over `W_t c + H_t n`; both rounded up."""
+    table = {}
+    xla = lambda r: r["xla_arg"] + r["xla_out"] + r["xla_temp"]
+    for key in sorted({(r["method"], r["dtype"]) for r in rows}):
+        rs = [r for r in rows if (r["method"], r["dtype"]) == key]
+        h = memory.trace_out_bytes_per_ray(key[1])
+        one = sorted((r for r in rs if r["n"] == r["chunk"]), key=lambda r: r["chunk"])
+        w = 0.0
+        if len(one) >= 2 and one[-1]["chunk"] > one[0]["chunk"]:
+            dc = one[-1]["chunk"] - one[0]["chunk"]
+            w = max((xla(one[-1]) - xla(one[0])) / dc,
+                    (one[-1]["measured"] - one[0]["measured"]) / dc - h)
+        w = int(math.ceil(w / 256) * 256)
+        # + 10%: runs repeat to within ~8%
+        excess = max(r["measured"] - w * r["chunk"] - h * r["n"] for r in rs)
+        table[key] = (int(math.ceil(1.1 * max(excess, 0) / 2**20 + 1)) << 20, w)
+    return table
+
+
+def format_trace_table(table) -> str:
+    lines = ["_TRACE_MODEL: dict[tuple[str, str], tuple[int, int]] = {"]
+    lines += [f'    ("{m}", "{d}"): ({f >> 20} << 20, {w}),' for (m, d), (f, w) in sorted(table.items())]
+    return "\n".join(lines + ["}"])
+
+
+def main_trace(methods=None, dtypes=None, chunks=None, segments=10**4, multi=4, timeout=900,
+               write=False, refit=None) -> dict:
+    """The trace model: one-chunk runs at each chunk, one run of `multi` chunks."""
+    sys.path.insert(0, ROOT)
+    from phantom_jax import _memory
+
+    methods = methods or ["phantom", "exact"]
+    dtypes = dtypes or ["float32"]
+    chunks = chunks or [1024, 4096]
+    print(f"# bench_memory --trace: {methods} x {dtypes}, chunks {chunks} (+{multi} x "
+          f"{chunks[0]}), curly_hair {segments} segments; load {os.getloadavg()[0]:.1f}",
+          flush=True)
+    rows = []
+    for path in refit or []:  # the rows of an earlier run (--json), fitted again
+        with open(path) as f:
+            rows += json.load(f)["rows"]
+    for method, dtype, n, chunk in ([] if refit else configs(methods, dtypes, chunks, multi)):
+        r = run_child(method, dtype, n, chunk, segments, timeout, code=TRACE_CHILD)
+        if "error" in r:
+            print(f"  {method} {dtype} n={n} chunk={chunk}: ERROR {r['error']}", flush=True)
+            continue
+        rows.append(r)
+        xla = (r["xla_arg"] + r["xla_out"] + r["xla_temp"]) / 2**20
+        print(f"  {method:>10} {dtype:>7} n={n:>7} chunk={chunk:>5}: +{r['measured'] / 2**20:7.1f}"
+              f" MiB, XLA {xla:.1f} MiB, {r['wall_s']:.1f} s", flush=True)
+    if not rows:
+        return {}
+    table = fit_trace(rows, _memory)
+    print(f"\ndevice {rows[0]['device']}; fitted trace constants (F_t, W_t per ray):")
+    print(format_trace_table(table))
+    print(f"\n{'method':>10} {'dtype':>7} {'n':>7} {'chunk':>5} {'measured MiB':>12} "
+          f"{'refit MiB':>9} {'ratio':>5} {'table MiB':>9} {'ratio':>5}")
+    for r in rows:
+        ft, wt = table[(r["method"], r["dtype"])]
+        f0, w0 = _memory.trace_constants(r["method"], r["dtype"])
+        h = _memory.trace_out_bytes_per_ray(r["dtype"]) * r["n"]
+        model = ft + wt * r["chunk"] + h
+        cur = f0 + w0 * r["chunk"] + h
+        r.update(refit=model, table=cur)
+        print(f"{r['method']:>10} {r['dtype']:>7} {r['n']:>7} {r['chunk']:>5} "
+              f"{r['measured'] / 2**20:12.1f} {model / 2**20:9.1f} {model / r['measured']:5.2f} "
+              f"{cur / 2**20:9.1f} {cur / r['measured']:5.2f}")
+    if write:
+        path = os.path.join(ROOT, "phantom_jax", "_memory.py")
+        src = open(path).read()
+        new, k = re.subn(r"_TRACE_MODEL: dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}",
+                         format_trace_table(table), src, count=1, flags=re.S)
+        if k != 1:
+            raise SystemExit("could not find the _TRACE_MODEL table in _memory.py")
+        open(path, "w").write(new)
+        print(f"wrote the trace table into {path}")
+    return dict(rows=rows, trace_table={f"{m}/{d}": v for (m, d), v in table.items()})
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -238,8 +336,16 @@ if __name__ == "__main__":
     ap.add_argument("--json", help="also save the rows and the table to this file")
     ap.add_argument("--refit", nargs="*",
                     help="fit the rows saved by earlier --json runs (no new runs)")
+    ap.add_argument("--trace", action="store_true",
+                    help="measure pj.trace instead (default phantom, exact; chunks 1024 4096)")
+    ap.add_argument("--segments", type=int, default=10**4, help="--trace: scene size")
     a = ap.parse_args()
-    out = main(a.quick, a.methods, a.dtypes, a.chunks, a.curves, a.timeout, a.write, a.multi, a.refit)
+    if a.trace:
+        out = main_trace(a.methods, a.dtypes, a.chunks, a.segments, a.multi or 4, a.timeout,
+                         a.write, a.refit)
+    else:
+            out = main(a.quick, a.methods, a.dtypes, a.chunks, a.curves, a.timeout, a.write, a.multi,
+                   a.refit)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)
