@@ -60,38 +60,37 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from . import _lanes as lanes
 from ._frame import ray_frame
-from ._roots import bern_restrict, dfs_successor
+from ._roots import dfs_successor
 from ._schedule import run_lanes
 
 _EZ = (0.0, 0.0, 1.0)
 
 
 def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bool):
-    """Segment test of one leaf in the ray frame.
+    """Segment test of one leaf in the ray frame, written out on scalars (one lane).
 
-    **Arguments:** `p0`, `p3` `(3,)` segment ends; `u0`, `width` its curve-parameter range;
-    `rpad` a bound on r over the leaf; `radii` `(4,)` the curve's radius coefficients; the ray
-    depth interval `(zlo, zhi)`.
+    **Arguments:** `p0`, `p3` the segment ends (anything indexable by 0, 1, 2: `(3,)` arrays
+    or tuples of scalars); `u0`, `width` its curve-parameter range; `rpad` a bound on r over
+    the leaf; `radii` the curve's 4 radius coefficients; the ray depth interval `(zlo, zhi)`.
 
     **Returns:** `(sigma, u, normal, valid)`: ray depth of the hit, curve parameter, unit
-    normal (ray frame), and whether the leaf is hit inside the interval. The DFS step uses
-    only `sigma` and `valid` (XLA drops the rest); the normal is computed once, for the
+    normal (ray frame, `(3,)`), and whether the leaf is hit inside the interval. The DFS step
+    uses only `sigma` and `valid` (XLA drops the rest); the normal is computed once, for the
     chosen leaf.
     """
-    dtype = p0.dtype
-    ez = jnp.asarray(_EZ, dtype)
-    v = p3 - p0
+    dtype = jnp.result_type(p0[0])
+    v = [p3[i] - p0[i] for i in range(3)]
     vv = v[0] * v[0] + v[1] * v[1]
     ok_v = vv > 0
     w = -(p0[0] * v[0] + p0[1] * v[1]) / jnp.where(ok_v, vv, 1)
     w = jnp.where(ok_v, w, 0)
     wc = jnp.clip(w, 0, 1)
-    pt = p0 + wc * v
+    pt = [p0[i] + wc * v[i] for i in range(3)]
     dist2 = pt[0] * pt[0] + pt[1] * pt[1]
     u = u0 + wc * width
     r = bz.cubic_eval(radii, u)
     inside = dist2 <= r * r
-    v2 = lanes.norm2(v)
+    v2 = vv + v[2] * v[2]
     if surface:
         half = jnp.sqrt(jnp.maximum(r * r - dist2, 0))
         vlen = jnp.sqrt(v2)
@@ -109,13 +108,49 @@ def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bo
     else:
         sig = pt[2]
     valid = inside & (sig > zlo) & (sig < zhi)
-    x = sig * ez
-    n = x - pt
-    n = n - v * (lanes.dot(n, v) / jnp.where(v2 > 0, v2, 1))
-    n2 = lanes.norm2(n)
-    ok_n = n2 > (jnp.finfo(dtype).eps ** 2) * jnp.maximum(lanes.norm2(pt), sig * sig)
-    n = jnp.where(ok_n, n / jnp.sqrt(jnp.where(ok_n, n2, 1)), -ez)
+    n = [-pt[0], -pt[1], sig - pt[2]]  # the hit point (0, 0, sig) minus pt
+    along = (n[0] * v[0] + n[1] * v[1] + n[2] * v[2]) / jnp.where(v2 > 0, v2, 1)
+    n = [n[i] - v[i] * along for i in range(3)]
+    n2 = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
+    pt2 = dist2 + pt[2] * pt[2]
+    ok_n = n2 > (jnp.finfo(dtype).eps ** 2) * jnp.maximum(pt2, sig * sig)
+    norm = jnp.sqrt(jnp.where(ok_n, n2, 1))
+    n = jnp.stack([jnp.where(ok_n, n[0] / norm, 0), jnp.where(ok_n, n[1] / norm, 0),
+                   jnp.where(ok_n, n[2] / norm, -1)])
     return sig, u, n, valid
+
+
+def _min4(c):
+    return jnp.minimum(jnp.minimum(jnp.minimum(c[0], c[1]), c[2]), c[3])
+
+
+def _max4(c):
+    return jnp.maximum(jnp.maximum(jnp.maximum(c[0], c[1]), c[2]), c[3])
+
+
+def _restrict(c, lo, width):
+    """The 4 Bernstein coefficients of a cubic `c` (4 scalars) restricted to `[lo, lo +
+    width]`, written out on scalars: the arithmetic of `_roots.bern_restrict` (the right piece
+    of a de Casteljau split at `lo`, then the left piece of that at `width / (1 - lo)`)."""
+    u = 1 - lo
+    a = [u * c[i] + lo * c[i + 1] for i in range(3)]
+    b = [u * a[i] + lo * a[i + 1] for i in range(2)]
+    e = u * b[0] + lo * b[1]
+    right = (e, b[1], a[2], c[3])
+    tau = width / jnp.where(lo < 1, 1 - lo, 1)
+    u = 1 - tau
+    a = [u * right[i] + tau * right[i + 1] for i in range(3)]
+    b = [u * a[i] + tau * a[i + 1] for i in range(2)]
+    return (right[0], a[0], b[0], u * b[0] + tau * b[1])
+
+
+def _halves_min(c):
+    """The least coefficient of each half of a de Casteljau split of `c` (4 scalars) at 1/2."""
+    a = [0.5 * c[i] + 0.5 * c[i + 1] for i in range(3)]
+    b = [0.5 * a[i] + 0.5 * a[i + 1] for i in range(2)]
+    m = 0.5 * b[0] + 0.5 * b[1]
+    return (jnp.minimum(jnp.minimum(c[0], a[0]), jnp.minimum(b[0], m)),
+            jnp.minimum(jnp.minimum(m, b[1]), jnp.minimum(a[2], c[3])))
 
 
 def _depth(p, radii, eps_scale, max_depth: int):
@@ -130,12 +165,15 @@ def _depth(p, radii, eps_scale, max_depth: int):
 
 
 class _Curve(eqx.Module):
-    """One pair's DFS inputs (per lane; batch axis last under vmap): the ray-frame cubic as
-    4-vectors (x, y, z, r), the radius coefficients, the ray depth interval and the pair's
-    subdivision depth."""
+    """One pair's DFS inputs, one lane, every quantity a scalar (so that a batch is a
+    structure of `(B,)` arrays): the ray-frame control points and radius coefficients
+    coordinate by coordinate (`x[i]`, `y[i]`, `z[i]`, `r[i]`, i = 0..3), the ray depth interval
+    and the pair's subdivision depth."""
 
-    q: jax.Array  # (4, 4)
-    radii: jax.Array  # (4,)
+    x: tuple
+    y: tuple
+    z: tuple
+    r: tuple
     zlo: jax.Array
     zhi: jax.Array
     depth: jax.Array  # int32 leaf depth (`_depth`)
@@ -287,40 +325,41 @@ class Linearized(AbstractMethod):
 
     def _curve(self, fr) -> _Curve:
         p, radii = fr.points, fr.radii
+        coords = [tuple(p[i, j] for i in range(4)) for j in range(3)]
         return _Curve(
-            q=jnp.concatenate([p, radii[:, None]], axis=1),  # (4, 4): x, y, z, r
-            radii=radii, zlo=fr.zmin, zhi=fr.zmax,
+            *coords, r=tuple(radii[i] for i in range(4)), zlo=fr.zmin, zhi=fr.zmax,
             depth=_depth(p, radii, self.eps_scale, self.max_depth),
         )
 
     def _start(self, cv: _Curve) -> _Walk:
         z = jnp.zeros((), jnp.int32)
         return _Walk(node=z, order=z, level=z, steps=z,
-                     best_s=jnp.asarray(jnp.inf, cv.q.dtype), best_node=z - 1)
+                     best_s=jnp.asarray(jnp.inf, cv.zlo.dtype), best_node=z - 1)
 
     def _running(self, st: _Walk):
         # the whole tree has 2**(max_depth + 1) - 1 nodes: the cap is never reached
         return (st.level >= 0) & (st.steps < 2 ** (self.max_depth + 1))
 
     def _piece(self, cv: _Curve, node, level):
-        """The piece of node `node` at depth `level`: its parameter range and its (4, 4)
-        control points, restricted from the whole curve's (`_roots.bern_restrict`)."""
-        width = jnp.ldexp(jnp.ones((), cv.q.dtype), -level)
-        u0 = node.astype(cv.q.dtype) * width
-        return u0, width, bern_restrict(cv.q, u0, width)
+        """The piece of node `node` at depth `level`: its parameter range and its control
+        points (x, y, z, r; 4 scalars each), restricted from the whole curve's (`_restrict`)."""
+        width = jnp.ldexp(jnp.ones((), cv.zlo.dtype), -level)
+        u0 = node.astype(cv.zlo.dtype) * width
+        return u0, width, [_restrict(c, u0, width) for c in (cv.x, cv.y, cv.z, cv.r)]
 
     def _leaf(self, c, u0, width, cv, zcap):
-        rpad = lanes.column_max(c)[3]
-        return _leaf_test(c[0, :3], c[3, :3], u0, width, rpad, cv.radii, cv.zlo, zcap,
-                          self.surface, self.cull_backfaces)
+        x, y, z, r = c
+        rpad = _max4(r)
+        return _leaf_test((x[0], y[0], z[0]), (x[3], y[3], z[3]), u0, width, rpad, cv.r,
+                          cv.zlo, zcap, self.surface, self.cull_backfaces)
 
     def _step(self, st: _Walk, cv: _Curve) -> _Walk:
         """One box of the DFS (a lane that is no longer running comes out unchanged)."""
         running = self._running(st)
         u0, width, c = self._piece(cv, st.node, st.level)
         zcap = jnp.minimum(cv.zhi, st.best_s)
-        lo = lanes.column_min(c)
-        hi = lanes.column_max(c)
+        lo = [_min4(ci) for ci in c]
+        hi = [_max4(ci) for ci in c]
         rpad = hi[3]
         # written as "overlap" tests so that NaN rejects
         overlap = (
@@ -333,8 +372,8 @@ class Linearized(AbstractMethod):
         take = running & leaf & valid
 
         # the nearer child (smaller least control-point depth; the left one on a tie) first
-        z_left, z_right = bz.bern_split(c[:, 2], 0.5)
-        right_first = (lanes.amin(z_left) > lanes.amin(z_right)).astype(jnp.int32)
+        z_left, z_right = _halves_min(c[2])
+        right_first = (z_left > z_right).astype(jnp.int32)
         k, level, done = dfs_successor(st.node ^ st.order, st.level, split)
         order = jnp.where(split, (st.order << 1) | right_first,
                           st.order >> jnp.maximum(st.level - level, 0))
@@ -355,7 +394,7 @@ class Linearized(AbstractMethod):
         node = jnp.maximum(st.best_node, 0)
         u0, width, c = self._piece(cv, node, cv.depth)
         sig, u, n, _ = self._leaf(c, u0, width, cv, cv.zhi)
-        dtype = cv.q.dtype
+        dtype = cv.zlo.dtype
         return (
             jnp.where(hit, sig, jnp.inf), jnp.where(hit, u, 0), jnp.where(hit, n, -jnp.asarray(_EZ, dtype)),
             hit, st.best_node, st.steps,
