@@ -85,11 +85,13 @@ from . import _geometry as geo
 from . import _roots
 from ._base import AbstractMethod, register
 from ._frame import box_misses, flat_cap, ray_frame
+from ._schedule import run_lanes
 from ._types import RESULTS, Hit
 
 _DEGREE = 10  # degree of G
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
-_ISO_FIRST_PASS = 8  # isolation steps on the whole batch before the stragglers are compacted
+_ISO_FIRST_PASS = 8  # isolation steps per round of the lane schedule (`_schedule.run_lanes`)
+_ISO_BLOCK = 8192  # pairs per block of a round
 
 
 def _is_double(dtype) -> bool:
@@ -359,8 +361,9 @@ class Exact(AbstractMethod):
         """The batch (batch axis last) in stages whose cost follows each pair's own work.
 
         1. Every pair is prepared (frame, G, its band, the box cull) with no loop.
-        2. Isolation: `_roots.isolation_step` on the whole batch for `_ISO_FIRST_PASS` steps,
-           then the pairs still running compacted (`_roots.compacted_loop`).
+        2. Isolation: `_roots.isolation_step` in the lane schedule of `_schedule.run_lanes`
+           (rounds of `_ISO_FIRST_PASS` steps on the pairs still running, gathered into
+           blocks of `_ISO_BLOCK`).
         3. The simple brackets (kind 1) of all pairs are gathered into one flat batch, one
            bracket per lane, and polished and tested there (in rounds of at most B).
         4. Pairs with a cluster (kind 2, rare: a ray in a normal plane) are gathered and run
@@ -392,8 +395,9 @@ class Exact(AbstractMethod):
             )
         )
         running = vm(lambda s_: _roots.isolation_running(s_, max_steps))
-        st = _roots.compacted_loop(
-            step, running, st, (pair.g, pair.tol), first_pass=min(_ISO_FIRST_PASS, max_steps)
+        st = run_lanes(
+            step, running, st, (pair.g, pair.tol), first_pass=min(_ISO_FIRST_PASS, max_steps),
+            block=_ISO_BLOCK,
         )
         lo, hi, kind = st.lo, st.hi, st.kind  # (K, B)
         has_cluster = jnp.any(kind == 2, axis=0)

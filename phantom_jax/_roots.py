@@ -7,8 +7,9 @@ number of sign variations V of the Bernstein coefficients on an interval bounds 
 of roots there, and V = 0 or 1 is exact. Intervals with V >= 2 are halved.
 
 Static-shape design for jit / vmap: a stackless depth-first walk of the dyadic intervals in
-a bounded `lax.while_loop` (see "the bounded depth-first traversal" below). Roots come out in increasing t. Intervals whose coefficients all lie
-within a roundoff band `tol` of zero without a certified sign change (a double root, or two
+a bounded `lax.while_loop` (see "the bounded depth-first traversal" below); a batch steps
+`isolation_step` in the lane schedule of `_schedule.run_lanes` (`Exact.batch_kernel`). Roots
+come out in increasing t. Intervals whose coefficients all lie within a roundoff band `tol` of zero without a certified sign change (a double root, or two
 roots closer than `min_width`) are subdivided down to `min_width` and then reported as
 *clusters* (kind 2), contiguous clusters merged, so that a grazing double root is never
 silently dropped.
@@ -329,40 +330,3 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     )
     return st.lo, st.hi, st.kind, st.count, st.steps, st.done
 
-
-# --- scheduling lanes of a batch ------------------------------------------------------------
-
-
-def compacted_loop(step, running, state, ctx, *, first_pass: int, cap: int | None = None):
-    """Run `step` on a batch until no lane is `running`, at a cost that follows each lane's
-    own step count.
-
-    A vmapped while loop runs every lane until the slowest one ends. Instead: `first_pass`
-    steps run on the whole batch (a fixed trip count: no per-step reduction), then the lanes
-    still running are gathered, at most `cap` at a time (default `max(256, B // 16)`), run
-    to the end in a while loop, and scattered back, until none is left.
-
-    **Arguments:**
-
-    - `step(state, ctx) -> state`: batch-minor (batch axis last on every leaf); a lane that
-      is not running must come out unchanged.
-    - `running(state) -> (B,) bool`.
-    - `state`, `ctx`: pytrees, batch axis last; `ctx` is read-only per-lane data.
-    - `first_pass`: static number of steps on the whole batch.
-
-    Each lane sees exactly the sequence of steps it would in its own loop, so the answers
-    do not depend on `first_pass` or `cap`.
-    """
-    n = jax.tree_util.tree_leaves(state)[0].shape[-1]
-    if first_pass > 0:
-        state = lax.fori_loop(0, first_pass, lambda i, st: step(st, ctx), state)
-    cap = min(n, max(256, n // 16)) if cap is None else min(n, cap)
-
-    def one_round(st):
-        idx = jnp.nonzero(running(st), size=cap, fill_value=n)[0]
-        take = lambda x: jnp.take(x, idx, axis=-1, mode="clip")
-        sub, sub_ctx = jax.tree_util.tree_map(take, (st, ctx))
-        sub = lax.while_loop(lambda s: jnp.any(running(s)), lambda s: step(s, sub_ctx), sub)
-        return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y, mode="drop"), st, sub)
-
-    return lax.while_loop(lambda st: jnp.any(running(st)), one_round, state)

@@ -1,5 +1,8 @@
 """Batch schedules for lanes of unequal cost: compaction of the live lanes into blocks.
 
+The one scheduler of the package: the phantom iteration, the exact method's root isolation,
+the linearized DFS and the certified phantom all step their lanes through `run_lanes`.
+
 XLA runs a vmapped `lax.while_loop` until its slowest lane ends, and a select-heavy step
 costs its memory passes on every lane, live or finished. The two helpers here make a batch
 cost follow the work of its live lanes instead:
