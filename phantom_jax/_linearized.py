@@ -22,13 +22,31 @@
 #    in projection; the leaf is hit when its xy distance is at most r(u), u the curve
 #    parameter of that point.
 #
-# Static depth under jit (the design choice): the subdivision is an explicit depth-first
-# stack of `max_depth + 2` pieces inside a bounded `lax.while_loop`, nearer child first, so a
-# lane visits only the boxes its ray touches and a miss usually leaves after one box. Under
-# vmap a batch runs until its slowest lane finishes; the loop cap 2**(max_depth + 1) (the
-# whole tree) is never reached in practice. The alternative, testing all 2**max_depth =
-# 1024 leaves with masking, is what `fixed_depth=10` computes; see the class docstring for
-# measured costs.
+# Static depth under jit (the design choice): the subdivision is a depth-first walk of the
+# implicit binary tree of dyadic pieces [k 2^-l, (k + 1) 2^-l], nearer child first, inside a
+# bounded loop, so a lane visits only the boxes its ray touches and a miss usually leaves
+# after one box. The walk keeps no stack: its state is the node (k, l) and one order bit per
+# level of the path (which child was the nearer, visited first); `node ^ order` is the
+# node's rank in visiting order, whose successor `_roots.dfs_successor` finds with bit
+# operations (the package's one bounded-DFS discipline, shared with root isolation). A
+# piece's control points are recomputed from the curve's by de Casteljau restriction to its
+# interval (`_restrict`, the arithmetic of `_roots.bern_restrict`) instead of being halved
+# down a stack: a few dozen flops per lane and step against the (max_depth + 2) x 16 values,
+# with 6 gathers and 6 scatters, that a stack made every step read and rewrite. The loop cap
+# 2**(max_depth + 1) (the whole tree) is never reached in practice. A batch runs through
+# `_schedule.run_lanes` (`Linearized.batch_kernel`), so its cost follows each lane's own
+# number of boxes rather than the slowest lane's. The alternative, testing all 2**max_depth
+# = 1024 leaves with masking, is what `fixed_depth=10` computes.
+#
+# The walk visits the same boxes in the same order as the stack it replaced (the same
+# nearer-child rule and leaf tests), but a restricted piece's control points differ from
+# halved ones in the last bits. Measured against the stack (16384 pairs of each of the 6
+# families, the two implementations in one process): hit flags equal
+# everywhere, float32 and float64; box counts equal but for one float32 lane (a box or
+# nearer-child test decided by its last bit); where the same leaf wins, s agrees to 1.5e-6
+# relative in float32 (5e-15 in float64) and normals to 1e-3 (1e-12); in about 1% of hits
+# the adjacent leaf wins instead (the two overlap at their joint and give the same depth to
+# roundoff): s equal to roundoff, t that leaf's, up to 6e-3 away.
 #
 # Deliberate departures:
 # - `surface=True` (default) reports where the ray enters the leaf's round segment rather
@@ -205,26 +223,36 @@ class Linearized(AbstractMethod):
 
     - `eps_scale`: the depth rule's tolerance as a fraction of the max radius (0.1 = pbrt's
       width / 20).
-    - `max_depth`: static cap of the adaptive depth (pbrt: 10), sizes the DFS stack.
+    - `max_depth`: static cap of the adaptive depth (pbrt: 10); at most 16 (the walk's order
+      bits are one int32).
     - `fixed_depth`: `None` (adaptive) or a static int k: always `2**k` uniform segments, all
       tested at once without boxes or loop (Embree 2.x's 4 / 8 segments are k = 2 / 3).
     - `surface`: report the entry into the leaf's round segment (default) rather than the
       depth of the closest segment point (pbrt's ribbon answer).
     - `cull_backfaces`: with `surface=True`, False lets a ray that starts inside a leaf report
       its exit.
+    - `first_pass`: batch scheduling only (answers do not depend on it): DFS steps per round
+      between two gatherings of the lanes still walking (`_schedule.run_lanes`; 0: one round
+      of blocks, each until its lanes are done). Default 3 (measured below).
+    - `block`: batch scheduling only: lanes are stepped `block` at a time. Default 16384.
 
-    `Hit.iterations`: boxes visited (adaptive: every piece popped from the stack, leaves
-    included) or segments tested (`2**fixed_depth`). `Hit.piece`: the leaf's index at its
-    depth.
+    `Hit.iterations`: boxes visited (adaptive: every node of the walk, leaves included) or
+    segments tested (`2**fixed_depth`). `Hit.piece`: the leaf's index at its depth.
 
-    Cost of the static-depth design, measured on the 2-core CPU dev box (shared, so +-30%),
-    float32, jit(vmap), 8192 rays from above at random points of one bent curve's box (6%
-    hits): adaptive DFS 126 ms (mean 5.0 boxes per pair, the slowest lane 19, which the whole
-    vmapped batch waits for); the masked alternative `fixed_depth=10` (all 1024 leaves per
-    pair) 1200 ms; `fixed_depth=3` (8 segments, no loop) 15 ms, as fast as
-    `Cylinders(n=8)`. So the DFS is ~10x cheaper than masking to the depth cap, and ~8x
-    dearer than a fixed 8 segments: its per-step cost is the vmapped while loop and the
-    dynamic stack updates, not the arithmetic.
+    Speed (one run, so only the ratios mean anything: the 2-core CPU dev box, shared, load
+    7.7-9.3 before and after; jax 0.10.2, float32 with x64 off, `pj.intersect` under jit,
+    2^16 pairs of the "general" family (seed 0, 53% hits, 9.95 boxes per pair on average, the
+    slowest lane 35), median of 5 after a warm-up): this walk with its batch schedule 2.18e5
+    pairs/s; the same walk as `vmap(kernel)` (every lane waits for the slowest) 1.76e5; the
+    explicit stack it replaced (vmapped, 6 gathers and 6 scatters a step) 1.97e4, so 11x
+    slower; `CPA()` 7.7e4, so CPA / linearized is 0.35x here (it was 3.9x with the stack; the
+    paper's is 5x: per pair, CPA runs 16.6 iterations at 0.79 us each, this walk 9.95 boxes at
+    0.46 us). The schedule's `first_pass` 0 to 8 and `block` 4096 or 16384 measured within
+    +-20% of each other (noise at this load); 3 was the best of three runs. One batched step
+    compiles to 12 fusions (23 with the control points as (4, 4) arrays per lane). Command:
+    the before/after script of the session-3 report (imports the stack version from git;
+    `experiments/bench_methods.py --methods cpa,linearized --dtypes float32 --n 65536
+    --no-embree` gives the current pair).
 
     **Reference:**
 
@@ -245,7 +273,7 @@ class Linearized(AbstractMethod):
     surface: bool = eqx.field(static=True, default=True)
     cull_backfaces: bool = eqx.field(static=True, default=True)
     endcaps: bool = eqx.field(static=True, default=False)
-    first_pass: int = eqx.field(static=True, default=8)
+    first_pass: int = eqx.field(static=True, default=3)
     block: int = eqx.field(static=True, default=16384)
 
     def __check_init__(self):
@@ -264,6 +292,10 @@ class Linearized(AbstractMethod):
             raise ValueError(f"Linearized: eps_scale must be > 0, got {self.eps_scale!r}")
         if self.endcaps:
             raise ValueError("Linearized: endcaps=True is not supported")
+        if not (isinstance(self.first_pass, int) and self.first_pass >= 0):
+            raise ValueError(f"Linearized: first_pass must be an int >= 0, got {self.first_pass!r}")
+        if not (isinstance(self.block, int) and self.block >= 1):
+            raise ValueError(f"Linearized: block must be an int >= 1, got {self.block!r}")
 
     def kernel(self, o, d, tmin, tmax, points, radii):
         """Intersect one ray with one curve.

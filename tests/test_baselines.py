@@ -406,6 +406,23 @@ def test_jit_vmap_equals_loop(method):
             )
 
 
+def test_linearized_schedule_does_not_change_answers():
+    """`Linearized.batch_kernel` steps its DFS lanes through `_schedule.run_lanes`: blocks of
+    16 lanes re-gathered after every step give the same bits as one block of the whole batch
+    in rounds of 3 (the default), on `_N` pairs whose walks differ in length."""
+    from phantom_jax import families
+
+    rays, curves = families.make_family("bent", _N, seed=3, dtype=np.float64)
+    h = pj.intersect(rays, curves, LIN)
+    g = pj.intersect(rays, curves, pj.Linearized(first_pass=1, block=16))
+    it = np.asarray(h.iterations)
+    assert it.max() >= 3 * it.min() and it.max() > 3  # stragglers: several rounds and blocks
+    assert 0 < np.asarray(h.hit).sum() < _N
+    for name in ("hit", "s", "t", "point", "normal", "iterations", "piece"):
+        np.testing.assert_array_equal(np.asarray(getattr(g, name)), np.asarray(getattr(h, name)),
+                                      err_msg=name)
+
+
 def test_iterations_and_culling():
     """Work counts: cylinders report n; a far miss costs CPA and linearized one box."""
     o = np.array([[0.4, 0, 5], [50.0, 50, 5]])
