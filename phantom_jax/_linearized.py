@@ -41,12 +41,14 @@
 # The walk visits the same boxes in the same order as the stack it replaced (the same
 # nearer-child rule and leaf tests), but a restricted piece's control points differ from
 # halved ones in the last bits. Measured against the stack (16384 pairs of each of the 6
-# families, the two implementations in one process): hit flags equal
-# everywhere, float32 and float64; box counts equal but for one float32 lane (a box or
-# nearer-child test decided by its last bit); where the same leaf wins, s agrees to 1.5e-6
-# relative in float32 (5e-15 in float64) and normals to 1e-3 (1e-12); in about 1% of hits
+# families, the two implementations in one process): hit flags and box counts equal
+# everywhere, float32 and float64; where the same leaf wins, s agrees to 3.3e-6 relative in
+# float32 (5e-15 in float64) and normals to 5e-4 (2e-12); in about 1% of hits
 # the adjacent leaf wins instead (the two overlap at their joint and give the same depth to
-# roundoff): s equal to roundoff, t that leaf's, up to 6e-3 away.
+# roundoff): s equal to roundoff, t that leaf's, up to 6e-3 away. (A diagnostic variant that
+# halves the pieces along the path as the stack did gives bit-identical t and leaves on 4096
+# pairs per family; its s and normals still differ in the last bits where XLA fuses the same
+# arithmetic differently. It costs ~10 de Casteljau halvings a step, so it is not used.)
 #
 # Deliberate departures:
 # - `surface=True` (default) reports where the ray enters the leaf's round segment rather
