@@ -5,7 +5,7 @@ and backed by an exact solve wherever the iteration fails, so no root is ever hi
 spelling `pj.Phantom(certified=True)` builds it from the Phantom's settings
 (`CertifiedPhantom.from_phantom`). It composes the two other kernels through their per-piece
 interfaces: `Phantom.piece_start / piece_step / piece_result` for the iteration on a piece,
-`Exact.candidates` for the exact solve of a piece. `splits` does not apply: the certificate's
+`Exact.batch_kernel` for the exact solve of a piece (one lane per piece). `splits` does not apply: the certificate's
 16 pieces are the pieces.
 
 Why plain phantom can hide a root
@@ -31,39 +31,57 @@ may hold a hit. This is stronger than Descartes' V = 0 (which may still allow a 
 inside the band) and weaker than nothing: it never skips a piece with a sign variation. The
 paper's own skip rule (dt(t1) < 0 and dt(t2) > 0) is *not* used: it is a heuristic.
 
-The iteration and the fallback
-------------------------------
+The iteration, the refinement and the fallback
+----------------------------------------------
 1. Every live piece runs the phantom iteration of `Phantom.piece_start / piece_step` on
    its own de Casteljau control points (pieces of width 1/16 are nearly straight: the
    iteration converges in a few steps there), with the pieces outside the ray interval
    (their z range padded by the radius misses (tmin, tmax)) skipped as well.
-2. A live piece that may still hold a hit nearer than the best one found so far - the
-   iteration found nothing there, or it found one but the piece has three or more sign
-   variations (room for a second front-facing root) - and whose lower depth bound
-   (min control-point z minus max radius) is below the current best, is solved exactly:
-   `Exact.candidates` on the piece's control points (isolation by Descartes' rule, then
-   Newton-bisection polishing of every bracket). Such pieces are taken nearest first, in a
-   bounded loop that ends as soon as no remaining piece can beat the best hit. The pieces
-   that only hold the exit (back-facing) root of a hit are pruned by that depth bound in
-   most cases, so the exact solve is paid on near misses and genuine phantom failures.
+2. A live piece that may still hold a hit - the iteration found nothing there, or it found
+   one but the piece has three or more sign variations (room for a second front-facing
+   root) - is "in doubt". Each piece in doubt is halved `_REFINE` = 3 more times
+   (`refine_piece`: G's coefficients, the control points and the radii, on 8 sub-pieces of
+   width 1/128) and dropped when every sub-piece is root-free, either by the certificate's
+   own test (G's coefficients beyond the same band) or because the ray is farther than a
+   roundoff margin from the sub-piece's tube: a separating line in the ray frame's xy
+   plane, min over the control points of u . p_xy minus the largest radius > margin, u the
+   unit direction to the control points' mean. The margin is 64 eps times the size of the
+   ray-frame coordinates (their roundoff is ~eps of that size; `Exact` accepts a crossing
+   only within ~4 eps of it of the tube, so no crossing Exact could accept is dropped).
+   The sub-pieces that may hold a root give the piece a sharper lower depth bound (min
+   control depth minus max radius over them). Near misses (V = 2 from the hull's
+   looseness, or coefficients inside the band) are the typical piece in doubt; on 16384
+   "general" float32 pairs the refinement cut the pieces the fallback solves from 6787 to
+   2392 (the rest are mostly V = 1 pieces next to a hit: its exit root).
+3. A piece still in doubt whose lower depth bound is below the best phantom hit is solved
+   exactly: every such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by
+   Descartes' rule, Newton-bisection polishing; Exact's own batch schedule) on the piece's
+   world control points, gathered into blocks (`_schedule.map_live`), all in one pass; the
+   nearest accepted crossing of each pair wins. (The earlier schedule solved one piece per
+   pair and round, nearest first, with `Exact.candidates` under vmap: it saved a few
+   solves but each round cost a whole block of the slowest lane's work.)
 
 So every transversal hit is found either by a phantom iteration or by the exact solve of
 its piece: the answer agrees with `Exact` up to the phantom tolerance (5e-5 in t).
 
 `iterations` counts ray-cone evaluations of the live pieces, plus one per piece for the
-certificate, plus the isolation and polishing steps of the exact fallbacks. `phantom_steps`
-counts the phantom (det <= 0) steps; `piece` is the index of the piece (of 16) of the hit;
-`endpoint` is 0 / 1 for a phantom start and 2 for a fallback hit.
+certificate, plus the `iterations` of the exact fallbacks (isolation and polishing).
+`phantom_steps` counts the phantom (det <= 0) steps; `piece` is the index of the piece (of
+16) of the hit; `endpoint` is 0 / 1 for a phantom start and 2 for a fallback hit.
 
 The batch schedule
 ------------------
 Cost follows the work each pair needs, not the worst pair of the batch: pairs whose ray misses
 the curve's enclosing cylinder or box (conservative bounds) are answered at once; the
 certificate is computed only for the others, gathered into blocks (`_schedule.map_live`);
-the live pieces run as lanes of `_schedule.run_lanes` (the plain phantom schedule); and each
-round of the exact fallback gathers only the pairs that still need one, solving one piece per
-pair and round, nearest first. A pair sees the same computation as alone, so the answers do
-not depend on the batch.
+only the live pieces are gathered (`map_live`) and run as lanes of `_schedule.run_lanes`
+(the plain phantom schedule); only the pieces in doubt are refined; only the pending
+pieces reach the exact solve. A pair sees the same computation as alone, so the answers
+do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
+`refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
+
+Cost (experiments/bench_certified.py, 16384 float32 pairs of the "general" family, x64 off,
+2-core CPU, ratios within one run): COST_NUMBERS
 """
 
 from __future__ import annotations
@@ -85,6 +103,7 @@ from ._types import RESULTS
 
 _LEVELS = 4
 _PIECES = 2**_LEVELS  # static uniform split of [0, 1] for the certificate
+_REFINE = 3  # further halvings of a piece the phantom iteration leaves in doubt
 
 
 def _halvings(c, levels: int):
@@ -99,6 +118,29 @@ def _halvings(c, levels: int):
     return jnp.stack(pieces)
 
 
+def _g_pieces(q, radii, band: float):
+    """G's Bernstein coefficients on the 16 pieces, `(16, 11)`, and the roundoff band `tol`."""
+    eps = jnp.finfo(q.dtype).eps
+    # maxima over the small axes written out: a reduce over them is slow under vmap (_lanes)
+    amax = lambda xs: functools.reduce(jnp.maximum, xs)
+    # the scaling of Exact.candidates: root locations and signs do not depend on it
+    scale = amax([jnp.abs(q[i, j]) for i in range(4) for j in range(2)]) + amax(list(radii))
+    scale = jnp.where(scale > 0, scale, 1)
+    inv = 1 / scale
+    coord = jnp.maximum(amax([jnp.abs(q[i, j]) for i in range(4) for j in range(3)]) * inv, 1)
+    g, mag = _g_bernstein(q * inv, radii * inv)
+    tol = band * eps * coord * amax(list(mag))
+    return _halvings(g, _LEVELS), tol
+
+
+def _root_free(gp, tol):
+    """Per row of Bernstein coefficients: all beyond the band on one side of 0 (no root)."""
+    cols = [gp[..., k] for k in range(gp.shape[-1])]  # written out: fast under vmap
+    lo = functools.reduce(jnp.minimum, cols)
+    hi = functools.reduce(jnp.maximum, cols)
+    return (lo > tol) | (hi < -tol)
+
+
 def certificate_in_frame(q, radii, band: float = 64.0):
     """Which of the 16 pieces may hold a root of G, from the ray-frame control points `q`.
 
@@ -106,18 +148,43 @@ def certificate_in_frame(q, radii, band: float = 64.0):
     piece's Bernstein coefficients of G are all beyond the roundoff band on one side of 0
     (no root there, by the convex-hull property); `variations` the Descartes sign counts.
     """
-    eps = jnp.finfo(q.dtype).eps
-    # the scaling of Exact.candidates: root locations and signs do not depend on it
-    scale = jnp.max(jnp.abs(q[:, :2])) + jnp.max(radii)
-    scale = jnp.where(scale > 0, scale, 1)
-    inv = 1 / scale
-    coord = jnp.maximum(jnp.max(jnp.abs(q)) * inv, 1)
-    g, mag = _g_bernstein(q * inv, radii * inv)
-    tol = band * eps * coord * jnp.max(mag)
-    gp = _halvings(g, _LEVELS)  # (16, 11)
-    certain = (jnp.min(gp, axis=1) > tol) | (jnp.max(gp, axis=1) < -tol)
+    gp, tol = _g_pieces(q, radii, band)
     variations = jax.vmap(bz.sign_variations)(gp)
-    return ~certain, variations
+    return ~_root_free(gp, tol), variations
+
+
+def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE):
+    """One doubtful piece, halved `levels` more times: may it hold a root, and how near.
+
+    **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` the certificate's band,
+    `q` `(4, 3)` the piece's ray-frame control points, `rr` `(4,)` its radius coefficients,
+    `margin` the roundoff allowance of the ray-frame coordinates (see the module docstring).
+
+    **Returns:** `(live, zlo)`: `live` False when every sub-piece is root-free, by the
+    certificate's own test (G's coefficients beyond the same band) or because the ray is
+    farther than `margin` from the sub-piece's tube (a separating line in the xy plane of
+    the ray frame: min over the control points of u . p_xy - max radius > margin, u the unit
+    direction to the control points' mean); `zlo` the least lower depth bound (min control
+    depth minus max radius) over the sub-pieces that may hold a root (+inf when none).
+    """
+    m = 2**levels
+    gs = _halvings(g, levels)  # (m, 11)
+    xs, ys, zs = (_halvings(q[:, j], levels) for j in range(3))  # (m, 4) each
+    rs = _halvings(rr, levels)
+    col = lambda a, k: a[:, k]
+    rmax = functools.reduce(jnp.maximum, [col(rs, k) for k in range(4)])
+    ux = sum(col(xs, k) for k in range(4))
+    uy = sum(col(ys, k) for k in range(4))
+    un = jnp.sqrt(ux * ux + uy * uy)
+    un = jnp.where(un > 0, un, 1)
+    sep = functools.reduce(jnp.minimum, [(col(xs, k) * ux + col(ys, k) * uy) / un
+                                         for k in range(4)])
+    apart = sep - rmax > margin
+    maybe = ~(_root_free(gs, tol) | apart)
+    zlo = functools.reduce(jnp.minimum, [col(zs, k) for k in range(4)]) - rmax
+    zlo = jnp.where(maybe, zlo, jnp.inf)
+    return (functools.reduce(jnp.logical_or, [maybe[i] for i in range(m)]),
+            functools.reduce(jnp.minimum, [zlo[i] for i in range(m)]))
 
 
 def certificate(o, d, points, radii, band: float = 64.0):
@@ -180,91 +247,152 @@ class CertifiedPhantom(AbstractMethod):
         return jax.tree_util.tree_map(lambda x: x[..., 0], h)
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
-        ph = self.phantom
-        n = _PIECES
-        dtype = points.dtype
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
-        n_pairs = o.shape[-1]
+        """The three stages below, in order (batch-minor arrays, as `AbstractMethod`)."""
+        args = (o, d, tmin, tmax, points, radii)
+        cert = self.certify_stage(*args)
+        state = self.iterate_stage(cert)
+        state = self.refine_stage(cert, state)
+        return self.fallback_stage(cert, state, *args)
 
-        # --- frame, bounds and the certificate (only for pairs the bounds do not cull) ----
+    # -- the stages (separate methods so experiments/bench_certified.py can time each) -----
+
+    def certify_stage(self, o, d, tmin, tmax, points, radii) -> dict:
+        """Frame, bounds, the 16 pieces and the certificate of every pair not culled."""
+        ph = self.phantom
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         pieces, culled, frame = vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
         q, dlen, zmin, zmax, tiny = frame
         radii_ = lax.stop_gradient(radii)
         q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
-        live, variations = map_live(
-            vm(lambda q, r: certificate_in_frame(q, r, self.band)), ~culled, (q_arr, radii_),
-            (False, 0), block=self.block // 4,
-        )  # (16, P) each
+        def cert(q, r):
+            gp, tol = _g_pieces(q, r, self.band)
+            return ~_root_free(gp, tol), jax.vmap(bz.sign_variations)(gp), gp, tol
+
+        live, variations, gp, tol = map_live(
+            vm(cert), ~culled, (q_arr, radii_), (False, 0, 0.0, 0.0), block=self.block // 4,
+        )  # (16, P), (16, P), (16, 11, P), (P,)
         zq = [pieces.q[i][2] for i in range(4)]  # each (16, P)
         rmax = functools.reduce(jnp.maximum, pieces.rr)
         zlo = functools.reduce(jnp.minimum, zq) - rmax
         zhi = functools.reduce(jnp.maximum, zq) + rmax
         live = live & (zhi > zmin) & (zlo < zmax)
+        return dict(pieces=pieces, culled=culled, frame=frame, live=live,
+                    variations=variations, zlo=zlo, g=gp, tol=tol)
 
-        # --- the phantom iteration on the live pieces (the certificate replaces the
-        # paper's skip rule and the piece bounds) ------------------------------------------
+    def iterate_stage(self, cert: dict) -> dict:
+        """The phantom iteration on the live pieces (the certificate replaces the paper's
+        skip rule and the piece bounds); the best phantom hit of each pair."""
+        ph = self.phantom
+        n = _PIECES
+        dtype = cert["zlo"].dtype
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        pieces, live = cert["pieces"], cert["live"]
+        n_pairs = live.shape[-1]
+        dlen = cert["frame"][1]
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
-        it = vm(lambda p, skip: ph.piece_start(p, skip, skip_rule=False))(lanes, ~live.reshape(-1))
-        it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
-                       first_pass=self.first_pass, block=self.block)
-        res = vm(ph.piece_result)(it, lanes)
-        res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
-        evals = jnp.where(live, res.evaluations, 0)
-        phantoms = jnp.where(live, res.phantoms, 0)
-        found_ph = live & res.found
-        s_ph = jnp.where(found_ph, res.s / dlen, jnp.inf)  # units of |d|
+
+        def iterate(lanes):
+            # only live lanes come here (map_live): start, step and result cost follow them
+            skip = jnp.zeros(lanes.zmin.shape, bool)
+            it = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
+            it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
+                           first_pass=self.first_pass, block=self.block)
+            r = vm(ph.piece_result)(it, lanes)
+            return r.found, r.t, r.s, r.second, r.evaluations, r.phantoms
+
+        out = map_live(iterate, live.reshape(-1), (lanes,), (False, 0.0, 0.0, False, 0, 0),
+                       block=self.block // 4)
+        found, t, s, second, evaluations, phantoms = (x.reshape((n, n_pairs)) for x in out)
+        found_ph = live & found
+        s_ph = jnp.where(found_ph, s / dlen, jnp.inf)  # units of |d|
         best = jnp.argmin(s_ph, axis=0)
         pick = lambda a: jnp.take_along_axis(a, best[None], axis=0)[0]
         ph_found = pick(found_ph)
+        return dict(
+            evals=jnp.where(live, evaluations, 0),
+            phantoms=jnp.where(live, phantoms, 0),
+            todo=live & (~found | (cert["variations"] >= 3)),
+            s_best=jnp.where(ph_found, pick(s_ph), jnp.inf),
+            t_best=jnp.where(ph_found, (best.astype(dtype) + pick(t)) / n, 0).astype(dtype),
+            piece_best=best.astype(jnp.int32),
+            endpoint=pick(second).astype(jnp.int32),
+        )
 
-        # --- exact fallback, nearest doubtful piece first, only where it may beat the best --
+    def refine_stage(self, cert: dict, state: dict) -> dict:
+        """The pieces left in doubt (`todo`), halved `_REFINE` more times (`refine_piece`):
+        those whose sub-pieces are all root-free leave `todo`, the others get the sharper
+        depth bound of their sub-pieces that may hold a root."""
+        n = _PIECES
+        todo = state["todo"]
+        n_pairs = todo.shape[-1]
+        tol = jnp.broadcast_to(cert["tol"], (n, n_pairs))
+        g = jnp.moveaxis(cert["g"], 0, 1)  # (11, 16, P)
+        pc = cert["pieces"]
+        q = jnp.stack([jnp.stack(pc.q[i]) for i in range(4)])  # (4, 3, 16, P)
+        rr = jnp.stack(pc.rr)  # (4, 16, P)
+        # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
+        # against Exact's on-tube test, which allows ~4 eps of that size)
+        q0 = cert["frame"][0]
+        size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q0 for c in p])
+        size = size + functools.reduce(jnp.maximum, pc.rr)  # (16, P): max over pieces below
+        size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
+        margin = jnp.broadcast_to(self.band * jnp.finfo(size.dtype).eps * size, (n, n_pairs))
+        flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        keep, zlo = map_live(vm(refine_piece), flat(todo),
+                             tuple(map(flat, (g, tol, q, rr, margin))),
+                             (False, jnp.inf), block=self.block // 4)
+        keep, zlo = keep.reshape((n, n_pairs)), zlo.reshape((n, n_pairs))
+        return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
+
+    def fallback_pending(self, cert: dict, state: dict):
+        """`(16, P)`: the pieces that the exact fallback would solve (for diagnostics)."""
+        return state["todo"] & (state.get("zlo", cert["zlo"]) / cert["frame"][1] < state["s_best"])
+
+    def fallback_stage(self, cert: dict, state: dict, o, d, tmin, tmax, points, radii):
+        """The exact fallback, nearest doubtful piece first, only where it may beat the best;
+        then caps and the Hit."""
+        ph = self.phantom
+        n = _PIECES
+        dtype = points.dtype
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        n_pairs = o.shape[-1]
+        pieces, culled, frame = cert["pieces"], cert["culled"], cert["frame"]
+        q, dlen, zmin, zmax, tiny = frame
+        evals, phantoms = state["evals"], state["phantoms"]
         exact = Exact(cull_backfaces=self.cull_backfaces)
         pw = bz.cubic_split_uniform(lax.stop_gradient(points), n)  # (16, 4, 3, P) world
         rw = jnp.stack(pieces.rr, axis=1)  # (16, 4, P): radius pieces do not depend on the frame
-        zlo_w = zlo / dlen
-        todo = live & (~res.found | (variations >= 3))
-        s_best = jnp.where(ph_found, pick(s_ph), jnp.inf)
-        t_best = jnp.where(ph_found, (best.astype(dtype) + pick(res.t)) / n, 0).astype(dtype)
-        piece_best = best.astype(jnp.int32)
-        endpoint = pick(res.second).astype(jnp.int32)
-        steps = jnp.zeros((n_pairs,), jnp.int32)
-        complete = jnp.ones((n_pairs,), bool)
+        zlo_w = state["zlo"] / dlen
+        todo = state["todo"]
+        s_best, t_best = state["s_best"], state["t_best"]
+        piece_best, endpoint = state["piece_best"], state["endpoint"]
 
-        def need(todo, s_best):
-            return todo & (zlo_w < s_best)
+        # every pending (pair, piece) is one lane of Exact's own batch schedule, gathered
+        # into blocks (map_live): the cost follows the number of pending pieces
+        pend = (todo & (zlo_w < s_best)).reshape(-1)  # piece-major lanes, as _to_lanes
+        tile = lambda x: jnp.tile(lax.stop_gradient(x), (1,) * (x.ndim - 1) + (n,))
 
-        def solve(o, d, tmin, tmax, pw, rw, zlo_w, todo_need):
-            """Per pair: the exact solve of its nearest piece that still needs one."""
-            i = jnp.argmin(jnp.where(todo_need, zlo_w, jnp.inf))
-            c = exact.candidates(o, d, tmin, tmax, pw[i], rw[i])
-            sk = jnp.where(c["accept"], c["s"], jnp.inf)
-            j = jnp.argmin(sk)
-            return i.astype(jnp.int32), sk[j], c["t"][j], c["iterations"].astype(jnp.int32), c["complete"]
+        def solve(o, d, tmin, tmax, pw, rw):
+            h = exact.batch_kernel(o, d, tmin, tmax, pw, rw)
+            return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
-        def round_(carry):
-            todo, s_best, t_best, piece_best, endpoint, steps, complete = carry
-            nd = need(todo, s_best)
-            i, sk, tk, k, ok = map_live(
-                vm(solve), jnp.any(nd, axis=0),
-                (lax.stop_gradient(o), lax.stop_gradient(d), tmin, tmax, pw, rw, zlo_w, nd),
-                (0, jnp.inf, 0.0, 0, True), block=1024,
-            )
-            active = jnp.any(nd, axis=0)
-            better = active & (sk < s_best)
-            todo = todo & ~(active[None] & (jnp.arange(n)[:, None] == i[None]))
-            return (
-                todo,
-                jnp.where(better, sk, s_best),
-                jnp.where(better, (i.astype(dtype) + tk) / n, t_best).astype(dtype),
-                jnp.where(better, i, piece_best),
-                jnp.where(better, 2, endpoint),
-                steps + jnp.where(active, k, 0),
-                complete & (ok | ~active),
-            )
-
-        carry = (todo, s_best, t_best, piece_best, endpoint, steps, complete)
-        carry = lax.while_loop(lambda c: jnp.any(need(c[0], c[1])), round_, carry)
-        _, s_best, t_best, piece_best, endpoint, steps, complete = carry
+        hk, sk, tk, k, ok = map_live(
+            solve, pend, (tile(o), tile(d), tile(tmin), tile(tmax), _to_lanes(pw), _to_lanes(rw)),
+            (False, jnp.inf, 0.0, 0, True), block=1024,
+        )
+        shape = lambda x: x.reshape((n, n_pairs))
+        pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))
+        sk = jnp.where(pend & hk, sk, jnp.inf)
+        i = jnp.argmin(sk, axis=0)
+        pick = lambda a: jnp.take_along_axis(a, i[None], axis=0)[0]
+        better = pick(sk) < s_best
+        s_best = jnp.where(better, pick(sk), s_best)
+        t_best = jnp.where(better, (i.astype(dtype) + pick(tk)) / n, t_best).astype(dtype)
+        piece_best = jnp.where(better, i.astype(jnp.int32), piece_best)
+        endpoint = jnp.where(better, 2, endpoint)
+        steps = jnp.sum(jnp.where(pend, k, 0), axis=0).astype(jnp.int32)
+        complete = jnp.all(ok | ~pend, axis=0)
         found = jnp.isfinite(s_best)
 
         def finish(found, s_best, t_best, piece_best, endpoint, steps, complete, evals,

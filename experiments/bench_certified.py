@@ -1,0 +1,140 @@
+"""Benchmark: the cost of certified phantom against plain phantom on the same pairs, and where
+certified's time goes.
+
+What it measures (float32 unless `--dtype float64`): on N pairs of the seeded "general"
+family, `pj.intersect` under jit with method "phantom" and "certified" (median of `--repeats`
+calls after one warm-up call, each ended by `block_until_ready`: `_compare.time_call`), their
+ratio, and certified's three stages (`CertifiedPhantom.certify_stage`, `iterate_stage`,
+`fallback_stage`, each jitted alone on the batch-minor arrays that `pj.intersect` hands to
+`batch_kernel`, so without the input guard). It also counts the work that reaches each stage:
+pairs culled by their bounds, live pieces (of 16 per pair), pieces and pairs that reach the
+exact fallback, and those pieces' Descartes sign counts.
+
+x64 stays off for a float32 run (JAX's default): with x64 on, XLA CPU compiles the float32
+kernels behind the input guard up to ~4x slower (experiments/bench_methods.py).
+
+Usage:
+    python experiments/bench_certified.py              # 65536 pairs, 5 repeats
+    python experiments/bench_certified.py --quick      # 16384 pairs, 3 repeats
+    python experiments/bench_certified.py --dtype float64
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import jax
+
+_X64 = "float64" in " ".join(sys.argv[1:])
+jax.config.update("jax_enable_x64", _X64)
+
+import jax.numpy as jnp
+import numpy as np
+
+import phantom_jax as pj
+from phantom_jax import families
+from phantom_jax._certified import CertifiedPhantom
+from phantom_jax._compare import device_string, time_call
+
+
+def _load():
+    return tuple(round(x, 2) for x in os.getloadavg())
+
+
+def minor_args(rays, curves):
+    """The batch-minor arrays `pj.intersect` passes to `batch_kernel` (1-D batch)."""
+    mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
+    n = rays.origins.shape[0]
+    bc = lambda x: jnp.broadcast_to(jnp.asarray(x), (n,))
+    return (mv(rays.origins), mv(rays.directions), bc(rays.tmin), bc(rays.tmax),
+            mv(curves.points), mv(curves.radii))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--n", type=int, default=65536)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--dtype", default="float32")
+    p.add_argument("--family", default="general")
+    p.add_argument("--no-exact", action="store_true", help="skip the exact oracle (agreement)")
+    a = p.parse_args(argv)
+    n, repeats = (16384, 3) if a.quick else (a.n, a.repeats)
+    dtype = np.dtype(a.dtype).type
+    print(f"device {device_string(dtype)}, jax {jax.__version__}, x64 {_X64}, "
+          f"{os.cpu_count()} cores; median of {repeats} after warm-up", flush=True)
+    print(f"load before {_load()}", flush=True)
+    rays, curves = families.make_family(a.family, n, seed=0, dtype=dtype)
+    cert = CertifiedPhantom()
+
+    rate = {}
+    print(f"\n## {n} pairs of the '{a.family}' family, {a.dtype}\n")
+    print("| method | pairs / s | median s | compile s | hit rate |")
+    print("|---|---|---|---|---|", flush=True)
+    hits = {}
+    methods = (("phantom", "phantom"), ("certified", cert)) + (() if a.no_exact else (("exact", "exact"),))
+    for name, m in methods:
+        tm = time_call(pj.intersect, rays, curves, m, repeats=repeats)
+        h = jax.device_get(tm.result)
+        hits[name] = h
+        rate[name] = n / tm.median_s
+        print(f"| {name} | {rate[name]:.3g} | {tm.median_s:.4f} | {tm.first_s:.1f} | "
+              f"{np.mean(h.hit):.3f} |", flush=True)
+    print(f"\ncertified cost / phantom cost: {rate['phantom'] / rate['certified']:.2f}x "
+          f"(goal <= 3x)")
+    if not a.no_exact:
+        he, hc = hits["exact"], hits["certified"]
+        print(f"hit disagreements certified vs exact: {int(np.sum(he.hit != hc.hit))} of {n}; "
+              f"phantom vs exact: {int(np.sum(he.hit != hits['phantom'].hit))}")
+
+    # --- stages -------------------------------------------------------------------------
+    args = minor_args(rays, curves)
+    f1 = jax.jit(cert.certify_stage)
+    f2 = jax.jit(cert.iterate_stage)
+    fr = jax.jit(cert.refine_stage)
+    f3 = jax.jit(cert.fallback_stage)
+    t1 = time_call(f1, *args, repeats=repeats)
+    c = t1.result
+    t2 = time_call(f2, c, repeats=repeats)
+    s0 = t2.result
+    tr = time_call(fr, c, s0, repeats=repeats)
+    s = tr.result
+    t3 = time_call(f3, c, s, *args, repeats=repeats)
+    stages = (("frame + certificate", t1), ("phantom on live pieces", t2),
+              ("refinement of doubtful pieces", tr), ("exact fallback + finish", t3))
+    total = sum(t.median_s for _, t in stages)
+    print("\n| stage | median s | share |")
+    print("|---|---|---|")
+    for name, t in stages:
+        print(f"| {name} | {t.median_s:.4f} | {t.median_s / total:.0%} |")
+    print(f"| sum of stages | {total:.4f} | |", flush=True)
+    tb = time_call(jax.jit(cert.batch_kernel), *args, repeats=repeats)
+    print(f"| batch_kernel, one jit (no input guard) | {tb.median_s:.4f} | |", flush=True)
+
+    # --- work counts --------------------------------------------------------------------
+    cd = jax.device_get(c)
+    sd = jax.device_get(s)
+    pend = np.asarray(jax.device_get(jax.jit(cert.fallback_pending)(c, s)))
+    live = np.asarray(cd["live"])
+    var = np.asarray(cd["variations"])
+    culled = np.asarray(cd["culled"])
+    todo = np.asarray(jax.device_get(s0)["todo"])
+    print(f"pieces left in doubt by the iteration: {todo.sum()}; after refinement: "
+          f"{np.asarray(sd['todo']).sum()}")
+    print(f"\npairs culled by bounds: {culled.sum()} of {n}")
+    print(f"live pieces: {live.sum()} ({live.sum() / n:.2f} per pair; "
+          f"pairs with any: {live.any(0).sum()})")
+    print(f"pending before the first "
+          f"round (may beat the phantom hit): {pend.sum()} on {pend.any(0).sum()} pairs; "
+          f"most on one pair {pend.sum(0).max() if pend.size else 0}")
+    vs = var[pend]
+    print("sign variations of pending pieces: "
+          + ", ".join(f"V={k}: {int(np.sum(vs == k))}" for k in range(0, 5))
+          + f", V>=5: {int(np.sum(vs >= 5))}")
+    print(f"\nload after {_load()}", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
