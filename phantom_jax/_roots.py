@@ -147,7 +147,7 @@ def _put(arr, i, value, pred):
 # One discipline for every subdivision search in the package (root isolation here, the
 # adaptive linearization's boxes): a depth-first walk of the binary tree of dyadic intervals
 # [k 2^-d, (k + 1) 2^-d] WITHOUT a stack. The state is two integers, (k, d). Splitting goes
-# to the first child, (2k, d + 1) (or, with an order bit, the nearer one); leaving a node
+# to the first child, (2k, d + 1) (a near-first walk ranks its nodes in visiting order); leaving a node
 # goes to its successor in depth-first order: k + 1, then up one level per trailing zero
 # bit of k + 1 (a right child finished means its parent is finished). The walk ends when it
 # climbs back to depth 0. The data of a node (Bernstein coefficients, control points) are
@@ -165,19 +165,17 @@ def trailing_zeros(x):
     return lax.population_count((x & -x) - 1)
 
 
-def dfs_successor(k, depth, split, flip=None):
+def dfs_successor(k, depth, split):
     """The next node of the stackless depth-first walk (see above).
 
-    **Arguments:** `k`, `depth`: int32 node; `split`: go to the first child; `flip`: optional
-    bool, the first child is the right one (2k + 1) and the walk visits it first; the
-    caller then keeps the order bits (see `_linearized.py`).
+    **Arguments:** `k`, `depth`: int32 node, `k` its rank in visiting order at its depth;
+    `split`: go to the first child. A walk that visits the nearer child first passes the
+    rank (the node index XOR its order bits) and keeps the order bits itself
+    (`_linearized.py`).
 
     **Returns:** `(k, depth, done)`: `done` when the walk has left the root.
     """
-    if flip is None:
-        child = 2 * k
-    else:
-        child = 2 * k + flip.astype(k.dtype)
+    child = 2 * k
     nxt = k + 1
     tz = trailing_zeros(nxt)
     up_k = nxt >> tz
