@@ -141,9 +141,40 @@ def _over_budget():
             if m.startswith("test_") and n > f * COMPILE_BUDGET.get(m, DEFAULT_BUDGET)]
 
 
+# --- pytest-xdist: the suite runs in worker processes (pyproject addopts `-n`) -----------------
+# Each worker counts the compiles of the modules it ran (`--dist loadfile` keeps a module in one
+# worker) and hands its tables to the controller, which merges them for the summary and the
+# budget check.
+
+
+def _tables():
+    return {"counts": dict(_counts), "seconds": dict(_seconds), "wall": dict(_wall),
+            "maps": dict(_maps)}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    out = getattr(node, "workeroutput", {}).get("phantom_jax_compiles")
+    if not out:
+        return
+    _counts.update(out["counts"])
+    for m, v in out["seconds"].items():
+        _seconds[m] += v
+    for m, v in out["wall"].items():
+        _wall[m] += v
+    _maps["peak"] = max(_maps["peak"], out["maps"]["peak"])
+    _maps["clears"] += out["maps"]["clears"]
+
+
+def _is_worker(config):
+    return hasattr(config, "workeroutput")
+
+
 def pytest_terminal_summary(terminalreporter):
+    if _is_worker(terminalreporter.config):
+        return
     terminalreporter.write_line(
-        f"memory mappings between modules: peak {_maps['peak']} (vm.max_map_count "
+        f"memory mappings between modules (per process): peak {_maps['peak']} (vm.max_map_count "
         f"{_map_limit()}); jit caches cleared {_maps['clears']} times"
     )
     tr = terminalreporter
@@ -160,5 +191,8 @@ def pytest_terminal_summary(terminalreporter):
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if _is_worker(session.config):
+        session.config.workeroutput["phantom_jax_compiles"] = _tables()
+        return
     if _over_budget() and session.exitstatus == 0:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
