@@ -139,20 +139,22 @@ def _grad_fn(method, kind):
     if kind == "vmap":
         return jax.jit(jax.vmap(vg))
     if kind == "mixed":
-        # every differentiable field at once, and the raw s (+inf on misses) too
-        def total(o, d, p, r):
+        # the gradients of two batch losses from ONE forward pass and one vmapped pullback:
+        # every differentiable field at once (misses masked), and the raw s (+inf on misses)
+        def fields(o, d, p, r):
             h = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), method)
-            return (
-                jnp.sum(jnp.where(h.hit, h.s, 0.0))
-                + jnp.sum(h.t)
-                + jnp.sum(h.point)
-                + jnp.sum(jnp.where(h.hit[:, None], h.normal, 0.0))
-            )
+            return (h.s, h.t, h.point, h.normal), h.hit
 
-        raw = lambda *a: jnp.sum(pj.intersect(pj.Rays(a[0], a[1]), pj.Curves(a[2], a[3]), method).s)
-        g1 = jax.grad(total, argnums=(0, 1, 2, 3))
-        g2 = jax.grad(raw, argnums=(0, 1, 2, 3))
-        return jax.jit(lambda *a: (g1(*a), g2(*a), _outputs(method, *a)[0]))
+        def both(*a):
+            (s, t, x, n), pull, hit = jax.vjp(fields, *a, has_aux=True)
+            m = hit.astype(s.dtype)
+            total = (m, jnp.ones_like(t), jnp.ones_like(x), jnp.broadcast_to(m[:, None], n.shape))
+            raw = (jnp.ones_like(s), jnp.zeros_like(t), jnp.zeros_like(x), jnp.zeros_like(n))
+            cts = jax.tree_util.tree_map(lambda u, v: jnp.stack([u, v]), total, raw)
+            g = jax.vmap(pull)(cts)
+            return tuple(x[0] for x in g), tuple(x[1] for x in g), hit
+
+        return jax.jit(both)
     raise ValueError(kind)
 
 
