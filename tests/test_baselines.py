@@ -445,6 +445,10 @@ def test_options_validation():
         pj.CPA(endcaps=True)
     with pytest.raises(ValueError):
         pj.Linearized(fixed_depth=-1)
+    with pytest.raises(ValueError, match="first_pass"):
+        pj.Linearized(first_pass=-1)
+    with pytest.raises(ValueError, match="block"):
+        pj.Linearized(block=0)
     with pytest.raises(ValueError):
         pj.Cylinders(n=0)
     # a name plus keyword options builds the same method object
