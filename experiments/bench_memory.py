@@ -169,6 +169,10 @@ def format_table(table) -> str:
 
 
 def write_table(table):
+    """Write the fitted rows into `_memory._MODEL`; rows not re-measured are kept."""
+    from phantom_jax import _memory
+
+    table = {**_memory._MODEL, **table}
     path = os.path.join(ROOT, "phantom_jax", "_memory.py")
     src = open(path).read()
     new, k = re.subn(r"_MODEL: dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}",
@@ -310,9 +314,10 @@ def main_trace(methods=None, dtypes=None, chunks=None, segments=10**4, multi=4, 
         print(f"{r['method']:>10} {r['dtype']:>7} {r['n']:>7} {r['chunk']:>5} "
               f"{r['measured'] / 2**20:12.1f} {model / 2**20:9.1f} {model / r['measured']:5.2f} "
               f"{cur / 2**20:9.1f} {cur / r['measured']:5.2f}")
-    if write:
+    if write:  # rows not re-measured are kept
         path = os.path.join(ROOT, "phantom_jax", "_memory.py")
         src = open(path).read()
+        table = {**_memory._TRACE_MODEL, **table}
         new, k = re.subn(r"_TRACE_MODEL: dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}",
                          format_trace_table(table), src, count=1, flags=re.S)
         if k != 1:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -67,6 +66,7 @@ if n_curves > 0:  # all pairs of n_rays x n_curves
     n = n_rays * n_curves
     plan = _memory.plan_chunk(m, dt, n)
     est = _memory.estimate_bytes(m, dt, n, plan.chunk)
+    fixed = _memory.model_constants(m, dt)[0]
     warm_rays = -(-(plan.chunk + 1) // n_curves)  # > one chunk: the timed chunk shape compiles
     call = lambda r, p=None: pj.intersect_pairwise(r, curves, method, progress=p)
     what = f"{n_rays} rays x {n_curves} curves = {n:,} pairs"
@@ -101,6 +101,7 @@ for _ in range(repeats):
     del h
 emit(dict(meas, what=what, n_rays=n_rays, n_curves=n_curves, n=n, method=method, dtype=dtype,
           chunk=plan.chunk, budget=plan.budget, budget_source=plan.source, estimate=int(est),
+          fixed=int(fixed),
           peak_call=max(peaks), peak_process=status("VmHWM"), wall_s=statistics.median(walls),
           walls=walls, warmup_s=warm_s, hits=hits, device=str(jax.devices()[0]),
           load=os.getloadavg()[0]))
@@ -140,6 +141,9 @@ def report(r):
         f"(+{mib(r['peak_call'] - r['base'])}); model base + estimate "
         f"{mib(r['base'] + r['estimate'])} (+{mib(r['estimate'])}, "
         f"{r['estimate'] / max(r['peak_call'] - r['base'], 1):.2f}x the measured increase)\n"
+        f"  warm model (the estimate less its fixed part, mostly compiling, which the warm "
+        f"timed call does not do): +{mib(r['estimate'] - r['fixed'])} "
+        f"({(r['estimate'] - r['fixed']) / max(r['peak_call'] - r['base'], 1):.2f}x)\n"
         f"  process peak {mib(r['peak_process'])}; {r['hits']} hits",
         flush=True,
     )
@@ -149,8 +153,8 @@ def main(quick: bool = False, only=None, repeats: int = 3) -> dict:
     names = ["quick"] if quick else (only or ["3m", "1e8"])
     out = {}
     for name in names:
-        r = run_case(name, repeats=1 if CASES[name][0] * abs(CASES[name][1]) > 10**9 or
-                     name.startswith("trace1") else repeats)
+        big = name in ("1e8", "trace1e6", "trace1e7")  # minutes each: once
+        r = run_case(name, repeats=1 if big else repeats)
         report(r)
         out[name] = r
     return out
