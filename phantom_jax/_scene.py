@@ -28,9 +28,11 @@ This module adds the curve bounds and the chunking / sharding of rays:
   tight box becomes its own BVH entry that names the whole segment (the kernel still runs on
   the whole segment; a ray that reaches two pieces of one segment tests it twice, which
   changes nothing but cost). Measured in docs/scenes.md.
-- **Rays in bounded memory.** Rays are flattened and processed `chunk_size` at a time
-  (`lax.map`, sequential), so the working set is one chunk's stacks, buffers and kernel
-  batch, whatever the number of rays.
+- **Rays in bounded memory.** Rays are flattened and processed a chunk at a time, the chunk
+  chosen from the memory budget (`_memory.plan_trace`; `chunk_size=` overrides, `memory_limit=`
+  sets the budget; docs/memory.md), so the call adds the output plus one chunk's stacks,
+  buffers and kernel batch, whatever the number of rays. Eagerly the chunks run in a host
+  loop written in place into the output (`progress=`); under `jax.jit` in a `lax.map`.
 - **Devices.** Rays are split over the devices (`jax.shard_map` over a 1-D mesh of
   `jax.devices()`, the scene replicated); each device traces its share independently, so
   hits, curves and result codes equal the one-device answer, and floats agree up to the
