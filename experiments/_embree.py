@@ -452,7 +452,10 @@ def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
         def call():
             out["h"] = jax.block_until_ready(pj.intersect(rays, curves, m))
 
-        sec = _median_s(call, repeats)
+        # float32 rays: timed with x64 off (JAX's default) whatever the caller enabled; with
+        # x64 on, XLA CPU runs the guarded float32 phantom kernel ~3x slower
+        with jax.enable_x64(False):
+            sec = _median_s(call, repeats)
         jax_rate[str(m)] = n / sec
         agree[str(m)] = float(np.mean(np.asarray(out["h"].hit) == emb["hit"]))
     return dict(n=n, threads=threads, embree=emb_rate, embree_best=emb_rate[best],

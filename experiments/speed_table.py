@@ -62,12 +62,16 @@ def main(quick: bool = False, embree: bool | None = None) -> dict:
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     for dt in dtypes:
-        rays, curves = pj.families.make_family("general", n, seed=13, dtype=dt)
-        if quick:
-            pps = {m: style.timed(rays, curves, m, repeats) for m in METHODS}
-        else:
-            cmp = pj.compare(rays, curves, ("exact",) + METHODS, reference="exact", repeats=repeats)
-            pps = {r.method: r.pairs_per_s for r in cmp.rows}
+        # float32 is timed with x64 off (JAX's default): with x64 on, XLA CPU runs the guarded
+        # float32 phantom kernel ~3x slower (measured 1.4e5 vs 4.2e5 pairs/s, same process)
+        with jax.enable_x64(np.dtype(dt) == np.float64):
+            rays, curves = pj.families.make_family("general", n, seed=13, dtype=dt)
+            if quick:
+                pps = {m: style.timed(rays, curves, m, repeats) for m in METHODS}
+            else:
+                cmp = pj.compare(rays, curves, ("exact",) + METHODS, reference="exact",
+                                 repeats=repeats)
+                pps = {r.method: r.pairs_per_s for r in cmp.rows}
         name = np.dtype(dt).name
         numbers[name] = dict(pairs_per_s=pps, ratios=ratios(pps), device=device)
         md.append(f"### {name}, {n} 'general' pairs, device {device}, median of {repeats}\n")
