@@ -17,6 +17,10 @@ Usage:
     python experiments/bench_certified.py              # 65536 pairs, 5 repeats
     python experiments/bench_certified.py --quick      # 16384 pairs, 3 repeats
     python experiments/bench_certified.py --dtype float64
+    python experiments/bench_certified.py --before c6e6653   # also the method as of that commit
+
+`--before REV` loads `phantom_jax/_certified.py` as it was at git revision REV (run from the
+repository) and times it in the same run, so a before/after ratio comes from one machine state.
 """
 
 from __future__ import annotations
@@ -52,6 +56,24 @@ def minor_args(rays, curves):
             mv(curves.points), mv(curves.radii))
 
 
+def method_at(rev: str):
+    """`CertifiedPhantom` from `phantom_jax/_certified.py` at git revision `rev` (unregistered)."""
+    import subprocess
+    import types
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    src = subprocess.run(["git", "show", f"{rev}:phantom_jax/_certified.py"], cwd=root,
+                         check=True, capture_output=True, text=True).stdout
+    src = src.replace("from ._base import AbstractMethod, register",
+                      "from ._base import AbstractMethod\nregister = lambda *a, **k: (lambda c: c)")
+    name = "phantom_jax._certified_at_" + rev.replace("/", "_").replace("~", "_")
+    mod = types.ModuleType(name)
+    mod.__package__ = "phantom_jax"
+    sys.modules[name] = mod
+    exec(compile(src, f"{rev}:phantom_jax/_certified.py", "exec"), mod.__dict__)
+    return mod.CertifiedPhantom()
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
@@ -60,6 +82,7 @@ def main(argv=None):
     p.add_argument("--dtype", default="float32")
     p.add_argument("--family", default="general")
     p.add_argument("--no-exact", action="store_true", help="skip the exact oracle (agreement)")
+    p.add_argument("--before", default=None, help="git revision of the method to compare with")
     a = p.parse_args(argv)
     n, repeats = (16384, 3) if a.quick else (a.n, a.repeats)
     dtype = np.dtype(a.dtype).type
@@ -74,7 +97,10 @@ def main(argv=None):
     print("| method | pairs / s | median s | compile s | hit rate |")
     print("|---|---|---|---|---|", flush=True)
     hits = {}
-    methods = (("phantom", "phantom"), ("certified", cert)) + (() if a.no_exact else (("exact", "exact"),))
+    methods = (("phantom", "phantom"), ("certified", cert))
+    if a.before:
+        methods += ((f"certified at {a.before}", method_at(a.before)),)
+    methods += () if a.no_exact else (("exact", "exact"),)
     for name, m in methods:
         tm = time_call(pj.intersect, rays, curves, m, repeats=repeats)
         h = jax.device_get(tm.result)
@@ -84,6 +110,9 @@ def main(argv=None):
               f"{np.mean(h.hit):.3f} |", flush=True)
     print(f"\ncertified cost / phantom cost: {rate['phantom'] / rate['certified']:.2f}x "
           f"(goal <= 3x)")
+    if a.before:
+        print(f"certified at {a.before} cost / phantom cost: "
+              f"{rate['phantom'] / rate[f'certified at {a.before}']:.2f}x")
     if not a.no_exact:
         he, hc = hits["exact"], hits["certified"]
         print(f"hit disagreements certified vs exact: {int(np.sum(he.hit != hc.hit))} of {n}; "

@@ -81,7 +81,18 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (experiments/bench_certified.py, 16384 float32 pairs of the "general" family, x64 off,
-2-core CPU, ratios within one run): COST_NUMBERS
+2-core CPU, ratios within one run). Plain phantom against the certified method before these
+changes (commit c6e6653: fallback rounds of `Exact.candidates`, no refinement, the iteration
+started and finished on all 16 pieces of every pair) and after, in one process at load ~4:
+phantom 0.055 s, certified before 1.14 s (20.6x phantom), after 0.27 s (4.9x); identical hit
+flags before and after, |ds| <= 1e-6. Stages after (each jitted alone, load ~5.5, phantom
+0.065 s in that run): frame + certificate 0.055 s, phantom on the live pieces 0.100 s,
+refinement 0.071 s, exact fallback + finish 0.166 s; 19371 live pieces (1.2 per pair),
+10820 left in doubt by the iteration, 2392 solved exactly (on 2089 pairs). The goal of 3x is
+not reached: what is left is the exact solve of the V = 1 pieces next to a hit (its exit
+root, which a depth bound of the piece cannot separate from the entry) and the certificate's
+G product (`_bezier.bern_mul` is an einsum, a batched dot under vmap; written out it ran the
+certificate 2.2x faster with identical answers, measured).
 """
 
 from __future__ import annotations
