@@ -213,15 +213,17 @@ def _fold(op, xs):
 # The start at the other endpoint re-evaluates that endpoint's cone when it begins instead of
 # carrying it through the first start (bit-identical: the same evaluation of the same input).
 
+# the flags are int32 scalars, not Python ints: under jax_enable_x64 a Python int makes
+# every `jnp.where(c, FLAG, 0)` an int64 lane array
 _K_BITS = 12  # steps taken in the current start: bits 0-11 (max_iterations < 4096)
-_K_MASK = (1 << _K_BITS) - 1
+_K_MASK = np.int32((1 << _K_BITS) - 1)
 _PHASE_SHIFT = 12  # bits 12-13: 0 = start at the nearer end, 1 = at the other end, 2 = decided
-_BRACKETED = 1 << 14  # a sign change of dt has been seen: regula falsi / bisection
-_CUR_IS_B = 1 << 15  # the current point is the bracket's second end (the order of the formula)
-_DEAD = 1 << 16  # the last cone has |dt| < tol but may not be reported: give up next step
-_FOUND = 1 << 17  # decided with a hit at (t + dt, cone depth at t)
-_SECOND = 1 << 18  # the hit came from the start at the other end
-_CAPPED = 1 << 19  # a start ended on the iteration cap
+_BRACKETED = np.int32(1 << 14)  # a sign change of dt has been seen: regula falsi / bisection
+_CUR_IS_B = np.int32(1 << 15)  # the current point is the bracket's second end (the order of the formula)
+_DEAD = np.int32(1 << 16)  # the last cone has |dt| < tol but may not be reported: give up next step
+_FOUND = np.int32(1 << 17)  # decided with a hit at (t + dt, cone depth at t)
+_SECOND = np.int32(1 << 18)  # the hit came from the start at the other end
+_CAPPED = np.int32(1 << 19)  # a start ended on the iteration cap
 _PHANTOM_SHIFT = 16  # counts: evaluations in bits 0-15, phantom evaluations in bits 16-31
 
 

@@ -39,7 +39,8 @@ def _blocks(live, block: int):
     """Indices of the live lanes first (padded with `n`), the block size and block count."""
     n = live.shape[-1]
     blk = min(block, n)
-    order = jnp.nonzero(live, size=n + blk, fill_value=n)[0]
+    # int32 indices whatever jax_enable_x64 says (int64 gathers / scatters cost more)
+    order = jnp.nonzero(live, size=n + blk, fill_value=n)[0].astype(jnp.int32)
     count = jnp.sum(live.astype(jnp.int32))
     return order, blk, (count + blk - 1) // blk
 
