@@ -85,7 +85,12 @@ Cost (experiments/bench_certified.py, 16384 float32 pairs of the "general" famil
 changes (commit c6e6653: fallback rounds of `Exact.candidates`, no refinement, the iteration
 started and finished on all 16 pieces of every pair) and after, in one process at load ~4:
 phantom 0.055 s, certified before 1.14 s (20.6x phantom), after 0.27 s (4.9x); identical hit
-flags before and after, |ds| <= 1e-6. Stages after (each jitted alone, load ~5.5, phantom
+flags before and after, |ds| <= 1e-6. At 65536 pairs (load 1.6 -> 3.3, `bench_certified.py
+--before c6e6653`): phantom 0.094 s (7.0e5 pairs/s), certified 0.86 s (9.1x; before: 3.60 s,
+38x), exact 1.41 s; 0 hit disagreements with exact (plain phantom: 562); stages 0.27 s
+certificate, 0.28 s iteration, 0.15 s refinement, 0.47 s fallback (9535 pieces on 8405
+pairs). The ratio grows with the batch: phantom's cost per pair falls from 16384 to 65536
+pairs, certified's does not (the stages' (16, P) arrays leave the cache). Stages after (each jitted alone, load ~5.5, phantom
 0.065 s in that run): frame + certificate 0.055 s, phantom on the live pieces 0.100 s,
 refinement 0.071 s, exact fallback + finish 0.166 s; 19371 live pieces (1.2 per pair),
 10820 left in doubt by the iteration, 2392 solved exactly (on 2089 pairs). The goal of 3x is
