@@ -59,7 +59,7 @@ def _guarded_batch(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> H
     """Check, sanitise, intersect and override a batch laid out batch-minor (`o` `(3, B)`,
     `points` `(4, 3, B)`, ...; the Hit's fields carry the batch last)."""
     code = _batch_minor(geo.check_pair)(o, d, tmin, tmax, points, radii)
-    args = _batch_minor(geo.sanitize_pair)(code != 0, o, d, tmin, tmax, points, radii)
+    args = geo.sanitize_pair(code != 0, o, d, tmin, tmax, points, radii)  # batch-minor as is
     h = method.batch_kernel(*args)
     return _batch_minor(_override_bad)(h, code)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _bezier as bz
 from . import _lanes as lanes
@@ -54,7 +55,9 @@ def check_pair(o, d, tmin, tmax, points, radii):
     )
     zero_dir = ~(lanes.norm2(d) > 0)
     negative = lanes.any_(radii < 0)
-    extent = lanes.amax(jnp.abs(points - points[0]))
+    # element by element (not `points - points[0]`): under vmap with the batch last that
+    # broadcast moves the batch to the front (a transposed copy of the control points)
+    extent = lanes.amax(jnp.stack([jnp.abs(points[i] - points[0]) for i in range(1, 4)]))
     coord = lanes.amax(jnp.abs(points))
     eps = jnp.finfo(points.dtype).eps
     degenerate = (~(extent > 4 * eps * coord)) | ~(lanes.amax(radii) > 0)
@@ -81,19 +84,24 @@ def check_pair(o, d, tmin, tmax, points, radii):
 
 def sanitize_pair(bad, o, d, tmin, tmax, points, radii):
     """Replace a bad pair by a stand-in that every method rejects at once (its ray misses the
-    curve's bounds), so NaN lanes cost nothing and produce nothing."""
+    curve's bounds), so NaN lanes cost nothing and produce nothing.
+
+    One pair, or a batch laid out batch-minor (`bad` `(B,)`, `o` `(3, B)`, `points`
+    `(4, 3, B)`, ...): the stand-in's constants broadcast over the trailing batch axes, so a
+    batch needs no vmap (whose broadcasts would move the batch to the front)."""
     dt = points.dtype
-    o = jnp.where(bad, jnp.zeros(3, dt), o)
-    d = jnp.where(bad, jnp.asarray([0.0, 0.0, 1.0], dt), d)
+    c = lambda v: jnp.asarray(v, dt).reshape(np.shape(v) + (1,) * bad.ndim)
+    o = jnp.where(bad, c([0.0, 0.0, 0.0]), o)
+    d = jnp.where(bad, c([0.0, 0.0, 1.0]), d)
     tmin = jnp.where(bad, jnp.zeros((), dt), tmin)
     tmax = jnp.where(bad, jnp.ones((), dt), tmax)
     # Tilted towards the ray (not perpendicular to it): perpendicular, the ray would lie in
     # the curve's normal planes, where G(t) of "exact" is a perfect square with a double
     # root at t = 0, and its isolation would bisect to full depth (53 steps) on every bad
     # lane. Tilted, G > 0 throughout and one sign test rejects it.
-    stand_in = jnp.asarray([[4.0, 0.0, 0.0], [4.0, 1.0, 1.0], [4.0, 2.0, 2.0], [4.0, 3.0, 3.0]], dt)
+    stand_in = c([[4.0, 0.0, 0.0], [4.0, 1.0, 1.0], [4.0, 2.0, 2.0], [4.0, 3.0, 3.0]])
     points = jnp.where(bad, stand_in, points)
-    radii = jnp.where(bad, jnp.full((4,), 0.5, dt), radii)
+    radii = jnp.where(bad, c([0.5, 0.5, 0.5, 0.5]), radii)
     return o, d, tmin, tmax, points, radii
 
 
