@@ -10,12 +10,12 @@ pair's mean root-finding iterations (`Hit.iterations` of hits), and their produc
 cost per ray in "pair tests x iterations" (an estimate: a losing pair's iterations are not
 reported by `pj.trace`).
 
-`--render`: the issue's benchmark, render time of a 512 x 512, 1 + 4 AO image of the 10^5
+`--render`: the issue's benchmark (each method warmed up on a 128 x 128 image first), render time of a 512 x 512, 1 + 4 AO image of the 10^5
 curly model per method (`pj.render_layers`, differentiable=False) with rays/s, and the peer's
 render of the same image (primary rays, then 4 cosine AO rays per hit spawned with
 `pj.offset_origin`, traced by Embree) in the same run.
 
-`python experiments/scene_speed.py [--quick] [--render]` (quick: 1000 segments, 32 x 32,
+`python experiments/scene_speed.py [--quick] [--render | --render-only]` (quick: 1000 segments, 32 x 32,
 phantom and cylinders).
 """
 
@@ -41,9 +41,10 @@ def methods(quick):
 
     if quick:
         return {"phantom": "phantom", "cylinders": "cylinders"}
-    return {"phantom": "phantom", "phantom splits=8": pj.Phantom(splits=8),
-            "phantom certified": pj.Phantom(certified=True), "exact": "exact", "cpa": "cpa",
-            "linearized": "linearized", "cylinders": "cylinders"}
+    # the cheap ones first (a long run can be cut short and still say something)
+    return {"phantom": "phantom", "cylinders": "cylinders", "linearized": "linearized",
+            "cpa": "cpa", "phantom splits=8": pj.Phantom(splits=8), "exact": "exact",
+            "phantom certified": pj.Phantom(certified=True)}
 
 
 def embree():
@@ -109,15 +110,33 @@ def render_bench(n_seg=10**5, size=512, meths=None):
     meths = meths or methods(False)
     out = {}
     print(f"render benchmark: curly_hair {n_seg} segments, {size}x{size}, 1 + 4 AO, float32", flush=True)
+    # warm-up (compiles): a 128 x 128 image of the same framing traces ray chunks of the
+    # full image's size (4096 rays) when enough of its pixels hit; the timed render counts
+    # the compiles it still made, and says so
+    from jax import monitoring
+
+    compiles = [0, 0.0]
+
+    def count(ev, dur, **kw):
+        if ev == "/jax/core/compile/backend_compile_duration":
+            compiles[0] += 1
+            compiles[1] += dur
+
+    monitoring.register_event_duration_secs_listener(count)
+    small = camera_for(curves, min(128, size))
     for name, m in meths.items():
-        pj.render_layers(scene, cam, m, ao_samples=4, differentiable=False, progress=False)  # warm-up
+        pj.render_layers(scene, small, m, ao_samples=4, differentiable=False, progress=False)
+        c0, s0 = compiles
         t0 = time.perf_counter()
         L = jax.block_until_ready(pj.render_layers(scene, cam, m, ao_samples=4, differentiable=False,
                                                    progress=False))
         sec = time.perf_counter() - t0
         nr = L.hit.size + 4 * int(np.sum(L.hit))
-        out[name] = {"seconds": sec, "rays_per_s": nr / sec, "rays": nr}
-        print(f"  {name:26s} {sec:8.2f} s  {nr / sec:10.4g} rays/s  ({nr} rays)", flush=True)
+        out[name] = {"seconds": sec, "rays_per_s": nr / sec, "rays": nr,
+                     "compiles_in_timed_call": compiles[0] - c0,
+                     "compile_seconds_in_timed_call": compiles[1] - s0}
+        print(f"  {name:26s} {sec:8.2f} s  {nr / sec:10.4g} rays/s  ({nr} rays; the timed call "
+              f"compiled {compiles[0] - c0} small programs in {compiles[1] - s0:.2f} s)", flush=True)
     eb = embree()
     if eb is not None:
         sc = eb.EmbreeCurves(np.asarray(curves.points, np.float32), np.asarray(curves.radii, np.float32))
@@ -183,7 +202,11 @@ def main(quick: bool = False, render: bool = False):
 
 
 if __name__ == "__main__":
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    main(quick="--quick" in sys.argv, render="--render" in sys.argv)
+    # everything here is float32: run with x64 off (JAX's default), as a user tracing float32
+    # would; with x64 on XLA CPU runs the guarded float32 phantom kernel several times slower
+    if "--render-only" in sys.argv:  # just the render benchmark (`--render` runs both)
+        render_bench(meths=methods(True) if "--quick" in sys.argv else None,
+                     n_seg=1000 if "--quick" in sys.argv else 10**5,
+                     size=32 if "--quick" in sys.argv else 512)
+    else:
+        main(quick="--quick" in sys.argv, render="--render" in sys.argv)

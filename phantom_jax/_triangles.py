@@ -67,6 +67,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _bezier as bz
+from ._frame import unit
 from ._types import Curves, Rays
 
 
@@ -154,11 +155,6 @@ def _quad_eval(w, t):
     return s * s * w[0] + 2 * s * t * w[1] + t * t * w[2]
 
 
-def _unit(v):
-    n = jnp.linalg.norm(v, axis=-1, keepdims=True)
-    return v / jnp.maximum(n, jnp.finfo(v.dtype).tiny)
-
-
 def ribbons(curves: Curves, eye, segments: int = 4) -> Triangles:
     """Camera-facing ribbons of width $2 r(t)$ (see the module docstring).
 
@@ -196,7 +192,7 @@ def _ribbon_vertices(curves, eye, segments):
     # a sample seen exactly along its tangent: any direction orthogonal to the tangent
     fallback = jnp.cross(tan, jnp.where(jnp.abs(tan[..., :1]) < 0.9, jnp.array([1.0, 0, 0], c.dtype),
                                         jnp.array([0, 1.0, 0], c.dtype)))
-    w = _unit(jnp.where(jnp.linalg.norm(w, axis=-1, keepdims=True) > 0, w, fallback))
+    w = unit(jnp.where(jnp.linalg.norm(w, axis=-1, keepdims=True) > 0, w, fallback))
     left = c + r[..., None] * w
     right = c - r[..., None] * w
     return jnp.stack([left, right], axis=2).reshape(m * n1 * 2, 3)  # (M, n+1, 2) -> flat
@@ -244,7 +240,7 @@ def _tube_vertices(curves, k, segments):
     # first frame vector: orthogonal to the first tangent, away from its largest axis
     t0 = tan[:, 0]
     ax = jnp.where(jnp.abs(t0[:, :1]) < 0.9, jnp.array([1.0, 0, 0], dtype), jnp.array([0, 1.0, 0], dtype))
-    u = _unit(jnp.cross(t0, ax))
+    u = unit(jnp.cross(t0, ax))
     us = [u]
     for j in range(1, n1):  # double reflection (Wang et al. 2008), n+1 is small
         v1 = c[:, j] - c[:, j - 1]
@@ -256,7 +252,7 @@ def _tube_vertices(curves, k, segments):
         c2 = jnp.sum(v2 * v2, -1, keepdims=True)
         c2 = jnp.where(c2 > 0, c2, 1)
         u = uL - (2 / c2) * jnp.sum(v2 * uL, -1, keepdims=True) * v2
-        u = _unit(u - jnp.sum(u * tan[:, j], -1, keepdims=True) * tan[:, j])
+        u = unit(u - jnp.sum(u * tan[:, j], -1, keepdims=True) * tan[:, j])
         us.append(u)
     u = jnp.stack(us, axis=1)  # (M, n+1, 3)
     v = jnp.cross(tan, u)
@@ -369,7 +365,7 @@ def _finish(tris: Triangles, rays_o, rays_d, hit, s, tri, b1, b2) -> TriangleHit
     safe = jnp.maximum(tri, 0)
     c = tris.vertices[tris.faces[safe]]  # (..., 3, 3)
     n = jnp.cross(c[..., 1, :] - c[..., 0, :], c[..., 2, :] - c[..., 0, :])
-    n = _unit(n)
+    n = unit(n)
     n = jnp.where(jnp.sum(n * rays_d, -1, keepdims=True) > 0, -n, n)  # the side the ray sees
     point = jnp.where(hit[..., None], rays_o + jnp.where(hit, s, 0)[..., None] * rays_d, 0)
     return TriangleHit(hit=hit, s=s, triangle=tri, curve=jnp.where(hit, tris.source[safe], -1),

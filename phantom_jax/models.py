@@ -34,6 +34,7 @@ import math
 
 import numpy as np
 
+from .families import _unit  # the one numpy unit-vector helper
 from .io import HairModel
 
 __all__ = ["straight_hair", "curly_hair", "fur_ball", "yarn"]
@@ -67,10 +68,6 @@ def _pack(strands: np.ndarray, thick: np.ndarray, seg: np.ndarray, info: str) ->
         info=info[:88],
         basis="catmull_rom",
     )
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def _cap_roots(rng, H: int, radius: float, cap_degrees: float):
