@@ -45,19 +45,22 @@ import numpy as np
 # excess of measured over W c + H n (F is mostly compiling the kernel with LLVM).
 # Measured 2026-12-15 on the 2-core CPU box (jax 0.10.2, load 9-16), chunks 4096 and 65536
 # in one batch plus a loop of 4 (certified: 16) x 4096: model / measured = 1.06 .. 1.48 over
-# all 36 runs (the table in docs/memory.md). A method not listed (or non-default settings, see `method_key`) gets the
+# all 36 runs (the table in docs/memory.md). The certified and linearized rows were re-fitted
+# after their kernels changed (session 3, quiet machine, chunks 4096 / 16384 / 65536 and a loop
+# of 4 x 4096, both dtypes): refit / measured 1.08 .. 1.22 (the old rows under-predicted them
+# at 0.68 .. 0.88). A method not listed (or non-default settings, see `method_key`) gets the
 # largest F and W of the table.
 _MODEL: dict[tuple[str, str], tuple[int, int]] = {
-    ("certified", "float32"): (1053 << 20, 7776),
-    ("certified", "float64"): (1280 << 20, 11872),
+    ("certified", "float32"): (1442 << 20, 7952),
+    ("certified", "float64"): (1755 << 20, 14768),
     ("cpa", "float32"): (229 << 20, 2032),
     ("cpa", "float64"): (222 << 20, 3968),
     ("cylinders", "float32"): (104 << 20, 1184),
     ("cylinders", "float64"): (108 << 20, 2352),
     ("exact", "float32"): (341 << 20, 4112),
     ("exact", "float64"): (375 << 20, 8192),
-    ("linearized", "float32"): (127 << 20, 2544),
-    ("linearized", "float64"): (128 << 20, 4624),
+    ("linearized", "float32"): (219 << 20, 976),
+    ("linearized", "float64"): (251 << 20, 1216),
     ("phantom", "float32"): (277 << 20, 720),
     ("phantom", "float64"): (287 << 20, 1504),
 }
