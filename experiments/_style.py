@@ -41,6 +41,23 @@ PHANTOM_SHADE = "#bbbbbb"  # regions where det <= 0 (phantom cone hits)
 DPI = 120
 
 
+def float32_only(main):
+    """Decorator for a float32-only script's `main`: it runs with x64 off whatever the caller
+    enabled (`python -m paper_repro` turns it on for the float64 scripts), because with x64
+    on XLA CPU runs the guarded float32 phantom kernel 3-4x slower (README, "Known limits")
+    and the speed rows would measure that instead of the method."""
+    import functools
+
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs):
+        import jax
+
+        with jax.enable_x64(False):
+            return main(*args, **kwargs)
+
+    return wrapped
+
+
 def method_colors() -> dict:
     """Method name -> colour, for every registered method."""
     import phantom_jax as pj

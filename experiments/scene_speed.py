@@ -165,18 +165,8 @@ def render_bench(n_seg=10**5, size=512, meths=None):
     return out
 
 
+@style.float32_only
 def main(quick: bool = False, render: bool = False):
-    """Everything here is float32: run with x64 off whatever the caller enabled (`python -m
-    paper_repro` turns it on for other scripts), because with x64 on XLA CPU runs the guarded
-    float32 phantom kernel 3-4x slower (README, "Known limits") and the speed rows would
-    measure that instead of the method."""
-    import jax
-
-    with jax.enable_x64(False):
-        return _main(quick, render)
-
-
-def _main(quick: bool = False, render: bool = False):
     import jax
     import matplotlib.pyplot as plt
 
