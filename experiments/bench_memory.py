@@ -160,27 +160,26 @@ def fit(rows, hit_bytes):
     return table
 
 
-def format_table(table) -> str:
-    lines = ["_MODEL: dict[tuple[str, str], tuple[int, int]] = {"]
-    for (m, d), (f, w) in sorted(table.items()):
-        lines.append(f'    ("{m}", "{d}"): ({f >> 20} << 20, {w}),')
-    lines.append("}")
-    return "\n".join(lines)
+def format_table(table, name: str = "_MODEL") -> str:
+    """`table` as the source of the dict `name` in `_memory.py` (`_MODEL`, `_TRACE_MODEL`)."""
+    lines = [f"{name}: dict[tuple[str, str], tuple[int, int]] = {{"]
+    lines += [f'    ("{m}", "{d}"): ({f >> 20} << 20, {w}),' for (m, d), (f, w) in sorted(table.items())]
+    return "\n".join(lines + ["}"])
 
 
-def write_table(table):
-    """Write the fitted rows into `_memory._MODEL`; rows not re-measured are kept."""
+def write_table(table, name: str = "_MODEL"):
+    """Write the fitted rows into the dict `name` of `_memory.py`; rows not re-measured are kept."""
     from phantom_jax import _memory
 
-    table = {**_memory._MODEL, **table}
+    table = {**getattr(_memory, name), **table}
     path = os.path.join(ROOT, "phantom_jax", "_memory.py")
     src = open(path).read()
-    new, k = re.subn(r"_MODEL: dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}",
-                     format_table(table), src, count=1, flags=re.S)
+    pattern = re.escape(name) + r": dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}"
+    new, k = re.subn(pattern, format_table(table, name), src, count=1, flags=re.S)
     if k != 1:
-        raise SystemExit("could not find the _MODEL table in _memory.py")
+        raise SystemExit(f"could not find the {name} table in _memory.py")
     open(path, "w").write(new)
-    print(f"wrote the table into {path}")
+    print(f"wrote the {name} table into {path}")
 
 
 def main(quick=False, methods=None, dtypes=None, chunks=None, m_curves=256, timeout=900,
@@ -266,12 +265,6 @@ def fit_trace(rows, memory):
     return table
 
 
-def format_trace_table(table) -> str:
-    lines = ["_TRACE_MODEL: dict[tuple[str, str], tuple[int, int]] = {"]
-    lines += [f'    ("{m}", "{d}"): ({f >> 20} << 20, {w}),' for (m, d), (f, w) in sorted(table.items())]
-    return "\n".join(lines + ["}"])
-
-
 def main_trace(methods=None, dtypes=None, chunks=None, segments=10**4, multi=4, timeout=900,
                write=False, refit=None) -> dict:
     """The trace model: one-chunk runs at each chunk, one run of `multi` chunks."""
@@ -301,7 +294,7 @@ def main_trace(methods=None, dtypes=None, chunks=None, segments=10**4, multi=4, 
         return {}
     table = fit_trace(rows, _memory)
     print(f"\ndevice {rows[0]['device']}; fitted trace constants (F_t, W_t per ray):")
-    print(format_trace_table(table))
+    print(format_table(table, "_TRACE_MODEL"))
     print(f"\n{'method':>10} {'dtype':>7} {'n':>7} {'chunk':>5} {'measured MiB':>12} "
           f"{'refit MiB':>9} {'ratio':>5} {'table MiB':>9} {'ratio':>5}")
     for r in rows:
@@ -314,16 +307,8 @@ def main_trace(methods=None, dtypes=None, chunks=None, segments=10**4, multi=4, 
         print(f"{r['method']:>10} {r['dtype']:>7} {r['n']:>7} {r['chunk']:>5} "
               f"{r['measured'] / 2**20:12.1f} {model / 2**20:9.1f} {model / r['measured']:5.2f} "
               f"{cur / 2**20:9.1f} {cur / r['measured']:5.2f}")
-    if write:  # rows not re-measured are kept
-        path = os.path.join(ROOT, "phantom_jax", "_memory.py")
-        src = open(path).read()
-        table = {**_memory._TRACE_MODEL, **table}
-        new, k = re.subn(r"_TRACE_MODEL: dict\[tuple\[str, str\], tuple\[int, int\]\] = \{.*?\n\}",
-                         format_trace_table(table), src, count=1, flags=re.S)
-        if k != 1:
-            raise SystemExit("could not find the _TRACE_MODEL table in _memory.py")
-        open(path, "w").write(new)
-        print(f"wrote the trace table into {path}")
+    if write:
+        write_table(table, "_TRACE_MODEL")
     return dict(rows=rows, trace_table={f"{m}/{d}": v for (m, d), v in table.items()})
 
 
