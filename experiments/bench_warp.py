@@ -1,0 +1,159 @@
+"""The optional Warp engine (`phantom_jax._warp.WarpPhantom`) against pure-JAX phantom and
+Embree, in one run (float32, x64 off).
+
+Setting: `experiments/_embree.bench_single_curve`'s (2^20 rays at one bent, tapered curve,
+Embree 4 round Bezier curves on `--threads` threads, rtcIntersect16 and rtcIntersect1).
+Rows, each a warm-up call then the median of `--repeats` calls ended by block_until_ready:
+
+- `pj.intersect(rays, curve, method)` for pj.Phantom() and WarpPhantom() (the call a user
+  writes: guard, chunking, frame, make_hit included);
+- the Warp iteration alone on the lanes (`_warp.iterate_lanes` under jit, frame done
+  beforehand): the kernel's own pairs/s;
+- two halves of the batch at once, to see whether the Warp kernel can use both cores: (a)
+  one jit with two independent Warp calls (does XLA run them concurrently?), (b) two Python
+  threads each running the jitted iteration on one half.
+
+Also the hit-flag agreement of WarpPhantom with pj.Phantom and with Embree on these rays.
+
+    python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import _embree  # noqa: E402
+from _style import float32_only  # noqa: E402
+
+
+def _median_s(f, repeats):
+    f()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+@float32_only
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--log2n", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--splits", type=int, default=1)
+    ap.add_argument("--no-embree", action="store_true")
+    args = ap.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    import phantom_jax as pj
+    from phantom_jax import _warp
+
+    n = 1 << args.log2n
+    load0 = os.getloadavg()
+    dev = jax.devices()[0]
+    print(f"device {dev.platform}, float32, x64 {jax.config.jax_enable_x64}, n = {n}, "
+          f"splits = {args.splits}, {os.cpu_count()} cores, load before {load0}", flush=True)
+    cp, cr = _embree.bent_tapered_curve(np.float32)
+    o, d = _embree.rays_at_curve(n, cp, cr, seed=0, dtype=np.float32)
+    rays, curves = pj.Rays(o, d), pj.Curves(cp, cr)
+    rows = {}
+
+    emb = None
+    if not args.no_embree and _embree.available():
+        scene = _embree.EmbreeCurves(cp[None], cr[None])
+        for packet in (16, 1):
+            sec = _median_s(lambda: scene.intersect(o, d, threads=args.threads, packet=packet),
+                            args.repeats)
+            rows[f"Embree rtcIntersect{packet}, {args.threads} threads"] = n / sec
+        emb = scene.intersect(o, d, threads=args.threads, packet=16)
+
+    hits = {}
+    methods = {"pj.Phantom (pure JAX)": pj.Phantom(splits=args.splits),
+               "WarpPhantom (pj.intersect)": _warp.WarpPhantom(splits=args.splits)}
+    for name, m in methods.items():
+        out = {}
+
+        def call():
+            out["h"] = jax.block_until_ready(pj.intersect(rays, curves, m))
+
+        rows[name] = n / _median_s(call, args.repeats)
+        hits[name] = out["h"]
+
+    # the Warp iteration alone, on lanes prepared beforehand
+    m = methods["WarpPhantom (pj.intersect)"]
+    vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+    bo = jnp.broadcast_to(jnp.asarray(cp), (n, 4, 3))
+    br = jnp.broadcast_to(jnp.asarray(cr), (n, 4))
+    args6 = (jnp.asarray(o).T, jnp.asarray(d).T, jnp.zeros(n, jnp.float32),
+             jnp.full(n, jnp.inf, jnp.float32), jnp.moveaxis(bo, 0, -1), jnp.moveaxis(br, 0, -1))
+
+    @jax.jit
+    def prep(*a):
+        pieces, culled, _ = vm(m.pair_pieces)(*a)
+        lanes = jax.tree_util.tree_map(_warp._to_lanes, pieces)
+        return lanes, jnp.broadcast_to(culled, (m.splits, n)).reshape(-1)
+
+    lanes, skip = jax.block_until_ready(prep(*args6))
+    it = jax.jit(lambda lanes, skip: _warp.iterate_lanes(m, lanes, skip))
+    rows["Warp iteration only (lanes ready)"] = (
+        n / _median_s(lambda: jax.block_until_ready(it(lanes, skip)), args.repeats))
+    half = n * m.splits // 2
+    cut = lambda tree, a, b: jax.tree_util.tree_map(lambda x: x[..., a:b], tree)
+    la, sa = jax.block_until_ready(cut((lanes, skip), 0, half))
+    lb, sb = jax.block_until_ready(cut((lanes, skip), half, 2 * half))
+    rows["Warp iteration, one half"] = (
+        n / 2 / _median_s(lambda: jax.block_until_ready(it(la, sa)), args.repeats))
+
+    @jax.jit
+    def two(la, sa, lb, sb):
+        return _warp.iterate_lanes(m, la, sa), _warp.iterate_lanes(m, lb, sb)
+
+    rows["Warp iteration, two halves in one jit"] = (
+        n / _median_s(lambda: jax.block_until_ready(two(la, sa, lb, sb)), args.repeats))
+
+    def threaded():
+        ts = [threading.Thread(target=lambda a, b: jax.block_until_ready(it(a, b)), args=ab)
+              for ab in ((la, sa), (lb, sb))]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+
+    rows["Warp iteration, two halves in two Python threads"] = (
+        n / _median_s(threaded, args.repeats))
+
+    load1 = os.getloadavg()
+    print(f"\n| {n} float32 rays at one bent, tapered curve | rays / s | / pure-JAX phantom |")
+    print("|---|---|---|")
+    base = rows["pj.Phantom (pure JAX)"]
+    for k, v in rows.items():
+        print(f"| {k} | {v:.3g} | {v / base:.2f} |")
+    hj, hw = hits["pj.Phantom (pure JAX)"], hits["WarpPhantom (pj.intersect)"]
+    both = np.asarray(hj.hit & hw.hit)
+    ds = np.abs(np.asarray(hj.s)[both] - np.asarray(hw.s)[both])
+    print(f"\nWarp vs JAX phantom: hit flags equal {np.mean(np.asarray(hj.hit) == np.asarray(hw.hit)):.6f}, "
+          f"max |ds| {ds.max() if ds.size else 0:.3g} over {both.sum()} common hits, iterations equal "
+          f"{np.mean(np.asarray(hj.iterations) == np.asarray(hw.iterations)):.6f}")
+    if emb is not None:
+        print(f"Warp vs Embree: hit flags equal {np.mean(np.asarray(hw.hit) == emb['hit']):.6f}; "
+              f"JAX vs Embree {np.mean(np.asarray(hj.hit) == emb['hit']):.6f}")
+        best = max(v for k, v in rows.items() if k.startswith("Embree"))
+        for k in ("pj.Phantom (pure JAX)", "WarpPhantom (pj.intersect)", "Warp iteration only (lanes ready)"):
+            print(f"ratio {k} / Embree best: {rows[k] / best:.3f}")
+    print(f"load before {load0}, after {load1}")
+
+
+if __name__ == "__main__":
+    main()

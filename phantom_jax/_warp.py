@@ -1,0 +1,366 @@
+"""An optional Warp engine for the phantom iteration (never a runtime dependency).
+
+`WarpPhantom` is `pj.Phantom` with the per-piece iteration (both endpoint cones, the skip
+rule, the steps of `Phantom._step`, the restart at the other end) run as one NVIDIA Warp
+kernel (`warp-lang`, imported lazily on first use) called from inside `jax.jit` through
+`warp.jax_kernel` (an XLA FFI custom call: one CPU thread on the host, CUDA on a GPU).
+Everything around the iteration is the JAX code of `Phantom`: the input guard and chunking
+of `pj.intersect` (`_api._guarded_batch`), the ray frame, culling and pieces
+(`Phantom.pair_pieces`), the reduction over pieces, caps and `_geometry.make_hit`
+(`Phantom.pair_finish`), so the Hit has the same fields, result codes and implicit
+gradients as the pure-JAX phantom. The pure-JAX path is the default and the reference.
+
+    import phantom_jax as pj
+    from phantom_jax._warp import WarpPhantom      # needs `pip install warp-lang`
+    hit = pj.intersect(rays, curves, method=WarpPhantom(splits=8))
+
+Why it can be faster: in XLA every per-lane quantity of a step is a memory pass over all
+lanes, and a lane's cost follows the slowest lane of its round (see `_schedule`); in the
+Warp kernel a lane is one thread running its own scalar loop with branches, its state in
+registers, so it costs exactly its own iterations.
+
+Arithmetic: the same operations in the same order as `cone_eval` / `Phantom._step`, on the
+same inputs (the frame and pieces come from JAX). The compilers differ (XLA vs Warp's
+LLVM: fused multiply-adds, division), so results agree to rounding, not bit for bit:
+`tests/test_warp.py` checks equal hit flags and |ds| at rounding level on the families.
+
+Choices made here (the issues are silent): the kernel is built once per (dtype, tol, clamp,
+max_iterations, bisect_every, cull_backfaces, culling), i.e. per distinct Phantom setting;
+`certified=True` is refused (its fallback is JAX); the lanes are handed to Warp as one
+`(L, 20)` row-major array (a lane's inputs contiguous for its thread).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from ._phantom import Phantom, _PieceResult, _to_lanes
+
+_NIN = 20  # per lane: 12 control-point coordinates, 4 radii, zmin, zmax, tiny, skip
+
+
+def _import_warp():
+    try:
+        import warp as wp
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "the Warp engine needs the optional `warp-lang` package: pip install warp-lang"
+        ) from e
+    return wp
+
+
+def available() -> bool:
+    """True when `warp-lang` can be imported here."""
+    try:
+        _import_warp()
+        return True
+    except ImportError:
+        return False
+
+
+@functools.lru_cache(maxsize=None)
+def _wp():
+    wp = _import_warp()
+    wp.config.quiet = True
+    wp.init()
+    return wp
+
+
+@functools.lru_cache(maxsize=None)
+def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bisect_every: int,
+            near_only: bool, culling: bool):
+    """The Warp kernel of one Phantom setting, wrapped by `jax_kernel` (cached)."""
+    wp = _wp()
+    F = wp.float32 if dtype_name == "float32" else wp.float64
+    TOL = F(tol)
+    CLAMP = F(clamp)
+    MAXIT = int(max_iterations)
+    EVERY = int(max(bisect_every, 1))
+    BISECT = bisect_every > 0
+    NEAR_ONLY = bool(near_only)
+    CULL = bool(culling)
+    mod = f"pj_phantom_{dtype_name}_{tol}_{clamp}_{max_iterations}_{bisect_every}_{near_only}_{culling}"
+    mod = mod.replace(".", "p").replace("-", "m")
+
+    @wp.func(module=mod)
+    def bez(p0: F, p1: F, p2: F, p3: F, t: F):
+        u = F(1.0) - t
+        a = u * p0 + t * p1
+        b = u * p1 + t * p2
+        c = u * p2 + t * p3
+        a = u * a + t * b
+        b = u * b + t * c
+        return u * a + t * b, F(3.0) * (b - a)
+
+    @wp.func(module=mod)
+    def cone(x: wp.array2d(dtype=F), i: int, t: F):
+        """cone_eval: returns (depth s, dt, real, facing)."""
+        tiny = x[i, 18]
+        c0x, cdx = bez(x[i, 0], x[i, 3], x[i, 6], x[i, 9], t)
+        c0y, cdy = bez(x[i, 1], x[i, 4], x[i, 7], x[i, 10], t)
+        c0z, cdz = bez(x[i, 2], x[i, 5], x[i, 8], x[i, 11], t)
+        if not (cdx * cdx + cdy * cdy + cdz * cdz > tiny):
+            cdx = x[i, 9] - x[i, 0]
+            cdy = x[i, 10] - x[i, 1]
+            cdz = x[i, 11] - x[i, 2]
+        r, dr = bez(x[i, 12], x[i, 13], x[i, 14], x[i, 15], t)
+        ddd = cdx * cdx + cdy * cdy
+        dp = c0x * c0x + c0y * c0y
+        cdd = c0x * cdx + c0y * cdy
+        cxd = c0x * cdy - c0y * cdx
+        cd2 = ddd + cdz * cdz
+        c = ddd
+        b = cdz * (r * dr - cdd)
+        a = F(2.0) * r * dr * cdd + cxd * cxd - cd2 * r * r + dp * cdz * cdz
+        det = b * b - a * c
+        real = det > F(0.0)
+        sq = wp.sqrt(wp.max(det, F(0.0)))
+        safe_c = wp.max(c, tiny)
+        s = F(0.0)
+        if real:
+            if b > F(0.0):
+                den_p = b + sq
+                if den_p == F(0.0):
+                    den_p = F(1.0)
+                s = a / den_p
+            else:
+                s = (b - sq) / safe_c
+            if not NEAR_ONLY:
+                if not (c0z + s > F(0.0)):
+                    if b > F(0.0):
+                        s = (b + sq) / safe_c
+                    else:
+                        den_m = b - sq
+                        if den_m == F(0.0):
+                            den_m = F(-1.0)
+                        s = a / den_m
+        else:
+            s = b / safe_c
+        dt = (s * cdz - cdd) / wp.max(cd2, tiny)
+        wx = -c0x - dt * cdx
+        wy = -c0y - dt * cdy
+        wz = s - dt * cdz
+        wl = wp.max(wp.sqrt(wx * wx + wy * wy + wz * wz), wp.sqrt(tiny))
+        facing = cd2 * wz < dr * cdz * wl
+        return c0z + s, dt, real, facing
+
+    @wp.func(module=mod)
+    def accepts(x: wp.array2d(dtype=F), i: int, t: F, s: F, dt: F, real: bool, facing: bool):
+        t_root = t + dt
+        ok = wp.abs(dt) < TOL and real and (facing or not NEAR_ONLY)
+        return ok and s > x[i, 16] and s < x[i, 17] and t_root >= -TOL and t_root <= F(1.0) + TOL
+
+    @wp.func(module=mod)
+    def box_misses(x: wp.array2d(dtype=F), i: int):
+        rmax = wp.max(wp.max(x[i, 12], x[i, 13]), wp.max(x[i, 14], x[i, 15]))
+        lo0 = wp.min(wp.min(x[i, 0], x[i, 3]), wp.min(x[i, 6], x[i, 9])) - rmax
+        lo1 = wp.min(wp.min(x[i, 1], x[i, 4]), wp.min(x[i, 7], x[i, 10])) - rmax
+        lo2 = wp.min(wp.min(x[i, 2], x[i, 5]), wp.min(x[i, 8], x[i, 11])) - rmax
+        hi0 = wp.max(wp.max(x[i, 0], x[i, 3]), wp.max(x[i, 6], x[i, 9])) + rmax
+        hi1 = wp.max(wp.max(x[i, 1], x[i, 4]), wp.max(x[i, 7], x[i, 10])) + rmax
+        hi2 = wp.max(wp.max(x[i, 2], x[i, 5]), wp.max(x[i, 8], x[i, 11])) + rmax
+        inside = lo0 <= F(0.0) and hi0 >= F(0.0) and lo1 <= F(0.0) and hi1 >= F(0.0)
+        inside = inside and hi2 > x[i, 16] and lo2 < x[i, 17]
+        return not inside
+
+    def iterate(x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+        """One lane (piece): `Phantom.piece_start`, then `Phantom._step` until decided.
+        fout[i] = (t on the piece, ray-frame depth); iout[i] = (found | second << 1 |
+        capped << 2, evaluations, phantom evaluations)."""
+        i = wp.tid()
+        found = bool(False)
+        second = bool(False)
+        capped = bool(False)
+        evals = int(2)
+        phantoms = int(0)
+        t = F(0.0)
+        dt = F(0.0)
+        s_hit = F(0.0)
+        decided = x[i, 19] != F(0.0)  # culled beforehand
+        s0, dt0, real0, facing0 = cone(x, i, F(0.0))
+        s1, dt1, real1, facing1 = cone(x, i, F(1.0))
+        if not real0:
+            phantoms += 1
+        if not real1:
+            phantoms += 1
+        if dt0 < F(0.0) and dt1 > F(0.0):  # the paper's skip rule
+            decided = True
+        if CULL:
+            if box_misses(x, i):
+                decided = True
+        near_is_0 = x[i, 2] <= x[i, 11]
+        s = s0
+        real = real0
+        facing = facing0
+        t_other = F(1.0)
+        if near_is_0:
+            dt = dt0
+        else:
+            t = F(1.0)
+            dt = dt1
+            s = s1
+            real = real1
+            facing = facing1
+            t_other = F(0.0)
+        dead = bool(False)
+        if not decided:
+            if accepts(x, i, t, s, dt, real, facing):
+                found = True
+                s_hit = s
+                decided = True
+            else:
+                dead = wp.abs(dt) < TOL
+        phase = int(0)
+        k = int(0)
+        bracketed = bool(False)
+        cur_is_b = bool(False)
+        t_far = t
+        dt_far = dt
+        while not decided:
+            ta = t
+            fa = dt
+            tb = t_far
+            fb = dt_far
+            if cur_is_b:
+                ta = t_far
+                fa = dt_far
+                tb = t
+                fb = dt
+            t_next = F(0.0)
+            if bracketed:
+                den = fb - fa
+                dsafe = den
+                if den == F(0.0):
+                    dsafe = F(1.0)
+                rf = ta - fa * (tb - ta) / dsafe
+                rf_ok = den != F(0.0) and rf > wp.min(ta, tb) and rf < wp.max(ta, tb)
+                bisect_now = BISECT and (k % EVERY == EVERY - 1)
+                if bisect_now or not rf_ok:
+                    t_next = F(0.5) * (ta + tb)
+                else:
+                    t_next = rf
+            else:
+                t_next = t + wp.clamp(dt, -CLAMP, CLAMP)
+            leaves = not (t_next >= F(0.0) and t_next <= F(1.0))
+            out_of_budget = k + 1 >= MAXIT
+            if dead or leaves or out_of_budget:
+                if out_of_budget and not dead and not leaves:
+                    capped = True
+                if phase == 0:  # restart at the other end (not counted: done in the start)
+                    phase = 1
+                    k = 0
+                    bracketed = bool(False)
+                    t = t_other
+                    sn, dtn, realn, facingn = cone(x, i, t)
+                    dt = dtn
+                    if accepts(x, i, t, sn, dtn, realn, facingn):
+                        found = True
+                        second = True
+                        s_hit = sn
+                        decided = True
+                    else:
+                        dead = wp.abs(dtn) < TOL
+                else:
+                    decided = True
+            else:
+                sn, dtn, realn, facingn = cone(x, i, t_next)
+                evals += 1
+                if not realn:
+                    phantoms += 1
+                acc = accepts(x, i, t_next, sn, dtn, realn, facingn)
+                if bracketed:
+                    same_as_a = dtn * fa > F(0.0)
+                    if same_as_a == cur_is_b:
+                        t_far = t
+                        dt_far = dt
+                    cur_is_b = not same_as_a
+                elif dtn * dt < F(0.0):
+                    bracketed = True
+                    cur_is_b = True
+                    t_far = t
+                    dt_far = dt
+                t = t_next
+                dt = dtn
+                k += 1
+                dead = wp.abs(dtn) < TOL and not acc
+                if acc:
+                    found = True
+                    second = phase == 1
+                    s_hit = sn
+                    decided = True
+        fout[i, 0] = wp.clamp(t + dt, F(0.0), F(1.0))
+        fout[i, 1] = s_hit
+        flags = int(0)
+        if found:
+            flags = 1
+        if second:
+            flags += 2
+        if capped:
+            flags += 4
+        iout[i, 0] = flags
+        iout[i, 1] = evals
+        iout[i, 2] = phantoms
+
+    kern = wp.kernel(iterate, module=mod)
+    return wp.jax_kernel(kern, num_outputs=2)
+
+
+def iterate_lanes(method: Phantom, lanes, skip):
+    """Run the phantom iteration of every lane (piece) in the Warp kernel.
+
+    **Arguments:** `lanes`: a `_Piece` whose leaves carry the lane axis last (`L,`);
+    `skip`: bool `(L,)`, lanes decided beforehand (culled).
+
+    **Returns:** a `_PieceResult` of `(L,)` arrays, as `vmap(Phantom.piece_result)` after
+    the iteration.
+    """
+    dtype = lanes.zmin.dtype
+    cols = [c for p in lanes.q for c in p] + list(lanes.rr)
+    cols += [lanes.zmin, lanes.zmax, lanes.tiny, skip.astype(dtype)]
+    x = jnp.stack(cols, axis=-1)  # (L, 20): a lane's inputs contiguous
+    n = x.shape[0]
+    k = _kernel(jnp.dtype(dtype).name, float(method.tol), float(method.clamp),
+                int(method.max_iterations), int(method.bisect_every),
+                bool(method.cull_backfaces), bool(method.culling))
+    fout, iout = k(x, launch_dims=(n,), output_dims={"fout": (n, 2), "iout": (n, 3)})
+    flags = iout[:, 0]
+    return _PieceResult(
+        found=(flags & 1) != 0,
+        t=fout[:, 0],
+        s=fout[:, 1],
+        second=(flags & 2) != 0,
+        evaluations=iout[:, 1],
+        phantoms=iout[:, 2],
+        capped=(flags & 4) != 0,
+    )
+
+
+class WarpPhantom(Phantom):
+    """`pj.Phantom` whose iteration runs in a Warp kernel (see the module docstring).
+
+    Same fields and answers (to rounding) as `Phantom`; `first_pass` and `block` are unused
+    (each lane is a thread running its own iterations). `certified=True` is not supported.
+    """
+
+    def __check_init__(self):
+        if self.certified:
+            raise ValueError("WarpPhantom does not support certified=True (use pj.Phantom)")
+
+    def kernel(self, o, d, tmin, tmax, points, radii):
+        add = lambda x: x[..., None]
+        h = self.batch_kernel(*(add(a) for a in (o, d, tmin, tmax, points, radii)))
+        return jax.tree_util.tree_map(lambda x: x[..., 0], h)
+
+    def batch_kernel(self, o, d, tmin, tmax, points, radii):
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        pieces, culled, frame = vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
+        n_pairs = o.shape[-1]
+        n = self.splits
+        lanes = jax.tree_util.tree_map(_to_lanes, pieces)
+        culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
+        res = iterate_lanes(self, lanes, culled_l)
+        res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
+        return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
