@@ -358,20 +358,34 @@ def _claims(doc):
     return rows
 
 
+def _run_line(r):
+    """One run (full, `--quick`, or `--only` a few scripts), as the README's header says it."""
+    cpu, load = r.get("total_cpu_seconds"), r.get("load_average")
+    what = ("`--quick`" if r["quick"] else "full") if not r.get("only") else (
+        f"`--only {','.join(r['only'])}`" + (" `--quick`" if r["quick"] else "")
+        + " (those scripts only)")
+    return (f"{what}, device {r['device']}, {r['total_seconds']:.0f} s wall in all"
+            + (f" ({cpu:.0f} s CPU)" if cpu is not None else "")
+            + (f" in {r['jobs']} processes" if r.get("jobs", 1) > 1 else "")
+            + (f", load average at the end {load[0]:.1f}" if load else "")
+            + f", {r['generated']}")
+
+
 def write_readme(path, doc):
-    cpu = doc.get("total_cpu_seconds")
-    load = doc.get("load_average")
-    lines = [BEGIN, "", f"Run: {'`--quick`' if doc['quick'] else 'full'}, device {doc['device']}, "
-             f"{doc['total_seconds']:.0f} s wall in all" + (f" ({cpu:.0f} s CPU)" if cpu is not None else "")
-             + (f" in {doc['jobs']} processes" if doc.get("jobs", 1) > 1 else "")
-             + (f", load average at the end {load[0]:.1f}" if load else "")
-             + f", {doc['generated']}. Numbers from figures/numbers.json.", ""]
+    lines = [BEGIN, "", f"Run: {_run_line(doc)}. Numbers from figures/numbers.json."]
+    for r in doc.get("partial_runs", []):
+        if r is not doc and r.get("generated") != doc.get("generated"):
+            lines.append(f"Updated since by a partial run: {_run_line(r)}; only the rows marked "
+                         f"with its date come from it.")
+    lines.append("")
     lines += ["### Figures", "", "| script | output | seconds (wall / CPU) | what it shows |", "|---|---|---|---|"]
     for name, e in doc["scripts"].items():
         figs = ", ".join(f"[{f}](../{f})" for f in e.get("figures", [])) or "-"
         status = "" if e.get("ok") else " **(failed on this run)**"
         if e.get("skipped"):
             status = f" (skipped: {e['skipped']})"
+        if e.get("partial_run") and e["partial_run"] != doc.get("generated"):
+            status += f" (from the partial run of {e['partial_run']})"
         secs = f"{e.get('seconds', 0):.0f}" + (f" / {e['cpu_seconds']:.0f}" if "cpu_seconds" in e else "")
         lines.append(f"| [{e['script']}](../{e['script']}) | {figs} | {secs} | {e.get('title', name)}{status} |")
     lines += ["", "### Claims: the paper's number and ours", "",
@@ -424,11 +438,7 @@ def main(argv=None):
     cpu = _cpu() - cpu0
     FIGURES.mkdir(exist_ok=True)
     path = FIGURES / "numbers.json"
-    old = {}
-    if only and path.exists():  # a partial run updates its scripts' entries only
-        names = {n for n, _ in discover()}
-        old = {k: v for k, v in json.loads(path.read_text()).get("scripts", {}).items() if k in names}
-    doc = {
+    run = {  # this run, as the README's header states it
         "quick": quick,
         "device": device,
         "total_seconds": round(total, 1),
@@ -436,8 +446,21 @@ def main(argv=None):
         "jobs": jobs,
         "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
         "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "scripts": {**old, **results},
     }
+    doc = dict(run, scripts=results)
+    if only:  # a partial run updates its scripts' entries only; the header keeps its run's
+        # line and names this run beside it, and its scripts' rows are marked with its date
+        run["only"] = sorted(results)
+        for e in results.values():
+            e["partial_run"] = run["generated"]
+        prev = json.loads(path.read_text()) if path.exists() else {}
+        names = {n for n, _ in discover()}
+        scripts = {k: v for k, v in prev.get("scripts", {}).items() if k in names}
+        # the run the header names: the last full run, else the first partial one (its line
+        # then says which scripts it ran)
+        base = {k: prev[k] for k in run if k in prev} if "generated" in prev else dict(run)
+        doc = dict(base, scripts={**scripts, **results},
+                   partial_runs=(prev.get("partial_runs", []) + [run])[-5:])
     path.write_text(json.dumps(doc, indent=1))
     print(f"wrote {path}", flush=True)
     if "--no-readme" not in argv:
