@@ -24,13 +24,14 @@ same inputs (the frame and pieces come from JAX). The compilers differ (XLA vs W
 LLVM: fused multiply-adds, division), so results agree to rounding, not bit for bit:
 `tests/test_warp.py` checks equal hit flags and |ds| at rounding level on the families.
 
-Choices made here (the issues are silent): the kernel is built once per (dtype, tol, clamp,
-max_iterations, bisect_every, cull_backfaces, culling), i.e. per distinct Phantom setting;
+Choices made here (the issues are silent): the kernel is compiled once per dtype (Warp's
+LLVM, ~8 s, cached on disk in Warp's kernel cache); the Phantom settings are runtime inputs;
 `certified=True` is refused (its fallback is JAX); the lanes are handed to Warp as one
 `(L, 20)` row-major array (a lane's inputs contiguous for its thread).
 """
 
-from __future__ import annotations
+# (no `from __future__ import annotations`: Warp reads the kernels' annotations, which name
+# the closure's dtype F, so they must be evaluated where they are written)
 
 import functools
 
@@ -70,20 +71,12 @@ def _wp():
 
 
 @functools.lru_cache(maxsize=None)
-def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bisect_every: int,
-            near_only: bool, culling: bool):
-    """The Warp kernel of one Phantom setting, wrapped by `jax_kernel` (cached)."""
+def _kernel(dtype_name: str):
+    """The Warp kernel for one dtype, wrapped by `jax_kernel` (cached). The Phantom settings
+    are runtime inputs (`prm`), so every setting shares one compiled module per dtype."""
     wp = _wp()
     F = wp.float32 if dtype_name == "float32" else wp.float64
-    TOL = F(tol)
-    CLAMP = F(clamp)
-    MAXIT = int(max_iterations)
-    EVERY = int(max(bisect_every, 1))
-    BISECT = bisect_every > 0
-    NEAR_ONLY = bool(near_only)
-    CULL = bool(culling)
-    mod = f"pj_phantom_{dtype_name}_{tol}_{clamp}_{max_iterations}_{bisect_every}_{near_only}_{culling}"
-    mod = mod.replace(".", "p").replace("-", "m")
+    mod = f"pj_phantom_{dtype_name}"
 
     @wp.func(module=mod)
     def bez(p0: F, p1: F, p2: F, p3: F, t: F):
@@ -96,7 +89,7 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
         return u * a + t * b, F(3.0) * (b - a)
 
     @wp.func(module=mod)
-    def cone(x: wp.array2d(dtype=F), i: int, t: F):
+    def cone(x: wp.array2d(dtype=F), i: int, t: F, near_only: bool):
         """cone_eval: returns (depth s, dt, real, facing)."""
         tiny = x[i, 18]
         c0x, cdx = bez(x[i, 0], x[i, 3], x[i, 6], x[i, 9], t)
@@ -128,7 +121,7 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
                 s = a / den_p
             else:
                 s = (b - sq) / safe_c
-            if not NEAR_ONLY:
+            if not near_only:
                 if not (c0z + s > F(0.0)):
                     if b > F(0.0):
                         s = (b + sq) / safe_c
@@ -148,10 +141,11 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
         return c0z + s, dt, real, facing
 
     @wp.func(module=mod)
-    def accepts(x: wp.array2d(dtype=F), i: int, t: F, s: F, dt: F, real: bool, facing: bool):
+    def accepts(x: wp.array2d(dtype=F), i: int, t: F, s: F, dt: F, real: bool, facing: bool,
+                tol: F, one_tol: F, near_only: bool):
         t_root = t + dt
-        ok = wp.abs(dt) < TOL and real and (facing or not NEAR_ONLY)
-        return ok and s > x[i, 16] and s < x[i, 17] and t_root >= -TOL and t_root <= F(1.0) + TOL
+        ok = wp.abs(dt) < tol and real and (facing or not near_only)
+        return ok and s > x[i, 16] and s < x[i, 17] and t_root >= -tol and t_root <= one_tol
 
     @wp.func(module=mod)
     def box_misses(x: wp.array2d(dtype=F), i: int):
@@ -166,11 +160,20 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
         inside = inside and hi2 > x[i, 16] and lo2 < x[i, 17]
         return not inside
 
-    def iterate(x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+    def iterate(x: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
+                fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
         """One lane (piece): `Phantom.piece_start`, then `Phantom._step` until decided.
         fout[i] = (t on the piece, ray-frame depth); iout[i] = (found | second << 1 |
         capped << 2, evaluations, phantom evaluations)."""
         i = wp.tid()
+        TOL = fp[0]
+        CLAMP = fp[1]
+        ONE_TOL = fp[2]  # 1 + tol rounded once, as JAX rounds the Python float
+        MAXIT = ip[0]
+        EVERY = ip[1]
+        BISECT = ip[2] != 0
+        NEAR_ONLY = ip[3] != 0
+        CULL = ip[4] != 0
         found = bool(False)
         second = bool(False)
         capped = bool(False)
@@ -180,8 +183,8 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
         dt = F(0.0)
         s_hit = F(0.0)
         decided = x[i, 19] != F(0.0)  # culled beforehand
-        s0, dt0, real0, facing0 = cone(x, i, F(0.0))
-        s1, dt1, real1, facing1 = cone(x, i, F(1.0))
+        s0, dt0, real0, facing0 = cone(x, i, F(0.0), NEAR_ONLY)
+        s1, dt1, real1, facing1 = cone(x, i, F(1.0), NEAR_ONLY)
         if not real0:
             phantoms += 1
         if not real1:
@@ -207,7 +210,7 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
             t_other = F(0.0)
         dead = bool(False)
         if not decided:
-            if accepts(x, i, t, s, dt, real, facing):
+            if accepts(x, i, t, s, dt, real, facing, TOL, ONE_TOL, NEAR_ONLY):
                 found = True
                 s_hit = s
                 decided = True
@@ -254,9 +257,9 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
                     k = 0
                     bracketed = bool(False)
                     t = t_other
-                    sn, dtn, realn, facingn = cone(x, i, t)
+                    sn, dtn, realn, facingn = cone(x, i, t, NEAR_ONLY)
                     dt = dtn
-                    if accepts(x, i, t, sn, dtn, realn, facingn):
+                    if accepts(x, i, t, sn, dtn, realn, facingn, TOL, ONE_TOL, NEAR_ONLY):
                         found = True
                         second = True
                         s_hit = sn
@@ -266,11 +269,11 @@ def _kernel(dtype_name: str, tol: float, clamp: float, max_iterations: int, bise
                 else:
                     decided = True
             else:
-                sn, dtn, realn, facingn = cone(x, i, t_next)
+                sn, dtn, realn, facingn = cone(x, i, t_next, NEAR_ONLY)
                 evals += 1
                 if not realn:
                     phantoms += 1
-                acc = accepts(x, i, t_next, sn, dtn, realn, facingn)
+                acc = accepts(x, i, t_next, sn, dtn, realn, facingn, TOL, ONE_TOL, NEAR_ONLY)
                 if bracketed:
                     same_as_a = dtn * fa > F(0.0)
                     if same_as_a == cur_is_b:
@@ -322,10 +325,11 @@ def iterate_lanes(method: Phantom, lanes, skip):
     cols += [lanes.zmin, lanes.zmax, lanes.tiny, skip.astype(dtype)]
     x = jnp.stack(cols, axis=-1)  # (L, 20): a lane's inputs contiguous
     n = x.shape[0]
-    k = _kernel(jnp.dtype(dtype).name, float(method.tol), float(method.clamp),
-                int(method.max_iterations), int(method.bisect_every),
-                bool(method.cull_backfaces), bool(method.culling))
-    fout, iout = k(x, launch_dims=(n,), output_dims={"fout": (n, 2), "iout": (n, 3)})
+    fp = jnp.asarray([method.tol, method.clamp, 1 + method.tol], dtype)
+    ip = jnp.asarray([method.max_iterations, max(method.bisect_every, 1), method.bisect_every > 0,
+                      method.cull_backfaces, method.culling], jnp.int32)
+    k = _kernel(jnp.dtype(dtype).name)
+    fout, iout = k(x, fp, ip, launch_dims=(n,), output_dims={"fout": (n, 2), "iout": (n, 3)})
     flags = iout[:, 0]
     return _PieceResult(
         found=(flags & 1) != 0,

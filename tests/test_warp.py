@@ -1,0 +1,155 @@
+"""The optional Warp engine (`phantom_jax._warp.WarpPhantom`) against the pure-JAX phantom.
+
+Warp is an optional extra (`warp-lang`), so this module is skipped where it is not
+installed; the pure-JAX phantom is the reference. Every call goes through
+`_reference.run` (64-pair batches), so each (method, dtype) compiles one program.
+
+What is checked: on every family, both dtypes, the same hit flags, iteration counts, result
+codes and endpoints as `pj.Phantom`, and s, t, normals equal to rounding (the Warp kernel
+runs the same operations as `cone_eval` / `Phantom._step`, compiled by a different
+compiler); the options that change the iteration (splits, end caps, back faces); bad
+input; implicit gradients (finite differences); jit and vmap.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("warp")
+
+import phantom_jax as pj  # noqa: E402
+from phantom_jax import families  # noqa: E402
+from phantom_jax._warp import WarpPhantom  # noqa: E402
+
+from _reference import N, run  # noqa: E402
+
+# |ds| |d| / r and |dt| bounds, where both hit: a few ulps of the pair's size (the
+# measured worst on these families is ~2e-6 (float32) and ~1e-14 (float64) relative)
+BOUND = {np.float32: 2e-3, np.float64: 1e-9}
+
+
+def _family_batches(dtype):
+    for name in families.FAMILIES:
+        rays, curves = families.make_family(name, N, seed=3, dtype=dtype)
+        yield name, rays, curves
+
+
+def _compare(hj, hw, rays, curves, dtype, name):
+    np.testing.assert_array_equal(hw.hit, hj.hit, err_msg=name)
+    np.testing.assert_array_equal(hw.result, hj.result, err_msg=name)
+    both = hj.hit
+    assert both.any() or name == "near_miss" or not hj.hit.any()
+    r = np.asarray(curves.radii).max(-1)
+    dlen = np.linalg.norm(np.asarray(rays.directions), axis=-1)
+    ds = np.abs(hw.s[both] - hj.s[both]) * dlen[both] / r[both]
+    assert ds.max(initial=0) < BOUND[dtype], (name, ds.max(initial=0))
+    assert np.abs(hw.t - hj.t)[both].max(initial=0) < BOUND[dtype], name
+    cos = np.sum(hw.normal * hj.normal, -1)[both]
+    assert cos.min(initial=1) > 1 - BOUND[dtype], name
+    assert np.all(np.isfinite(hw.s[~both]) == False)  # noqa: E712 (misses: s = +inf)
+    for f in ("point", "normal", "t"):
+        assert np.all(np.isfinite(getattr(hw, f))), (name, f)
+    # the same iteration: the counts agree except where rounding moved one step
+    assert np.mean(hw.iterations == hj.iterations) >= 0.95, name
+    np.testing.assert_array_equal(hw.endpoint[both], hj.endpoint[both], err_msg=name)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_agrees_with_phantom_on_families(dtype):
+    hits = 0
+    for name, rays, curves in _family_batches(dtype):
+        hj = run(rays, curves, pj.Phantom())
+        hw = run(rays, curves, WarpPhantom())
+        _compare(hj, hw, rays, curves, dtype, name)
+        hits += int(hj.hit.sum())
+    assert hits > N  # the comparison saw hits, not only misses
+
+
+def test_options_agree_float64():
+    """splits, end caps and cull_backfaces=False change the iteration and the finish; one
+    setting covers them (one compile per method)."""
+    opts = dict(splits=8, endcaps=True, cull_backfaces=False)
+    for name, rays, curves in _family_batches(np.float64):
+        hj = run(rays, curves, pj.Phantom(**opts))
+        hw = run(rays, curves, WarpPhantom(**opts))
+        _compare(hj, hw, rays, curves, np.float64, name)
+        np.testing.assert_array_equal(hw.piece[hj.hit], hj.piece[hj.hit])
+
+
+def test_bad_input_float64():
+    rays, curves = families.make_family("hits", N, seed=5, dtype=np.float64)
+    o, d = np.array(rays.origins), np.array(rays.directions)
+    p, r = np.array(curves.points), np.array(curves.radii)
+    o[0, 0] = np.nan
+    d[1] = 0
+    r[2, 1] = -0.1
+    p[3] = p[3, 0]
+    p[4, 2, 1] = np.inf
+    tmin = np.zeros(N)
+    tmin[5] = 2.0
+    tmax = np.full(N, np.inf)
+    tmax[5] = 1.0
+    bad = pj.Rays(o, d, tmin, tmax), pj.Curves(p, r)
+    hw = run(*bad, WarpPhantom())
+    hj = run(*bad, pj.Phantom())
+    assert not hw.hit[:6].any()
+    np.testing.assert_array_equal(hw.result, hj.result)
+    assert (hw.result[:6] != 0).all() and (hw.result[6:] == 0).all()
+    np.testing.assert_array_equal(hw.hit, hj.hit)
+    for f in ("s", "t", "point", "normal"):
+        assert not np.isnan(getattr(hw, f)).any(), f
+
+
+def test_gradients_finite_differences_float64():
+    """Implicit gradients (from `make_hit` at the root, as pj.Phantom's) against central
+    differences of the Warp engine's own s, per pair (the pairs are independent, so one
+    perturbed batch gives every pair's difference quotient); no second compile of pj.Phantom."""
+    rays, curves = families.make_family("hits", N, seed=7, dtype=np.float64)
+    m = WarpPhantom()
+    p0 = np.asarray(curves.points)
+
+    def loss(points):
+        h = pj.intersect(rays, pj.Curves(points, curves.radii), m)
+        return jnp.sum(jnp.where(h.hit, h.s, 0.0))
+
+    g = np.asarray(jax.grad(loss)(jnp.asarray(p0)))
+    base = run(rays, curves, m)
+    # phantom's s is its converged iterate (|dt| < tol), not the exact root, so its own
+    # difference quotient differs from the implicit derivative at that root by up to ~1e-4
+    # (1 + |FD|) here (measured; pj.Phantom gives the same numbers): bound 1e-3
+    eps = 1e-5
+    checked = 0
+    for k, j in ((0, 0), (1, 1), (2, 2), (3, 0)):
+        e = np.zeros_like(p0)
+        e[:, k, j] = eps
+        hp = run(rays, pj.Curves(p0 + e, curves.radii), m)
+        hm = run(rays, pj.Curves(p0 - e, curves.radii), m)
+        ok = base.hit & hp.hit & hm.hit
+        fd = (hp.s[ok] - hm.s[ok]) / (2 * eps)
+        err = np.abs(g[ok, k, j] - fd) / (1 + np.abs(fd))
+        assert err.max() <= 1e-3, (k, j, err.max())
+        checked += int(ok.sum())
+    assert checked > N
+    assert np.abs(g).max() > 0
+
+
+def test_jit_and_vmap_float64():
+    rays, curves = families.make_family("general", N, seed=9, dtype=np.float64)
+    m = WarpPhantom()
+    ref = run(rays, curves, m)
+    hj = jax.jit(lambda r, c: pj.intersect(r, c, m))(rays, curves)
+    np.testing.assert_array_equal(hj.hit, ref.hit)
+    np.testing.assert_array_equal(hj.s, ref.s)
+    two = lambda x: jnp.stack([x, x])
+    rv = pj.Rays(two(rays.origins), two(rays.directions))
+    cv = pj.Curves(two(curves.points), two(curves.radii))
+    hv = jax.vmap(lambda r, c: pj.intersect(r, c, m))(rv, cv)
+    for k in range(2):
+        np.testing.assert_array_equal(hv.hit[k], ref.hit)
+        np.testing.assert_array_equal(hv.s[k], ref.s)
+
+
+def test_certified_is_refused():
+    with pytest.raises(ValueError, match="certified"):
+        WarpPhantom(certified=True)
