@@ -33,10 +33,15 @@ This module adds the curve bounds and the chunking / sharding of rays:
   sets the budget; docs/memory.md), so the call adds the output plus one chunk's stacks,
   buffers and kernel batch, whatever the number of rays. Eagerly the chunks run in a host
   loop written in place into the output (`progress=`); under `jax.jit` in a `lax.map`.
-- **Devices.** Rays are split over the devices (`jax.shard_map` over a 1-D mesh of
-  `jax.devices()`, the scene replicated); each device traces its share independently, so
-  hits, curves and result codes equal the one-device answer, and floats agree up to the
-  rounding of a differently compiled program (docs/scenes.md).
+- **Devices.** Called eagerly, rays are dealt over the devices a chunk at a time (chunk `p`
+  to device `p % ndev`, each device holding a copy of the scene), and each device runs the
+  one-device program on its chunk, so the answer is bit-identical to the one-device answer
+  with the same `chunk_size` (tested on two host devices); the output is gathered on the
+  first device. Under `jax.jit` the rays are split by `jax.shard_map` over a 1-D mesh of
+  `jax.devices()` inside the caller's program: hits, curves and result codes equal the
+  one-device answer, floats only up to rounding (XLA's partitioning pipeline fuses the SPMD
+  program differently, e.g. `x / b` where the one-device program has `x * (1 / b)`:
+  measured ~1e-13 relative in `s`, 2e-12 in `normal`, float64).
 """
 
 from __future__ import annotations
@@ -218,11 +223,14 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
     return jax.tree_util.tree_map(lambda x: x[:n], out)
 
 
-# The eager host loop over chunks of `per = chunk * ndev` rays: a chunk's rays are sliced from
-# the caller's flat rays at a traced start (one compile for every chunk), traced by
-# `_trace_all` (compiled once for the chunk shape), and written in place into the output
-# (donated); the last chunk is moved back to end at `n` (it rewrites the pairs it overlaps with
-# the same answers), so nothing is padded.
+# The eager host loop over pieces of `chunk` rays: a piece's rays are sliced from the caller's
+# flat rays at a traced start (one compile for every piece), traced by the one-device
+# `_trace_all` (compiled once for the piece shape) on device `p % ndev` with that device's copy
+# of the scene, and written in place into the output (donated, on the first device); the last
+# piece is moved back to end at `n` (it rewrites the rays it overlaps with the same answers),
+# so nothing is padded. Each device runs the very program one device runs, so the hits are
+# bit-identical to the one-device answer (one SPMD program through `jax.shard_map`, as under
+# `jax.jit`, is fused differently by XLA's partitioning pipeline: ~1e-13 relative apart).
 _slice_rays = jax.jit(
     lambda args, start, size: tuple(jax.lax.dynamic_slice_in_dim(a, start, size) for a in args),
     static_argnames="size",
@@ -234,29 +242,39 @@ _write_rows = jax.jit(
 )
 
 
-def _alloc_rows(shapes, n):
-    return jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), shapes)
+def _alloc_rows(shapes, n, put):
+    return jax.tree_util.tree_map(lambda x: put(jnp.zeros((n,) + x.shape[1:], x.dtype)), shapes)
 
 
 def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
-    per = chunk * ndev
-    run = lambda a: _trace_all(m, scene, *a, chunk, *settings, ndev)
     keep = (lambda r: r) if stats else (lambda r: (r[0], None))
-    if per >= n:  # one batch (padded to a multiple of ndev inside _trace_all)
+    if chunk >= n:  # one piece (padded to the chunk inside _trace_all)
         with reporter(progress, n, "pj.trace") as report:
-            out = keep(run(args))
+            out = keep(_trace_all(m, scene, *args, chunk, *settings, 1))
             if report.active:
                 jax.block_until_ready(out)
                 report(n)
         return out
-    shapes = jax.eval_shape(lambda a: keep(run(a)), _slice_rays(args, np.int32(0), size=per))
-    out = _alloc_rows(shapes, n)
+    devs = jax.devices()[:ndev]
+    put = (lambda x, d: x) if ndev == 1 else jax.device_put  # one device: nothing committed
+    scenes = [put(scene, d) for d in devs]
+    run = lambda i, a: keep(_trace_all(m, scenes[i], *a, chunk, *settings, 1))
+    piece = lambda p: np.int32(min(p * chunk, n - chunk))
+    shapes = jax.eval_shape(lambda a: run(0, a), _slice_rays(args, np.int32(0), size=chunk))
+    out = _alloc_rows(shapes, n, lambda x: put(x, devs[0]))
+    k = -(-n // chunk)
     with reporter(progress, n, "pj.trace") as report:
-        for j in range(-(-n // per)):
-            start = np.int32(min(j * per, n - per))
-            out = _write_rows(out, keep(run(_slice_rays(args, start, size=per))), start)
-            jax.block_until_ready(out[0].s)  # one chunk in flight: bounded memory, honest progress
-            report(min((j + 1) * per, n))
+        for j in range(0, k, ndev):  # one round: a piece on each device, in flight together
+            ps = range(j, min(j + ndev, k))
+            parts = []
+            for i, p in enumerate(ps):
+                a = _slice_rays(args, piece(p), size=chunk)
+                parts.append(run(i, put(a, devs[i])))
+            for i, p in enumerate(ps):
+                part = parts[i] if i == 0 else put(parts[i], devs[0])
+                out = _write_rows(out, part, piece(p))
+            jax.block_until_ready(out[0].s)  # one round in flight: bounded memory, honest progress
+            report(min((ps[-1] + 1) * chunk, n))
     return out
 
 

@@ -187,16 +187,13 @@ _SHARDED = textwrap.dedent(
     from test_scene import _case
     assert len(jax.devices()) == 2
     curves, scene, rays = _case(np.float64)
-    rays = rays[:64]
-    # the same chunks of rays on one device and on two: the same hits, curves, codes and
-    # counts; floats equal up to the rounding of a differently compiled program (XLA fuses
-    # the 1-device and the 2-device programs differently: measured 6e-14 relative in s)
+    rays = rays[:100]  # chunks of 32: two rounds over two devices, the last chunk overlapping
+    # the same chunks of rays on one device and on two: each device runs the one-device
+    # program on its chunks, so every field is bit-identical (NaN where NaN)
     def same(a, b):
-        for f in ("hit", "curve", "result", "iterations", "endpoint", "piece"):
+        for f in ("hit", "curve", "result", "iterations", "endpoint", "piece", "phantom_steps",
+                  "s", "t", "point", "normal"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
-        np.testing.assert_allclose(a.s, b.s, rtol=1e-12)
-        for f in ("t", "point", "normal"):  # amplified by the root's conditioning
-            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-8, atol=1e-8, err_msg=f)
     one = pj.trace(scene, rays, "cylinders", devices=1, chunk_size=32)
     two = pj.trace(scene, rays, "cylinders", devices=2, chunk_size=32)
     same(one, two)
@@ -205,7 +202,7 @@ _SHARDED = textwrap.dedent(
     rs = jax.device_put(rays, sh)
     three = pj.trace(scene, rs, "cylinders", chunk_size=32)
     same(one, three)
-    assert 10 < int(one.hit.sum()) < 60
+    assert 15 < int(one.hit.sum()) < 90
     print("OK", int(one.hit.sum()))
     """
 )
