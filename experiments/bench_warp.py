@@ -15,7 +15,13 @@ Rows, each a warm-up call then the median of `--repeats` calls ended by block_un
 
 Also the hit-flag agreement of WarpPhantom with pj.Phantom and with Embree on these rays.
 
+`--scene M`: instead, `pj.trace` on `experiments/bench_scene.py`'s setting (curly hair of M
+segments, `--side`^2 primary camera rays and as many random secondary rays), pj.Phantom
+against WarpPhantom as the pair kernel (the traversal is the JAX one of `_bvh`), Embree
+on the same curves and rays.
+
     python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
+    python experiments/bench_warp.py --scene 10000 [--side 128]
 """
 
 from __future__ import annotations
@@ -52,7 +58,11 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--splits", type=int, default=1)
     ap.add_argument("--no-embree", action="store_true")
+    ap.add_argument("--scene", type=int, default=0, help="segments of a curly-hair scene")
+    ap.add_argument("--side", type=int, default=128, help="scene mode: side^2 rays per kind")
     args = ap.parse_args(argv)
+    if args.scene:
+        return scene_main(args)
 
     import jax
     import jax.numpy as jnp
@@ -153,6 +163,52 @@ def main(argv=None):
         for k in ("pj.Phantom (pure JAX)", "WarpPhantom (pj.intersect)", "Warp iteration only (lanes ready)"):
             print(f"ratio {k} / Embree best: {rows[k] / best:.3f}")
     print(f"load before {load0}, after {load1}")
+
+
+def scene_main(args):
+    import jax
+
+    import bench_scene
+    import phantom_jax as pj
+    from phantom_jax import _warp
+
+    load0 = os.getloadavg()
+    dev = jax.devices()[0]
+    hair = pj.models.curly_hair(n_segments=args.scene, seed=0)
+    curves = hair.to_curves()
+    pts, rad = np.asarray(curves.points), np.asarray(curves.radii)
+    flat = pts.reshape(-1, 3)
+    n = args.side * args.side
+    print(f"device {dev.platform}, float32, x64 {jax.config.jax_enable_x64}, curly hair "
+          f"{len(pts)} segments, {n} rays per kind, {os.cpu_count()} cores, load before {load0}",
+          flush=True)
+    scene = pj.Scene(curves)
+    emb = None
+    if not args.no_embree and _embree.available():
+        emb = _embree.EmbreeCurves(pts, rad)
+    kinds = {"primary": bench_scene.camera_rays(flat, args.side),
+             "secondary": bench_scene.secondary_rays(flat, n)}
+    print("\n| rays | intersector | rays / s | / pj.Phantom | / Embree | pair tests / ray | hit flags = Phantom's |")
+    print("|---|---|---|---|---|---|---|")
+    for kind, (o, d) in kinds.items():
+        rays = pj.Rays(o, d)
+        rows, hits = {}, {}
+        if emb is not None:
+            rows["Embree, %d threads" % args.threads] = n / _median_s(
+                lambda: emb.intersect(o, d, threads=args.threads), args.repeats)
+        for name, m in (("pj.Phantom", pj.Phantom()), ("WarpPhantom", _warp.WarpPhantom())):
+            rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
+                                       args.repeats)
+            hits[name] = pj.trace(scene, rays, m, return_stats=True)
+        best = max((v for k, v in rows.items() if k.startswith("Embree")), default=float("nan"))
+        for k, v in rows.items():
+            tests = agree = "-"
+            if k in hits:
+                h, st = hits[k]
+                tests = f"{float(np.mean(st['pair_tests'])):.1f}"
+                agree = f"{np.mean(np.asarray(h.hit) == np.asarray(hits['pj.Phantom'][0].hit)):.5f}"
+            print(f"| {kind} | {k} | {v:.3g} | {v / rows['pj.Phantom']:.2f} | {v / best:.3f} | {tests} | {agree} |")
+    print(f"load before {load0}, after {os.getloadavg()}")
 
 
 if __name__ == "__main__":
