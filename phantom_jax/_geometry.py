@@ -62,19 +62,26 @@ def check_pair(o, d, tmin, tmax, points, radii):
     eps = jnp.finfo(points.dtype).eps
     degenerate = (~(extent > 4 * eps * coord)) | ~(lanes.amax(radii) > 0)
     bad_interval = jnp.isnan(tmin) | jnp.isnan(tmax) | (tmin > tmax)
+    # int32 codes, not Python ints: under jax_enable_x64 a Python int makes this select chain
+    # int64, and XLA CPU then fused the whole check into each of the ~20 fusions that read
+    # the sanitised inputs instead of computing it once (127 is-finite ops in the optimised
+    # phantom kernel instead of 4; float32 phantom 5.8x slower with x64 on than with this)
+    i32 = np.int32
     code = jnp.where(
         ~finite,
-        RESULTS.nonfinite_input,
+        i32(RESULTS.nonfinite_input),
         jnp.where(
             zero_dir,
-            RESULTS.zero_direction,
+            i32(RESULTS.zero_direction),
             jnp.where(
                 negative,
-                RESULTS.negative_radius,
+                i32(RESULTS.negative_radius),
                 jnp.where(
                     degenerate,
-                    RESULTS.degenerate_curve,
-                    jnp.where(bad_interval, RESULTS.invalid_interval, RESULTS.successful),
+                    i32(RESULTS.degenerate_curve),
+                    jnp.where(
+                        bad_interval, i32(RESULTS.invalid_interval), i32(RESULTS.successful)
+                    ),
                 ),
             ),
         ),

@@ -576,7 +576,7 @@ class Phantom(AbstractMethod):
             points=points,
             radii=radii,
             iterations=jnp.where(culled, 0, lanes.total(res.evaluations)),
-            result=jnp.where(capped, RESULTS.max_iterations, RESULTS.successful),
+            result=jnp.where(capped, np.int32(RESULTS.max_iterations), np.int32(RESULTS.successful)),
             normal_mode=self.normal,
             phantom_steps=jnp.where(culled, 0, lanes.total(res.phantoms)),
             endpoint=lanes.pick(res.second, best).astype(jnp.int32),
