@@ -301,7 +301,9 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     - `buffer`, `kernel_batch`, `shrink_tmax`: traversal settings of
       `phantom_jax._bvh.closest_hits` (`shrink_tmax=True` is faster but may differ from
       the brute-force answer for approximate methods; see there).
-    - `devices`: how many of `jax.devices()` to split the rays over (default all).
+    - `devices`: how many of `jax.devices()` to split the rays over (default all). Eagerly
+      the answer is bit-identical to `devices=1` with the same `chunk_size`; under `jax.jit`
+      only up to rounding (module docstring).
     - `return_stats`: also return `{"pair_tests": (...,), "node_visits": (...,)}` per ray.
     - `lanes`: persistent lanes per chunk (`closest_hits(lanes=...)`): `lanes` rays of a
       chunk are traced at a time, a finished lane taking the next ray. Default None (all
