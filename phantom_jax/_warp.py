@@ -33,12 +33,18 @@ LLVM, ~8 s, cached on disk in Warp's kernel cache); the Phantom settings are run
 # (no `from __future__ import annotations`: Warp reads the kernels' annotations, which name
 # the closure's dtype F, so they must be evaluated where they are written)
 
+import dataclasses
 import functools
+import types
 
 import jax
 import jax.numpy as jnp
 
+import numpy as np
+
+from . import _geometry as geo
 from ._phantom import Phantom, _PieceResult, _to_lanes
+from ._types import RESULTS
 
 _NIN = 20  # per lane: 12 control-point coordinates, 4 radii, zmin, zmax, tiny, skip
 
@@ -160,12 +166,11 @@ def _kernel(dtype_name: str):
         inside = inside and hi2 > x[i, 16] and lo2 < x[i, 17]
         return not inside
 
-    def iterate(x: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
-                fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
-        """One lane (piece): `Phantom.piece_start`, then `Phantom._step` until decided.
-        fout[i] = (t on the piece, ray-frame depth); iout[i] = (found | second << 1 |
+    @wp.func(module=mod)
+    def run_piece(x: wp.array2d(dtype=F), i: int, fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32)):
+        """The piece in row i of x: `Phantom.piece_start`, then `Phantom._step` until
+        decided. Returns (t on the piece, ray-frame depth of the hit, found | second << 1 |
         capped << 2, evaluations, phantom evaluations)."""
-        i = wp.tid()
         TOL = fp[0]
         CLAMP = fp[1]
         ONE_TOL = fp[2]  # 1 + tol rounded once, as JAX rounds the Python float
@@ -294,8 +299,6 @@ def _kernel(dtype_name: str):
                     second = phase == 1
                     s_hit = sn
                     decided = True
-        fout[i, 0] = wp.clamp(t + dt, F(0.0), F(1.0))
-        fout[i, 1] = s_hit
         flags = int(0)
         if found:
             flags = 1
@@ -303,12 +306,23 @@ def _kernel(dtype_name: str):
             flags += 2
         if capped:
             flags += 4
+        return wp.clamp(t + dt, F(0.0), F(1.0)), s_hit, flags, evals, phantoms
+
+    def iterate(x: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
+                fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+        """One lane (piece) per thread: fout[i] = (t on the piece, ray-frame depth); iout[i]
+        = (found | second << 1 | capped << 2, evaluations, phantom evaluations)."""
+        i = wp.tid()
+        tp, sp, flags, evals, phantoms = run_piece(x, i, fp, ip)
+        fout[i, 0] = tp
+        fout[i, 1] = sp
         iout[i, 0] = flags
         iout[i, 1] = evals
         iout[i, 2] = phantoms
 
     kern = wp.kernel(iterate, module=mod)
-    return wp.jax_kernel(kern, num_outputs=2)
+    return types.SimpleNamespace(lane=wp.jax_kernel(kern, num_outputs=2), run_piece=run_piece,
+                                 F=F, wp=wp)
 
 
 def iterate_lanes(method: Phantom, lanes, skip):
@@ -328,7 +342,7 @@ def iterate_lanes(method: Phantom, lanes, skip):
     fp = jnp.asarray([method.tol, method.clamp, 1 + method.tol], dtype)
     ip = jnp.asarray([method.max_iterations, max(method.bisect_every, 1), method.bisect_every > 0,
                       method.cull_backfaces, method.culling], jnp.int32)
-    k = _kernel(jnp.dtype(dtype).name)
+    k = _kernel(jnp.dtype(dtype).name).lane
     fout, iout = k(x, fp, ip, launch_dims=(n,), output_dims={"fout": (n, 2), "iout": (n, 3)})
     flags = iout[:, 0]
     return _PieceResult(
@@ -368,3 +382,247 @@ class WarpPhantom(Phantom):
         res = iterate_lanes(self, lanes, culled_l)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
+
+
+# -- a scene traced in Warp (stretch of issue 11) -----------------------------------------------
+
+
+def _params(method: Phantom, dtype):
+    fp = jnp.asarray([method.tol, method.clamp, 1 + method.tol], dtype)
+    ip = jnp.asarray([method.max_iterations, max(method.bisect_every, 1), method.bisect_every > 0,
+                      method.cull_backfaces, method.culling], jnp.int32)
+    return fp, ip
+
+
+@functools.lru_cache(maxsize=None)
+def _trace_kernel(dtype_name: str):
+    """Per ray: a `wp.Bvh` ray query over the segments' boxes, the phantom iteration of every
+    candidate (the frame and culling of `Phantom.pair_pieces`, then `run_piece`), closest
+    hit (ties to the lower curve index)."""
+    ns = _kernel(dtype_name)
+    wp, F, run_piece = ns.wp, ns.F, ns.run_piece
+    eps = F(float(np.finfo(dtype_name).eps))
+    ftiny = F(float(np.finfo(dtype_name).tiny))
+
+    def trace(bvh_id: wp.array(dtype=wp.int32), pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
+              fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
+              x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+        """bvh_id: (low, high) 32 bits of the wp.Bvh id; rays[i] = (o, d, tmin, tmax, query start depth, bad); pr[c] = (12 control-point
+        coordinates, 4 radii); x: scratch rows; fout[i] = (t, ray-frame depth);
+        iout[i] = (curve or -1, flags, evaluations, phantom evaluations) of the closest hit."""
+        i = wp.tid()
+        # the Bvh's 64-bit id in two int32 halves (JAX without x64 has no 64-bit scalars)
+        bvh = wp.uint64(wp.uint32(bvh_id[0])) | (wp.uint64(wp.uint32(bvh_id[1])) << wp.uint64(32))
+        best_c = int(-1)
+        best_s = F(0.0)
+        best_t = F(0.0)
+        best_f = int(0)
+        best_e = int(0)
+        best_p = int(0)
+        if rays[i, 9] == F(0.0):
+            o0 = rays[i, 0]
+            o1 = rays[i, 1]
+            o2 = rays[i, 2]
+            d0 = rays[i, 3]
+            d1 = rays[i, 4]
+            d2 = rays[i, 5]
+            dlen = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            inv = dlen
+            if not (dlen > F(0.0)):
+                inv = F(1.0)
+            n0 = d0 / inv
+            n1 = d1 / inv
+            n2 = d2 / inv
+            sign = F(1.0)
+            if not (n2 >= F(0.0)):
+                sign = F(-1.0)
+            a = F(-1.0) / (sign + n2)
+            b = n0 * n1 * a
+            e10 = F(1.0) + sign * n0 * n0 * a
+            e11 = sign * b
+            e12 = -sign * n0
+            e20 = b
+            e21 = sign + n1 * n1 * a
+            e22 = -n1
+            zmin = rays[i, 6] * dlen
+            zmax = rays[i, 7] * dlen
+            z0 = rays[i, 8]
+            x[i, 16] = zmin
+            x[i, 17] = zmax
+            start = wp.vec3(float(o0 + z0 * n0), float(o1 + z0 * n1), float(o2 + z0 * n2))
+            query = wp.bvh_query_ray(bvh, start, wp.vec3(float(n0), float(n1), float(n2)))
+            c = int(0)
+            found_any = bool(False)
+            while wp.bvh_query_next(query, c, float(zmax - z0)):
+                size = F(0.0)
+                for j in range(4):
+                    px = pr[c, 3 * j] - o0
+                    py = pr[c, 3 * j + 1] - o1
+                    pz = pr[c, 3 * j + 2] - o2
+                    qx = px * e10 + py * e11 + pz * e12
+                    qy = px * e20 + py * e21 + pz * e22
+                    qz = px * n0 + py * n1 + pz * n2
+                    x[i, 3 * j] = qx
+                    x[i, 3 * j + 1] = qy
+                    x[i, 3 * j + 2] = qz
+                    size = wp.max(size, wp.max(wp.abs(qx), wp.max(wp.abs(qy), wp.abs(qz))))
+                rmax = wp.max(wp.max(wp.max(pr[c, 12], pr[c, 13]), pr[c, 14]), pr[c, 15])
+                for j in range(4):
+                    x[i, 12 + j] = pr[c, 12 + j]
+                size = size + rmax
+                x[i, 18] = (eps * size) * (eps * size) + ftiny
+                culled = F(0.0)
+                if ip[4] != 0:
+                    if cylinder_misses(x, i, rmax) or box_misses_z(x, i, rmax, zmin, zmax):
+                        culled = F(1.0)
+                x[i, 19] = culled
+                tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
+                if (flags & 1) != 0:
+                    if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
+                        found_any = True
+                        best_c = c
+                        best_s = sp
+                        best_t = tp
+                        best_f = flags
+                        best_e = ev
+                        best_p = ph
+        fout[i, 0] = best_t
+        fout[i, 1] = best_s
+        iout[i, 0] = best_c
+        iout[i, 1] = best_f
+        iout[i, 2] = best_e
+        iout[i, 3] = best_p
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def box_misses_z(x: wp.array2d(dtype=F), i: int, rmax: F, zmin: F, zmax: F):
+        lo0 = wp.min(wp.min(wp.min(x[i, 0], x[i, 3]), x[i, 6]), x[i, 9]) - rmax
+        lo1 = wp.min(wp.min(wp.min(x[i, 1], x[i, 4]), x[i, 7]), x[i, 10]) - rmax
+        lo2 = wp.min(wp.min(wp.min(x[i, 2], x[i, 5]), x[i, 8]), x[i, 11]) - rmax
+        hi0 = wp.max(wp.max(wp.max(x[i, 0], x[i, 3]), x[i, 6]), x[i, 9]) + rmax
+        hi1 = wp.max(wp.max(wp.max(x[i, 1], x[i, 4]), x[i, 7]), x[i, 10]) + rmax
+        hi2 = wp.max(wp.max(wp.max(x[i, 2], x[i, 5]), x[i, 8]), x[i, 11]) + rmax
+        inside = lo0 <= F(0.0) and hi0 >= F(0.0) and lo1 <= F(0.0) and hi1 >= F(0.0)
+        return not (inside and hi2 > zmin and lo2 < zmax)
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def cylinder_misses(x: wp.array2d(dtype=F), i: int, rmax: F):
+        """`_phantom._enclosing_cylinder_misses` on row i."""
+        ax = x[i, 9] - x[i, 0]
+        ay = x[i, 10] - x[i, 1]
+        az = x[i, 11] - x[i, 2]
+        a2 = ax * ax + ay * ay + az * az
+        ok_axis = a2 > F(0.0)
+        den = a2
+        if not ok_axis:
+            den = F(1.0)
+        inv = F(1.0) / wp.sqrt(den)
+        ax = ax * inv
+        ay = ay * inv
+        az = az * inv
+        p = wp.vector(F(0.0), F(0.0), F(0.0))
+        for j in range(3):
+            u = F(0.5)
+            a0 = u * x[i, j] + u * x[i, 3 + j]
+            a1 = u * x[i, 3 + j] + u * x[i, 6 + j]
+            a2b = u * x[i, 6 + j] + u * x[i, 9 + j]
+            a0 = u * a0 + u * a1
+            a1 = u * a1 + u * a2b
+            mid = u * a0 + u * a1
+            p[j] = F(0.5) * (F(0.5) * (x[i, j] + x[i, 9 + j]) + mid)
+        perp2 = F(0.0)
+        for k in range(4):
+            rx = x[i, 3 * k] - p[0]
+            ry = x[i, 3 * k + 1] - p[1]
+            rz = x[i, 3 * k + 2] - p[2]
+            along = rx * ax + ry * ay + rz * az
+            pk = rx * rx + ry * ry + rz * rz - along * along
+            if k == 0:
+                perp2 = pk
+            else:
+                perp2 = wp.max(perp2, pk)
+        rcyl = wp.sqrt(wp.max(perp2, F(0.0))) + rmax
+        dl = p[0] * ay - p[1] * ax
+        return ok_axis and (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
+
+    kern = wp.kernel(trace, module=f"pj_trace_{dtype_name}")
+    return wp.jax_kernel(kern, num_outputs=3)
+
+
+class WarpScene:
+    """A `pj.Scene`'s segments in a `wp.Bvh` (built on the host by Warp, boxes of the control
+    points padded by the largest radius coefficient, the bounds `pj.Scene(split=1)` uses).
+
+    Keep it alive while tracing: `trace` passes the Bvh's id into the compiled program.
+    """
+
+    def __init__(self, scene):
+        wp = _wp()
+        curves = scene.curves
+        if curves.dtype != jnp.float32:
+            raise ValueError("the Warp trace is float32 only (wp.Bvh boxes are float32)")
+        p = np.asarray(curves.points, np.float32).reshape(-1, 4, 3)
+        r = np.asarray(curves.radii, np.float32).reshape(-1, 4)
+        rmax = r.max(-1, keepdims=True)
+        lo, hi = p.min(1) - rmax, p.max(1) + rmax
+        # one float32 ulp of slack so that the box test never rejects what the kernel's own
+        # culling (in the ray frame) would keep
+        lo = np.nextafter(lo, -np.inf)
+        hi = np.nextafter(hi, np.inf)
+        self.scene = scene
+        self._lo = wp.array(lo, dtype=wp.vec3, device="cpu")
+        self._hi = wp.array(hi, dtype=wp.vec3, device="cpu")
+        self.bvh = wp.Bvh(self._lo, self._hi)
+        bid = int(self.bvh.id)
+        self.id_halves = np.array([bid & 0xFFFFFFFF, bid >> 32], np.uint32).view(np.int32)
+        self.pr = jnp.asarray(np.concatenate([p.reshape(-1, 12), r], axis=1))
+        self.centre = (lo.min(0) + hi.max(0)) / 2
+        self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
+
+
+def trace(wscene: WarpScene, rays, method: Phantom | None = None):
+    """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
+    Warp kernel per ray (splits=1, no end caps). Rays `(N,)` float32.
+
+    **Returns:** a `pj.Hit` with `curve`, built by `_geometry.make_hit` from the closest
+    hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
+    """
+    from ._scene import _ray_code
+
+    m = method or Phantom()
+    if m.splits != 1 or m.endcaps or m.certified:
+        raise ValueError("the Warp trace supports splits=1, endcaps=False, certified=False")
+    o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    n = o.shape[0]
+    tmin = jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1)
+    tmax = jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1)
+    code = _ray_code(o, d, tmin, tmax)
+    bad = code != 0
+    dlen = jnp.linalg.norm(d, axis=-1)
+    # the query starts at depth min(zmin, 0) clipped to the scene's bounding sphere
+    reach = jnp.linalg.norm(o - wscene.centre, axis=-1) + wscene.radius
+    z0 = jnp.where(tmin < 0, jnp.maximum(tmin * dlen, -reach), 0)
+    z0 = jnp.where(bad, 0, z0)
+    cols = [o, d, tmin[:, None], tmax[:, None], z0[:, None], bad[:, None].astype(o.dtype)]
+    rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols[:-1], axis=1))
+    rr = jnp.concatenate([rr, cols[-1]], axis=1)
+    fp, ip = _params(m, o.dtype)
+    k = _trace_kernel("float32")
+    x, fout, iout = k(jnp.asarray(wscene.id_halves, jnp.int32), wscene.pr, rr, fp, ip, launch_dims=(n,),
+                      output_dims={"x": (n, _NIN), "fout": (n, 2), "iout": (n, 4)})
+    curve = iout[:, 0]
+    hit = curve >= 0
+    c = jnp.maximum(curve, 0)
+    pts = wscene.scene.curves.points.reshape(-1, 4, 3)[c]
+    rad = wscene.scene.curves.radii.reshape(-1, 4)[c]
+    flags = iout[:, 1]
+    h = jax.vmap(lambda *a: geo.make_hit(
+        hit=a[0], t=a[1], s=a[2], kind=geo.SIDE, o=a[3], d=a[4], points=a[5], radii=a[6],
+        iterations=a[7], result=jnp.asarray(RESULTS.successful, jnp.int32),
+        normal_mode=m.normal, phantom_steps=a[8], endpoint=a[9], piece=jnp.zeros((), jnp.int32),
+    ))(hit, fout[:, 0], fout[:, 1] / jnp.where(dlen > 0, dlen, 1), o, d, pts, rad,
+       jnp.where(hit, iout[:, 2], 0), jnp.where(hit, iout[:, 3], 0),
+       ((flags >> 1) & 1).astype(jnp.int32))
+    h = dataclasses.replace(
+        h, result=jnp.where(hit, h.result, code).astype(jnp.int32), curve=curve,
+        endpoint=jnp.where(hit, h.endpoint, -1), piece=jnp.where(hit, h.piece, -1))
+    return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
