@@ -15,10 +15,14 @@ Rows, each a warm-up call then the median of `--repeats` calls ended by block_un
 
 Also the hit-flag agreement of WarpPhantom with pj.Phantom and with Embree on these rays.
 
-`--scene M`: instead, `pj.trace` on `experiments/bench_scene.py`'s setting (curly hair of M
-segments, `--side`^2 primary camera rays and as many random secondary rays), pj.Phantom
-against WarpPhantom as the pair kernel (the traversal is the JAX one of `_bvh`), Embree
-on the same curves and rays.
+`--scene M`: instead, scenes on `experiments/bench_scene.py`'s setting (curly hair of M
+segments, `--side`^2 primary camera rays and as many random secondary rays): `pj.trace` with
+pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one of `_bvh`),
+`_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted), Embree on the same
+curves and rays.
+
+Every row also prints cpu/wall (process CPU seconds over wall seconds of the timed call):
+about 1 for one busy core, about 2 for both (on a quiet machine).
 
     python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
     python experiments/bench_warp.py --scene 10000 [--side 128]
@@ -40,14 +44,23 @@ import _embree  # noqa: E402
 from _style import float32_only  # noqa: E402
 
 
-def _median_s(f, repeats):
+CPU = {}  # row -> cpu/wall of its median call
+
+
+def _median_s(f, repeats, row=None):
+    """A warm-up call, then the median wall time of `repeats` calls; records the cpu/wall
+    ratio of that median call under `row`."""
     f()
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         f()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        cs.append(time.process_time() - c0)
+    i = int(np.argsort(ts)[len(ts) // 2])
+    if row is not None:
+        CPU[row] = cs[i] / ts[i]
+    return ts[i]
 
 
 @float32_only
@@ -84,9 +97,10 @@ def main(argv=None):
     if not args.no_embree and _embree.available():
         scene = _embree.EmbreeCurves(cp[None], cr[None])
         for packet in (16, 1):
+            row = f"Embree rtcIntersect{packet}, {args.threads} threads"
             sec = _median_s(lambda: scene.intersect(o, d, threads=args.threads, packet=packet),
-                            args.repeats)
-            rows[f"Embree rtcIntersect{packet}, {args.threads} threads"] = n / sec
+                            args.repeats, row)
+            rows[row] = n / sec
         emb = scene.intersect(o, d, threads=args.threads, packet=16)
 
     hits = {}
@@ -98,7 +112,7 @@ def main(argv=None):
         def call():
             out["h"] = jax.block_until_ready(pj.intersect(rays, curves, m))
 
-        rows[name] = n / _median_s(call, args.repeats)
+        rows[name] = n / _median_s(call, args.repeats, name)
         hits[name] = out["h"]
 
     # the Warp iteration alone, on lanes prepared beforehand
@@ -117,21 +131,21 @@ def main(argv=None):
 
     lanes, skip = jax.block_until_ready(prep(*args6))
     it = jax.jit(lambda lanes, skip: _warp.iterate_lanes(m, lanes, skip))
-    rows["Warp iteration only (lanes ready)"] = (
-        n / _median_s(lambda: jax.block_until_ready(it(lanes, skip)), args.repeats))
+    row = "Warp iteration only (lanes ready)"
+    rows[row] = n / _median_s(lambda: jax.block_until_ready(it(lanes, skip)), args.repeats, row)
     half = n * m.splits // 2
     cut = lambda tree, a, b: jax.tree_util.tree_map(lambda x: x[..., a:b], tree)
     la, sa = jax.block_until_ready(cut((lanes, skip), 0, half))
     lb, sb = jax.block_until_ready(cut((lanes, skip), half, 2 * half))
-    rows["Warp iteration, one half"] = (
-        n / 2 / _median_s(lambda: jax.block_until_ready(it(la, sa)), args.repeats))
+    row = "Warp iteration, one half"
+    rows[row] = n / 2 / _median_s(lambda: jax.block_until_ready(it(la, sa)), args.repeats, row)
 
     @jax.jit
     def two(la, sa, lb, sb):
         return _warp.iterate_lanes(m, la, sa), _warp.iterate_lanes(m, lb, sb)
 
-    rows["Warp iteration, two halves in one jit"] = (
-        n / _median_s(lambda: jax.block_until_ready(two(la, sa, lb, sb)), args.repeats))
+    row = "Warp iteration, two halves in one jit"
+    rows[row] = n / _median_s(lambda: jax.block_until_ready(two(la, sa, lb, sb)), args.repeats, row)
 
     def threaded():
         ts = [threading.Thread(target=lambda a, b: jax.block_until_ready(it(a, b)), args=ab)
@@ -141,15 +155,15 @@ def main(argv=None):
         for t in ts:
             t.join()
 
-    rows["Warp iteration, two halves in two Python threads"] = (
-        n / _median_s(threaded, args.repeats))
+    row = "Warp iteration, two halves in two Python threads"
+    rows[row] = n / _median_s(threaded, args.repeats, row)
 
     load1 = os.getloadavg()
-    print(f"\n| {n} float32 rays at one bent, tapered curve | rays / s | / pure-JAX phantom |")
-    print("|---|---|---|")
+    print(f"\n| {n} float32 rays at one bent, tapered curve | rays / s | / pure-JAX phantom | cpu/wall |")
+    print("|---|---|---|---|")
     base = rows["pj.Phantom (pure JAX)"]
     for k, v in rows.items():
-        print(f"| {k} | {v:.3g} | {v / base:.2f} |")
+        print(f"| {k} | {v:.3g} | {v / base:.2f} | {CPU.get(k, float('nan')):.2f} |")
     hj, hw = hits["pj.Phantom (pure JAX)"], hits["WarpPhantom (pj.intersect)"]
     both = np.asarray(hj.hit & hw.hit)
     ds = np.abs(np.asarray(hj.s)[both] - np.asarray(hw.s)[both])
@@ -183,31 +197,43 @@ def scene_main(args):
           f"{len(pts)} segments, {n} rays per kind, {os.cpu_count()} cores, load before {load0}",
           flush=True)
     scene = pj.Scene(curves)
+    t0 = time.perf_counter()
+    wscene = _warp.WarpScene(scene)
+    print(f"wp.Bvh build {time.perf_counter() - t0:.3f} s", flush=True)
+    wtrace = jax.jit(lambda r: _warp.trace(wscene, r))
     emb = None
     if not args.no_embree and _embree.available():
         emb = _embree.EmbreeCurves(pts, rad)
     kinds = {"primary": bench_scene.camera_rays(flat, args.side),
              "secondary": bench_scene.secondary_rays(flat, n)}
-    print("\n| rays | intersector | rays / s | / pj.Phantom | / Embree | pair tests / ray | hit flags = Phantom's |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| rays | intersector | rays / s | / pj.trace Phantom | / Embree | cpu/wall | pair tests / ray | hit flags, curves = pj.trace Phantom's |")
+    print("|---|---|---|---|---|---|---|---|")
     for kind, (o, d) in kinds.items():
         rays = pj.Rays(o, d)
         rows, hits = {}, {}
         if emb is not None:
-            rows["Embree, %d threads" % args.threads] = n / _median_s(
-                lambda: emb.intersect(o, d, threads=args.threads), args.repeats)
-        for name, m in (("pj.Phantom", pj.Phantom()), ("WarpPhantom", _warp.WarpPhantom())):
+            row = "Embree, %d threads" % args.threads
+            rows[row] = n / _median_s(
+                lambda: emb.intersect(o, d, threads=args.threads), args.repeats, row)
+        for name, m in (("pj.trace Phantom", pj.Phantom()),
+                        ("pj.trace WarpPhantom", _warp.WarpPhantom())):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
-                                       args.repeats)
+                                       args.repeats, name)
             hits[name] = pj.trace(scene, rays, m, return_stats=True)
+        row = "_warp.trace (Warp traversal + phantom)"
+        rows[row] = n / _median_s(lambda: jax.block_until_ready(wtrace(rays)), args.repeats, row)
+        hits[row] = (wtrace(rays), None)
         best = max((v for k, v in rows.items() if k.startswith("Embree")), default=float("nan"))
         for k, v in rows.items():
             tests = agree = "-"
             if k in hits:
                 h, st = hits[k]
-                tests = f"{float(np.mean(st['pair_tests'])):.1f}"
-                agree = f"{np.mean(np.asarray(h.hit) == np.asarray(hits['pj.Phantom'][0].hit)):.5f}"
-            print(f"| {kind} | {k} | {v:.3g} | {v / rows['pj.Phantom']:.2f} | {v / best:.3f} | {tests} | {agree} |")
+                ref = hits["pj.trace Phantom"][0]
+                tests = "-" if st is None else f"{float(np.mean(st['pair_tests'])):.1f}"
+                agree = (f"{np.mean(np.asarray(h.hit) == np.asarray(ref.hit)):.5f}, "
+                         f"{np.mean(np.asarray(h.curve) == np.asarray(ref.curve)):.5f}")
+            print(f"| {kind} | {k} | {v:.3g} | {v / rows['pj.trace Phantom']:.2f} | {v / best:.3f} | "
+                  f"{CPU.get(k, float('nan')):.2f} | {tests} | {agree} |")
     print(f"load before {load0}, after {os.getloadavg()}")
 
 

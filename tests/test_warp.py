@@ -153,3 +153,50 @@ def test_jit_and_vmap_float64():
 def test_certified_is_refused():
     with pytest.raises(ValueError, match="certified"):
         WarpPhantom(certified=True)
+
+
+def _brute_force(rays, curves, m):
+    """The closest hit over all curves from `pj.intersect_pairwise` (ties to the lower index)."""
+    h = jax.device_get(pj.intersect_pairwise(rays, curves, m))
+    s = np.where(h.hit, h.s, np.inf)
+    c = np.argmin(s, axis=1)
+    rows = np.arange(s.shape[0])
+    hit = h.hit[rows, c]
+    return hit, np.where(hit, c, -1), s[rows, c], h.t[rows, c], h.result
+
+
+def test_warp_trace_equals_brute_force_float32():
+    """`_warp.trace` (Warp traversal + phantom per ray) against the minimum over every pair
+    of the same engine, on a small curly-hair scene: secondary rays from inside the model's
+    box, some with a negative tmin or a finite tmax, and bad rays."""
+    from phantom_jax import _warp
+
+    curves = pj.models.curly_hair(n_segments=256, seed=1).to_curves()
+    flat = np.asarray(curves.points).reshape(-1, 3)
+    rng = np.random.default_rng(2)
+    lo, hi = flat.min(0), flat.max(0)
+    n = 2 * N
+    o = rng.uniform(lo, hi, (n, 3)).astype(np.float32)
+    # half the rays aimed at a control point (so that they hit), half random
+    target = flat[rng.integers(0, len(flat), n)]
+    d = np.where(np.arange(n)[:, None] < N, target - o, rng.normal(size=(n, 3))).astype(np.float32)
+    tmin = np.where(np.arange(n) % 4 == 1, -0.5, 0.0).astype(np.float32)
+    tmax = np.where(np.arange(n) % 4 == 2, 0.7, np.inf).astype(np.float32)
+    o[3, 1] = np.nan
+    d[5] = 0
+    tmin[7], tmax[7] = 1.0, 0.5
+    rays = pj.Rays(o, d, tmin, tmax)
+    ws = _warp.WarpScene(pj.Scene(curves))
+    h = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r))(rays))
+    hit, curve, s, t, result = _brute_force(rays, curves, WarpPhantom())
+    assert hit.sum() >= N // 2
+    np.testing.assert_array_equal(h.hit, hit)
+    np.testing.assert_array_equal(h.curve, curve)
+    np.testing.assert_allclose(h.s[hit], s[hit], rtol=1e-5)
+    np.testing.assert_allclose(h.t[hit], t[hit], atol=1e-4)
+    assert (h.result[[3, 5, 7]] == [pj.RESULTS.nonfinite_input, pj.RESULTS.zero_direction,
+                                    pj.RESULTS.invalid_interval]).all()
+    assert (h.result[~np.isin(np.arange(n), [3, 5, 7])] == 0).all()
+    assert np.isinf(h.s[~hit]).all() and (h.curve[~hit] == -1).all()
+    for f in ("t", "point", "normal"):
+        assert np.isfinite(getattr(h, f)).all(), f
