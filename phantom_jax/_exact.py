@@ -75,6 +75,8 @@ differentiation.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -130,7 +132,21 @@ def _g_bernstein(ps, rs):
     return g, mag
 
 
-def _local(ps, rs, t):
+class _Local(eqx.Module):
+    """The curve at one parameter `t`, in the scaled ray frame (`_local`)."""
+
+    x: jax.Array  # centre line x, y
+    y: jax.Array
+    xp: jax.Array  # its derivative c' = (xp, yp, zp)
+    yp: jax.Array
+    zp: jax.Array
+    r: jax.Array  # radius
+    q: jax.Array  # x x' + y y'
+    h2: jax.Array  # h^2 = r^2 - (x^2 + y^2)
+    cp_norm: jax.Array  # |c'|
+
+
+def _local(ps, rs, t) -> _Local:
     """Quantities at curve parameter `t` in the scaled ray frame, from the curve itself."""
     c = bz.cubic_eval(ps, t)
     cp = bz.cubic_deriv(ps, t)
@@ -138,16 +154,16 @@ def _local(ps, rs, t):
     x, y = c[0], c[1]
     xp, yp, zp = cp[0], cp[1], cp[2]
     q = x * xp + y * yp
-    a = r * r - (x * x + y * y)  # h^2
-    return dict(x=x, y=y, xp=xp, yp=yp, zp=zp, r=r, q=q, a=a, cpn=jnp.sqrt(jnp.sum(cp * cp)))
+    h2 = r * r - (x * x + y * y)
+    return _Local(x=x, y=y, xp=xp, yp=yp, zp=zp, r=r, q=q, h2=h2, cp_norm=jnp.sqrt(jnp.sum(cp * cp)))
 
 
 def _lane_value(ps, rs, t, mode):
     """mode 0: G(t); mode 1: F_front = q + z' h; mode 2: F_back = q - z' h."""
     v = _local(ps, rs, t)
-    zh = v["zp"] * _safe_sqrt_pos(v["a"])
-    g = v["q"] * v["q"] - v["zp"] * v["zp"] * v["a"]
-    return jnp.where(mode == 0, g, jnp.where(mode == 1, v["q"] + zh, v["q"] - zh))
+    zh = v.zp * _safe_sqrt_pos(v.h2)
+    g = v.q * v.q - v.zp * v.zp * v.h2
+    return jnp.where(mode == 0, g, jnp.where(mode == 1, v.q + zh, v.q - zh))
 
 
 def _candidate(pair: _Pair, band_units, t, sg, k1, certified):
@@ -159,23 +175,23 @@ def _candidate(pair: _Pair, band_units, t, sg, k1, certified):
     eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
     band = jnp.asarray(band_units, dtype) * eps
     v = _local(ps, rs, t)
-    h = _safe_sqrt_pos(v["a"])
+    h = _safe_sqrt_pos(v.h2)
     sgf = sg.astype(dtype)
-    f_this = v["q"] + sgf * v["zp"] * h
-    f_other = v["q"] - sgf * v["zp"] * h
-    rho2 = v["x"] * v["x"] + v["y"] * v["y"]
+    f_this = v.q + sgf * v.zp * h
+    f_other = v.q - sgf * v.zp * h
+    rho2 = v.x * v.x + v.y * v.y
     rho = jnp.sqrt(rho2)
     # x, y, z' carry an absolute error ~ eps * coord (the rotation into the ray
     # frame), however small they are themselves
-    size2 = v["r"] * v["r"] + rho2 + coord * (rho + v["r"])  # scale of h^2
+    size2 = v.r * v.r + rho2 + coord * (rho + v.r)  # scale of h^2
     size_f = (  # scale of F = q -+ z' h
-        jnp.abs(v["x"] * v["xp"]) + jnp.abs(v["y"] * v["yp"])
-        + jnp.abs(v["zp"]) * (jnp.abs(v["r"]) + rho)
-        + coord * v["cpn"] * (1 + v["r"] + rho)
+        jnp.abs(v.x * v.xp) + jnp.abs(v.y * v.yp)
+        + jnp.abs(v.zp) * (jnp.abs(v.r) + rho)
+        + coord * v.cp_norm * (1 + v.r + rho)
     )
     tol2 = 4 * eps * size2  # on the tube: tight, the silhouette is located to this
     tol_f = band * size_f  # branch tests: generous
-    on_tube = -v["a"] <= tol2
+    on_tube = -v.h2 <= tol2
     branch_ok = jnp.where(
         k1,
         jnp.abs(f_this) <= jnp.abs(f_other) + tol_f,
@@ -186,12 +202,12 @@ def _candidate(pair: _Pair, band_units, t, sg, k1, certified):
     # the division also passes on the error of t, amplified by (q' z' - q z'') / z'^2;
     # weighting it 16x (measured on random cases: float64 max error 8e-16 instead
     # of 1.3e-15, float32 6e-7 instead of 1.1e-6) accounts for that
-    err_div = 64 * eps * size_f / jnp.abs(v["zp"])
+    err_div = 64 * eps * size_f / jnp.abs(v.zp)
     err_sqrt = jnp.minimum(tol2 / jnp.where(h > 0, h, 1), jnp.sqrt(tol2))
     err_sqrt = jnp.where(h > 0, err_sqrt, jnp.sqrt(tol2))
     use_div = err_div < err_sqrt
     u = jnp.where(
-        use_div, v["q"] / jnp.where(v["zp"] == 0, 1, v["zp"]), -sgf * h
+        use_div, v.q / jnp.where(v.zp == 0, 1, v.zp), -sgf * h
     )
     s_world = (bz.cubic_eval(z_rf, t) + scale * u) / dlen
     ok = on_tube & branch_ok & jnp.isfinite(s_world)
@@ -236,6 +252,22 @@ class _Pair(eqx.Module):
     tol: jax.Array  # absolute roundoff band of g
     rel_tol: jax.Array  # the same relative to max |g|
     culled: jax.Array  # the ray misses the padded ray-space box
+
+
+class Candidates(eqx.Module):
+    """Every candidate crossing of one pair (`Exact.candidates`): two per isolation slot
+    (front, back; slot-major), then the two end caps when `endcaps`. (Fields in this order:
+    the order of the dict it replaced, so the traced program is unchanged.)"""
+
+    accept: jax.Array  # on the surface, on its branch, in (tmin, tmax), facing (if culling)
+    brackets: tuple  # the isolation's output (lo, hi, kind), `(K,)` each
+    kind: jax.Array  # SIDE, CAP0 or CAP1 (`_geometry`)
+    polish_steps: jax.Array  # Newton-bisection steps of the brackets' polishing
+    s: jax.Array  # ray parameter, world units (inf where not `valid`)
+    t: jax.Array  # curve parameter
+    valid: jax.Array  # on the surface, on its branch
+    iterations: jax.Array | None = None  # isolation + polishing steps (+ 1 for a box cull)
+    complete: jax.Array | None = None  # the isolation finished within max_steps
 
 
 @register("exact")
@@ -478,15 +510,15 @@ class Exact(AbstractMethod):
                 lambda x: take(x, idx), (pair, lo, hi, kind, o_, d_, pts, rad, tmin_, tmax_)
             )
             c = vm(lambda *a: self._from_brackets(*a))(*sub)
-            key = jnp.where(c["accept"], c["s"], jnp.inf)  # (C, n_sub)
+            key = jnp.where(c.accept, c.s, jnp.inf)  # (C, n_sub)
             j = jnp.argmin(key, axis=0)
             pick = lambda x: jnp.take_along_axis(x, j[None], axis=0)[0]
             i_w = jnp.where(live, idx, n)
-            found = found.at[i_w].set(jnp.any(c["accept"], axis=0), mode="drop")
+            found = found.at[i_w].set(jnp.any(c.accept, axis=0), mode="drop")
             best_s = best_s.at[i_w].set(pick(key), mode="drop")
-            best_t = best_t.at[i_w].set(pick(c["t"]), mode="drop")
-            best_kind = best_kind.at[i_w].set(pick(c["kind"]), mode="drop")
-            psteps = psteps.at[i_w].set(c["polish_steps"].astype(jnp.int32), mode="drop")
+            best_t = best_t.at[i_w].set(pick(c.t), mode="drop")
+            best_kind = best_kind.at[i_w].set(pick(c.kind), mode="drop")
+            psteps = psteps.at[i_w].set(c.polish_steps.astype(jnp.int32), mode="drop")
             todo = todo.at[i_w].set(False, mode="drop")
             return todo, found, best_s, best_t, best_kind, psteps
 
@@ -517,11 +549,11 @@ class Exact(AbstractMethod):
             )
         )(found, best_t, best_s, best_kind, o, d, points, radii, iterations, result)
 
-    def candidates(self, o, d, tmin, tmax, points, radii) -> dict:
+    def candidates(self, o, d, tmin, tmax, points, radii) -> Candidates:
         """Every candidate crossing of one pair, before the first one is chosen (for tests,
         diagnostics and `solve_piece`; `kernel` is the method).
 
-        **Returns:** a dict of arrays: `t`, `s` (world units, inf where invalid), `kind`,
+        **Returns:** a `Candidates`: `t`, `s` (world units, inf where invalid), `kind`,
         `valid` (on the surface, on its branch), `accept` (also in (tmin, tmax) and facing),
         one entry per candidate (2 per isolated bracket, then the caps); and the scalars
         `iterations`, `complete`, plus the isolation output `brackets = (lo, hi, kind)`.
@@ -530,9 +562,10 @@ class Exact(AbstractMethod):
         pair = self._prepare(o, d, tmin, tmax, points, radii)
         lo, hi, kind, _, iso_steps, complete = self._isolate(pair)
         c = self._from_brackets(pair, lo, hi, kind, o_, d_, pts, rad, tmin, tmax)
-        c["iterations"] = iso_steps + c["polish_steps"] + pair.culled.astype(jnp.int32)
-        c["complete"] = complete
-        return c
+        return dataclasses.replace(
+            c, iterations=iso_steps + c.polish_steps + pair.culled.astype(jnp.int32),
+            complete=complete,
+        )
 
     def solve_piece(self, q, rr, zmin, zmax):
         """The exact solve of one piece given in the ray-centric frame (the ray is the +z axis
@@ -550,11 +583,11 @@ class Exact(AbstractMethod):
         zero3 = jnp.zeros(3, dtype)
         ez = jnp.asarray([0.0, 0.0, 1.0], dtype)
         c = self.candidates(zero3, ez, zmin, zmax, q, rr)
-        key = jnp.where(c["accept"], c["s"], jnp.inf)
+        key = jnp.where(c.accept, c.s, jnp.inf)
         best = jnp.argmin(key)
-        return jnp.any(c["accept"]), c["t"][best], key[best], c["iterations"], c["complete"]
+        return jnp.any(c.accept), c.t[best], key[best], c.iterations, c.complete
 
-    def _from_brackets(self, pair: _Pair, lo, hi, kind, o_, d_, pts, rad, tmin, tmax) -> dict:
+    def _from_brackets(self, pair: _Pair, lo, hi, kind, o_, d_, pts, rad, tmin, tmax) -> Candidates:
         """The candidates of one pair from its isolated brackets (every slot; the clusters'
         path of `batch_kernel`, and `candidates`)."""
         dtype = pair.g.dtype
@@ -636,12 +669,7 @@ class Exact(AbstractMethod):
         if self.cull_backfaces:
             face = jax.vmap(lambda t, s: _facing_side(pts, rad, o_, d_, t, s))(t_all, s_fin)
             accept = accept & jnp.where(kind_all == geo.SIDE, face, True)
-        return dict(
-            t=t_all,
-            s=s_all,
-            kind=kind_all,
-            valid=ok_all,
-            accept=accept,
-            polish_steps=polish_steps,
-            brackets=(lo, hi, kind),
+        return Candidates(
+            accept=accept, brackets=(lo, hi, kind), kind=kind_all, polish_steps=polish_steps,
+            s=s_all, t=t_all, valid=ok_all,
         )
