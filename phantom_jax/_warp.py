@@ -35,8 +35,10 @@ LLVM, ~8 s, cached on disk in Warp's kernel cache); the Phantom settings are run
 
 import dataclasses
 import functools
+import threading
 import types
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -321,15 +323,47 @@ def _kernel(dtype_name: str):
         iout[i, 2] = phantoms
 
     kern = wp.kernel(iterate, module=mod)
-    return types.SimpleNamespace(lane=wp.jax_kernel(kern, num_outputs=2), run_piece=run_piece,
-                                 F=F, wp=wp)
+    return types.SimpleNamespace(lane=wp.jax_kernel(kern, num_outputs=2), kernel=kern,
+                                 run_piece=run_piece, F=F, wp=wp)
 
 
-def iterate_lanes(method: Phantom, lanes, skip):
+def _fan_out(run, n: int, threads: int):
+    """`run(a, b)` on `threads` contiguous row ranges of `0..n`, in Python threads (a Warp
+    CPU launch is a ctypes call, which releases the GIL), the caller's thread taking one."""
+    bounds = [n * k // threads for k in range(threads + 1)]
+    jobs = [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    workers = [threading.Thread(target=run, args=ab) for ab in jobs[1:]]
+    for w in workers:
+        w.start()
+    if jobs:
+        run(*jobs[0])
+    for w in workers:
+        w.join()
+
+
+@functools.lru_cache(maxsize=None)
+def _lane_callable(dtype_name: str, threads: int):
+    """The lane kernel launched on `threads` row ranges at once (`wp.jax_callable`)."""
+    ns = _kernel(dtype_name)
+    wp, F, kern = ns.wp, ns.F, ns.kernel
+
+    def launch(x: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
+               fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+        def run(a, b):
+            wp.launch(kern, dim=b - a, inputs=[x[a:b], fp, ip], outputs=[fout[a:b], iout[a:b]],
+                      device=x.device)
+
+        _fan_out(run, x.shape[0], threads)
+
+    return wp.jax_callable(launch, num_outputs=2)
+
+
+def iterate_lanes(method: Phantom, lanes, skip, threads: int = 1):
     """Run the phantom iteration of every lane (piece) in the Warp kernel.
 
     **Arguments:** `lanes`: a `_Piece` whose leaves carry the lane axis last (`L,`);
-    `skip`: bool `(L,)`, lanes decided beforehand (culled).
+    `skip`: bool `(L,)`, lanes decided beforehand (culled); `threads`: launch the lanes
+    in this many contiguous ranges at once, from Python threads (1: one launch).
 
     **Returns:** a `_PieceResult` of `(L,)` arrays, as `vmap(Phantom.piece_result)` after
     the iteration.
@@ -342,8 +376,12 @@ def iterate_lanes(method: Phantom, lanes, skip):
     fp = jnp.asarray([method.tol, method.clamp, 1 + method.tol], dtype)
     ip = jnp.asarray([method.max_iterations, max(method.bisect_every, 1), method.bisect_every > 0,
                       method.cull_backfaces, method.culling], jnp.int32)
-    k = _kernel(jnp.dtype(dtype).name).lane
-    fout, iout = k(x, fp, ip, launch_dims=(n,), output_dims={"fout": (n, 2), "iout": (n, 3)})
+    dims = {"fout": (n, 2), "iout": (n, 3)}
+    if threads > 1 and n > 1:
+        fout, iout = _lane_callable(jnp.dtype(dtype).name, threads)(x, fp, ip, output_dims=dims)
+    else:
+        fout, iout = _kernel(jnp.dtype(dtype).name).lane(x, fp, ip, launch_dims=(n,),
+                                                         output_dims=dims)
     flags = iout[:, 0]
     return _PieceResult(
         found=(flags & 1) != 0,
@@ -359,13 +397,19 @@ def iterate_lanes(method: Phantom, lanes, skip):
 class WarpPhantom(Phantom):
     """`pj.Phantom` whose iteration runs in a Warp kernel (see the module docstring).
 
-    Same fields and answers (to rounding) as `Phantom`; `first_pass` and `block` are unused
-    (each lane is a thread running its own iterations). `certified=True` is not supported.
+    Same fields and answers (to rounding) as `Phantom`, plus `threads` (static, default 1):
+    the lanes are launched in this many ranges at once from Python threads (one Warp CPU
+    launch runs on one core). `first_pass` and `block` are unused (each lane is a thread
+    running its own iterations). `certified=True` is not supported.
     """
+
+    threads: int = eqx.field(default=1, static=True)
 
     def __check_init__(self):
         if self.certified:
             raise ValueError("WarpPhantom does not support certified=True (use pj.Phantom)")
+        if not (isinstance(self.threads, int) and self.threads >= 1):
+            raise ValueError(f"threads must be an int >= 1, got {self.threads!r}")
 
     def kernel(self, o, d, tmin, tmax, points, radii):
         add = lambda x: x[..., None]
@@ -379,7 +423,7 @@ class WarpPhantom(Phantom):
         n = self.splits
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
-        res = iterate_lanes(self, lanes, culled_l)
+        res = iterate_lanes(self, lanes, culled_l, self.threads)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
 
@@ -545,7 +589,25 @@ def _trace_kernel(dtype_name: str):
         return ok_axis and (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
 
     kern = wp.kernel(trace, module=f"pj_trace_{dtype_name}")
-    return wp.jax_kernel(kern, num_outputs=3)
+    return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), kernel=kern, F=F, wp=wp)
+
+
+@functools.lru_cache(maxsize=None)
+def _trace_callable(dtype_name: str, threads: int):
+    """The trace kernel launched on `threads` ray ranges at once (`wp.jax_callable`)."""
+    ns = _trace_kernel(dtype_name)
+    wp, F, kern = ns.wp, ns.F, ns.kernel
+
+    def launch(bvh_id: wp.array(dtype=wp.int32), pr: wp.array2d(dtype=F),
+               rays: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
+               x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+        def run(a, b):
+            wp.launch(kern, dim=b - a, inputs=[bvh_id, pr, rays[a:b], fp, ip],
+                      outputs=[x[a:b], fout[a:b], iout[a:b]], device=rays.device)
+
+        _fan_out(run, rays.shape[0], threads)
+
+    return wp.jax_callable(launch, num_outputs=3)
 
 
 class WarpScene:
@@ -579,9 +641,10 @@ class WarpScene:
         self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
 
 
-def trace(wscene: WarpScene, rays, method: Phantom | None = None):
+def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1):
     """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
-    Warp kernel per ray (splits=1, no end caps). Rays `(N,)` float32.
+    Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
+    `threads`: launch the rays in this many contiguous ranges at once (Python threads).
 
     **Returns:** a `pj.Hit` with `curve`, built by `_geometry.make_hit` from the closest
     hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
@@ -606,9 +669,14 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None):
     rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols[:-1], axis=1))
     rr = jnp.concatenate([rr, cols[-1]], axis=1)
     fp, ip = _params(m, o.dtype)
-    k = _trace_kernel("float32")
-    x, fout, iout = k(jnp.asarray(wscene.id_halves, jnp.int32), wscene.pr, rr, fp, ip, launch_dims=(n,),
-                      output_dims={"x": (n, _NIN), "fout": (n, 2), "iout": (n, 4)})
+    dims = {"x": (n, _NIN), "fout": (n, 2), "iout": (n, 4)}
+    ids = jnp.asarray(wscene.id_halves, jnp.int32)
+    if threads > 1 and n > 1:
+        x, fout, iout = _trace_callable("float32", threads)(ids, wscene.pr, rr, fp, ip,
+                                                            output_dims=dims)
+    else:
+        x, fout, iout = _trace_kernel("float32").jax(ids, wscene.pr, rr, fp, ip, launch_dims=(n,),
+                                                     output_dims=dims)
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)

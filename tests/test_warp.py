@@ -150,9 +150,18 @@ def test_jit_and_vmap_float64():
         np.testing.assert_array_equal(hv.s[k], ref.s)
 
 
-def test_certified_is_refused():
+def test_threads_same_answer_float32():
+    rays, curves = families.make_family("general", N, seed=4, dtype=np.float32)
+    a, b = run(rays, curves, WarpPhantom()), run(rays, curves, WarpPhantom(threads=2))
+    for f in ("hit", "s", "t", "normal", "iterations", "result"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+
+
+def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="certified"):
         WarpPhantom(certified=True)
+    with pytest.raises(ValueError, match="threads"):
+        WarpPhantom(threads=0)
 
 
 def _brute_force(rays, curves, m):
@@ -188,6 +197,10 @@ def test_warp_trace_equals_brute_force_float32():
     rays = pj.Rays(o, d, tmin, tmax)
     ws = _warp.WarpScene(pj.Scene(curves))
     h = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r))(rays))
+    # two Python threads launching halves of the rays: the same answer
+    h2 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=2))(rays))
+    for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h2)):
+        np.testing.assert_array_equal(a, b)
     hit, curve, s, t, result = _brute_force(rays, curves, WarpPhantom())
     assert hit.sum() >= N // 2
     np.testing.assert_array_equal(h.hit, hit)
