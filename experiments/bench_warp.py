@@ -105,7 +105,8 @@ def main(argv=None):
 
     hits = {}
     methods = {"pj.Phantom (pure JAX)": pj.Phantom(splits=args.splits),
-               "WarpPhantom (pj.intersect)": _warp.WarpPhantom(splits=args.splits)}
+               "WarpPhantom (pj.intersect)": _warp.WarpPhantom(splits=args.splits),
+               "WarpPhantom(threads=2) (pj.intersect)": _warp.WarpPhantom(splits=args.splits, threads=2)}
     for name, m in methods.items():
         out = {}
 
@@ -174,7 +175,8 @@ def main(argv=None):
         print(f"Warp vs Embree: hit flags equal {np.mean(np.asarray(hw.hit) == emb['hit']):.6f}; "
               f"JAX vs Embree {np.mean(np.asarray(hj.hit) == emb['hit']):.6f}")
         best = max(v for k, v in rows.items() if k.startswith("Embree"))
-        for k in ("pj.Phantom (pure JAX)", "WarpPhantom (pj.intersect)", "Warp iteration only (lanes ready)"):
+        for k in ("pj.Phantom (pure JAX)", "WarpPhantom (pj.intersect)",
+                  "WarpPhantom(threads=2) (pj.intersect)", "Warp iteration only (lanes ready)"):
             print(f"ratio {k} / Embree best: {rows[k] / best:.3f}")
     print(f"load before {load0}, after {load1}")
 
@@ -201,6 +203,7 @@ def scene_main(args):
     wscene = _warp.WarpScene(scene)
     print(f"wp.Bvh build {time.perf_counter() - t0:.3f} s", flush=True)
     wtrace = jax.jit(lambda r: _warp.trace(wscene, r))
+    wtrace2 = jax.jit(lambda r: _warp.trace(wscene, r, threads=2))
     emb = None
     if not args.no_embree and _embree.available():
         emb = _embree.EmbreeCurves(pts, rad)
@@ -220,9 +223,10 @@ def scene_main(args):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
                                        args.repeats, name)
             hits[name] = pj.trace(scene, rays, m, return_stats=True)
-        row = "_warp.trace (Warp traversal + phantom)"
-        rows[row] = n / _median_s(lambda: jax.block_until_ready(wtrace(rays)), args.repeats, row)
-        hits[row] = (wtrace(rays), None)
+        for threads, f in ((1, wtrace), (2, wtrace2)):
+            row = f"_warp.trace (Warp traversal + phantom), threads={threads}"
+            rows[row] = n / _median_s(lambda: jax.block_until_ready(f(rays)), args.repeats, row)
+            hits[row] = (f(rays), None)
         best = max((v for k, v in rows.items() if k.startswith("Embree")), default=float("nan"))
         for k, v in rows.items():
             tests = agree = "-"

@@ -322,7 +322,7 @@ def _kernel(dtype_name: str):
         iout[i, 1] = evals
         iout[i, 2] = phantoms
 
-    kern = wp.kernel(iterate, module=mod)
+    kern = wp.kernel(iterate, module=mod, enable_backward=False)
     return types.SimpleNamespace(lane=wp.jax_kernel(kern, num_outputs=2), kernel=kern,
                                  run_piece=run_piece, F=F, wp=wp)
 
@@ -588,7 +588,7 @@ def _trace_kernel(dtype_name: str):
         dl = p[0] * ay - p[1] * ax
         return ok_axis and (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
 
-    kern = wp.kernel(trace, module=f"pj_trace_{dtype_name}")
+    kern = wp.kernel(trace, module=f"pj_trace_{dtype_name}", enable_backward=False)
     return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), kernel=kern, F=F, wp=wp)
 
 
