@@ -255,7 +255,12 @@ def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
                 jax.block_until_ready(out)
                 report(n)
         return out
-    devs = jax.devices()[:ndev]
+    devs = jax.local_devices()[:ndev]  # one host: jax.devices(); across hosts, this process's
+    if len(devs) < ndev:
+        raise ValueError(
+            f"devices={ndev}, but this process has {len(devs)} (jax.local_devices()): called "
+            "eagerly, pj.trace splits a process's rays over its own devices; across hosts give "
+            "each process its share of the rays, or call it under jax.jit with global arrays")
     put = (lambda x, d: x) if ndev == 1 else jax.device_put  # one device: nothing committed
     scenes = [put(scene, d) for d in devs]
     run = lambda i, a: keep(_trace_all(m, scenes[i], *a, chunk, *settings, 1))
