@@ -306,7 +306,8 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     - `buffer`, `kernel_batch`, `shrink_tmax`: traversal settings of
       `phantom_jax._bvh.closest_hits` (`shrink_tmax=True` is faster but may differ from
       the brute-force answer for approximate methods; see there).
-    - `devices`: how many of `jax.devices()` to split the rays over (default all). Eagerly
+    - `devices`: how many of `jax.devices()` to split the rays over (default all; called
+      eagerly, this process's `jax.local_devices()`, the same on one host). Eagerly
       the answer is bit-identical to `devices=1` with the same `chunk_size`; under `jax.jit`
       only up to rounding (module docstring).
     - `return_stats`: also return `{"pair_tests": (...,), "node_visits": (...,)}` per ray.
@@ -338,7 +339,8 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     m = resolve_method(method, options)
     shape = rays.shape
     n = math.prod(shape)
-    ndev = devices or len(jax.devices())
+    # default: every device (eagerly this process's, which on one host are all of them)
+    ndev = devices or len(jax.devices() if _is_traced(scene, rays) else jax.local_devices())
     if ndev < 1 or ndev > len(jax.devices()):
         raise ValueError(f"devices must be in 1..{len(jax.devices())}, got {devices}")
     if n == 0:
