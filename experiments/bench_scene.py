@@ -5,6 +5,8 @@ optional `bench` extra is available, see experiments/_embree.py).
 
     .venv/bin/python experiments/bench_scene.py --quick     # 10^4 segments, phantom only
     .venv/bin/python experiments/bench_scene.py             # 10^4 and 10^5, every method
+    .venv/bin/python experiments/bench_scene.py --quick --split 1 2 4   # split bounds: pair
+        # tests and node visits per ray (exact counts, load-independent) per Scene(split=k)
 
 Timings: one warm-up call (compile), then the median of `--repeats` calls, each
 `block_until_ready`. Numbers under load mean little: `uptime` is printed before and after.
