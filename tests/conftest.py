@@ -6,7 +6,7 @@ for a real compile and for a persistent-cache hit alike, so the count does not d
 how warm `.jax_cache` is) is attributed to the test module that caused it. The per-module
 counts (and seconds spent compiling or loading from the cache) are printed at the end of
 the session, and the session fails when a module exceeds its budget in `COMPILE_BUDGET`
-(or `DEFAULT_BUDGET` for a module not listed).
+(or `DEFAULT_BUDGET` for a module not listed), or the whole session exceeds `TOTAL_BUDGET`.
 
 Budgets are the count measured when the module was last tuned, plus ~25% headroom (small
 eager `jnp` ops compile too, and their number moves a little with the kernels). A new test
@@ -50,14 +50,22 @@ if _cache:
 # 76, agreement 34. A module run on its own compiles what an earlier module would have
 # shared (the 64-pair kernels of tests/_reference.run), so each budget is its count + ~30%
 # + the kernels it would share.
+# test_exact 25 and test_baselines 28 measured 2026-12-15 (S, cold cache, the two in one
+# session, exact first; run on its own test_baselines also compiles the 64-pair exact program
+# that test_exact shares with it): budgets 35 and 40.
 COMPILE_BUDGET = {
     "test_api.py": 190,
     "test_reliability.py": 380,
     "test_gradients.py": 130,
     "test_helpers.py": 100,
     "test_agreement.py": 50,
+    "test_exact.py": 35,
+    "test_baselines.py": 40,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
+# The whole session (all modules, merged over xdist workers): 1196 measured from a fresh clone
+# at commit 684e707; the budget keeps the suite from creeping back up as modules are added.
+TOTAL_BUDGET = 1400
 _BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 
 _counts = collections.Counter()
@@ -136,9 +144,13 @@ def _over_budget():
     f = _budget_factor()
     if f is None:
         return []
-    return [(m, n, int(f * COMPILE_BUDGET.get(m, DEFAULT_BUDGET)))
+    over = [(m, n, int(f * COMPILE_BUDGET.get(m, DEFAULT_BUDGET)))
             for m, n in sorted(_counts.items())
             if m.startswith("test_") and n > f * COMPILE_BUDGET.get(m, DEFAULT_BUDGET)]
+    total = sum(_counts.values())
+    if total > f * TOTAL_BUDGET:
+        over.append(("the whole session", total, int(f * TOTAL_BUDGET)))
+    return over
 
 
 # --- pytest-xdist: the suite runs in worker processes (pyproject addopts `-n`) -----------------
@@ -183,11 +195,11 @@ def pytest_terminal_summary(terminalreporter):
         budget = COMPILE_BUDGET.get(m, DEFAULT_BUDGET) if m.startswith("test_") else "-"
         tr.write_line(f"{m:28s} {_counts[m]:5d} compiles (budget {budget}), "
                       f"{_seconds[m]:7.1f} s compiling, {_wall.get(m, 0.0):7.1f} s wall")
-    tr.write_line(f"{'total':28s} {sum(_counts.values()):5d} compiles, "
+    tr.write_line(f"{'total':28s} {sum(_counts.values()):5d} compiles (budget {TOTAL_BUDGET}), "
                   f"{sum(_seconds.values()):7.1f} s compiling")
     for m, n, b in _over_budget():
         tr.write_line(f"COMPILE BUDGET EXCEEDED: {m} made {n} compile requests, budget {b} "
-                      "(tests/conftest.py COMPILE_BUDGET)", red=True)
+                      "(tests/conftest.py COMPILE_BUDGET, TOTAL_BUDGET)", red=True)
 
 
 def pytest_sessionfinish(session, exitstatus):

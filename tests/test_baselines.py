@@ -22,7 +22,11 @@ import phantom_jax as pj
 DTYPES = (np.float32, np.float64)
 # absolute tolerance on s / distances for unit-sized scenes, per dtype
 TOL = {np.float32: 2e-4, np.float64: 1e-9}
-_N = 32  # every call is padded to this batch size: one compile per method and dtype
+# every call is padded to this batch size, tests/_reference.py's: one compile per method and
+# dtype, shared with the other modules' `_reference.run` calls of the same method
+from _reference import N as _N  # noqa: E402
+
+_RAYS = 32  # rays of the own-surface property test
 
 # The method configurations used below, shared between tests (each compiles once per dtype;
 # XLA's CPU compile of one kernel takes 1.5-5 s, which sizes this file).
@@ -202,12 +206,12 @@ def test_golden_cone_and_caps(dtype=np.float64):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_hits_on_own_surface(dtype):
-    o, d = _bent_rays(1, _N)
+    o, d = _bent_rays(1, _RAYS)
     tol = 5 * TOL[dtype]
     # cylinders: distance from the hit piece's axis = interpolated radius
     n = 8
     h = _run(CYL8, o, d, BENT, BENT_R, dtype=dtype)
-    assert h.hit.sum() > _N // 2
+    assert h.hit.sum() > _RAYS // 2
     knots = np.linspace(0, 1, n + 1)
     cs, rs = _bez(BENT, knots), _bez(BENT_R, knots)
     for k in np.nonzero(h.hit)[0]:
@@ -229,7 +233,7 @@ def test_hits_on_own_surface(dtype):
     k_fix = 3
     nseg = 2**k_fix
     h = _run(LIN_FIXED[k_fix], o, d, BENT, BENT_R, dtype=dtype)
-    assert h.hit.sum() > _N // 2
+    assert h.hit.sum() > _RAYS // 2
     knots = np.linspace(0, 1, nseg + 1)
     cs = _bez(BENT, knots)
     on_cylinder = 0
@@ -247,7 +251,7 @@ def test_hits_on_own_surface(dtype):
     # linearized adaptive: the hit lies within the max radius of the curve (the leaves'
     # chords are within eps = r_max / 10 of it)
     h = _run(LIN, o, d, BENT, BENT_R, dtype=dtype)
-    assert h.hit.sum() > _N // 2
+    assert h.hit.sum() > _RAYS // 2
     for k in np.nonzero(h.hit)[0]:
         x = o[k] + h.s[k].astype(float) * d[k]
         tt = np.linspace(0, 1, 4001)
@@ -256,7 +260,7 @@ def test_hits_on_own_surface(dtype):
     # cpa: the reported point is inside its sphere |x - c(t*)| <= r(t*), on it with surface
     for method in (CPA_AXIS, CPA_SURF) if dtype == np.float64 else (CPA_AXIS,):
         h = _run(method, o, d, BENT, BENT_R, dtype=dtype)
-        assert h.hit.sum() > _N // 2
+        assert h.hit.sum() > _RAYS // 2
         for k in np.nonzero(h.hit)[0]:
             x = o[k] + h.s[k].astype(float) * d[k]
             tk = h.t[k].astype(float)
@@ -463,7 +467,7 @@ def test_cpa_ridders_close_to_converged():
     """One Ridders step after 4 bisections of the certified bracket agrees with the converged
     minimum: same hits, t within 1e-4 (measured 1.4e-5 on 8192 rays), s within 1e-4 relative
     (z(t) is steep where the ray runs along the curve)."""
-    o, d = _bent_rays(1, _N)
+    o, d = _bent_rays(1, _RAYS)
     a = _run(CPA_AXIS, o, d, BENT, BENT_R)
     b = _run(CPA_CONV, o, d, BENT, BENT_R)
     np.testing.assert_array_equal(a.hit, b.hit)

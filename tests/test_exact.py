@@ -5,7 +5,10 @@ end, tangent rays, end caps); a long-double reference on random curved cases; gr
 just inside / outside a silhouette; the property that hits lie on the surface; jit(vmap)
 against a Python loop of the kernel; and the radius-inflation gradient identity.
 
-Every call is padded to one batch size `N`, so each (method, dtype) compiles once.
+Every call runs in batches of `_reference.N` (64) pairs, padded, so each (options, dtype)
+compiles once, to the program the other modules' `_reference.run` calls compile too; the
+jitted kernel is built once for the module (`_KERNEL`). The radius-inflation gradient of a
+straight tube is in tests/test_gradients.py (with its compiled per-pair gradient).
 """
 
 import math
@@ -16,8 +19,9 @@ import numpy as np
 import pytest
 
 import phantom_jax as pj
+from _reference import N
 
-N = 256
+_KERNEL = jax.jit(pj.Exact().kernel)  # one compile of the per-pair kernel for the module
 F32, F64 = np.float32, np.float64
 LD = np.longdouble
 
@@ -26,7 +30,7 @@ LD = np.longdouble
 
 
 def run(o, d, P, R, dtype=F64, tmin=0.0, tmax=math.inf, **opts):
-    """`pj.intersect` on up to N pairs (broadcast, padded to N with the first pair)."""
+    """`pj.intersect` on pairs (broadcast), in batches of N padded with the first pair."""
     o, d = np.atleast_2d(np.asarray(o, F64)), np.atleast_2d(np.asarray(d, F64))
     P, R = np.asarray(P, F64), np.asarray(R, F64)
     if P.ndim == 2:
@@ -34,14 +38,17 @@ def run(o, d, P, R, dtype=F64, tmin=0.0, tmax=math.inf, **opts):
     if R.ndim == 1:
         R = R[None]
     n = max(len(o), len(d), len(P), len(R))
-    assert n <= N
     tmin = np.broadcast_to(np.asarray(tmin, F64), (n,))
     tmax = np.broadcast_to(np.asarray(tmax, F64), (n,))
     arrs = [np.broadcast_to(a, (n,) + a.shape[1:]) for a in (o, d, P, R)] + [tmin, tmax]
-    arrs = [np.concatenate([a, np.repeat(a[:1], N - n, axis=0)]).astype(dtype) for a in arrs]
-    o, d, P, R, tmin, tmax = arrs
-    h = pj.intersect(pj.Rays(o, d, tmin, tmax), pj.Curves(P, R), method="exact", **opts)
-    return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], h)
+    pad = (-n) % N
+    arrs = [np.concatenate([a, np.repeat(a[:1], pad, axis=0)]).astype(dtype) for a in arrs]
+    out = []
+    for i in range(0, n + pad, N):
+        o, d, P, R, tmin, tmax = (a[i:i + N] for a in arrs)
+        h = pj.intersect(pj.Rays(o, d, tmin, tmax), pj.Curves(P, R), method="exact", **opts)
+        out.append(jax.device_get(h))
+    return jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:n], *out)
 
 
 def line(a, b):
@@ -386,31 +393,13 @@ def test_jit_vmap_matches_kernel_loop():
     """jit(vmap(kernel)) through pj.intersect equals a Python loop of the jitted kernel."""
     o, d, P, R = random_hit_cases(4, seed=11)
     h = run(o, d, P, R)
-    kern = jax.jit(pj.Exact().kernel)
     for i in range(4):
-        hi = kern(o[i], d[i], jnp.asarray(0.0), jnp.asarray(jnp.inf), P[i], R[i])
+        hi = _KERNEL(o[i], d[i], jnp.asarray(0.0), jnp.asarray(jnp.inf), P[i], R[i])
         assert bool(hi.hit) == bool(h.hit[i])
         np.testing.assert_allclose(float(hi.s), h.s[i], rtol=1e-14)
         np.testing.assert_allclose(float(hi.t), h.t[i], rtol=1e-14)
         np.testing.assert_allclose(np.asarray(hi.normal), h.normal[i], atol=1e-14)
         assert int(hi.iterations) == h.iterations[i]
-
-
-def test_radius_inflation_gradient():
-    """Head-on straight tube, unit direction: d s / d r = -1 when every radius coefficient
-    grows together (implicit differentiation at the double root of a ray in a normal
-    plane), and it agrees with a central difference."""
-    P = jnp.asarray(line([-1, 0.2, 0], [1, -0.1, 0]))
-    o = jnp.asarray([0.13, 0.2 - 0.3 * 1.13 / 2, -5.0])  # through the axis
-    d = jnp.asarray([0.0, 0.0, 1.0])
-
-    def s_of(rad):
-        h = pj.intersect(pj.Rays(o, d), pj.Curves(P, jnp.full(4, rad)), method="exact")
-        return h.s
-
-    s, g = jax.value_and_grad(s_of)(jnp.asarray(0.25))
-    np.testing.assert_allclose(s, 5 - 0.25, rtol=1e-14)
-    np.testing.assert_allclose(g, -1.0, rtol=1e-12)
 
 
 def test_misses_and_bad_input_have_no_nan():
@@ -429,9 +418,10 @@ def test_misses_and_bad_input_have_no_nan():
 def test_iteration_cap_reports_max_iterations():
     """An isolation cut short by max_steps gives RESULTS.max_iterations (and still the best
     hit found, here none since no root was reached); a generous cap gives 0."""
-    P = jnp.asarray(line([-1, 0, 0], [1, 0, 0]))
-    R = jnp.full(4, 0.25)
-    args = (jnp.asarray([0.3, 0.0, -5.0]), jnp.asarray([0.0, 0.0, 1.0]), jnp.asarray(0.0),
+    # the argument types of test_jit_vmap_matches_kernel_loop's calls: one _KERNEL compile
+    P = line([-1, 0, 0], [1, 0, 0])
+    R = np.full(4, 0.25)
+    args = (np.array([0.3, 0.0, -5.0]), np.array([0.0, 0.0, 1.0]), jnp.asarray(0.0),
             jnp.asarray(jnp.inf), P, R)
     h = jax.jit(pj.Exact(max_steps=2).kernel)(*args)
     assert int(h.result) == pj.RESULTS.max_iterations
@@ -439,6 +429,6 @@ def test_iteration_cap_reports_max_iterations():
     # examined and split, then the cap stops the walk with no bracket found, so nothing is
     # polished and exactly the 2 capped steps are counted
     assert not bool(h.hit) and np.isinf(float(h.s)) and int(h.iterations) == 2
-    full = jax.jit(pj.Exact().kernel)(*args)
+    full = _KERNEL(*args)
     assert int(full.result) == 0 and bool(full.hit) and int(full.iterations) > 2
     np.testing.assert_allclose(float(full.s), 5 - 0.25, rtol=1e-12)

@@ -8,7 +8,8 @@ Layers (STYLE.md item 10):
   "phantom" too, whose derivative is the implicit one at its (polished) root. Tolerance:
   |AD - FD| <= 1e-6 (1 + |FD|) (measured: <= 2e-7 for both methods).
 - analytic identities on a straight tube (head-on: ds/dr = -1/|d|; a translation along the
-  ray moves s by delta/|d|; sideways or along the axis: ds = 0);
+  ray moves s by delta/|d|; sideways or along the axis: ds = 0; exact's ds/dr = -1 on a
+  tilted tube at the double root of a ray in a normal plane);
 - misses have exactly zero gradient; no NaN in a batch mixing hits, misses, grazing and
   exactly tangent rays, in float32 and float64;
 - float32 gradients agree with float64 ones;
@@ -220,6 +221,20 @@ def test_straight_tube_identities(method, dtype):
         np.testing.assert_allclose(shift[:2], 0, atol=tol)
         # moving the origin along the ray shortens s by the same amount
         np.testing.assert_allclose(-go[2], -1 / dscale, rtol=tol)
+
+
+def test_exact_radius_inflation_tilted_tube():
+    """Exact, a straight tube tilted in the xy plane, hit head-on through its axis by a unit
+    ray (the ray lies in a normal plane: a double root of G, the cluster path): s = 5 - r
+    and ds/dr = -1 when every radius coefficient grows together (implicit differentiation
+    at the double root). Same compiled per-pair gradient as test_straight_tube_identities."""
+    p = np.stack([np.array([-1, 0.2, 0]) + np.array([2, -0.3, 0]) * k / 3 for k in range(4)])
+    o = np.array([0.13, 0.2 - 0.3 * 1.13 / 2, -5.0])  # through the axis
+    d = np.array([0.0, 0.0, 1.0])
+    (s, hit), (_, _, _, gr) = _grad_fn("exact", "one")(o, d, p, np.full(4, 0.25))
+    assert bool(hit)
+    np.testing.assert_allclose(s, 5 - 0.25, rtol=1e-14)
+    np.testing.assert_allclose(jnp.sum(gr), -1.0, rtol=1e-12)
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
