@@ -39,9 +39,15 @@ def _blocks(live, block: int):
     """Indices of the live lanes first (padded with `n`), the block size and block count."""
     n = live.shape[-1]
     blk = min(block, n)
-    # int32 indices whatever jax_enable_x64 says (int64 gathers / scatters cost more)
-    order = jnp.nonzero(live, size=n + blk, fill_value=n)[0].astype(jnp.int32)
-    count = jnp.sum(live.astype(jnp.int32))
+    # `jnp.nonzero(live, size=n + blk, fill_value=n)` written as one int32 prefix sum and one
+    # scatter: nonzero takes two prefix sums and a bincount, in int64 under jax_enable_x64
+    # (measured: about a fifth of the phantom lane loop's time went to it)
+    flag = live.astype(jnp.int32)
+    dest = jnp.cumsum(flag, dtype=jnp.int32) - flag  # the slot of each live lane
+    lane = jnp.arange(n, dtype=jnp.int32)
+    dest = jnp.where(live, dest, n + blk + lane)  # out of range (dropped), and still unique
+    order = jnp.full((n + blk,), n, jnp.int32).at[dest].set(lane, mode="drop", unique_indices=True)
+    count = jnp.sum(flag)
     return order, blk, (count + blk - 1) // blk
 
 
