@@ -287,7 +287,10 @@ class Phantom(AbstractMethod):
     - `first_pass`: batch scheduling only (answers do not depend on it): steps per round
       between two gatherings of the lanes still running (`_schedule.run_lanes`). Default 6.
     - `block`: batch scheduling only: lanes are stepped `block` at a time, so a block's
-      state stays in cache. Default 16384.
+      state stays in cache. Default 4096: the rounds after the first few hold a few
+      thousand running lanes or fewer, and each still steps whole blocks (measured, 65536
+      float32 "general" pairs, one run at load ~9: 16384 -> 4096 is 1.46x less CPU time with
+      splits=1, 1.08x with splits=4; 2048 no better).
     - `certified`: never hide a root: the `CertifiedPhantom` method (`_certified.py`) with
       these settings. Default False.
 
@@ -306,7 +309,7 @@ class Phantom(AbstractMethod):
     cull_backfaces: bool = eqx.field(default=True, static=True)
     certified: bool = eqx.field(default=False, static=True)
     first_pass: int = eqx.field(default=6, static=True)
-    block: int = eqx.field(default=16384, static=True)
+    block: int = eqx.field(default=4096, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.splits, int) and self.splits >= 1):
