@@ -22,7 +22,11 @@ pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one
 curves and rays.
 
 Every row also prints cpu/wall (process CPU seconds over wall seconds of the timed call):
-about 1 for one busy core, about 2 for both (on a quiet machine).
+about 1 for one busy core, about 2 for both (on a quiet machine), and rays per CPU second
+(rays / s divided by cpu/wall). On a loaded machine the process gets a share of the cores
+whatever its thread count (cpu/wall ~0.4-0.5 at load 10 on 2 cores, numpy's GIL-free QR in
+two threads the same), so there the per-CPU-second column is the steadier one; on a quiet
+machine rays / s is the answer.
 
     python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
     python experiments/bench_warp.py --scene 10000 [--side 128]
@@ -160,11 +164,13 @@ def main(argv=None):
     rows[row] = n / _median_s(threaded, args.repeats, row)
 
     load1 = os.getloadavg()
-    print(f"\n| {n} float32 rays at one bent, tapered curve | rays / s | / pure-JAX phantom | cpu/wall |")
-    print("|---|---|---|---|")
+    print(f"\n| {n} float32 rays at one bent, tapered curve | rays / s | / pure-JAX phantom | cpu/wall | rays / CPU s | / pure-JAX phantom |")
+    print("|---|---|---|---|---|---|")
     base = rows["pj.Phantom (pure JAX)"]
+    base_c = base / CPU["pj.Phantom (pure JAX)"]
     for k, v in rows.items():
-        print(f"| {k} | {v:.3g} | {v / base:.2f} | {CPU.get(k, float('nan')):.2f} |")
+        c = CPU.get(k, float("nan"))
+        print(f"| {k} | {v:.3g} | {v / base:.2f} | {c:.2f} | {v / c:.3g} | {v / c / base_c:.2f} |")
     hj, hw = hits["pj.Phantom (pure JAX)"], hits["WarpPhantom (pj.intersect)"]
     both = np.asarray(hj.hit & hw.hit)
     ds = np.abs(np.asarray(hj.s)[both] - np.asarray(hw.s)[both])
@@ -209,8 +215,8 @@ def scene_main(args):
         emb = _embree.EmbreeCurves(pts, rad)
     kinds = {"primary": bench_scene.camera_rays(flat, args.side),
              "secondary": bench_scene.secondary_rays(flat, n)}
-    print("\n| rays | intersector | rays / s | / pj.trace Phantom | / Embree | cpu/wall | pair tests / ray | hit flags, curves = pj.trace Phantom's |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("\n| rays | intersector | rays / s | / pj.trace Phantom | / Embree | cpu/wall | rays / CPU s | / Embree per CPU s | pair tests / ray | hit flags, curves = pj.trace Phantom's |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for kind, (o, d) in kinds.items():
         rays = pj.Rays(o, d)
         rows, hits = {}, {}
@@ -228,6 +234,8 @@ def scene_main(args):
             rows[row] = n / _median_s(lambda: jax.block_until_ready(f(rays)), args.repeats, row)
             hits[row] = (f(rays), None)
         best = max((v for k, v in rows.items() if k.startswith("Embree")), default=float("nan"))
+        best_c = max((v / CPU[k] for k, v in rows.items() if k.startswith("Embree")),
+                     default=float("nan"))
         for k, v in rows.items():
             tests = agree = "-"
             if k in hits:
@@ -236,8 +244,9 @@ def scene_main(args):
                 tests = "-" if st is None else f"{float(np.mean(st['pair_tests'])):.1f}"
                 agree = (f"{np.mean(np.asarray(h.hit) == np.asarray(ref.hit)):.5f}, "
                          f"{np.mean(np.asarray(h.curve) == np.asarray(ref.curve)):.5f}")
+            c = CPU.get(k, float("nan"))
             print(f"| {kind} | {k} | {v:.3g} | {v / rows['pj.trace Phantom']:.2f} | {v / best:.3f} | "
-                  f"{CPU.get(k, float('nan')):.2f} | {tests} | {agree} |")
+                  f"{c:.2f} | {v / c:.3g} | {v / c / best_c:.3f} | {tests} | {agree} |")
     print(f"load before {load0}, after {os.getloadavg()}")
 
 

@@ -35,7 +35,6 @@ LLVM, ~8 s, cached on disk in Warp's kernel cache); the Phantom settings are run
 
 import dataclasses
 import functools
-import threading
 import types
 
 import equinox as eqx
@@ -323,47 +322,27 @@ def _kernel(dtype_name: str):
         iout[i, 2] = phantoms
 
     kern = wp.kernel(iterate, module=mod, enable_backward=False)
-    return types.SimpleNamespace(lane=wp.jax_kernel(kern, num_outputs=2), kernel=kern,
-                                 run_piece=run_piece, F=F, wp=wp)
+    return types.SimpleNamespace(lane=wp.jax_kernel(kern, num_outputs=2), run_piece=run_piece,
+                                 F=F, wp=wp)
 
 
-def _fan_out(run, n: int, threads: int):
-    """`run(a, b)` on `threads` contiguous row ranges of `0..n`, in Python threads (a Warp
-    CPU launch is a ctypes call, which releases the GIL), the caller's thread taking one."""
-    bounds = [n * k // threads for k in range(threads + 1)]
-    jobs = [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
-    workers = [threading.Thread(target=run, args=ab) for ab in jobs[1:]]
-    for w in workers:
-        w.start()
-    if jobs:
-        run(*jobs[0])
-    for w in workers:
-        w.join()
-
-
-@functools.lru_cache(maxsize=None)
-def _lane_callable(dtype_name: str, threads: int):
-    """The lane kernel launched on `threads` row ranges at once (`wp.jax_callable`)."""
-    ns = _kernel(dtype_name)
-    wp, F, kern = ns.wp, ns.F, ns.kernel
-
-    def launch(x: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
-               fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
-        def run(a, b):
-            wp.launch(kern, dim=b - a, inputs=[x[a:b], fp, ip], outputs=[fout[a:b], iout[a:b]],
-                      device=x.device)
-
-        _fan_out(run, x.shape[0], threads)
-
-    return wp.jax_callable(launch, num_outputs=2)
+def _split_calls(call, arrays, n: int, parts: int):
+    """`call(*slices)` on `parts` contiguous row ranges of the row-major `arrays` (each
+    `(n, ...)`), concatenated: independent custom calls in one XLA program, which XLA's CPU
+    runtime may run at the same time on different cores (a Warp CPU launch is one thread).
+    `call` returns a tuple of `(rows, ...)` arrays."""
+    bounds = [n * k // parts for k in range(parts + 1)]
+    outs = [call(*(x[a:b] for x in arrays), b - a)
+            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return tuple(jnp.concatenate(col, axis=0) for col in zip(*outs))
 
 
 def iterate_lanes(method: Phantom, lanes, skip, threads: int = 1):
     """Run the phantom iteration of every lane (piece) in the Warp kernel.
 
     **Arguments:** `lanes`: a `_Piece` whose leaves carry the lane axis last (`L,`);
-    `skip`: bool `(L,)`, lanes decided beforehand (culled); `threads`: launch the lanes
-    in this many contiguous ranges at once, from Python threads (1: one launch).
+    `skip`: bool `(L,)`, lanes decided beforehand (culled); `threads`: the lanes in this
+    many contiguous ranges, each its own Warp launch (`_split_calls`; 1: one launch).
 
     **Returns:** a `_PieceResult` of `(L,)` arrays, as `vmap(Phantom.piece_result)` after
     the iteration.
@@ -376,12 +355,12 @@ def iterate_lanes(method: Phantom, lanes, skip, threads: int = 1):
     fp = jnp.asarray([method.tol, method.clamp, 1 + method.tol], dtype)
     ip = jnp.asarray([method.max_iterations, max(method.bisect_every, 1), method.bisect_every > 0,
                       method.cull_backfaces, method.culling], jnp.int32)
-    dims = {"fout": (n, 2), "iout": (n, 3)}
-    if threads > 1 and n > 1:
-        fout, iout = _lane_callable(jnp.dtype(dtype).name, threads)(x, fp, ip, output_dims=dims)
-    else:
-        fout, iout = _kernel(jnp.dtype(dtype).name).lane(x, fp, ip, launch_dims=(n,),
-                                                         output_dims=dims)
+    lane = _kernel(jnp.dtype(dtype).name).lane
+
+    def call(x, m):
+        return lane(x, fp, ip, launch_dims=(m,), output_dims={"fout": (m, 2), "iout": (m, 3)})
+
+    fout, iout = _split_calls(call, (x,), n, threads)
     flags = iout[:, 0]
     return _PieceResult(
         found=(flags & 1) != 0,
@@ -398,8 +377,9 @@ class WarpPhantom(Phantom):
     """`pj.Phantom` whose iteration runs in a Warp kernel (see the module docstring).
 
     Same fields and answers (to rounding) as `Phantom`, plus `threads` (static, default 1):
-    the lanes are launched in this many ranges at once from Python threads (one Warp CPU
-    launch runs on one core). `first_pass` and `block` are unused (each lane is a thread
+    the lanes are split into this many ranges, each its own Warp launch in the same XLA
+    program, which XLA's CPU runtime may run on different cores at once (one Warp CPU launch
+    runs on one core). `first_pass` and `block` are unused (each lane is a thread
     running its own iterations). `certified=True` is not supported.
     """
 
@@ -589,25 +569,7 @@ def _trace_kernel(dtype_name: str):
         return ok_axis and (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
 
     kern = wp.kernel(trace, module=f"pj_trace_{dtype_name}", enable_backward=False)
-    return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), kernel=kern, F=F, wp=wp)
-
-
-@functools.lru_cache(maxsize=None)
-def _trace_callable(dtype_name: str, threads: int):
-    """The trace kernel launched on `threads` ray ranges at once (`wp.jax_callable`)."""
-    ns = _trace_kernel(dtype_name)
-    wp, F, kern = ns.wp, ns.F, ns.kernel
-
-    def launch(bvh_id: wp.array(dtype=wp.int32), pr: wp.array2d(dtype=F),
-               rays: wp.array2d(dtype=F), fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
-               x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
-        def run(a, b):
-            wp.launch(kern, dim=b - a, inputs=[bvh_id, pr, rays[a:b], fp, ip],
-                      outputs=[x[a:b], fout[a:b], iout[a:b]], device=rays.device)
-
-        _fan_out(run, rays.shape[0], threads)
-
-    return wp.jax_callable(launch, num_outputs=3)
+    return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), F=F, wp=wp)
 
 
 class WarpScene:
@@ -644,7 +606,8 @@ class WarpScene:
 def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1):
     """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
     Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
-    `threads`: launch the rays in this many contiguous ranges at once (Python threads).
+    `threads`: the rays in this many contiguous ranges, each its own Warp launch
+    (`_split_calls`).
 
     **Returns:** a `pj.Hit` with `curve`, built by `_geometry.make_hit` from the closest
     hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
@@ -669,14 +632,14 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols[:-1], axis=1))
     rr = jnp.concatenate([rr, cols[-1]], axis=1)
     fp, ip = _params(m, o.dtype)
-    dims = {"x": (n, _NIN), "fout": (n, 2), "iout": (n, 4)}
     ids = jnp.asarray(wscene.id_halves, jnp.int32)
-    if threads > 1 and n > 1:
-        x, fout, iout = _trace_callable("float32", threads)(ids, wscene.pr, rr, fp, ip,
-                                                            output_dims=dims)
-    else:
-        x, fout, iout = _trace_kernel("float32").jax(ids, wscene.pr, rr, fp, ip, launch_dims=(n,),
-                                                     output_dims=dims)
+    kern = _trace_kernel("float32").jax
+
+    def call(rr, m):
+        return kern(ids, wscene.pr, rr, fp, ip, launch_dims=(m,),
+                    output_dims={"x": (m, _NIN), "fout": (m, 2), "iout": (m, 4)})
+
+    x, fout, iout = _split_calls(call, (rr,), n, threads)
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)

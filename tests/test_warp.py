@@ -197,7 +197,7 @@ def test_warp_trace_equals_brute_force_float32():
     rays = pj.Rays(o, d, tmin, tmax)
     ws = _warp.WarpScene(pj.Scene(curves))
     h = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r))(rays))
-    # two Python threads launching halves of the rays: the same answer
+    # the rays in two Warp launches (threads=2): the same answer
     h2 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=2))(rays))
     for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h2)):
         np.testing.assert_array_equal(a, b)
