@@ -1,33 +1,52 @@
-"""An optional Warp engine for the phantom iteration (never a runtime dependency).
+"""An optional Warp engine for phantom (never a runtime dependency; `warp-lang`, imported
+lazily on first use). Two entry points:
 
-`WarpPhantom` is `pj.Phantom` with the per-piece iteration (both endpoint cones, the skip
-rule, the steps of `Phantom._step`, the restart at the other end) run as one NVIDIA Warp
-kernel (`warp-lang`, imported lazily on first use) called from inside `jax.jit` through
-`warp.jax_kernel` (an XLA FFI custom call: one CPU thread on the host, CUDA on a GPU).
-Everything around the iteration is the JAX code of `Phantom`: the input guard and chunking
-of `pj.intersect` (`_api._guarded_batch`), the ray frame, culling and pieces
-(`Phantom.pair_pieces`), the reduction over pieces, caps and `_geometry.make_hit`
-(`Phantom.pair_finish`), so the Hit has the same fields, result codes and implicit
-gradients as the pure-JAX phantom. The pure-JAX path is the default and the reference.
+1. `WarpPhantom`: `pj.Phantom` with the per-piece iteration (both endpoint cones, the skip
+   rule, the steps of `Phantom._step`, the restart at the other end) run as one NVIDIA Warp
+   kernel called from inside `jax.jit` through `warp.jax_kernel` (an XLA FFI custom call:
+   one CPU thread per launch on the host, CUDA on a GPU). Everything around the iteration is
+   the JAX code of `Phantom`: the input guard and chunking of `pj.intersect`
+   (`_api._guarded_batch`), the ray frame, culling and pieces (`Phantom.pair_pieces`), the
+   reduction over pieces, caps and `_geometry.make_hit` (`Phantom.pair_finish`), so the Hit
+   has the same fields, result codes and implicit gradients as the pure-JAX phantom. It is
+   a method object, so `pj.intersect` and `pj.trace` (as the pair kernel) take it as is.
+2. `WarpScene` + `trace`: a scene traced per ray in one Warp kernel: a `wp.Bvh` ray query
+   over the segments' boxes, for every candidate the frame and culling of
+   `Phantom.pair_pieces` and the same iteration, closest hit (ties to the lower curve
+   index, the ray's own `[tmin, tmax]`, no shrinking: it equals the brute-force minimum of
+   `WarpPhantom` over all curves, tested); the Hit comes from `make_hit` at that hit.
+   float32, splits=1, no end caps.
 
     import phantom_jax as pj
-    from phantom_jax._warp import WarpPhantom      # needs `pip install warp-lang`
-    hit = pj.intersect(rays, curves, method=WarpPhantom(splits=8))
+    from phantom_jax import _warp                        # needs `pip install warp-lang`
+    hit = pj.intersect(rays, curves, method=_warp.WarpPhantom(splits=8))
+    ws = _warp.WarpScene(pj.Scene(curves))               # keep it alive while tracing
+    hit = jax.jit(lambda r: _warp.trace(ws, r))(rays)    # Hit with .curve
 
-Why it can be faster: in XLA every per-lane quantity of a step is a memory pass over all
-lanes, and a lane's cost follows the slowest lane of its round (see `_schedule`); in the
-Warp kernel a lane is one thread running its own scalar loop with branches, its state in
-registers, so it costs exactly its own iterations.
+The pure-JAX path is the default and the reference.
 
-Arithmetic: the same operations in the same order as `cone_eval` / `Phantom._step`, on the
-same inputs (the frame and pieces come from JAX). The compilers differ (XLA vs Warp's
-LLVM: fused multiply-adds, division), so results agree to rounding, not bit for bit:
-`tests/test_warp.py` checks equal hit flags and |ds| at rounding level on the families.
+Where it pays (experiments/bench_warp.py, one run each, 2 loaded cores, so read the
+ratios): a scene, where the pure-JAX trace spends its time in the traversal machinery around
+~10-20 pair tests per ray, `trace` ran 27-40x `pj.trace(method="phantom")` on a 10^4-segment
+curly scene (same hit flags and curves on 16384 primary and secondary rays); pair batches,
+where XLA already vectorises the lanes, `WarpPhantom` ran 1.3-2.2x pure-JAX phantom per CPU
+second (the iteration alone ~1.9x). A Warp CPU launch is scalar code on one thread (no SIMD
+across lanes), ~45 ns per cone evaluation, latency-bound (two square roots, two divisions
+per evaluation).
 
-Choices made here (the issues are silent): the kernel is compiled once per dtype (Warp's
-LLVM, ~8 s, cached on disk in Warp's kernel cache); the Phantom settings are runtime inputs;
-`certified=True` is refused (its fallback is JAX); the lanes are handed to Warp as one
-`(L, 20)` row-major array (a lane's inputs contiguous for its thread).
+Arithmetic: the same operations in the same order as `cone_eval` / `Phantom._step`. The
+compilers differ (XLA vs Warp's LLVM: fused multiply-adds, division), so results agree to
+rounding, not bit for bit: `tests/test_warp.py` checks equal hit flags, result codes and
+iteration counts, and s, t, normals at rounding level on the families.
+
+Choices made here (the issues are silent): one compiled Warp module per dtype (~5 s, cached
+on disk in Warp's kernel cache), the Phantom settings are runtime inputs; no backward
+kernels (gradients come from `make_hit`); `certified=True` is refused (its fallback is
+JAX); the lanes are handed to Warp as one `(L, 20)` row-major array (a lane's inputs
+contiguous for its thread); `threads=k` splits the launch into k independent custom calls
+in one XLA program (XLA's CPU runtime may run them at once; measured only on a loaded
+machine, where it was inconclusive); the Warp trace's boxes are the control points' box
+padded by the largest radius coefficient and one float32 ulp.
 """
 
 # (no `from __future__ import annotations`: Warp reads the kernels' annotations, which name
