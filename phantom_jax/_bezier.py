@@ -129,21 +129,30 @@ def surface_distance(points, radii, t, x) -> np.ndarray:
 # --- polynomials in Bernstein form on [0, 1] -----------------------------------------------
 
 
-@lru_cache(maxsize=None)
-def _product_matrix(m: int, n: int) -> np.ndarray:
-    """W[i, j, k] = C(m, i) C(n, j) / C(m + n, k) if i + j == k else 0."""
-    w = np.zeros((m + 1, n + 1, m + n + 1))
-    for i in range(m + 1):
-        for j in range(n + 1):
-            w[i, j, i + j] = math.comb(m, i) * math.comb(n, j) / math.comb(m + n, i + j)
-    return w
-
-
 def bern_mul(a, b):
-    """Product of two scalar polynomials in Bernstein form: degrees add."""
+    """Product of two scalar polynomials in Bernstein form: degrees add.
+
+    Coefficient k is the sum over i + j = k of C(m, i) C(n, j) / C(m + n, k) a_i b_j,
+    written out as scalar products and sums (i ascending) rather than an einsum with the
+    `(m + 1, n + 1, m + n + 1)` weight tensor: under vmap the einsum is a batched dot over
+    mostly-zero weights, the written-out form a few elementwise fusions (the certificate's
+    G ran ~2x faster, experiments/bench_certified.py). Trailing axes of `a` and `b`
+    broadcast elementwise.
+    """
     m, n = a.shape[0] - 1, b.shape[0] - 1
-    w = jnp.asarray(_product_matrix(m, n), dtype=jnp.result_type(a, b))
-    return jnp.einsum("i,j,ijk->k", a, b, w)
+    dtype = jnp.result_type(a, b)
+    out = []
+    for k in range(m + n + 1):
+        terms = []
+        for i in range(max(0, k - n), min(m, k) + 1):
+            w = math.comb(m, i) * math.comb(n, k - i) / math.comb(m + n, k)
+            prod = a[i] * b[k - i]
+            terms.append(prod if w == 1 else prod * jnp.asarray(w, dtype))
+        total = terms[0]
+        for term in terms[1:]:
+            total = total + term
+        out.append(total)
+    return jnp.stack(out).astype(dtype)
 
 
 @lru_cache(maxsize=None)

@@ -282,11 +282,13 @@ class CertifiedPhantom(AbstractMethod):
         q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
         def cert(q, r):
             gp, tol = _g_pieces(q, r, self.band)
-            return ~_root_free(gp, tol), jax.vmap(bz.sign_variations)(gp), gp, tol
+            # G's coefficients coefficient-major, (11, 16): the refinement gathers pieces
+            # from them as lanes without a transpose of the whole (16, 11, P) array
+            return ~_root_free(gp, tol), jax.vmap(bz.sign_variations)(gp), gp.T, tol
 
         live, variations, gp, tol = map_live(
             vm(cert), ~culled, (q_arr, radii_), (False, 0, 0.0, 0.0), block=self.block // 4,
-        )  # (16, P), (16, P), (16, 11, P), (P,)
+        )  # (16, P), (16, P), (11, 16, P), (P,)
         zq = [pieces.q[i][2] for i in range(4)]  # each (16, P)
         rmax = functools.reduce(jnp.maximum, pieces.rr)
         zlo = functools.reduce(jnp.minimum, zq) - rmax
@@ -341,22 +343,30 @@ class CertifiedPhantom(AbstractMethod):
         n = _PIECES
         todo = state["todo"]
         n_pairs = todo.shape[-1]
-        tol = jnp.broadcast_to(cert["tol"], (n, n_pairs))
-        g = jnp.moveaxis(cert["g"], 0, 1)  # (11, 16, P)
         pc = cert["pieces"]
-        q = jnp.stack([jnp.stack(pc.q[i]) for i in range(4)])  # (4, 3, 16, P)
-        rr = jnp.stack(pc.rr)  # (4, 16, P)
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
         q0 = cert["frame"][0]
         size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q0 for c in p])
         size = size + functools.reduce(jnp.maximum, pc.rr)  # (16, P): max over pieces below
         size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
-        margin = jnp.broadcast_to(self.band * jnp.finfo(size.dtype).eps * size, (n, n_pairs))
+        margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
+        tol = cert["tol"]  # (P,)
+        # every (piece, pair) a lane, piece-major (as _to_lanes): the reshapes are free; the
+        # per-pair band and margin are gathered by the lane's pair index inside the block
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
         vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
-        keep, zlo = map_live(vm(refine_piece), flat(todo),
-                             tuple(map(flat, (g, tol, q, rr, margin))),
+
+        def refine(lane, g, qs, rr):
+            pair = lane % n_pairs
+            at = lambda x: jnp.take(x, pair, mode="clip")
+            q = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
+            return vm(refine_piece)(g, at(tol), q, jnp.stack(rr), at(margin))
+
+        lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
+        keep, zlo = map_live(refine, flat(todo),
+                             (lane, flat(cert["g"]), jax.tree_util.tree_map(flat, pc.q),
+                              tuple(map(flat, pc.rr))),
                              (False, jnp.inf), block=self.block // 4)
         keep, zlo = keep.reshape((n, n_pairs)), zlo.reshape((n, n_pairs))
         return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
@@ -377,25 +387,32 @@ class CertifiedPhantom(AbstractMethod):
         q, dlen, zmin, zmax, tiny = frame
         evals, phantoms = state["evals"], state["phantoms"]
         exact = Exact(cull_backfaces=self.cull_backfaces)
-        pw = bz.cubic_split_uniform(lax.stop_gradient(points), n)  # (16, 4, 3, P) world
-        rw = jnp.stack(pieces.rr, axis=1)  # (16, 4, P): radius pieces do not depend on the frame
         zlo_w = state["zlo"] / dlen
         todo = state["todo"]
         s_best, t_best = state["s_best"], state["t_best"]
         piece_best, endpoint = state["piece_best"], state["endpoint"]
 
         # every pending (pair, piece) is one lane of Exact's own batch schedule, gathered
-        # into blocks (map_live): the cost follows the number of pending pieces
+        # into blocks (map_live): the cost follows the number of pending pieces. A lane's
+        # ray and world piece are built inside its block from the pair index (no 16-fold
+        # copies of the rays or world pieces of every pair)
         pend = (todo & (zlo_w < s_best)).reshape(-1)  # piece-major lanes, as _to_lanes
-        tile = lambda x: jnp.tile(lax.stop_gradient(x), (1,) * (x.ndim - 1) + (n,))
+        ray = tuple(map(lax.stop_gradient, (o, d, tmin, tmax, points)))
+        rflat = tuple(r.reshape(-1) for r in pieces.rr)  # radius pieces: frame-independent
 
-        def solve(o, d, tmin, tmax, pw, rw):
-            h = exact.batch_kernel(o, d, tmin, tmax, pw, rw)
+        def solve(lane, *rw):
+            pair, piece = lane % n_pairs, lane // n_pairs
+            at = lambda x: jnp.take(x, pair, axis=-1, mode="clip")
+            o_, d_, tmin_, tmax_, p_ = map(at, ray)
+            t0 = piece.astype(dtype) / n
+            t1 = (piece + 1).astype(dtype) / n
+            pw = vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
+            h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, jnp.stack(rw))
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
+        lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
         hk, sk, tk, k, ok = map_live(
-            solve, pend, (tile(o), tile(d), tile(tmin), tile(tmax), _to_lanes(pw), _to_lanes(rw)),
-            (False, jnp.inf, 0.0, 0, True), block=1024,
+            solve, pend, (lane,) + rflat, (False, jnp.inf, 0.0, 0, True), block=1024,
         )
         shape = lambda x: x.reshape((n, n_pairs))
         pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))
