@@ -13,8 +13,9 @@ lazily on first use). Two entry points:
 2. `WarpScene` + `trace`: a scene traced per ray in one Warp kernel: a `wp.Bvh` ray query
    over the segments' boxes, for every candidate the frame and culling of
    `Phantom.pair_pieces` and the same iteration, closest hit (ties to the lower curve
-   index, the ray's own `[tmin, tmax]`, no shrinking: it equals the brute-force minimum of
-   `WarpPhantom` over all curves, tested); the Hit comes from `make_hit` at that hit.
+   index, the ray's own `[tmin, tmax]`; boxes entered beyond the best hit so far plus a
+   margin are skipped (`WarpScene.margin`), which leaves the answer the brute-force minimum
+   of `WarpPhantom` over all curves, tested); the Hit comes from `make_hit` at that hit.
    float32, splits=1, no end caps.
 
     import phantom_jax as pj
@@ -496,7 +497,8 @@ def _trace_kernel(dtype_name: str):
             query = wp.bvh_query_ray(bvh, start, wp.vec3(float(n0), float(n1), float(n2)))
             c = int(0)
             found_any = bool(False)
-            while wp.bvh_query_next(query, c, float(zmax - z0)):
+            reach = zmax - z0  # boxes entered beyond this depth (from the start) are skipped
+            while wp.bvh_query_next(query, c, float(reach)):
                 size = F(0.0)
                 for j in range(4):
                     px = pr[c, 3 * j] - o0
@@ -525,6 +527,8 @@ def _trace_kernel(dtype_name: str):
                         found_any = True
                         best_c = c
                         best_s = sp
+                        # a box entered beyond best_s + margin holds no closer hit
+                        reach = wp.min(reach, sp + fp[3] - z0)
                         best_t = tp
                         best_f = flags
                         best_e = ev
@@ -619,6 +623,11 @@ class WarpScene:
         self.id_halves = np.array([bid & 0xFFFFFFFF, bid >> 32], np.uint32).view(np.int32)
         self.pr = jnp.asarray(np.concatenate([p.reshape(-1, 12), r], axis=1))
         self.centre = (lo.min(0) + hi.max(0)) / 2
+        # how far outside its box a reported hit can lie: phantom's s is its last cone's hit
+        # (|dt| < tol of the root, |c'| <= 3 x the control polygon's longest edge <= 3 box
+        # diagonals): 1e-3 box diagonals is > 6x that for tol = 5e-5. The ray query stops
+        # looking at boxes entered beyond the best hit plus this margin.
+        self.margin = float(1e-3 * np.linalg.norm(hi - lo, axis=-1).max())
         self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
 
 
@@ -651,6 +660,7 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols[:-1], axis=1))
     rr = jnp.concatenate([rr, cols[-1]], axis=1)
     fp, ip = _params(m, o.dtype)
+    fp = jnp.concatenate([fp, jnp.asarray([wscene.margin], o.dtype)])
     ids = jnp.asarray(wscene.id_halves, jnp.int32)
     kern = _trace_kernel("float32").jax
 
