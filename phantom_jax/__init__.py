@@ -12,6 +12,7 @@ from ._exact import Exact
 from ._cpa import CPA
 from ._linearized import Linearized
 from ._cylinders import Cylinders
+from ._warp import WarpPhantom  # the optional Warp engine: warp-lang is imported on first use
 from ._api import intersect, intersect_pairwise
 from ._compare import Comparison, MethodStats, compare
 from ._spawn import offset_origin, spawn_rays
@@ -40,6 +41,7 @@ __all__ = [
     "CPA",
     "Linearized",
     "Cylinders",
+    "WarpPhantom",
     "intersect",
     "intersect_pairwise",
     "compare",

@@ -33,6 +33,11 @@ This module adds the curve bounds and the chunking / sharding of rays:
   sets the budget; docs/memory.md), so the call adds the output plus one chunk's stacks,
   buffers and kernel batch, whatever the number of rays. Eagerly the chunks run in a host
   loop written in place into the output (`progress=`); under `jax.jit` in a `lax.map`.
+- **The Warp engine.** With `method=pj.WarpPhantom(...)` (optional `warp-lang`), a float32
+  scene, `splits=1`, no end caps, `return_stats=False` and one device, the traversal and the
+  phantom iteration run in one Warp kernel per ray (`_warp.trace` over a `wp.Bvh` built once
+  per scene and cached): same hits and curves, floats to rounding (tests/test_warp.py). Every
+  other case traces with the JAX traversal below, `WarpPhantom` as its pair kernel.
 - **Devices.** Called eagerly, rays are dealt over the devices a chunk at a time (chunk `p`
   to device `p % ndev`, each device holding a copy of the scene), and each device runs the
   one-device program on its chunk, so the answer is bit-identical to the one-device answer
@@ -337,6 +342,10 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     ):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     m = resolve_method(method, options)
+    if _warp_traces(m, scene, rays, return_stats, devices):
+        from . import _warp
+
+        return _warp.trace_chunked(_warp.scene_for(scene), rays, m, chunk_size, progress)
     shape = rays.shape
     n = math.prod(shape)
     # default: every device (eagerly this process's, which on one host are all of them)
@@ -369,6 +378,17 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
         tests, visits = stats
         return out, {"pair_tests": tests, "node_visits": visits}
     return out
+
+
+def _warp_traces(m, scene, rays, return_stats, devices) -> bool:
+    """Whether `trace` hands the whole call to the Warp engine (module docstring)."""
+    if type(m).__name__ != "WarpPhantom":  # without importing _warp (it needs nothing, but lazily)
+        return False
+    from . import _warp
+
+    return (isinstance(m, _warp.WarpPhantom) and m.splits == 1 and not m.endcaps
+            and scene.dtype == jnp.float32 and not return_stats and devices in (None, 1)
+            and not _is_traced(scene))
 
 
 def _is_traced(*trees) -> bool:

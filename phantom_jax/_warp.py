@@ -55,7 +55,9 @@ padded by the largest radius coefficient and one float32 ulp.
 
 import dataclasses
 import functools
+import math
 import types
+import weakref
 
 import equinox as eqx
 import jax
@@ -615,7 +617,7 @@ class WarpScene:
         # culling (in the ray frame) would keep
         lo = np.nextafter(lo, -np.inf)
         hi = np.nextafter(hi, np.inf)
-        self.scene = scene
+        self.curves = scene.curves  # not the Scene: `scene_for` caches per live Scene
         self._lo = wp.array(lo, dtype=wp.vec3, device="cpu")
         self._hi = wp.array(hi, dtype=wp.vec3, device="cpu")
         self.bvh = wp.Bvh(self._lo, self._hi)
@@ -629,6 +631,20 @@ class WarpScene:
         # looking at boxes entered beyond the best hit plus this margin.
         self.margin = float(1e-3 * np.linalg.norm(hi - lo, axis=-1).max())
         self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
+
+
+_SCENES: dict = {}  # id(Scene) -> its WarpScene, dropped when the Scene is collected
+
+
+def scene_for(scene) -> WarpScene:
+    """The `WarpScene` of a `pj.Scene`, built on first use and cached while the Scene lives
+    (what `pj.trace(scene, rays, method=WarpPhantom())` uses)."""
+    key = id(scene)
+    ws = _SCENES.get(key)
+    if ws is None:
+        ws = _SCENES[key] = WarpScene(scene)
+        weakref.finalize(scene, _SCENES.pop, key, None)
+    return ws
 
 
 def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1):
@@ -672,8 +688,8 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)
-    pts = wscene.scene.curves.points.reshape(-1, 4, 3)[c]
-    rad = wscene.scene.curves.radii.reshape(-1, 4)[c]
+    pts = wscene.curves.points.reshape(-1, 4, 3)[c]
+    rad = wscene.curves.radii.reshape(-1, 4)[c]
     flags = iout[:, 1]
     h = jax.vmap(lambda *a: geo.make_hit(
         hit=a[0], t=a[1], s=a[2], kind=geo.SIDE, o=a[3], d=a[4], points=a[5], radii=a[6],
@@ -685,4 +701,31 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     h = dataclasses.replace(
         h, result=jnp.where(hit, h.result, code).astype(jnp.int32), curve=curve,
         endpoint=jnp.where(hit, h.endpoint, -1), piece=jnp.where(hit, h.piece, -1))
+    return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
+
+
+def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, progress=None):
+    """`trace` a chunk of rays at a time (default 2^20, ~0.2 GiB of working set in float32),
+    eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
+    chunk has the same shape (the last one moved back to end at n), so one program serves."""
+    from ._progress import reporter
+    from ._types import Rays
+
+    n = math.prod(rays.shape)
+    chunk = min(chunk_size or 2**20, max(n, 1))
+    run = lambda r: trace(wscene, r, method, threads=method.threads)
+    if n <= chunk or isinstance(rays.origins, jax.core.Tracer):
+        return run(rays)
+    flat = Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3),
+                jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1),
+                jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1))
+    parts, done = [], 0
+    with reporter(progress, n, "pj.trace (warp)") as report:
+        for start in range(0, n, chunk):
+            lo = min(start, n - chunk)
+            h = run(jax.tree_util.tree_map(lambda a: a[lo:lo + chunk], flat))
+            parts.append(jax.tree_util.tree_map(lambda a: a[start - lo:], h))
+            done = min(start + chunk, n)
+            report(done)
+    h = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)

@@ -1,7 +1,7 @@
 """The optional Warp engine (`phantom_jax._warp.WarpPhantom`) against the pure-JAX phantom.
 
-Warp is an optional extra (`warp-lang`), so this module is skipped where it is not
-installed; the pure-JAX phantom is the reference. Every call goes through
+Warp is an optional extra (`warp-lang`; the `test` extra installs it, so CI runs this
+module, and only an environment without it skips it); the pure-JAX phantom is the reference. Every call goes through
 `_reference.run` (64-pair batches), so each (method, dtype) compiles one program.
 
 What is checked: on every family, both dtypes, the same hit flags, iteration counts, result
@@ -213,3 +213,35 @@ def test_warp_trace_equals_brute_force_float32():
     assert np.isinf(h.s[~hit]).all() and (h.curve[~hit] == -1).all()
     for f in ("t", "point", "normal"):
         assert np.isfinite(getattr(h, f)).all(), f
+
+
+def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
+    """`pj.trace(scene, rays, method=WarpPhantom())` is the Warp trace (cached per scene);
+    eagerly in chunks it gives the same bits as one call; its hits and curves equal
+    `pj.trace` with the JAX traversal (`return_stats=True` keeps the JAX traversal)."""
+    from phantom_jax import _warp
+
+    curves = pj.models.curly_hair(n_segments=256, seed=4).to_curves()
+    scene = pj.Scene(curves)
+    flat = np.asarray(curves.points).reshape(-1, 3)
+    rng = np.random.default_rng(5)
+    n = 2 * N
+    o = rng.uniform(flat.min(0), flat.max(0), (n, 3)).astype(np.float32)
+    d = (flat[rng.integers(0, len(flat), n)] - o).astype(np.float32)
+    rays = pj.Rays(o, d)
+    m = WarpPhantom()
+    h = jax.device_get(pj.trace(scene, rays, method=m))
+    assert _warp.scene_for(scene) is _warp.scene_for(scene)  # built once per scene
+    direct = jax.device_get(_warp.trace(_warp.scene_for(scene), rays, m))
+    seen = []
+    chunked = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48,
+                                      progress=lambda done, total: seen.append(done)))
+    assert seen == [48, 96, n]
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(x) for x in (h, direct, chunked))):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    ref, _ = jax.device_get(pj.trace(scene, rays, method=m, return_stats=True))
+    assert h.hit.sum() >= N // 2
+    np.testing.assert_array_equal(h.hit, ref.hit)
+    np.testing.assert_array_equal(h.curve, ref.curve)
+    np.testing.assert_allclose(h.s[h.hit], ref.s[h.hit], rtol=1e-5)
