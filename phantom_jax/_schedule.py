@@ -47,7 +47,7 @@ def _blocks(live, block: int):
     lane = jnp.arange(n, dtype=jnp.int32)
     dest = jnp.where(live, dest, n + blk + lane)  # out of range (dropped), and still unique
     order = jnp.full((n + blk,), n, jnp.int32).at[dest].set(lane, mode="drop", unique_indices=True)
-    count = jnp.sum(flag)
+    count = jnp.sum(flag, dtype=jnp.int32)  # (jnp.sum of int32 is int64 under x64)
     return order, blk, (count + blk - 1) // blk
 
 
