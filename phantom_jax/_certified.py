@@ -48,6 +48,18 @@ The iteration, the refinement and the fallback
    unit direction to the control points' mean. The margin is 64 eps times the size of the
    ray-frame coordinates (their roundoff is ~eps of that size; `Exact` accepts a crossing
    only within ~4 eps of it of the tube, so no crossing Exact could accept is dropped).
+   With `cull_backfaces` (the default), a sub-piece is also dropped where every crossing
+   on it faces away from the ray (`_faces_away`: q = x x' + y y' and z' of one strict sign
+   put every root of G on the far branch of the circle, and a lower bound of
+   (|c'|^2 - |c''| r) |q| above an upper bound of r |r'| z'^2 makes the normal of
+   `_geometry.swept_normal` face away there; every bound allows for the coordinates'
+   roundoff margin). This drops many exit roots, the V = 1 pieces next to a hit that the
+   depth bound cannot separate from the entry: on 16384 "general" float32 pairs, 250
+   pairs lost exact solves (their iteration counts fell; hits, s, t and normals were bit
+   for bit the same; time within the noise of a load-7 run, min 0.39 -> 0.34 s). (Checked against the sign changes of G
+   sampled at 2001 points and the swept normal there, on 4 x 40000 random tapered
+   sub-pieces of widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on
+   one with a front-facing root.)
    The sub-pieces that may hold a root give the piece a sharper lower depth bound (min
    control depth minus max radius over them). Near misses (V = 2 from the hull's
    looseness, or coefficients inside the band) are the typical piece in doubt; on 16384
@@ -169,7 +181,57 @@ def certificate_in_frame(q, radii, band: float = 64.0):
     return ~_root_free(gp, tol), variations
 
 
-def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE):
+def _faces_away(x, y, z, r, margin, band: float):
+    """Per sub-piece: every crossing of the ray (the z axis) with it faces away from the ray.
+
+    **Arguments:** `x, y, z, r` `(4, m)`: ray-frame control coefficients of `m` sub-pieces
+    and their radii; `margin` the roundoff allowance of the coordinates.
+
+    With q = x x' + y y', a root of G is on the back branch (u = q / z' = +h, the far point
+    of the circle along the ray) wherever q and z' have one strict sign. There the outward
+    normal of `_geometry.swept_normal` ("exact": (|c'|^2 - c'' . o1) o1 - r r' c', |o1| = r;
+    "cone" and "radial" drop terms) gives d . n = A u - r r' z' with A >= |c'|^2 - |c''| r,
+    so d . n = (A q - r r' z'^2) / z' > 0 (back-facing) wherever A |q| > r |r'| z'^2. True
+    where, on the sub-piece, q and z' have one sign beyond their roundoff (convex hull of
+    their Bernstein coefficients) and the lower bound of A |q| exceeds the upper bound of
+    r |r'| z'^2 by `band` eps of the terms' size. Coordinates may be off by `margin`, a
+    derivative coefficient 3 (a_{k+1} - a_k) by 6 margin, c'' by 24 margin per axis; each
+    bound allows for it.
+    """
+    eps = jnp.finfo(x.dtype).eps
+    top = lambda *arrs: functools.reduce(jnp.maximum, [a[k] for a in arrs for k in range(a.shape[0])])
+    low = lambda a: functools.reduce(jnp.minimum, [a[k] for k in range(a.shape[0])])
+    dx = margin
+    xp, yp, zp = bz.bern_deriv(x), bz.bern_deriv(y), bz.bern_deriv(z)  # (3, m)
+    big_x = top(jnp.abs(x), jnp.abs(y))
+    big_xp = top(jnp.abs(xp), jnp.abs(yp))
+    big_cp = jnp.maximum(big_xp, top(jnp.abs(zp)))
+    # q (degree 5): each Bernstein coefficient is a convex combination of products
+    q = bz.bern_mul(x, xp) + bz.bern_mul(y, yp)
+    q_err = 2 * ((big_x + dx) * (big_xp + 6 * dx) - big_x * big_xp) + band * eps * 2 * big_x * big_xp
+    z_err = 6 * dx + band * eps * top(jnp.abs(zp))
+    q_lo, q_hi, z_lo, z_hi = low(q), top(q), low(zp), top(zp)
+    pos = (q_lo > q_err) & (z_lo > z_err)
+    neg = (q_hi < -q_err) & (z_hi < -z_err)
+    q_abs_lo = jnp.where(pos, q_lo, -q_hi) - q_err
+    q_abs_hi = jnp.maximum(jnp.abs(q_lo), jnp.abs(q_hi)) + q_err
+    # |c'|^2 (degree 4) from below, |c''| (linear: its two control vectors) from above
+    c2 = bz.bern_mul(xp, xp) + bz.bern_mul(yp, yp) + bz.bern_mul(zp, zp)
+    c2_err = 3 * ((big_cp + 6 * dx) ** 2 - big_cp**2) + band * eps * 3 * big_cp**2
+    c2_lo, c2_hi = low(c2) - c2_err, top(c2) + c2_err
+    second = [[6 * (a[k + 2] - 2 * a[k + 1] + a[k]) for a in (x, y, z)] for k in range(2)]
+    cpp = jnp.maximum(*[jnp.sqrt(sum(v * v for v in c)) for c in second]) + 24 * 1.75 * dx
+    r_hi = top(jnp.abs(r))
+    rp_hi = top(jnp.abs(bz.bern_deriv(r)))
+    zp2_hi = (top(jnp.abs(zp)) + z_err) ** 2
+    a_lo = c2_lo - cpp * r_hi
+    lhs = a_lo * q_abs_lo
+    rhs = r_hi * rp_hi * zp2_hi
+    slack = band * eps * ((c2_hi + cpp * r_hi) * q_abs_hi + rhs)
+    return (pos | neg) & (a_lo > 0) & (q_abs_lo > 0) & (lhs - rhs > slack)
+
+
+def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0):
     """One doubtful piece, halved `levels` more times: may it hold a root, and how near.
 
     **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` the certificate's band,
@@ -182,6 +244,8 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE):
     the ray frame: min over the control points of u . p_xy - max radius > margin, u the unit
     direction to the control points' mean); `zlo` the least lower depth bound (min control
     depth minus max radius) over the sub-pieces that may hold a root (+inf when none).
+    With `band` > 0 (the method's `cull_backfaces`), a sub-piece on which every crossing
+    faces away from the ray (`_faces_away`, with that band) is dropped as well.
     """
     m = 2**levels
     gs = _halvings(g, levels)  # (m, 11)
@@ -197,6 +261,8 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE):
                                          for k in range(4)])
     apart = sep - rmax > margin
     maybe = ~(_root_free(gs, tol) | apart)
+    if band > 0:
+        maybe = maybe & ~_faces_away(xs.T, ys.T, zs.T, rs.T, margin, band)
     zlo = functools.reduce(jnp.minimum, [col(zs, k) for k in range(4)]) - rmax
     zlo = jnp.where(maybe, zlo, jnp.inf)
     return (functools.reduce(jnp.logical_or, [maybe[i] for i in range(m)]),
@@ -361,7 +427,9 @@ class CertifiedPhantom(AbstractMethod):
             pair = lane % n_pairs
             at = lambda x: jnp.take(x, pair, mode="clip")
             q = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
-            return vm(refine_piece)(g, at(tol), q, jnp.stack(rr), at(margin))
+            back = self.band if self.cull_backfaces else 0.0
+            one = functools.partial(refine_piece, band=back)
+            return vm(one)(g, at(tol), q, jnp.stack(rr), at(margin))
 
         lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
         keep, zlo = map_live(refine, flat(todo),
