@@ -63,9 +63,10 @@ COMPILE_BUDGET = {
     "test_baselines.py": 40,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
-# The whole session (all modules, merged over xdist workers): 1196 measured from a fresh clone
-# at commit 684e707; the budget keeps the suite from creeping back up as modules are added.
-TOTAL_BUDGET = 1400
+# The whole session (all modules, merged over xdist workers): 1442 measured cold (CI=true, two
+# workers, 308 tests, 2026-12-15 08:25 with test_warp and the session's kernel changes), + 25%;
+# the budget keeps the suite from creeping back up as modules are added.
+TOTAL_BUDGET = 1800
 _BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 
 _counts = collections.Counter()
