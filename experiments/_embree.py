@@ -452,8 +452,8 @@ def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
         def call():
             out["h"] = jax.block_until_ready(pj.intersect(rays, curves, m))
 
-        # float32 rays: timed with x64 off (JAX's default) whatever the caller enabled; with
-        # x64 on, XLA CPU runs the guarded float32 phantom kernel ~3x slower
+        # float32 rays: timed with x64 off (JAX's default) whatever the caller enabled (x64 on
+        # was ~3x slower until the input guard's result codes became int32, commit 2468094)
         with jax.enable_x64(False):
             sec = _median_s(call, repeats)
         jax_rate[str(m)] = n / sec

@@ -43,9 +43,10 @@ DPI = 120
 
 def float32_only(main):
     """Decorator for a float32-only script's `main`: it runs with x64 off whatever the caller
-    enabled (`python -m paper_repro` turns it on for the float64 scripts), because with x64
-    on XLA CPU runs the guarded float32 phantom kernel 3-4x slower (README, "Known limits")
-    and the speed rows would measure that instead of the method."""
+    enabled (`python -m paper_repro` turns it on for the float64 scripts), as a float32 user
+    runs (JAX's default). Until commit 2468094 x64 on also made the float32 kernels 3-4x
+    slower (int64 result codes in the input guard); now both settings give the same float32
+    answers bit for bit and about the same speed."""
     import functools
 
     @functools.wraps(main)

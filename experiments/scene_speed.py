@@ -204,7 +204,7 @@ def main(quick: bool = False, render: bool = False):
 
 if __name__ == "__main__":
     # everything here is float32: run with x64 off (JAX's default), as a user tracing float32
-    # would; with x64 on XLA CPU runs the guarded float32 phantom kernel several times slower
+    # would
     if "--render-only" in sys.argv:  # just the render benchmark (`--render` runs both)
         render_bench(meths=methods(True) if "--quick" in sys.argv else None,
                      n_seg=1000 if "--quick" in sys.argv else 10**5,

@@ -62,8 +62,8 @@ def main(quick: bool = False, embree: bool | None = None) -> dict:
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
     for dt in dtypes:
-        # float32 is timed with x64 off (JAX's default): with x64 on, XLA CPU runs the guarded
-        # float32 phantom kernel ~3x slower (measured 1.4e5 vs 4.2e5 pairs/s, same process)
+        # float32 is timed with x64 off (JAX's default; x64 on was ~3x slower for float32
+        # until the input guard's result codes became int32, commit 2468094)
         with jax.enable_x64(np.dtype(dt) == np.float64):
             rays, curves = pj.families.make_family("general", n, seed=13, dtype=dt)
             if quick:
