@@ -92,24 +92,19 @@ pieces reach the exact solve. A pair sees the same computation as alone, so the 
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
-Cost (experiments/bench_certified.py, 16384 float32 pairs of the "general" family, x64 off,
-2-core CPU, ratios within one run). Plain phantom against the certified method before these
-changes (commit c6e6653: fallback rounds of `Exact.candidates`, no refinement, the iteration
-started and finished on all 16 pieces of every pair) and after, in one process at load ~4:
-phantom 0.055 s, certified before 1.14 s (20.6x phantom), after 0.27 s (4.9x); identical hit
-flags before and after, |ds| <= 1e-6. At 65536 pairs (load 1.6 -> 3.3, `bench_certified.py
---before c6e6653`): phantom 0.094 s (7.0e5 pairs/s), certified 0.86 s (9.1x; before: 3.60 s,
-38x), exact 1.41 s; 0 hit disagreements with exact (plain phantom: 562); stages 0.27 s
-certificate, 0.28 s iteration, 0.15 s refinement, 0.47 s fallback (9535 pieces on 8405
-pairs). The ratio grows with the batch: phantom's cost per pair falls from 16384 to 65536
-pairs, certified's does not (the stages' (16, P) arrays leave the cache). Stages after (each jitted alone, load ~5.5, phantom
-0.065 s in that run): frame + certificate 0.055 s, phantom on the live pieces 0.100 s,
-refinement 0.071 s, exact fallback + finish 0.166 s; 19371 live pieces (1.2 per pair),
-10820 left in doubt by the iteration, 2392 solved exactly (on 2089 pairs). The goal of 3x is
-not reached: what is left is the exact solve of the V = 1 pieces next to a hit (its exit
-root, which a depth bound of the piece cannot separate from the entry) and the certificate's
-G product (`_bezier.bern_mul` is an einsum, a batched dot under vmap; written out it ran the
-certificate 2.2x faster with identical answers, measured).
+Cost (`python experiments/bench_certified.py --n 65536`, float32 "general" pairs, x64 off,
+2-core CPU, quiet machine, load 1.4 -> 1.7): phantom 8.9e5 pairs/s, certified 7.1e4 (12.7x
+phantom's cost; the goal of 3x is not reached), exact 4.7e4; 0 hit disagreements with exact
+(plain phantom: 562). Stages: frame + certificate 32%, phantom on the live pieces 26%,
+refinement 14%, exact fallback + finish 29% (8501 pieces pending before the first round, on
+7390 pairs; V = 0: 3802, V = 1: 4417). The last release measured 6.4x against a phantom 1.9x
+slower than today's: certified's own time moved little. Since then: `_bezier.bern_mul` is
+written out (products, not an einsum), the fallback builds each lane's ray and piece inside
+its block from the pair index (no 16-fold copies), and a sub-piece whose every crossing faces
+away from the ray (`_faces_away`) is dropped by the refinement; hits bit-identical to before.
+Left: the exact solve of the V = 0 pieces inside the roundoff band and of the V = 1 pieces
+next to a hit; the small-block loops of `map_live` / `run_lanes` keep this method near one
+core (a guess from cpu/wall, not measured further).
 """
 
 from __future__ import annotations
