@@ -37,6 +37,11 @@ points and radii works for "phantom" and "exact" (implicit gradients at each hit
 visibility is piecewise constant and contributes no gradient). `render_layers(...).depth`
 is the depth image for a depth loss (misses `+inf`: use `jnp.where(hit, depth, 0)`).
 
+With `method=pj.WarpPhantom()` (optional `warp-lang`) and a scene the Warp trace supports
+(float32, splits=1, no caps: `_scene._warp_traces`), the primary and AO traces run in the Warp
+trace (`_warp.trace`, its `wp.Bvh` built once per scene before the jitted stages); the
+differentiable re-intersection of each pixel's winning curve is the JAX kernel as always.
+
 How: the closest-hit search runs on `stop_gradient` of the scene (a BVH traversal is a
 while loop, which reverse mode cannot transpose); each pixel's winning curve is then
 intersected once more by `pj.intersect` (same kernel, same answer), which carries the
@@ -172,11 +177,28 @@ def _brute_trace(curves: Curves, rays: Rays, method):
         jnp.sum(h.iterations, axis=1)
 
 
-def _trace(scene, rays: Rays, method):
+def _trace(scene, rays: Rays, method, wscene=None):
     if isinstance(scene, Curves):
         return _brute_trace(scene, rays, method)
-    h = trace(scene, rays, method)
+    if wscene is not None:  # the Warp trace (`_warp_scene`); the scene may be traced here
+        from . import _warp
+
+        h = _warp.trace(wscene, rays, method, threads=method.threads, curves=scene.curves)
+    else:
+        h = trace(scene, rays, method)
     return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
+
+
+def _warp_scene(scene, method):
+    """The `_warp.WarpScene` of `scene` when `method` is a `pj.WarpPhantom` that the Warp
+    trace supports (`_scene._warp_traces`), else None. Built here, outside the jitted
+    stages, because inside them the scene is traced (`pj.trace` itself then falls back to the
+    JAX traversal); it enters them as a static argument."""
+    from . import _scene, _warp
+
+    if isinstance(scene, Curves) or not _scene._warp_traces(method, scene):
+        return None
+    return _warp.scene_for(scene)
 
 
 def _bbox_diagonal(curves: Curves):
@@ -209,13 +231,14 @@ def cosine_directions(normal, u):
 
 
 @eqx.filter_jit
-def _primary(scene, method, o, d):
+def _primary(scene, method, o, d, wscene):
     """The closest hit of the primary rays (no derivative: the scene is stop_gradient-ed)."""
-    return _trace(scene, Rays(o, d), method)
+    return _trace(scene, Rays(o, d), method, wscene)
 
 
 @eqx.filter_jit
-def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance):
+def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance,
+               wscene):
     """The AO factor per pixel: `1 - (occluded AO rays) / ao_samples` (1 on a miss)."""
     dtype = o.dtype
     curves = _scene_curves(scene)
@@ -230,7 +253,7 @@ def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, a
     c = o.shape[0]
     ao_rays = Rays(org.reshape(c * ao_samples, 3), dirs.reshape(c * ao_samples, 3), 0.0,
                    jnp.repeat(tmax, ao_samples))
-    occ = _trace(scene, ao_rays, method)[0].reshape(c, ao_samples)
+    occ = _trace(scene, ao_rays, method, wscene)[0].reshape(c, ao_samples)
     return jnp.where(hit, 1 - jnp.mean(occ.astype(dtype), axis=1), 1).astype(dtype)
 
 
@@ -243,13 +266,13 @@ def _shade(d, hit, s, n, ao, albedo, ambient, background):
 
 
 def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambient, background,
-           differentiable):
+           differentiable, wscene):
     # The closest-hit search (BVH traversal, while loops) carries no derivative; the winning
     # pair is then intersected once more with the differentiable kernel (`pj.intersect`,
     # implicit gradients), which gives the same hit and attaches d(hit)/d(curve). Three
     # separate jitted stages, so a gradient recompiles only the re-intersection.
     fixed = jax.lax.stop_gradient(scene)
-    hit, s, t, n, curve, iters = _primary(fixed, method, o, d)
+    hit, s, t, n, curve, iters = _primary(fixed, method, o, d, wscene)
     if differentiable:
         curves = _scene_curves(scene)
         again = intersect(Rays(o, d), curves[jnp.maximum(curve, 0)], method)
@@ -260,7 +283,7 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
     if ao_samples > 0:
         sg = jax.lax.stop_gradient  # AO visibility is piecewise constant: no gradient
         ao = _occlusion(fixed, method, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
-                        ao_samples, ao_distance)
+                        ao_samples, ao_distance, wscene)
     else:
         ao = jnp.ones(hit.shape, o.dtype)
     rgb, depth = _shade(d, hit, s, n, ao, albedo, ambient, background)
@@ -303,7 +326,7 @@ def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, 
     key = jax.random.key(seed)
     col = lambda c: jnp.asarray(np.broadcast_to(np.asarray(c, np.float64), (3,)), dtype)
     args = (ao_samples, jnp.asarray(ao_distance, dtype), col(albedo), jnp.asarray(ambient, dtype),
-            col(background), bool(differentiable))
+            col(background), bool(differentiable), _warp_scene(scene, m))
     if progress is None and n > 2**18:
         progress = True
     outs = []

@@ -342,7 +342,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     ):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     m = resolve_method(method, options)
-    if _warp_traces(m, scene, rays, return_stats, devices):
+    if not _is_traced(scene) and _warp_traces(m, scene, return_stats, devices):
         from . import _warp
 
         return _warp.trace_chunked(_warp.scene_for(scene), rays, m, chunk_size, progress)
@@ -380,15 +380,13 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     return out
 
 
-def _warp_traces(m, scene, rays, return_stats, devices) -> bool:
-    """Whether `trace` hands the whole call to the Warp engine (module docstring)."""
-    if type(m).__name__ != "WarpPhantom":  # without importing _warp (it needs nothing, but lazily)
-        return False
+def _warp_traces(m, scene, return_stats=False, devices=None) -> bool:
+    """Whether a trace of `scene` with method `m` goes to the Warp engine (module docstring;
+    also `pj.render`, which builds the WarpScene before its jitted stages)."""
     from . import _warp
 
     return (isinstance(m, _warp.WarpPhantom) and m.splits == 1 and not m.endcaps
-            and scene.dtype == jnp.float32 and not return_stats and devices in (None, 1)
-            and not _is_traced(scene))
+            and scene.dtype == jnp.float32 and not return_stats and devices in (None, 1))
 
 
 def _is_traced(*trees) -> bool:

@@ -647,11 +647,16 @@ def scene_for(scene) -> WarpScene:
     return ws
 
 
-def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1):
+def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1,
+          curves=None):
     """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
     Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
     `threads`: the rays in this many contiguous ranges, each its own Warp launch
     (`_split_calls`).
+
+    `curves`: the scene's `pj.Curves` as the caller holds them (e.g. traced inside `jax.jit`,
+    as `pj.render` does); default those `wscene` was built from. The Bvh is `wscene`'s either
+    way, so they must be the same values.
 
     **Returns:** a `pj.Hit` with `curve`, built by `_geometry.make_hit` from the closest
     hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
@@ -661,6 +666,10 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     m = method or Phantom()
     if m.splits != 1 or m.endcaps or m.certified:
         raise ValueError("the Warp trace supports splits=1, endcaps=False, certified=False")
+    if curves is None:
+        curves, pr = wscene.curves, wscene.pr
+    else:
+        pr = jnp.concatenate([curves.points.reshape(-1, 12), curves.radii.reshape(-1, 4)], axis=1)
     o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     n = o.shape[0]
     tmin = jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1)
@@ -681,15 +690,15 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     kern = _trace_kernel("float32").jax
 
     def call(rr, m):
-        return kern(ids, wscene.pr, rr, fp, ip, launch_dims=(m,),
+        return kern(ids, pr, rr, fp, ip, launch_dims=(m,),
                     output_dims={"x": (m, _NIN), "fout": (m, 2), "iout": (m, 4)})
 
     x, fout, iout = _split_calls(call, (rr,), n, threads)
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)
-    pts = wscene.curves.points.reshape(-1, 4, 3)[c]
-    rad = wscene.curves.radii.reshape(-1, 4)[c]
+    pts = curves.points.reshape(-1, 4, 3)[c]
+    rad = curves.radii.reshape(-1, 4)[c]
     flags = iout[:, 1]
     h = jax.vmap(lambda *a: geo.make_hit(
         hit=a[0], t=a[1], s=a[2], kind=geo.SIDE, o=a[3], d=a[4], points=a[5], radii=a[6],

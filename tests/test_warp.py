@@ -245,3 +245,30 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     np.testing.assert_array_equal(h.hit, ref.hit)
     np.testing.assert_array_equal(h.curve, ref.curve)
     np.testing.assert_allclose(h.s[h.hit], ref.s[h.hit], rtol=1e-5)
+
+
+def test_render_with_warp_method_uses_the_warp_trace_float32():
+    """`pj.render_layers(scene, camera, method=WarpPhantom())` hands its primary and AO traces
+    to the Warp trace (built before the jitted stages): its hits, curves and depths are those
+    of `pj.trace` on the camera's rays, and its AO a fraction in [0, 1] (1 on a miss)."""
+    from phantom_jax import _render, _warp
+
+    curves = pj.models.curly_hair(n_segments=512, seed=6, radius=0.03,
+                                  segments_per_strand=8).to_curves()
+    scene = pj.Scene(curves)
+    flat = np.asarray(curves.points).reshape(-1, 3)
+    lo, hi = flat.min(0), flat.max(0)
+    c = (lo + hi) / 2
+    cam = pj.Camera(eye=c + [0, 0, 1.2 * np.linalg.norm(hi - lo)], target=c, up=[0, 1, 0],
+                    fov_degrees=30.0, width=24, height=24)
+    m = WarpPhantom()
+    assert _render._warp_scene(scene, m) is _warp.scene_for(scene)
+    assert _render._warp_scene(scene, WarpPhantom(splits=2)) is None  # JAX traversal then
+    L = jax.device_get(pj.render_layers(scene, cam, method=m, differentiable=False))
+    ref = jax.device_get(pj.trace(scene, cam.rays(jnp.float32), method=m))
+    assert 0.1 < L.hit.mean() < 0.9
+    np.testing.assert_array_equal(L.hit, ref.hit)
+    np.testing.assert_array_equal(L.curve, ref.curve)
+    np.testing.assert_allclose(L.depth[L.hit], ref.s[ref.hit], rtol=1e-6)
+    assert ((L.ao >= 0) & (L.ao <= 1)).all() and (L.ao[~L.hit] == 1).all()
+    assert (L.ao[L.hit] < 1).any()  # strands occlude each other somewhere
