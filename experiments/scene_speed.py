@@ -41,8 +41,12 @@ def methods(quick):
 
     if quick:
         return {"phantom": "phantom", "cylinders": "cylinders"}
-    # the cheap ones first (a long run can be cut short and still say something)
-    return {"phantom": "phantom", "cylinders": "cylinders", "linearized": "linearized",
+    from phantom_jax import _warp
+
+    # the cheap ones first (a long run can be cut short and still say something); the
+    # optional Warp engine where warp-lang is installed (the test extra installs it)
+    warp = {"phantom, Warp engine": pj.WarpPhantom()} if _warp.available() else {}
+    return {"phantom": "phantom", **warp, "cylinders": "cylinders", "linearized": "linearized",
             "cpa": "cpa", "phantom splits=8": pj.Phantom(splits=8), "exact": "exact",
             "phantom certified": pj.Phantom(certified=True)}
 
