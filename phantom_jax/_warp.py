@@ -713,6 +713,9 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
 
 
+_trace_jit = eqx.filter_jit(trace)  # wscene, method, threads static (not arrays)
+
+
 def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, progress=None):
     """`trace` a chunk of rays at a time (default 2^20, ~0.2 GiB of working set in float32),
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
@@ -722,7 +725,9 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
 
     n = math.prod(rays.shape)
     chunk = min(chunk_size or 2**20, max(n, 1))
-    run = lambda r: trace(wscene, r, method, threads=method.threads)
+    # one compiled program per chunk shape (eagerly, op by op, each small op would compile
+    # its own); the curves enter as arguments, not as constants of the program
+    run = lambda r: _trace_jit(wscene, r, method, method.threads, wscene.curves)
     if n <= chunk or isinstance(rays.origins, jax.core.Tracer):
         return run(rays)
     flat = Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3),

@@ -52,7 +52,8 @@ if _cache:
 # + the kernels it would share.
 # test_exact 25 and test_baselines 28 measured 2026-12-15 (S, cold cache, the two in one
 # session, exact first; run on its own test_baselines also compiles the 64-pair exact program
-# that test_exact shares with it): budgets 35 and 40.
+# that test_exact shares with it): budgets 35 and 40. test_warp 114 measured 2026-12-15 (lead,
+# after the eager Warp trace became one jitted program per chunk shape; 437 before): 150.
 COMPILE_BUDGET = {
     "test_api.py": 190,
     "test_reliability.py": 380,
@@ -61,6 +62,7 @@ COMPILE_BUDGET = {
     "test_agreement.py": 50,
     "test_exact.py": 35,
     "test_baselines.py": 40,
+    "test_warp.py": 150,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
 # The whole session (all modules, merged over xdist workers): 1442 measured cold (CI=true, two

@@ -232,7 +232,7 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     m = WarpPhantom()
     h = jax.device_get(pj.trace(scene, rays, method=m))
     assert _warp.scene_for(scene) is _warp.scene_for(scene)  # built once per scene
-    direct = jax.device_get(_warp.trace(_warp.scene_for(scene), rays, m))
+    direct = jax.device_get(jax.jit(lambda r: _warp.trace(_warp.scene_for(scene), r, m))(rays))
     seen = []
     chunked = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48,
                                       progress=lambda done, total: seen.append(done)))
