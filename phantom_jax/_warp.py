@@ -721,6 +721,7 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
     chunk has the same shape (the last one moved back to end at n), so one program serves."""
     from ._progress import reporter
+    from ._scene import _alloc_rows, _slice_rays, _write_rows
     from ._types import Rays
 
     n = math.prod(rays.shape)
@@ -733,13 +734,13 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     flat = Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3),
                 jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1),
                 jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1))
-    parts, done = [], 0
+    args = (flat.origins, flat.directions, flat.tmin, flat.tmax)
+    piece = lambda start: np.int32(min(start, n - chunk))  # the last one moved back to end at n
+    run_piece = lambda start: run(Rays(*_slice_rays(args, piece(start), size=chunk)))
+    # written in place into the output, as pj.trace's own host loop does (_scene helpers)
+    h = _alloc_rows(jax.eval_shape(lambda: run_piece(0)), n, lambda x: x)
     with reporter(progress, n, "pj.trace (warp)") as report:
         for start in range(0, n, chunk):
-            lo = min(start, n - chunk)
-            h = run(jax.tree_util.tree_map(lambda a: a[lo:lo + chunk], flat))
-            parts.append(jax.tree_util.tree_map(lambda a: a[start - lo:], h))
-            done = min(start + chunk, n)
-            report(done)
-    h = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+            h = _write_rows(h, run_piece(start), piece(start))
+            report(min(start + chunk, n))
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
