@@ -56,6 +56,7 @@ padded by the largest radius coefficient and one float32 ulp.
 import dataclasses
 import functools
 import math
+import os
 import types
 import weakref
 
@@ -398,20 +399,23 @@ def iterate_lanes(method: Phantom, lanes, skip, threads: int = 1):
 class WarpPhantom(Phantom):
     """`pj.Phantom` whose iteration runs in a Warp kernel (see the module docstring).
 
-    Same fields and answers (to rounding) as `Phantom`, plus `threads` (static, default 1):
-    the lanes are split into this many ranges, each its own Warp launch in the same XLA
-    program, which XLA's CPU runtime may run on different cores at once (one Warp CPU launch
-    runs on one core). `first_pass` and `block` are unused (each lane is a thread
+    Same fields and answers (to rounding) as `Phantom`, plus `threads` (static): the lanes
+    (pair batches) or rays (the scene trace) are split into this many ranges, each its own
+    Warp launch in the same XLA program, which XLA's CPU runtime runs on different cores at
+    once (one Warp CPU launch runs on one core). Default None: one launch for pair batches,
+    `default_launches()` (twice the usable cores) for the scene trace. `first_pass` and `block` are unused (each lane is a thread
     running its own iterations). `certified=True` is not supported.
     """
 
-    threads: int = eqx.field(default=1, static=True)
+    threads: int | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         if self.certified:
             raise ValueError("WarpPhantom does not support certified=True (use pj.Phantom)")
-        if not (isinstance(self.threads, int) and self.threads >= 1):
-            raise ValueError(f"threads must be an int >= 1, got {self.threads!r}")
+        if self.threads is not None and not (
+                isinstance(self.threads, int) and not isinstance(self.threads, bool)
+                and self.threads >= 1):
+            raise ValueError(f"threads must be None or an int >= 1, got {self.threads!r}")
 
     def kernel(self, o, d, tmin, tmax, points, radii):
         add = lambda x: x[..., None]
@@ -425,7 +429,7 @@ class WarpPhantom(Phantom):
         n = self.splits
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
-        res = iterate_lanes(self, lanes, culled_l, self.threads)
+        res = iterate_lanes(self, lanes, culled_l, self.threads or 1)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
 
@@ -523,7 +527,13 @@ def _trace_kernel(dtype_name: str):
                     if cylinder_misses(x, i, rmax) or box_misses_z(x, i, rmax, zmin, zmax):
                         culled = F(1.0)
                 x[i, 19] = culled
-                tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
+                flags = int(0)
+                tp = F(0.0)
+                sp = F(0.0)
+                ev = int(0)
+                ph = int(0)
+                if culled == F(0.0):  # a culled piece never hits: skip its two end cones
+                    tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
                 if (flags & 1) != 0:
                     if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
                         found_any = True
@@ -647,12 +657,24 @@ def scene_for(scene) -> WarpScene:
     return ws
 
 
-def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1,
+def default_launches() -> int:
+    """Warp launches per scene trace when `threads` is None: twice the cores this process
+    may use (one Warp CPU launch is one thread; XLA's CPU runtime runs the independent
+    launches of one program on its thread pool, one per core, and more launches than cores
+    even out rays of unequal cost)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return 2 * max(cores, 1)
+
+
+def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int | None = None,
           curves=None):
     """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
     Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
     `threads`: the rays in this many contiguous ranges, each its own Warp launch
-    (`_split_calls`).
+    (`_split_calls`); None: `default_launches()`. The answer does not depend on it.
 
     `curves`: the scene's `pj.Curves` as the caller holds them (e.g. traced inside `jax.jit`,
     as `pj.render` does); default those `wscene` was built from. The Bvh is `wscene`'s either
@@ -693,7 +715,7 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
         return kern(ids, pr, rr, fp, ip, launch_dims=(m,),
                     output_dims={"x": (m, _NIN), "fout": (m, 2), "iout": (m, 4)})
 
-    x, fout, iout = _split_calls(call, (rr,), n, threads)
+    x, fout, iout = _split_calls(call, (rr,), n, threads or default_launches())
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)

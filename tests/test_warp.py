@@ -160,8 +160,9 @@ def test_threads_same_answer_float32():
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="certified"):
         WarpPhantom(certified=True)
-    with pytest.raises(ValueError, match="threads"):
-        WarpPhantom(threads=0)
+    for bad in (0, True, 1.5):
+        with pytest.raises(ValueError, match="threads"):
+            WarpPhantom(threads=bad)
 
 
 def _brute_force(rays, curves, m):
@@ -197,8 +198,12 @@ def test_warp_trace_equals_brute_force_float32():
     rays = pj.Rays(o, d, tmin, tmax)
     ws = _warp.WarpScene(pj.Scene(curves))
     h = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r))(rays))
-    # the rays in two Warp launches (threads=2): the same answer
-    h2 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=2))(rays))
+    # the default splits the rays into default_launches() Warp launches; one launch and an
+    # odd split give the same bits
+    h1 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=1))(rays))
+    h2 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=3))(rays))
+    for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h1)):
+        np.testing.assert_array_equal(a, b)
     for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h2)):
         np.testing.assert_array_equal(a, b)
     hit, curve, s, t, result = _brute_force(rays, curves, WarpPhantom())
