@@ -18,8 +18,11 @@ Also the hit-flag agreement of WarpPhantom with pj.Phantom and with Embree on th
 `--scene M`: instead, scenes on `experiments/bench_scene.py`'s setting (curly hair of M
 segments, `--side`^2 primary camera rays and as many random secondary rays): `pj.trace` with
 pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one of `_bvh`),
-`_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted), Embree on the same
-curves and rays.
+`_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted) in one launch, two,
+and the default (`threads=None`: `_warp.default_launches()`, twice the cores), Embree on the
+same curves and rays; `--old REV`: also `_warp.trace` of git revision REV's `_warp.py`
+(loaded beside the working tree's, its Warp modules renamed) in one launch and its default,
+for an A/B in the same process.
 
 Every row also prints cpu/wall (process CPU seconds over wall seconds of the timed call):
 about 1 for one busy core, about 2 for both (on a quiet machine), and rays per CPU second
@@ -29,7 +32,7 @@ two threads the same), so there the per-CPU-second column is the steadier one; o
 machine rays / s is the answer.
 
     python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
-    python experiments/bench_warp.py --scene 10000 [--side 128]
+    python experiments/bench_warp.py --scene 10000 [--side 128] [--old REV]
 """
 
 from __future__ import annotations
@@ -77,6 +80,7 @@ def main(argv=None):
     ap.add_argument("--no-embree", action="store_true")
     ap.add_argument("--scene", type=int, default=0, help="segments of a curly-hair scene")
     ap.add_argument("--side", type=int, default=128, help="scene mode: side^2 rays per kind")
+    ap.add_argument("--old", default=None, help="scene mode: also the _warp.trace of this git revision")
     args = ap.parse_args(argv)
     if args.scene:
         return scene_main(args)
@@ -187,6 +191,28 @@ def main(argv=None):
     print(f"load before {load0}, after {load1}")
 
 
+def _old_warp(rev):
+    """`phantom_jax/_warp.py` at git revision `rev` as module `phantom_jax._warp_old` (its
+    Warp modules renamed, so that both trees' kernels coexist in this process)."""
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    src = subprocess.run(["git", "-C", root, "show", f"{rev}:phantom_jax/_warp.py"],
+                         capture_output=True, text=True, check=True).stdout
+    src = src.replace('f"pj_phantom_{dtype_name}"', 'f"pjold_phantom_{dtype_name}"')
+    src = src.replace('f"pj_trace_{dtype_name}"', 'f"pjold_trace_{dtype_name}"')
+    path = os.path.join(tempfile.mkdtemp(), "_warp_old.py")  # Warp reads kernels from a file
+    with open(path, "w") as f:
+        f.write(src)
+    spec = importlib.util.spec_from_file_location("phantom_jax._warp_old", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def scene_main(args):
     import jax
 
@@ -208,8 +234,16 @@ def scene_main(args):
     t0 = time.perf_counter()
     wscene = _warp.WarpScene(scene)
     print(f"wp.Bvh build {time.perf_counter() - t0:.3f} s", flush=True)
-    wtrace = jax.jit(lambda r: _warp.trace(wscene, r))
-    wtrace2 = jax.jit(lambda r: _warp.trace(wscene, r, threads=2))
+    traces = {f"_warp.trace (Warp traversal + phantom), threads={k}":
+              jax.jit(lambda r, k=k: _warp.trace(wscene, r, threads=k)) for k in (1, 2)}
+    traces[f"_warp.trace, default ({_warp.default_launches()} launches)"] = jax.jit(
+        lambda r: _warp.trace(wscene, r))
+    if args.old:
+        old = _old_warp(args.old)
+        oscene = old.WarpScene(scene)
+        traces[f"_warp.trace at {args.old}, threads=1"] = jax.jit(
+            lambda r: old.trace(oscene, r, threads=1))
+        traces[f"_warp.trace at {args.old}, its default"] = jax.jit(lambda r: old.trace(oscene, r))
     emb = None
     if not args.no_embree and _embree.available():
         emb = _embree.EmbreeCurves(pts, rad)
@@ -229,8 +263,7 @@ def scene_main(args):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
                                        args.repeats, name)
             hits[name] = pj.trace(scene, rays, m, return_stats=True)
-        for threads, f in ((1, wtrace), (2, wtrace2)):
-            row = f"_warp.trace (Warp traversal + phantom), threads={threads}"
+        for row, f in traces.items():
             rows[row] = n / _median_s(lambda: jax.block_until_ready(f(rays)), args.repeats, row)
             hits[row] = (f(rays), None)
         best = max((v for k, v in rows.items() if k.startswith("Embree")), default=float("nan"))

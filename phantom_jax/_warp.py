@@ -45,9 +45,28 @@ on disk in Warp's kernel cache), the Phantom settings are runtime inputs; no bac
 kernels (gradients come from `make_hit`); `certified=True` is refused (its fallback is
 JAX); the lanes are handed to Warp as one `(L, 20)` row-major array (a lane's inputs
 contiguous for its thread); `threads=k` splits the launch into k independent custom calls
-in one XLA program (XLA's CPU runtime may run them at once; measured only on a loaded
-machine, where it was inconclusive); the Warp trace's boxes are the control points' box
-padded by the largest radius coefficient and one float32 ulp.
+in one XLA program, which XLA's CPU runtime runs on its thread pool at once (cpu/wall of the
+10^4 curly trace 0.51 -> 0.86 with 2 launches at load 3, 0.65 -> 0.7-1.0 with 2-4 at load
+6; at load 8 every row shares the cores whatever it does, cpu/wall ~0.5), so the scene trace
+defaults to `default_launches()` (twice the cores; more launches than cores even out rays
+of unequal cost), pair batches to one launch; the Warp trace's boxes are the control points'
+box padded by the largest radius coefficient and one float32 ulp.
+
+What limits the Warp trace (curly hair, 16384 rays, CPU time per ray at load ~7, one
+launch): the `wp.Bvh` ray query itself, ~60-67%: 10^4 segments 321 ns (primary) / 695 ns
+(secondary) with no pair test at all, against 382 / 817 ns for the whole Warp kernel and
+~140 ns for the JAX around it (mostly `make_hit`); 0.3-0.7 candidates and ~1-2 cone
+evaluations per ray at 10^4, 0.9-3.9 candidates at 10^5 (6-32% of the rays hit). Embree
+traces the whole ray in less CPU time than this query alone takes (its wide SIMD nodes;
+Warp's CPU query is a scalar binary-tree walk). Measured and not kept: boxes from the
+curve's own extrema (no fewer candidates than the control points' box on this model);
+splitting each segment into 2-4 sub-boxes (candidates 0.40 -> 0.23-0.28 per ray at 10^4, but
+the query no faster at 10^4 and 1.6x slower at 10^5: more, overlapping leaves); leaf sizes
+2 and 4 and the cuBQL builder (within noise); sorting rays by origin Morton code and
+direction octant (within noise: a ray's walk is scalar, the tree fits the caches);
+`make_hit` on the hit rows only (1.19x primary, but XLA fuses the gathered rows differently,
+so the exact normal's last bits, up to 8e-5 where x - c(t) cancels, then depend on the
+batch's shape and hit count: chunked would no longer be bit-identical to one call).
 """
 
 # (no `from __future__ import annotations`: Warp reads the kernels' annotations, which name
