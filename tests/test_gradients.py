@@ -13,11 +13,15 @@ Layers (STYLE.md item 10):
 - misses have exactly zero gradient; no NaN in a batch mixing hits, misses, grazing and
   exactly tangent rays, in float32 and float64;
 - float32 gradients agree with float64 ones;
-- grad of a vmapped batch == vmap of per-pair grads == a Python loop of per-pair grads;
+- the gradient of a batch loss == (phantom) vmap of per-pair grads == a Python loop of
+  per-pair grads;
 - the snippet in docs/gradients.md runs and prints what it says.
 
-Jitted callables are built once per module (functools.cache) and batch shapes are few, so
-compile time stays small.
+Compile time: each jit or grad of the exact method's program costs 20-50 s, so the module
+shares few: per method, one batch program of `N` = 64 pairs per dtype (`_program`: forward
+mode, reverse mode and the primal from one linearization), the single-pair gradient in
+float64, and for "phantom" vmap(grad); the finite differences run through the 64-pair exact
+program of `_reference.run`.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np
 import pytest
 
 import phantom_jax as pj
+from _reference import N  # every batch call here is N pairs (padded): one compile per dtype
 
 METHODS = ("exact", "phantom")
 N_FD = 600  # pairs drawn; at least 500 must be usable hits
@@ -46,55 +51,95 @@ def _outputs(method, o, d, p, r):
     return h.hit, jnp.where(h.hit, h.s, 0.0), h.t, h.point
 
 
+def _pad(x):
+    """`x` (a batch `(n, ...)`, n <= N) padded with copies of pair 0 to `N` pairs."""
+    x = np.asarray(x)
+    return x[np.concatenate([np.arange(len(x)), np.zeros((-len(x)) % N, int)])]
+
+
+@functools.cache
+def _program(method):
+    """The one batch program per (method, dtype) that the tests share (jit compiles it once
+    per dtype; every call is `N` pairs): from ONE linearization of the batch call,
+
+    - the primal (hit, s with misses masked to 0, t, point);
+    - the gradients of two batch losses (the transposed linearization, vmapped over two
+      cotangents): every differentiable field at once (misses masked), and the raw s
+      (+inf on misses; for a batch of independent pairs, its gradient is each pair's ds);
+    - the directional derivatives of (s masked, t, point) along each of `vs`'s tangents.
+
+    It replaces three programs per dtype (a jvp of the batch, a vjp of the batch, vmap(grad)
+    of 8 pairs), each 40-50 s of compile for "exact" at load ~5; this one costs about 1.5x one
+    of them (2026-12-15, loaded 2-core machine)."""
+
+    def fields(o, d, p, r):
+        h = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), method)
+        return (h.s, h.t, h.point, h.normal), h.hit
+
+    @jax.jit
+    def f(theta, vs):
+        (s, t, x, n), lin, hit = jax.linearize(fields, *theta, has_aux=True)
+        pull = jax.linear_transpose(lin, *theta)
+        m = hit.astype(s.dtype)
+        total = (m, jnp.ones_like(t), jnp.ones_like(x), jnp.broadcast_to(m[:, None], n.shape))
+        raw = (jnp.ones_like(s), jnp.zeros_like(t), jnp.zeros_like(x), jnp.zeros_like(n))
+        cts = jax.tree_util.tree_map(lambda u, v: jnp.stack([u, v]), total, raw)
+        g = jax.vmap(pull)(cts)
+        ds, dt, dx, _ = jax.vmap(lambda v: lin(*v))(vs)
+        primal = (hit, jnp.where(hit, s, 0.0), t, x)
+        tangents = (jnp.where(hit, ds, 0.0), dt, dx)
+        return primal, tuple(a[0] for a in g), tuple(a[1] for a in g), tangents
+
+    return f
+
+
+def _run(method, theta, vs=None):
+    """`_program(method)` on a batch `(n,)` (n <= N): padded to N, cut back to n."""
+    n = len(theta[0])
+    theta = tuple(jnp.asarray(_pad(x)) for x in theta)
+    if vs is None:  # no directional derivatives wanted: zero tangents (of the one shape)
+        vs = tuple(jnp.zeros((len(GROUPS),) + x.shape, x.dtype) for x in theta)
+    else:
+        vs = tuple(jnp.asarray(np.moveaxis(_pad(np.moveaxis(v, 1, 0)), 0, 1)) for v in vs)
+    out = jax.device_get(_program(method)(theta, vs))
+    primal, g_total, g_raw, tang = out
+    return (tuple(a[:n] for a in primal), tuple(a[:n] for a in g_total),
+            tuple(a[:n] for a in g_raw), tuple(a[:, :n] for a in tang))
+
+
 @functools.cache
 def _fd_problem():
     """The pairs, one random unit direction per pair and parameter group, and central
-    differences of the exact method's (s, t, point) along each (one batched call)."""
+    differences of the exact method's (s, t, point) along each. The shifted pairs run
+    eagerly in chunks of `N`: the 64-pair exact program of `_reference.run`."""
     rays, curves = pj.families.make_family("hits", N_FD, seed=7)
-    theta = (rays.origins, rays.directions, curves.points, curves.radii)
+    theta = tuple(np.asarray(x) for x in (rays.origins, rays.directions, curves.points, curves.radii))
     rng = np.random.default_rng(3)
     tangents = []
     for g, x in enumerate(theta):
         v = rng.normal(size=x.shape)
         v /= np.linalg.norm(v.reshape(N_FD, -1), axis=1).reshape((N_FD,) + (1,) * (x.ndim - 1))
-        tangents.append(tuple(jnp.asarray(v) if i == g else jnp.zeros_like(y) for i, y in enumerate(theta)))
-    # stacked: each leaf (4 groups, N, ...)
-    vs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *tangents)
-
-    @jax.jit
-    def central(theta, vs):
-        shift = lambda sign: jax.tree_util.tree_map(
-            lambda x, v: (x[None] + sign * H_FD * v).reshape((-1,) + x.shape[1:]), theta, vs
-        )
-        both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), shift(1.0), shift(-1.0))
-        hit, s, t, x = _outputs("exact", *both)
-        split = lambda a: a.reshape((2, 4, N_FD) + a.shape[1:])
-        hit, s, t, x = map(split, (hit, s, t, x))
-        fd = lambda a: (a[0] - a[1]) / (2 * H_FD)
-        return jnp.all(hit, axis=(0, 1)), fd(s), fd(t), fd(x)
-
-    ok, s, t, x = jax.device_get(central(theta, vs))
-    return theta, vs, ok, {"s": s, "t": t, "point": x}
-
-
-@functools.cache
-def _jvp_fn(method):
-    """(hit, s, t, point) and their directional derivatives along each group's tangent."""
-
-    @jax.jit
-    def f(theta, vs):
-        g = lambda *th: _outputs(method, *th)[1:]
-        primal = _outputs(method, *theta)
-        tang = jax.vmap(lambda v: jax.jvp(g, theta, v)[1])(vs)
-        return primal, tang
-
-    return f
+        tangents.append(tuple(v if i == g else np.zeros_like(y) for i, y in enumerate(theta)))
+    # stacked: each leaf (4 groups, N_FD, ...)
+    vs = tuple(np.stack(a) for a in zip(*tangents))
+    shift = lambda sign: [(x[None] + sign * H_FD * v).reshape((-1,) + x.shape[1:]) for x, v in zip(theta, vs)]
+    both = [np.concatenate([a, b]) for a, b in zip(shift(1.0), shift(-1.0))]
+    h = jax.device_get(pj.intersect(pj.Rays(both[0], both[1]), pj.Curves(both[2], both[3]),
+                                    "exact", chunk_size=N))
+    split = lambda a: np.asarray(a).reshape((2, 4, N_FD) + a.shape[1:])
+    hit, s, t, x = map(split, (h.hit, np.where(h.hit, h.s, 0.0), h.t, h.point))
+    fd = lambda a: (a[0] - a[1]) / (2 * H_FD)
+    return theta, vs, np.all(hit, axis=(0, 1)), {"s": fd(s), "t": fd(t), "point": fd(x)}
 
 
 @functools.cache
 def _ad(method):
+    """The primal and the directional derivatives of `_fd_problem`'s pairs, in N-pair calls."""
     theta, vs, _, _ = _fd_problem()
-    primal, tang = jax.device_get(_jvp_fn(method)(theta, vs))
+    parts = [_run(method, tuple(x[k:k + N] for x in theta), tuple(v[:, k:k + N] for v in vs))
+             for k in range(0, N_FD, N)]
+    primal = tuple(np.concatenate([p[0][i] for p in parts]) for i in range(4))
+    tang = [np.concatenate([p[3][i] for p in parts], axis=1) for i in range(3)]
     return primal, dict(zip(("s", "t", "point"), tang))
 
 
@@ -127,8 +172,8 @@ def test_central_differences(method):
 
 @functools.cache
 def _grad_fn(method, kind):
-    """(s, hit) and the gradient of s w.r.t. (o, d, p, r): of one pair ("one"), vmapped over
-    pairs ("vmap"), or of a batch sum of every field ("mixed")."""
+    """(s, hit) and the gradient of s w.r.t. (o, d, p, r): of one pair ("one"), or vmapped
+    over pairs ("vmap")."""
 
     def s_one(o, d, p, r):
         hit, s, _, _ = _outputs(method, o, d, p, r)
@@ -139,44 +184,41 @@ def _grad_fn(method, kind):
         return jax.jit(vg)
     if kind == "vmap":
         return jax.jit(jax.vmap(vg))
-    if kind == "mixed":
-        # the gradients of two batch losses from ONE forward pass and one vmapped pullback:
-        # every differentiable field at once (misses masked), and the raw s (+inf on misses)
-        def fields(o, d, p, r):
-            h = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), method)
-            return (h.s, h.t, h.point, h.normal), h.hit
-
-        def both(*a):
-            (s, t, x, n), pull, hit = jax.vjp(fields, *a, has_aux=True)
-            m = hit.astype(s.dtype)
-            total = (m, jnp.ones_like(t), jnp.ones_like(x), jnp.broadcast_to(m[:, None], n.shape))
-            raw = (jnp.ones_like(s), jnp.zeros_like(t), jnp.zeros_like(x), jnp.zeros_like(n))
-            cts = jax.tree_util.tree_map(lambda u, v: jnp.stack([u, v]), total, raw)
-            g = jax.vmap(pull)(cts)
-            return tuple(x[0] for x in g), tuple(x[1] for x in g), hit
-
-        return jax.jit(both)
     raise ValueError(kind)
 
 
 def _batch(n, family="hits", seed=11, dtype=np.float64):
     rays, curves = pj.families.make_family(family, n, seed=seed, dtype=dtype)
-    return rays.origins, rays.directions, curves.points, curves.radii
+    return tuple(np.asarray(x) for x in (rays.origins, rays.directions, curves.points, curves.radii))
 
 
 @functools.cache
-def _vmapped(method):
+def _batched(method):
+    """8 "hits" pairs: the batch program's (s, hit) and per-pair ds (the raw-s gradient)."""
     args = _batch(8)
-    return args, jax.device_get(_grad_fn(method, "vmap")(*args))
+    (hit, s, _, _), _, g_raw, _ = _run(method, args)
+    return args, ((s, hit), g_raw)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_vmapped_batch_equals_per_pair(method):
-    """vmap(grad) on a batch == a Python loop of grad on single pairs; and the translation
+    """The gradient of a batch loss (one pullback of the batch call) == a Python loop of grad
+    on single pairs; for "phantom" also vmap(grad) of single pairs; and the translation
     identity on random hits: moving the curve by delta along the unit ray direction moves s
-    by delta / |d| (and moving the origin, by -delta / |d|)."""
-    args, ((s, hit), gv) = _vmapped(method)
+    by delta / |d| (and moving the origin, by -delta / |d|).
+
+    vmap(grad) runs for "phantom" only: it costs the exact method another ~50 s compile, and
+    adds nothing method-specific (both differentiate through the same custom_jvp, `make_hit`
+    in _geometry.py, and vmap of exact's forward is tested in test_exact)."""
+    args, ((s, hit), gv) = _batched(method)
     one = _grad_fn(method, "one")
+    if method == "phantom":
+        p_args = tuple(jnp.asarray(_pad(a)) for a in args)
+        (s_v, hit_v), g_v = jax.device_get(_grad_fn(method, "vmap")(*p_args))
+        np.testing.assert_array_equal(hit_v[:8], hit)
+        np.testing.assert_allclose(s_v[:8], s, rtol=1e-15)
+        for k in range(4):
+            np.testing.assert_allclose(g_v[k][:8], gv[k], rtol=1e-12, atol=1e-12)
     for i in range(8):
         (si, hi), gi = one(*(a[i] for a in args))
         assert bool(hi) == hit[i]
@@ -206,17 +248,20 @@ def _straight_tube(dtype, dscale):
 @pytest.mark.parametrize("method", METHODS)
 def test_straight_tube_identities(method, dtype):
     tol = 1e-10 if dtype == np.float64 else 2e-4
-    for dscale in (1.0, 2.0):
-        o, d, p, r = _straight_tube(dtype, dscale)
-        (s, hit), (go, gd, gp, gr) = _grad_fn(method, "one")(o, d, p, r)
-        assert bool(hit)
-        np.testing.assert_allclose(s, (3 - 0.25) / dscale, rtol=tol)
+    scales = (1.0, 2.0)
+    pairs = [_straight_tube(dtype, dscale) for dscale in scales]
+    args = tuple(np.stack([np.asarray(p[k]) for p in pairs]) for k in range(4))
+    (hit, s, _, _), _, grads, _ = _run(method, args)  # the batch program's per-pair ds
+    for i, dscale in enumerate(scales):
+        go, gd, gp, gr = (g[i] for g in grads)
+        assert bool(hit[i])
+        np.testing.assert_allclose(s[i], (3 - 0.25) / dscale, rtol=tol)
         assert all(g.dtype == dtype for g in (go, gd, gp, gr))
         # inflating every radius coefficient by delta moves the hit by -delta along the ray
-        np.testing.assert_allclose(jnp.sum(gr), -1 / dscale, rtol=tol)
+        np.testing.assert_allclose(np.sum(gr), -1 / dscale, rtol=tol)
         # translating the curve: along the ray (-z) by delta moves s by delta / |d|;
         # sideways (y) or along the axis (x) leaves s unchanged at the top line
-        shift = jnp.sum(gp, axis=0)
+        shift = np.sum(gp, axis=0)
         np.testing.assert_allclose(-shift[2], 1 / dscale, rtol=tol)
         np.testing.assert_allclose(shift[:2], 0, atol=tol)
         # moving the origin along the ray shortens s by the same amount
@@ -241,39 +286,44 @@ def test_exact_radius_inflation_tilted_tube():
 @pytest.mark.parametrize("method", METHODS)
 def test_misses_zero_and_no_nan(method, dtype):
     """near-silhouette rays (hits, misses, grazing hits) plus a ray exactly tangent to a
-    straight tube and a plain miss: every gradient finite, misses exactly zero."""
-    o, d, p, r = _batch(62, "near_miss", seed=5, dtype=dtype)
-    ot, dt_, pt, rt = _straight_tube(dtype, 1.0)
-    tangent_o = ot.at[1].set(0.25)  # grazes the tube's side line y = r
-    miss_o = ot.at[1].set(0.5)
-    o = jnp.concatenate([o, jnp.stack([tangent_o, miss_o])])
-    d = jnp.concatenate([d, jnp.stack([dt_, dt_])])
-    p = jnp.concatenate([p, jnp.stack([pt, pt])])
-    r = jnp.concatenate([r, jnp.stack([rt, rt])])
-    (g1, g2, hit) = _grad_fn(method, "mixed")(o, d, p, r)
-    hit = np.asarray(hit)
+    straight tube and a plain miss: every gradient and directional derivative finite,
+    misses' gradients exactly zero."""
+    o, d, p, r = _batch(N - 2, "near_miss", seed=5, dtype=dtype)
+    ot, dt_, pt, rt = (np.asarray(x) for x in _straight_tube(dtype, 1.0))
+    tangent_o, miss_o = ot.copy(), ot.copy()
+    tangent_o[1] = 0.25  # grazes the tube's side line y = r
+    miss_o[1] = 0.5
+    o = np.concatenate([o, np.stack([tangent_o, miss_o])])
+    d = np.concatenate([d, np.stack([dt_, dt_])])
+    p = np.concatenate([p, np.stack([pt, pt])])
+    r = np.concatenate([r, np.stack([rt, rt])])
+    rng = np.random.default_rng(8)
+    vs = tuple(rng.normal(size=(len(GROUPS),) + x.shape).astype(dtype) for x in (o, d, p, r))
+    (hit, *_), g1, g2, tang = _run(method, (o, d, p, r), vs)
     assert 0 < hit.sum() < len(hit) - 1 and not hit[-1]
     for g in (*g1, *g2):
-        g = np.asarray(g)
+        assert g.dtype == dtype
         assert np.all(np.isfinite(g))
         assert np.all(g[~hit] == 0)
+    for g in tang:
+        assert np.all(np.isfinite(g))
+    assert np.all(tang[0][:, ~hit] == 0)  # ds of a miss (s masked)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_float32_matches_float64(method):
     """Per-pair float32 gradients agree with the float64 ones to 2e-3 of their scale."""
-    args64, ((_, hit64), g64) = _vmapped(method)
-    one = _grad_fn(method, "one")
+    args64, ((_, hit64), g64) = _batched(method)
+    (hit, *_), _, g32, _ = _run(method, tuple(a.astype(np.float32) for a in args64))
     compared = 0
     for i in range(8):
-        (_, hit), g32 = one(*(a[i].astype(np.float32) for a in args64))
-        if not (hit and hit64[i]):
+        if not (hit[i] and hit64[i]):
             continue
         compared += 1
         for a, b in zip(g32, g64):
             assert a.dtype == np.float32
-            b = b[i]
-            np.testing.assert_array_less(np.abs(np.asarray(a) - b) / (1 + np.abs(b).max()), 2e-3)
+            a, b = a[i], b[i]
+            np.testing.assert_array_less(np.abs(a - b) / (1 + np.abs(b).max()), 2e-3)
     assert compared >= 6  # of the 8 "hits" pairs (test_vmapped_batch_equals_per_pair: >= 6 hit)
 
 
