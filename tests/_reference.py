@@ -1,11 +1,13 @@
 """Shared test helpers: the numpy Bezier reference, the fixed-shape batch runner, and the
 straight tube that the golden cases use.
 
-Compile time dominates the suite, and `pj.intersect` compiles once per (method, flat batch
-size, dtype). `run` pads every paired batch to a multiple of `N` pairs (lane 0 repeated),
-so a test of 2, 9 or 64 pairs costs no compile beyond the one `(method, N, dtype)` program
-that every test module calling `run` shares (in one process and, through `.jax_cache`,
-across runs).
+Compile time dominates the suite, and eager `pj.intersect` compiles its kernel once per
+(method, chunk, dtype). `run` pads every paired batch to a multiple of `N` pairs (lane 0
+repeated) and runs it in chunks of `N`, so a test of 2, 9, 64 or 10^4 pairs costs no kernel
+compile beyond the one `(method, N, dtype)` program that every test module calling `run`
+shares (in one process and, through `.jax_cache`, across runs); a longer batch only adds the
+cheap gather and write of its shape. Elsewhere `pj.intersect(..., chunk_size=N)` does the
+same.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ def run(rays: pj.Rays, curves: pj.Curves, method="phantom", **options) -> pj.Hit
     """`pj.intersect` of a paired batch `(n,)` on `N`-padded pairs; a numpy `Hit` of `(n,)`.
 
     Rays and curves are broadcast to one `(n,)` batch on the host, padded with copies of
-    pair 0 to the next multiple of `N`, intersected, and cut back to `n`.
+    pair 0 to the next multiple of `N`, intersected in chunks of `N` (unless `options`
+    names another `chunk_size`), and cut back to `n`.
     """
     (n,) = np.broadcast_shapes(rays.shape, curves.shape)
     bcast = lambda x, tail: np.broadcast_to(np.asarray(x), (n,) + tail)
@@ -52,5 +55,6 @@ def run(rays: pj.Rays, curves: pj.Curves, method="phantom", **options) -> pj.Hit
               bcast(rays.tmax, ()), bcast(curves.points, (4, 3)), bcast(curves.radii, (4,))]
     idx = np.concatenate([np.arange(n), np.zeros((-n) % N, int)])
     o, d, tmin, tmax, p, r = (_pad(x, idx) for x in fields)
+    options.setdefault("chunk_size", N)  # a longer batch runs eagerly in N-pair chunks
     h = pj.intersect(pj.Rays(o, d, tmin, tmax), pj.Curves(p, r), method, **options)
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], jax.device_get(h))
