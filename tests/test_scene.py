@@ -20,6 +20,7 @@ import pytest
 import phantom_jax as pj
 from phantom_jax._bvh import EMPTY, Bvh
 from phantom_jax._scene import segment_bounds
+from _reference import N as REF_N
 
 M, N = 300, 256
 
@@ -57,24 +58,31 @@ def _case(dtype):
 
 
 def _brute(rays, curves, method):
-    b = pj.intersect_pairwise(rays, curves, method)
+    """The closest hit of each ray over all curves (pj.intersect_pairwise), and every pair's
+    s (+inf on misses). The pairs run eagerly in chunks of `_reference.N`: the kernel program
+    is then the 64-pair one that `_reference.run` compiles for the other modules (one
+    compile of the brute force's own 76800-pair shape per method and dtype saved; the
+    exact method's costs ~20 s)."""
+    b = pj.intersect_pairwise(rays, curves, method, chunk_size=REF_N)
     s = jnp.where(b.hit, b.s, jnp.inf)
     c = jnp.argmin(s, axis=1)  # first (lowest) index among equal minima
     take = lambda x: jnp.take_along_axis(x, c.reshape((-1, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
-    return jax.tree_util.tree_map(take, b), jnp.any(b.hit, axis=1), c
+    return jax.tree_util.tree_map(take, b), jnp.any(b.hit, axis=1), c, np.asarray(s)
 
 
-CASES = [(m, np.float64) for m in pj.available_methods()] + [
-    ("phantom", np.float32),
-    ("exact", np.float32),
-]
+# Every method in float64; float32 once, with "phantom". The traversal is method-generic (one
+# `_guarded_batch` call per candidate batch, _scene.py), so float32 traversal is what a
+# second float32 method would add, and the exact kernel's float32 answers are test_exact's:
+# "exact" in float32 here (until 2026-12-15) cost ~45 s of compile (its trace and brute
+# force) for no code path of its own.
+CASES = [(m, np.float64) for m in pj.available_methods()] + [("phantom", np.float32)]
 
 
 @pytest.mark.parametrize("method,dtype", CASES, ids=[f"{m}-{np.dtype(d).name}" for m, d in CASES])
 def test_trace_equals_brute_force(method, dtype):
     curves, scene, rays = _case(dtype)
     h = pj.trace(scene, rays, method)
-    ref, any_hit, c = _brute(rays, curves, method)
+    ref, any_hit, c, s_all = _brute(rays, curves, method)
     assert h.hit.shape == (N,) and h.curve.dtype == jnp.int32
     np.testing.assert_array_equal(h.hit, any_hit)
     assert 40 < int(h.hit.sum()) < N - 40  # the case exercises both hits and misses
@@ -87,7 +95,6 @@ def test_trace_equals_brute_force(method, dtype):
     same = np.asarray(h.curve)[hit] == np.asarray(c)[hit]
     assert same.mean() > 0.97
     if not same.all():  # only a near-tie may pick the other curve
-        s_all = np.asarray(jnp.where(*(lambda b: (b.hit, b.s))(pj.intersect_pairwise(rays, curves, method)), jnp.inf))
         ix = np.nonzero(hit)[0][~same]
         np.testing.assert_allclose(s_all[ix, np.asarray(h.curve)[ix]], s_all[ix].min(1), **tol)
     np.testing.assert_array_equal(np.asarray(h.curve)[~hit], -1)
