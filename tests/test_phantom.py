@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import phantom_jax as pj
+from _reference import N, run
 
 TOL = {np.float32: dict(s=2e-4, n=1e-3), np.float64: dict(s=2e-7, n=1e-6)}
 # phantom stops at |dt| < 5e-5 of the curve length: on a tube of length 2 that is 1e-4 along
@@ -21,11 +22,11 @@ def tube(dtype, r0=0.1, r1=None, length=2.0):
     return pj.Curves.from_linear_radius(p, dtype(r0), dtype(r1))
 
 
-run = jax.jit(lambda r, c, m: pj.intersect(r, c, m), static_argnums=2)
-
-
 def one(o, d, curves, dtype, method=pj.Phantom(), tmin=0.0, tmax=np.inf):
-    return run(pj.Rays(np.array(o, dtype), np.array(d, dtype), tmin, tmax), curves, method)
+    """One pair, run padded to `_reference.N` pairs: each (method options, dtype) compiles the
+    64-pair program, the default Phantom()'s shared with the other modules."""
+    rays = pj.Rays(np.array([o], dtype), np.array([d], dtype), dtype(tmin), dtype(tmax))
+    return jax.tree_util.tree_map(lambda x: x[0], run(rays, curves, method))
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -164,7 +165,7 @@ def test_batch_schedule_matches_per_pair_kernel_and_restarts_work():
         np.testing.assert_array_equal(np.asarray(getattr(batched, f)), np.moveaxis(np.asarray(getattr(plain, f)), -1, 0))
     for f in ("s", "t"):
         np.testing.assert_allclose(np.asarray(getattr(batched, f)), np.moveaxis(np.asarray(getattr(plain, f)), -1, 0), rtol=8 * np.finfo(np.float64).eps, atol=0)
-    ex = pj.intersect(rays, curves, "exact")
+    ex = pj.intersect(rays, curves, "exact", chunk_size=N)  # the 64-pair exact program
     second = np.asarray(batched.hit) & (np.asarray(batched.endpoint) == 1)
     assert second.sum() >= 5
     close = np.abs(np.asarray(batched.s)[second] - np.asarray(ex.s)[second]) < 1e-3
