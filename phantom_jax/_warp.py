@@ -45,12 +45,11 @@ on disk in Warp's kernel cache), the Phantom settings are runtime inputs; no bac
 kernels (gradients come from `make_hit`); `certified=True` is refused (its fallback is
 JAX); the lanes are handed to Warp as one `(L, 20)` row-major array (a lane's inputs
 contiguous for its thread); `threads=k` splits the launch into k independent custom calls
-in one XLA program, which XLA's CPU runtime runs on its thread pool at once (cpu/wall of the
-10^4 curly trace 0.51 -> 0.86 with 2 launches at load 3, 0.65 -> 0.7-1.0 with 2-4 at load
-6; at load 8 every row shares the cores whatever it does, cpu/wall ~0.5), so the scene trace
-defaults to `default_launches()` (twice the cores; more launches than cores even out rays
-of unequal cost), pair batches to one launch; the Warp trace's boxes are the control points'
-box padded by the largest radius coefficient and one float32 ulp.
+in one XLA program, which XLA's CPU runtime runs one after another on one OS thread (per-OS-
+thread CPU times of one call: all of it on one thread, 1, 2 or 4 launches), so the eager
+`pj.trace` uses the cores from Python threads instead (`trace_chunked`: per-OS-thread CPU
+0.17 + 0.16 s for two halves, against 0.31 + 0.01 s for one call); the Warp trace's boxes
+are the control points' box padded by the largest radius coefficient and one float32 ulp.
 
 What limits the Warp trace (curly hair, 16384 rays, CPU time per ray at load ~7, one
 launch): the `wp.Bvh` ray query itself, ~60-67%: 10^4 segments 321 ns (primary) / 695 ns
@@ -418,23 +417,22 @@ def iterate_lanes(method: Phantom, lanes, skip, threads: int = 1):
 class WarpPhantom(Phantom):
     """`pj.Phantom` whose iteration runs in a Warp kernel (see the module docstring).
 
-    Same fields and answers (to rounding) as `Phantom`, plus `threads` (static): the lanes
-    (pair batches) or rays (the scene trace) are split into this many ranges, each its own
-    Warp launch in the same XLA program, which XLA's CPU runtime runs on different cores at
-    once (one Warp CPU launch runs on one core). Default None: one launch for pair batches,
-    `default_launches()` (twice the usable cores) for the scene trace. `first_pass` and `block` are unused (each lane is a thread
+    Same fields and answers (to rounding) as `Phantom`, plus `threads` (static, default 1):
+    the lanes (pair batches) or rays (the scene trace) are split into this many ranges, each
+    its own Warp launch in the same XLA program. XLA's CPU runtime runs them one after
+    another on one OS thread (measured per OS thread, jax 0.10.2), so this does not use more
+    cores; the eager `pj.trace` does, from Python threads (`trace_chunked`). `first_pass` and `block` are unused (each lane is a thread
     running its own iterations). `certified=True` is not supported.
     """
 
-    threads: int | None = eqx.field(default=None, static=True)
+    threads: int = eqx.field(default=1, static=True)
 
     def __check_init__(self):
         if self.certified:
             raise ValueError("WarpPhantom does not support certified=True (use pj.Phantom)")
-        if self.threads is not None and not (
-                isinstance(self.threads, int) and not isinstance(self.threads, bool)
+        if not (isinstance(self.threads, int) and not isinstance(self.threads, bool)
                 and self.threads >= 1):
-            raise ValueError(f"threads must be None or an int >= 1, got {self.threads!r}")
+            raise ValueError(f"threads must be an int >= 1, got {self.threads!r}")
 
     def kernel(self, o, d, tmin, tmax, points, radii):
         add = lambda x: x[..., None]
@@ -448,7 +446,7 @@ class WarpPhantom(Phantom):
         n = self.splits
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
-        res = iterate_lanes(self, lanes, culled_l, self.threads or 1)
+        res = iterate_lanes(self, lanes, culled_l, self.threads)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
 
@@ -676,24 +674,24 @@ def scene_for(scene) -> WarpScene:
     return ws
 
 
-def default_launches() -> int:
-    """Warp launches per scene trace when `threads` is None: twice the cores this process
-    may use (one Warp CPU launch is one thread; XLA's CPU runtime runs the independent
-    launches of one program on its thread pool, one per core, and more launches than cores
-    even out rays of unequal cost)."""
+def workers() -> int:
+    """The Python threads the eager `trace_chunked` runs chunks from: the cores this process
+    may use."""
     try:
-        cores = len(os.sched_getaffinity(0))
+        return max(len(os.sched_getaffinity(0)), 1)
     except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
-    return 2 * max(cores, 1)
+        return os.cpu_count() or 1
 
 
-def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int | None = None,
+_MIN_SPLIT = 4096  # rays per thread below which trace_chunked does not split a call
+
+
+def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1,
           curves=None):
     """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
     Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
     `threads`: the rays in this many contiguous ranges, each its own Warp launch
-    (`_split_calls`); None: `default_launches()`. The answer does not depend on it.
+    (`_split_calls`; run one after another by XLA). The answer does not depend on it.
 
     `curves`: the scene's `pj.Curves` as the caller holds them (e.g. traced inside `jax.jit`,
     as `pj.render` does); default those `wscene` was built from. The Bvh is `wscene`'s either
@@ -734,7 +732,7 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int |
         return kern(ids, pr, rr, fp, ip, launch_dims=(m,),
                     output_dims={"x": (m, _NIN), "fout": (m, 2), "iout": (m, 4)})
 
-    x, fout, iout = _split_calls(call, (rr,), n, threads or default_launches())
+    x, fout, iout = _split_calls(call, (rr,), n, threads)
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)
@@ -760,13 +758,25 @@ _trace_jit = eqx.filter_jit(trace)  # wscene, method, threads static (not arrays
 def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, progress=None):
     """`trace` a chunk of rays at a time (default 2^20, ~0.2 GiB of working set in float32),
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
-    chunk has the same shape (the last one moved back to end at n), so one program serves."""
+    chunk has the same shape (the last one moved back to end at n), so one program serves.
+
+    Eagerly the chunks run from `workers()` Python threads at once (a Warp CPU launch is one
+    thread, and XLA runs the launches of one program on one OS thread; JAX and the Warp
+    kernel release the GIL), at most that many chunks in flight, written into the output in
+    order; without `chunk_size`, rays of at least `workers() * _MIN_SPLIT` are cut into that
+    many chunks. Each ray's answer is the same bits whatever the chunking (tested)."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
     from ._progress import reporter
     from ._scene import _alloc_rows, _slice_rays, _write_rows
     from ._types import Rays
 
     n = math.prod(rays.shape)
+    k = workers()
     chunk = min(chunk_size or 2**20, max(n, 1))
+    if chunk_size is None and k > 1 and n >= k * _MIN_SPLIT:
+        chunk = min(chunk, -(-n // k))
     # one compiled program per chunk shape (eagerly, op by op, each small op would compile
     # its own); the curves enter as arguments, not as constants of the program
     run = lambda r: _trace_jit(wscene, r, method, method.threads, wscene.curves)
@@ -777,11 +787,29 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
                 jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1))
     args = (flat.origins, flat.directions, flat.tmin, flat.tmax)
     piece = lambda start: np.int32(min(start, n - chunk))  # the last one moved back to end at n
-    run_piece = lambda start: run(Rays(*_slice_rays(args, piece(start), size=chunk)))
-    # written in place into the output, as pj.trace's own host loop does (_scene helpers)
-    h = _alloc_rows(jax.eval_shape(lambda: run_piece(0)), n, lambda x: x)
+    run_piece = lambda start: jax.block_until_ready(  # in its thread
+        run(Rays(*_slice_rays(args, piece(start), size=chunk))))
     with reporter(progress, n, "pj.trace (warp)") as report:
-        for start in range(0, n, chunk):
-            h = _write_rows(h, run_piece(start), piece(start))
+        # the first chunk here: compiles the program (and loads the Warp module) once; the
+        # output is shaped from it (jax.eval_shape would trace the program again each call,
+        # ~1/5 of a 65536-ray trace) and written in place, as pj.trace's own host loop does
+        first = run_piece(0)
+        h = _write_rows(_alloc_rows(first, n, lambda x: x), first, piece(0))
+        del first
+        report(min(chunk, n))
+        flight = deque()  # (start, future), at most k
+
+        def write_oldest(h):
+            start, fut = flight.popleft()
+            h = _write_rows(h, fut.result(), piece(start))
             report(min(start + chunk, n))
+            return h
+
+        with ThreadPoolExecutor(max_workers=k) as pool:
+            for start in range(chunk, n, chunk):
+                flight.append((start, pool.submit(run_piece, start)))
+                if len(flight) >= k:
+                    h = write_oldest(h)
+            while flight:
+                h = write_oldest(h)
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)

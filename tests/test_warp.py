@@ -198,12 +198,8 @@ def test_warp_trace_equals_brute_force_float32():
     rays = pj.Rays(o, d, tmin, tmax)
     ws = _warp.WarpScene(pj.Scene(curves))
     h = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r))(rays))
-    # the default splits the rays into default_launches() Warp launches; one launch and an
-    # odd split give the same bits
-    h1 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=1))(rays))
+    # the rays in three Warp launches (threads=3): the same answer
     h2 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=3))(rays))
-    for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h1)):
-        np.testing.assert_array_equal(a, b)
     for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h2)):
         np.testing.assert_array_equal(a, b)
     hit, curve, s, t, result = _brute_force(rays, curves, WarpPhantom())
