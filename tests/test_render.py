@@ -131,7 +131,12 @@ def bent_scene_curves():
     return pj.Curves(p, r)
 
 
-@pytest.mark.parametrize("method", ["phantom", "exact"])
+# "phantom" only: the render's gradient path is method-generic (every method's hit gets its
+# derivatives from the one custom_jvp `_geometry.make_hit` at its root), and the exact
+# method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
+# ~25 s grad-of-render compile for no code path of its own. The reference below is still
+# the exact method's (the forward program of test_tube_silhouette_matches_analytic).
+@pytest.mark.parametrize("method", ["phantom"])
 def test_depth_loss_gradient_matches_finite_differences(scenes, method):
     curves = bent_scene_curves()
     scene = pj.Scene(curves)  # the BVH of the unperturbed curves; steps below are tiny
