@@ -18,11 +18,12 @@ Also the hit-flag agreement of WarpPhantom with pj.Phantom and with Embree on th
 `--scene M`: instead, scenes on `experiments/bench_scene.py`'s setting (curly hair of M
 segments, `--side`^2 primary camera rays and as many random secondary rays): `pj.trace` with
 pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one of `_bvh`),
-`_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted) in one launch, two,
-and the default (`threads=None`: `_warp.default_launches()`, twice the cores), Embree on the
-same curves and rays; `--old REV`: also `_warp.trace` of git revision REV's `_warp.py`
-(loaded beside the working tree's, its Warp modules renamed) in one launch and its default,
-for an A/B in the same process.
+`_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted) in one launch and
+in two (XLA runs them one after another), Embree on the same curves and rays. The row
+"pj.trace WarpPhantom" is the eager call a user writes (`_warp.trace_chunked`: chunks from
+`_warp.workers()` Python threads). `--old REV`: also git revision REV's `_warp.py` (loaded
+beside the working tree's, its Warp modules renamed): its jitted `trace` and its
+`trace_chunked` (what its pj.trace ran), for an A/B in the same process.
 
 Every row also prints cpu/wall (process CPU seconds over wall seconds of the timed call):
 about 1 for one busy core, about 2 for both (on a quiet machine), and rays per CPU second
@@ -236,14 +237,13 @@ def scene_main(args):
     print(f"wp.Bvh build {time.perf_counter() - t0:.3f} s", flush=True)
     traces = {f"_warp.trace (Warp traversal + phantom), threads={k}":
               jax.jit(lambda r, k=k: _warp.trace(wscene, r, threads=k)) for k in (1, 2)}
-    traces[f"_warp.trace, default ({_warp.default_launches()} launches)"] = jax.jit(
-        lambda r: _warp.trace(wscene, r))
     if args.old:
         old = _old_warp(args.old)
         oscene = old.WarpScene(scene)
         traces[f"_warp.trace at {args.old}, threads=1"] = jax.jit(
             lambda r: old.trace(oscene, r, threads=1))
-        traces[f"_warp.trace at {args.old}, its default"] = jax.jit(lambda r: old.trace(oscene, r))
+        traces[f"_warp.trace_chunked at {args.old} (its pj.trace)"] = (
+            lambda r: old.trace_chunked(oscene, r, old.WarpPhantom()))
     emb = None
     if not args.no_embree and _embree.available():
         emb = _embree.EmbreeCurves(pts, rad)
@@ -259,7 +259,8 @@ def scene_main(args):
             rows[row] = n / _median_s(
                 lambda: emb.intersect(o, d, threads=args.threads), args.repeats, row)
         for name, m in (("pj.trace Phantom", pj.Phantom()),
-                        ("pj.trace WarpPhantom", _warp.WarpPhantom())):
+                        (f"pj.trace WarpPhantom (eager, {_warp.workers()} threads)",
+                         _warp.WarpPhantom())):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
                                        args.repeats, name)
             hits[name] = pj.trace(scene, rays, m, return_stats=True)

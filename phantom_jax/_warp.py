@@ -683,7 +683,10 @@ def workers() -> int:
         return os.cpu_count() or 1
 
 
-_MIN_SPLIT = 4096  # rays per thread below which trace_chunked does not split a call
+# rays per thread below which trace_chunked does not split a call: a chunk's fixed cost
+# (dispatch, slice, write; ~ms) was 30-60% of the CPU time of 8192-ray chunks (10^4-10^5
+# curly, load 8); 65536 rays are ~40-300 ms of work
+_MIN_SPLIT = 65536
 
 
 def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1,
