@@ -36,8 +36,10 @@ This module adds the curve bounds and the chunking / sharding of rays:
 - **The Warp engine.** With `method=pj.WarpPhantom(...)` (optional `warp-lang`), a float32
   scene, `splits=1`, no end caps, `return_stats=False` and one device, the traversal and the
   phantom iteration run in one Warp kernel per ray (`_warp.trace` over a `wp.Bvh` built once
-  per scene and cached): same hits and curves, floats to rounding (tests/test_warp.py). Every
-  other case traces with the JAX traversal below, `WarpPhantom` as its pair kernel.
+  per scene and cached): same hits and curves, floats to rounding (tests/test_warp.py).
+  Eagerly its chunks run from one Python thread per usable core (`_warp.trace_chunked`; XLA
+  runs the Warp launches of one program on one OS thread). Every other case traces with the
+  JAX traversal below, `WarpPhantom` as its pair kernel.
 - **Devices.** Called eagerly, rays are dealt over the devices a chunk at a time (chunk `p`
   to device `p % ndev`, each device holding a copy of the scene), and each device runs the
   one-device program on its chunk, so the answer is bit-identical to the one-device answer
