@@ -259,8 +259,8 @@ def scene_main(args):
             rows[row] = n / _median_s(
                 lambda: emb.intersect(o, d, threads=args.threads), args.repeats, row)
         for name, m in (("pj.trace Phantom", pj.Phantom()),
-                        (f"pj.trace WarpPhantom (eager, {_warp.workers()} threads)",
-                         _warp.WarpPhantom())):
+                        (f"pj.trace WarpPhantom (eager; {_warp.workers()} threads from "
+                         f"{_warp.workers() * _warp._MIN_SPLIT} rays)", _warp.WarpPhantom())):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
                                        args.repeats, name)
             hits[name] = pj.trace(scene, rays, m, return_stats=True)
