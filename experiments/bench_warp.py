@@ -33,7 +33,7 @@ two threads the same), so there the per-CPU-second column is the steadier one; o
 machine rays / s is the answer.
 
     python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
-    python experiments/bench_warp.py --scene 10000 [--side 128] [--old REV]
+    python experiments/bench_warp.py --scene 10000 [--side 128] [--old REV] [--no-jax]
 """
 
 from __future__ import annotations
@@ -82,6 +82,8 @@ def main(argv=None):
     ap.add_argument("--scene", type=int, default=0, help="segments of a curly-hair scene")
     ap.add_argument("--side", type=int, default=128, help="scene mode: side^2 rays per kind")
     ap.add_argument("--old", default=None, help="scene mode: also the _warp.trace of this git revision")
+    ap.add_argument("--no-jax", action="store_true",
+                    help="scene mode: skip the pure-JAX traversal (pj.trace Phantom, pair tests)")
     args = ap.parse_args(argv)
     if args.scene:
         return scene_main(args)
@@ -249,7 +251,8 @@ def scene_main(args):
         emb = _embree.EmbreeCurves(pts, rad)
     kinds = {"primary": bench_scene.camera_rays(flat, args.side),
              "secondary": bench_scene.secondary_rays(flat, n)}
-    print("\n| rays | intersector | rays / s | / pj.trace Phantom | / Embree | cpu/wall | rays / CPU s | / Embree per CPU s | pair tests / ray | hit flags, curves = pj.trace Phantom's |")
+    ref = "the eager pj.trace WarpPhantom" if args.no_jax else "pj.trace Phantom"
+    print(f"\n| rays | intersector | rays / s | / {ref} | / Embree | cpu/wall | rays / CPU s | / Embree per CPU s | pair tests / ray | hit flags, curves = {ref}'s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for kind, (o, d) in kinds.items():
         rays = pj.Rays(o, d)
@@ -258,12 +261,16 @@ def scene_main(args):
             row = "Embree, %d threads" % args.threads
             rows[row] = n / _median_s(
                 lambda: emb.intersect(o, d, threads=args.threads), args.repeats, row)
-        for name, m in (("pj.trace Phantom", pj.Phantom()),
-                        (f"pj.trace WarpPhantom (eager; {_warp.workers()} threads from "
-                         f"{_warp.workers() * _warp._MIN_SPLIT} rays)", _warp.WarpPhantom())):
+        eager = (f"pj.trace WarpPhantom (eager; {_warp.workers()} threads from "
+                 f"{_warp.workers() * _warp._MIN_SPLIT} rays)")
+        jax_rows = () if args.no_jax else (("pj.trace Phantom", pj.Phantom()),)
+        for name, m in jax_rows + ((eager, _warp.WarpPhantom()),):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
                                        args.repeats, name)
-            hits[name] = pj.trace(scene, rays, m, return_stats=True)
+            # return_stats: the JAX traversal (pair tests per ray), skipped with --no-jax
+            hits[name] = ((pj.trace(scene, rays, m), None) if args.no_jax
+                          else pj.trace(scene, rays, m, return_stats=True))
+        base = eager if args.no_jax else "pj.trace Phantom"
         for row, f in traces.items():
             rows[row] = n / _median_s(lambda: jax.block_until_ready(f(rays)), args.repeats, row)
             hits[row] = (f(rays), None)
@@ -274,12 +281,12 @@ def scene_main(args):
             tests = agree = "-"
             if k in hits:
                 h, st = hits[k]
-                ref = hits["pj.trace Phantom"][0]
+                ref = hits[base][0]
                 tests = "-" if st is None else f"{float(np.mean(st['pair_tests'])):.1f}"
                 agree = (f"{np.mean(np.asarray(h.hit) == np.asarray(ref.hit)):.5f}, "
                          f"{np.mean(np.asarray(h.curve) == np.asarray(ref.curve)):.5f}")
             c = CPU.get(k, float("nan"))
-            print(f"| {kind} | {k} | {v:.3g} | {v / rows['pj.trace Phantom']:.2f} | {v / best:.3f} | "
+            print(f"| {kind} | {k} | {v:.3g} | {v / rows[base]:.2f} | {v / best:.3f} | "
                   f"{c:.2f} | {v / c:.3g} | {v / c / best_c:.3f} | {tests} | {agree} |")
     print(f"load before {load0}, after {os.getloadavg()}")
 
