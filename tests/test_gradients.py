@@ -19,9 +19,9 @@ Layers (STYLE.md item 10):
 
 Compile time: each jit or grad of the exact method's program costs 20-50 s, so the module
 shares few: per method, one batch program of `N` = 64 pairs per dtype (`_program`: forward
-mode, reverse mode and the primal from one linearization), the single-pair gradient in
-float64, and for "phantom" vmap(grad); the finite differences run through the 64-pair exact
-program of `_reference.run`.
+mode, reverse mode and the primal from one linearization), the eager single-pair gradient in
+float64, and for "phantom" vmap(grad); the finite
+differences run through the 64-pair exact program of `_reference.run`.
 """
 
 from __future__ import annotations
@@ -172,8 +172,8 @@ def test_central_differences(method):
 
 @functools.cache
 def _grad_fn(method, kind):
-    """(s, hit) and the gradient of s w.r.t. (o, d, p, r): of one pair ("one"), or vmapped
-    over pairs ("vmap")."""
+    """(s, hit) and the gradient of s w.r.t. (o, d, p, r): of one pair, eagerly ("one"), or
+    jitted and vmapped over pairs ("vmap")."""
 
     def s_one(o, d, p, r):
         hit, s, _, _ = _outputs(method, o, d, p, r)
@@ -181,7 +181,10 @@ def _grad_fn(method, kind):
 
     vg = jax.value_and_grad(s_one, argnums=(0, 1, 2, 3), has_aux=True)
     if kind == "one":
-        return jax.jit(vg)
+        # not jitted: eager grad compiles only the differentiated `pj.intersect` (its jitted
+        # core) of one pair, about half the compile of jax.jit(vg) (measured at load ~7:
+        # exact 43 s vs 76 s, phantom 24 s vs ~35 s)
+        return vg
     if kind == "vmap":
         return jax.jit(jax.vmap(vg))
     raise ValueError(kind)
