@@ -54,15 +54,23 @@ if _cache:
 # session, exact first; run on its own test_baselines also compiles the 64-pair exact program
 # that test_exact shares with it): budgets 35 and 40. test_warp 114 measured 2026-12-15 (lead,
 # after the eager Warp trace became one jitted program per chunk shape; 437 before): 150.
+# Measured 2026-12-15 10:30-11:05 (S, CI=true, each module on its own, -n 0), after the
+# modules began sharing the 64-pair kernel programs (`_reference.run` and
+# `chunk_size=_reference.N`) and test_gradients its one batch program per (method, dtype):
+# test_gradients 92, test_scene ~91, test_render 74, test_phantom 64 (+25 tiny eager
+# compiles of _reference.run's host side; fewer seconds), test_agreement 39: + ~25%.
 COMPILE_BUDGET = {
     "test_api.py": 190,
     "test_reliability.py": 380,
-    "test_gradients.py": 130,
+    "test_gradients.py": 115,
     "test_helpers.py": 100,
     "test_agreement.py": 50,
     "test_exact.py": 35,
     "test_baselines.py": 40,
     "test_warp.py": 150,
+    "test_scene.py": 115,
+    "test_render.py": 95,
+    "test_phantom.py": 80,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
 # The whole session (all modules, merged over xdist workers): 1442 measured cold (CI=true, two
