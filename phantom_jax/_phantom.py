@@ -285,7 +285,10 @@ class Phantom(AbstractMethod):
     - `cull_backfaces`: default True; False lets a ray starting inside a cone take its far
       root, so the inner wall can be reported.
     - `first_pass`: batch scheduling only (answers do not depend on it): steps per round
-      between two gatherings of the lanes still running (`_schedule.run_lanes`). Default 6.
+      between two gatherings of the lanes still running (`_schedule.run_lanes`). Default 10
+      (measured, 65536 float32 pairs per batch_kernel call, CPU seconds, median of 5
+      interleaved, load ~6-7: 6 -> 10 is 1.1x on one bent curve, 1.05x on "general" pairs at
+      splits=1, 1.2x at splits=8; 12 and 16 no better).
     - `block`: batch scheduling only: lanes are stepped `block` at a time, so a block's
       state stays in cache. Default 4096: the rounds after the first few hold a few
       thousand running lanes or fewer, and each still steps whole blocks (measured, 65536
@@ -308,7 +311,7 @@ class Phantom(AbstractMethod):
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
     certified: bool = eqx.field(default=False, static=True)
-    first_pass: int = eqx.field(default=6, static=True)
+    first_pass: int = eqx.field(default=10, static=True)
     block: int = eqx.field(default=4096, static=True)
 
     def __check_init__(self):
@@ -551,7 +554,12 @@ class Phantom(AbstractMethod):
             cols = [split([q[i][j] for i in range(4)]) for j in range(3)]
             qs = tuple(tuple(cols[j][i] for j in range(3)) for i in range(4))
             rs = split(list(rr))
-        bc = lambda x: jnp.broadcast_to(x, (n,))
+        # the per-pair fields of every piece as copies (a stack), not a broadcast: XLA fuses a
+        # broadcast into each consumer, and at splits=8 each of the ~20 fusions of piece_start
+        # then recomputed the pair's frame and `tiny` on every lane (measured, 65536 general
+        # float32 pairs, splits=8, load ~7: pair_pieces + piece_start in one jit 0.24 -> 0.12
+        # CPU-s); a stack is materialised once, like the pieces' control points
+        bc = lambda x: jnp.stack([x] * n)
         pieces = _Piece(q=qs, rr=rs, zmin=bc(zmin), zmax=bc(zmax), tiny=bc(tiny))
         return pieces, culled, (q, dlen, zmin, zmax, tiny)
 
@@ -659,7 +667,7 @@ class Phantom(AbstractMethod):
         n = self.splits
         # lanes: piece-major within the flattened (splits, pairs) axis
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
-        culled_l = jnp.broadcast_to(culled, (n, n_pairs)).reshape(-1)
+        culled_l = jnp.concatenate([culled] * n)  # (materialised: see pair_pieces)
         it = vm(self.piece_start)(lanes, culled_l)
         it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block)
