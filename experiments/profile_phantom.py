@@ -106,7 +106,7 @@ def profile(name, rays, curves, method, chunk, repeats):
     def pre(*a):
         pieces, culled, frame = vm(m.pair_pieces)(*a)
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
-        culled_l = jnp.broadcast_to(culled, (n, c)).reshape(-1)
+        culled_l = jnp.concatenate([culled] * n)  # as Phantom.batch_kernel
         it = vm(m.piece_start)(lanes, culled_l)
         return lanes, it, culled, frame
 

@@ -286,9 +286,10 @@ class Phantom(AbstractMethod):
       root, so the inner wall can be reported.
     - `first_pass`: batch scheduling only (answers do not depend on it): steps per round
       between two gatherings of the lanes still running (`_schedule.run_lanes`). Default 10
-      (measured, 65536 float32 pairs per batch_kernel call, CPU seconds, median of 5
-      interleaved, load ~6-7: 6 -> 10 is 1.1x on one bent curve, 1.05x on "general" pairs at
-      splits=1, 1.2x at splits=8; 12 and 16 no better).
+      (measured, float32, CPU seconds, medians of 5 interleaved in one process, load ~6-7:
+      6 -> 10 is 1.1x on 2^19 rays at one bent curve and 1.2x on 65536 "general" pairs at
+      splits=8; on "general" at splits=1 within the noise, 0.9-1.1x over three runs; 12 and
+      16 no better).
     - `block`: batch scheduling only: lanes are stepped `block` at a time, so a block's
       state stays in cache. Default 4096: the rounds after the first few hold a few
       thousand running lanes or fewer, and each still steps whole blocks (measured, 65536
