@@ -21,14 +21,20 @@ The ray meets the swept circle exactly at the real roots of the degree-10 polyno
 
     G(t) = z'^2 (x^2 + y^2 - r^2) + (x x' + y y')^2        (ray-centric frame)
 
-(`_exact.py`, module docstring). Its Bernstein coefficients on [0, 1] come from
-`_exact._g_bernstein`; de Casteljau halving (`_bezier.bern_split`, exact in binary
-arithmetic at t = 1/2) gives the coefficients on each of `_PIECES` = 16 equal pieces. By the
-convex-hull property of the Bernstein basis, a piece whose coefficients all lie strictly on
-one side of zero, outside the roundoff band of `_exact.Exact` (64 eps times the size of the
-terms of G), holds no root of G and hence no hit: it is skipped. Every other piece ("live")
-may hold a hit. This is stronger than Descartes' V = 0 (which may still allow a double root
-inside the band) and weaker than nothing: it never skips a piece with a sign variation. The
+(`_exact.py`, module docstring). Each pair is cut into `_PIECES` = 16 equal pieces (the
+de Casteljau control points of `Phantom.pair_pieces`). Cheap tests on those control points
+come first: a piece whose depth range (control depths padded by the largest radius) misses
+the ray interval, or that a separating line in the ray frame's xy plane keeps farther than a
+roundoff margin from the ray (`_apart`, the refinement's test below), holds no hit. Only on
+the other pieces (1.8 of 16 per pair on "general" pairs) are G's Bernstein coefficients
+formed, from the piece's own control points (`piece_certificate`, `_exact._g_bernstein`,
+times 256 = 16^2, exact, to put the piece's parameter back into t). By the convex-hull
+property of the Bernstein basis, a piece whose coefficients all lie strictly on one side of
+zero, outside the roundoff band of `_exact.Exact` (64 eps times the size of the terms of the
+whole curve's G, `_pair_band`), holds no root of G and hence no hit: it is skipped. Every
+other piece ("live") may hold a hit. This is stronger than Descartes' V = 0 (which may
+still allow a double root inside the band) and weaker than nothing: the G test never skips a
+piece with a sign variation (`variations` is 0 on the pieces the cheap tests skipped). The
 paper's own skip rule (dt(t1) < 0 and dt(t2) > 0) is *not* used: it is a heuristic.
 
 The iteration, the refinement and the fallback
@@ -84,11 +90,14 @@ certificate, plus the `iterations` of the exact fallbacks (isolation and polishi
 The batch schedule
 ------------------
 Cost follows the work each pair needs, not the worst pair of the batch: pairs whose ray misses
-the curve's enclosing cylinder or box (conservative bounds) are answered at once; the
-certificate is computed only for the others, gathered into blocks (`_schedule.map_live`);
-only the live pieces are gathered (`map_live`) and run as lanes of `_schedule.run_lanes`
-(the plain phantom schedule); only the pieces in doubt are refined; only the pending
-pieces reach the exact solve. A pair sees the same computation as alone, so the answers
+the curve's enclosing cylinder or box (conservative bounds) are answered at once; G is
+formed only on the pieces of the others that pass the cheap tests, gathered into blocks
+(`_schedule.map_live`); the live pieces of the whole batch are gathered into one block (two
+when there are more than 2 per pair) and run as lanes of `_schedule.run_lanes` (the plain
+phantom schedule, which compacts the running pieces before each round; blocks of
+`block // 4` pieces, each with its own rounds, stepped whole blocks of mostly finished
+pieces); only the pieces in doubt are refined; only the pending pieces reach the exact
+solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
@@ -141,19 +150,48 @@ def _halvings(c, levels: int):
     return jnp.stack(pieces)
 
 
-def _g_pieces(q, radii, band: float):
-    """G's Bernstein coefficients on the 16 pieces, `(16, 11)`, and the roundoff band `tol`."""
+def _pair_band(q, radii, band: float):
+    """The scaling `inv` of `Exact.candidates` (1 / (max |x|, |y| + max r)) and G's roundoff
+    band `tol` in those units, from the whole curve's ray-frame control points `q` `(4, 3)`."""
     eps = jnp.finfo(q.dtype).eps
     # maxima over the small axes written out: a reduce over them is slow under vmap (_lanes)
     amax = lambda xs: functools.reduce(jnp.maximum, xs)
-    # the scaling of Exact.candidates: root locations and signs do not depend on it
+    # root locations and signs do not depend on the scaling
     scale = amax([jnp.abs(q[i, j]) for i in range(4) for j in range(2)]) + amax(list(radii))
     scale = jnp.where(scale > 0, scale, 1)
     inv = 1 / scale
     coord = jnp.maximum(amax([jnp.abs(q[i, j]) for i in range(4) for j in range(3)]) * inv, 1)
-    g, mag = _g_bernstein(q * inv, radii * inv)
-    tol = band * eps * coord * amax(list(mag))
-    return _halvings(g, _LEVELS), tol
+    _, mag = _g_bernstein(q * inv, radii * inv)
+    return inv, band * eps * coord * amax(list(mag))
+
+
+def _apart(xs, ys, rs, margin):
+    """Per piece (control coefficients `(4, ...)` each): the ray (the z axis) is farther than
+    `margin` from the piece's tube, by a separating line in the xy plane: min over the
+    control points of u . p_xy minus the largest radius > margin, u the unit direction to
+    the control points' mean (the tube lies within r(t) <= max r of c(t), c(t) in the
+    control points' hull)."""
+    rmax = functools.reduce(jnp.maximum, [rs[k] for k in range(4)])
+    ux = sum(xs[k] for k in range(4))
+    uy = sum(ys[k] for k in range(4))
+    un = jnp.sqrt(ux * ux + uy * uy)
+    un = jnp.where(un > 0, un, 1)
+    sep = functools.reduce(jnp.minimum, [(xs[k] * ux + ys[k] * uy) / un for k in range(4)])
+    return sep - rmax > margin
+
+
+def piece_certificate(qp, rp, inv, tol):
+    """The certificate of one piece: `(live, variations, g)` from its ray-frame control
+    points `qp` `(4, 3)` and radius coefficients `rp` `(4,)` (one of the `_PIECES` equal
+    pieces), with the whole curve's scaling `inv` and band `tol` (`_pair_band`): `g`
+    `(11,)` G's Bernstein coefficients on the piece (in the curve's parameter t), `live`
+    False exactly where they are all beyond the band on one side of 0."""
+    g, _ = _g_bernstein(qp * inv, rp * inv)
+    # G in the piece's own parameter u = 16 t - k: its derivatives are 1/16 of those in t
+    # and G has two factors of them, so G_u = G_t / 256; times 256 (exact) it is G_t, in
+    # the units of the band
+    g = g * float(_PIECES**2)
+    return ~_root_free(g, tol), bz.sign_variations(g), g
 
 
 def _root_free(gp, tol):
@@ -162,18 +200,6 @@ def _root_free(gp, tol):
     lo = functools.reduce(jnp.minimum, cols)
     hi = functools.reduce(jnp.maximum, cols)
     return (lo > tol) | (hi < -tol)
-
-
-def certificate_in_frame(q, radii, band: float = 64.0):
-    """Which of the 16 pieces may hold a root of G, from the ray-frame control points `q`.
-
-    **Returns:** `(live, variations)`, both `(16,)`: `live` is False exactly where the
-    piece's Bernstein coefficients of G are all beyond the roundoff band on one side of 0
-    (no root there, by the convex-hull property); `variations` the Descartes sign counts.
-    """
-    gp, tol = _g_pieces(q, radii, band)
-    variations = jax.vmap(bz.sign_variations)(gp)
-    return ~_root_free(gp, tol), variations
 
 
 def _faces_away(x, y, z, r, margin, band: float):
@@ -248,13 +274,7 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0
     rs = _halvings(rr, levels)
     col = lambda a, k: a[:, k]
     rmax = functools.reduce(jnp.maximum, [col(rs, k) for k in range(4)])
-    ux = sum(col(xs, k) for k in range(4))
-    uy = sum(col(ys, k) for k in range(4))
-    un = jnp.sqrt(ux * ux + uy * uy)
-    un = jnp.where(un > 0, un, 1)
-    sep = functools.reduce(jnp.minimum, [(col(xs, k) * ux + col(ys, k) * uy) / un
-                                         for k in range(4)])
-    apart = sep - rmax > margin
+    apart = _apart(xs.T, ys.T, rs.T, margin)
     maybe = ~(_root_free(gs, tol) | apart)
     if band > 0:
         maybe = maybe & ~_faces_away(xs.T, ys.T, zs.T, rs.T, margin, band)
@@ -265,11 +285,15 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0
 
 
 def certificate(o, d, points, radii, band: float = 64.0):
-    """`certificate_in_frame` of one pair given in world coordinates."""
-    from ._frame import ray_frame
-
-    fr = ray_frame(o, d, jnp.zeros((), points.dtype), jnp.ones((), points.dtype), points, radii)
-    return certificate_in_frame(fr.points, fr.radii, band)
+    """The method's certificate of a batch of pairs (leading batch axis, world coordinates,
+    ray interval (0, inf)): `(live, variations)`, both `(batch, 16)`. `live` is False
+    exactly where the certificate shows the piece holds no root of G (module docstring);
+    `variations` are the Descartes sign counts of the pieces whose G was formed (0 elsewhere)."""
+    mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
+    n = o.shape[0]
+    tmin, tmax = jnp.zeros((n,), points.dtype), jnp.full((n,), jnp.inf, points.dtype)
+    cert = CertifiedPhantom(band=band).certify_stage(mv(o), mv(d), tmin, tmax, mv(points), mv(radii))
+    return cert["live"].T, cert["variations"].T
 
 
 @register("certified", variant_of="phantom")
@@ -297,7 +321,7 @@ class CertifiedPhantom(AbstractMethod):
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
     first_pass: int = eqx.field(default=6, static=True)
-    block: int = eqx.field(default=16384, static=True)
+    block: int = eqx.field(default=4096, static=True)
     band: float = eqx.field(default=64.0, static=True)
 
     @classmethod
@@ -340,23 +364,44 @@ class CertifiedPhantom(AbstractMethod):
         pieces, culled, frame = vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
         q, dlen, zmin, zmax, tiny = frame
         radii_ = lax.stop_gradient(radii)
+        n, n_pairs = _PIECES, o.shape[-1]
         q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
-        def cert(q, r):
-            gp, tol = _g_pieces(q, r, self.band)
-            # G's coefficients coefficient-major, (11, 16): the refinement gathers pieces
-            # from them as lanes without a transpose of the whole (16, 11, P) array
-            return ~_root_free(gp, tol), jax.vmap(bz.sign_variations)(gp), gp.T, tol
-
-        live, variations, gp, tol = map_live(
-            vm(cert), ~culled, (q_arr, radii_), (False, 0, 0.0, 0.0), block=self.block // 4,
-        )  # (16, P), (16, P), (11, 16, P), (P,)
-        zq = [pieces.q[i][2] for i in range(4)]  # each (16, P)
+        inv, tol = map_live(vm(lambda q, r: _pair_band(q, r, self.band)), ~culled,
+                            (q_arr, radii_), (1.0, 0.0), block=self.block // 4)  # (P,) each
+        # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
+        # against Exact's on-tube test, which allows ~4 eps of that size)
+        size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q for c in p])
+        size = size + functools.reduce(jnp.maximum, pieces.rr)  # (16, P): max over pieces below
+        size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
+        margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
+        # cheap tests first, on the control points of the 16 pieces: the depth range against
+        # the ray interval and the separating line (`_apart`); G is formed only on the
+        # pieces that pass (1.8 of 16 per pair on "general" pairs)
+        xs, ys, zq = ([pieces.q[i][j] for i in range(4)] for j in range(3))  # each (16, P)
         rmax = functools.reduce(jnp.maximum, pieces.rr)
         zlo = functools.reduce(jnp.minimum, zq) - rmax
         zhi = functools.reduce(jnp.maximum, zq) + rmax
-        live = live & (zhi > zmin) & (zlo < zmax)
+        near = (~culled & (zhi > zmin) & (zlo < zmax) & ~_apart(xs, ys, pieces.rr, margin))
+        flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
+        lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
+
+        def cert(lane, qs, rr):
+            pair = lane % n_pairs
+            at = lambda x: jnp.take(x, pair, mode="clip")
+            qp = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
+            return vm(piece_certificate)(qp, jnp.stack(rr), at(inv), at(tol))
+
+        # G's coefficients coefficient-major, (11, 16 P): the refinement gathers pieces from
+        # them as lanes
+        live, variations, gp = map_live(
+            cert, flat(near), (lane, jax.tree_util.tree_map(flat, pieces.q),
+                               tuple(map(flat, pieces.rr))),
+            (False, 0, 0.0), block=min(n * n_pairs, max(self.block, 2 * n_pairs)),
+        )
+        live = near & live.reshape((n, n_pairs))
         return dict(pieces=pieces, culled=culled, frame=frame, live=live,
-                    variations=variations, zlo=zlo, g=gp, tol=tol)
+                    variations=variations.reshape((n, n_pairs)), zlo=zlo,
+                    g=gp.reshape((-1, n, n_pairs)), tol=tol, margin=margin)
 
     def iterate_stage(self, cert: dict) -> dict:
         """The phantom iteration on the live pieces (the certificate replaces the paper's
@@ -370,17 +415,24 @@ class CertifiedPhantom(AbstractMethod):
         dlen = cert["frame"][1]
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
 
-        def iterate(lanes):
-            # only live lanes come here (map_live): start, step and result cost follow them
-            skip = jnp.zeros(lanes.zmin.shape, bool)
+        flat_live = live.reshape(-1)
+        # one block of map_live holds every live piece (unless there are more than 2 per
+        # pair): run_lanes then compacts the running pieces of the whole batch before each
+        # round. (Blocks of block // 4 pieces, each with its own rounds, stepped whole
+        # blocks of mostly finished pieces.) The lanes that pad the block read the extra
+        # `True` of `skip` (map_live gathers index 16 P for them): decided at their start.
+        skip = jnp.concatenate([~flat_live, jnp.ones((1,), bool)])
+        cap = min(n * n_pairs, max(self.block, 2 * n_pairs))
+
+        def iterate(lanes, skip):
             it = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
             it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
                            first_pass=self.first_pass, block=self.block)
             r = vm(ph.piece_result)(it, lanes)
             return r.found, r.t, r.s, r.second, r.evaluations, r.phantoms
 
-        out = map_live(iterate, live.reshape(-1), (lanes,), (False, 0.0, 0.0, False, 0, 0),
-                       block=self.block // 4)
+        out = map_live(iterate, flat_live, (lanes, skip), (False, 0.0, 0.0, False, 0, 0),
+                       block=cap)
         found, t, s, second, evaluations, phantoms = (x.reshape((n, n_pairs)) for x in out)
         found_ph = live & found
         s_ph = jnp.where(found_ph, s / dlen, jnp.inf)  # units of |d|
@@ -405,13 +457,7 @@ class CertifiedPhantom(AbstractMethod):
         todo = state["todo"]
         n_pairs = todo.shape[-1]
         pc = cert["pieces"]
-        # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
-        # against Exact's on-tube test, which allows ~4 eps of that size)
-        q0 = cert["frame"][0]
-        size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q0 for c in p])
-        size = size + functools.reduce(jnp.maximum, pc.rr)  # (16, P): max over pieces below
-        size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
-        margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
+        margin = cert["margin"]  # (P,)
         tol = cert["tol"]  # (P,)
         # every (piece, pair) a lane, piece-major (as _to_lanes): the reshapes are free; the
         # per-pair band and margin are gathered by the lane's pair index inside the block

@@ -7,11 +7,12 @@ is cached per method and shape, so each method compiles once for the module).
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import phantom_jax as pj
-from phantom_jax import _certified
+from phantom_jax import _certified, _geometry
 
 N = 64
 CERT = pj.Phantom(certified=True)
@@ -69,8 +70,8 @@ def test_certificate_never_skips_a_piece_with_a_root():
     """Every exact hit lies in a piece the certificate kept alive."""
     rays, curves = pj.families.make_family("bent", N, seed=22)
     he = jax.device_get(pj.intersect(rays, curves, "exact"))
-    live, var = jax.vmap(_certified.certificate)(rays.origins, rays.directions,
-                                                 curves.points, curves.radii)
+    live, var = jax.jit(_certified.certificate)(rays.origins, rays.directions,
+                                                curves.points, curves.radii)
     live = np.asarray(live)
     piece = np.minimum((he.t * _certified._PIECES).astype(int), _certified._PIECES - 1)
     idx = np.nonzero(he.hit)[0]
@@ -97,18 +98,32 @@ def test_iterations_count_certificate_and_cone_work():
 
 
 def test_bad_input_and_gradient():
-    rays, curves = hidden_root_batch()
+    rays, curves = hidden_root_batch()  # the shapes of the tests above: no new forward compile
     o = np.array(rays.origins)
     o[::3, 0] = np.nan
     h = jax.device_get(pj.intersect(pj.Rays(o, rays.directions), curves, CERT))
     assert (h.result[::3] == pj.RESULTS.nonfinite_input).all() and not h.hit[::3].any()
     assert h.hit[1::3].all()
-    # the implicit derivative at the root is the exact method's
-    grad = lambda m: np.asarray(jax.grad(
-        lambda r: pj.intersect(rays, pj.Curves(curves.points, r), m).s.sum())(curves.radii))
-    g = grad(CERT)
+    # the implicit derivative at the root is the exact method's: the reference is
+    # `_geometry.make_hit`'s implicit derivative at Exact's root (t, s) (what Exact's own
+    # gradient computes, without compiling the gradient of its solve)
+    he = jax.device_get(pj.intersect(rays, curves, "exact"))
+    assert he.hit.all()
+    g = np.asarray(jax.grad(
+        lambda r: pj.intersect(rays, pj.Curves(curves.points, r), CERT).s.sum())(curves.radii))
+
+    def s_at_exact_root(r):
+        hit = jax.vmap(lambda o_, d_, p_, r_, t_, s_: _geometry.make_hit(
+            hit=jnp.bool_(True), t=t_, s=s_, kind=_geometry.SIDE, o=o_, d=d_, points=p_,
+            radii=r_, iterations=0, result=0))
+        return hit(rays.origins, rays.directions, curves.points, r, he.t, he.s).s.sum()
+
+    g_ref = np.asarray(jax.jit(jax.grad(s_at_exact_root))(jnp.asarray(curves.radii)))
     assert np.isfinite(g).all()
-    np.testing.assert_allclose(g.sum(1), -1.0, atol=0.05)  # head-on: ds/dr ~ -1 (curve bent)
-    # both derivatives are the implicit one at the same root: equal up to the phantom
-    # tolerance's effect on the root (measured below 1e-9)
-    np.testing.assert_allclose(g, grad(pj.Exact()), rtol=1e-7, atol=1e-9)
+    # head-on: ds/dr = -1 for a straight tube; this one is bent (measured max |sum + 1|
+    # 1.9e-4; 5x headroom)
+    np.testing.assert_allclose(g.sum(1), -1.0, atol=1e-3)
+    # both derivatives are the implicit one at the same root up to the phantom tolerance's
+    # effect on it (measured: |dt| <= 7e-10, max |g - g_ref| 3e-16, and the same 3e-16
+    # between Exact's own gradient and g_ref; the bound is the one this test had)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-7, atol=1e-9)
