@@ -101,19 +101,22 @@ solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
-Cost (`python experiments/bench_certified.py --n 65536`, float32 "general" pairs, x64 off,
-2-core CPU, quiet machine, load 1.4 -> 1.7): phantom 8.9e5 pairs/s, certified 7.1e4 (12.7x
-phantom's cost; the goal of 3x is not reached), exact 4.7e4; 0 hit disagreements with exact
-(plain phantom: 562). Stages: frame + certificate 32%, phantom on the live pieces 26%,
-refinement 14%, exact fallback + finish 29% (8501 pieces pending before the first round, on
-7390 pairs; V = 0: 3802, V = 1: 4417). The last release measured 6.4x against a phantom 1.9x
-slower than today's: certified's own time moved little. Since then: `_bezier.bern_mul` is
-written out (products, not an einsum), the fallback builds each lane's ray and piece inside
-its block from the pair index (no 16-fold copies), and a sub-piece whose every crossing faces
-away from the ray (`_faces_away`) is dropped by the refinement; hits bit-identical to before.
-Left: the exact solve of the V = 0 pieces inside the roundoff band and of the V = 1 pieces
-next to a hit; the small-block loops of `map_live` / `run_lanes` keep this method near one
-core (a guess from cpu/wall, not measured further).
+Cost (`python experiments/bench_certified.py --n 65536 --before b35c559`, float32
+"general" pairs, x64 off, 2-core CPU, load 5.2 -> 5.4, so ratios only): phantom 7.1e5 pairs/s,
+certified 1.0e5 (7.1x phantom's cost; the goal of 3x is not reached), the method before the
+cheap per-piece tests 7.2e4 (9.8x; the quiet-machine run of the last release: 12.7x). Same
+run, stages: frame + certificate 41%, phantom on the live pieces 14%, refinement 14%, exact
+fallback + finish 31%; 66168 live pieces (1.01 per pair, was 1.18), 8501 pending on 7390
+pairs (V = 0: 3803, V = 1: 4416, unchanged). Against the same method with the contract's
+block (4096), interleaved in one process at load ~5: 12.1x -> 10.3x (median). Hits, s, t,
+normals, pieces and endpoints bit-identical to before (16384 and 65536 pairs; `iterations`
+and `phantom_steps` fall with the live pieces); 0 hit disagreements with exact (plain
+phantom: 562). Earlier: `_bezier.bern_mul` written out, the fallback's lanes built inside
+their blocks, `_faces_away` in the refinement. Left: the certificate stage (the per-pair
+frame and 16 pieces, `_pair_band`, G on the pieces that pass; stage timings at this load
+vary by 1.7x between runs), the exact solve of the V = 0 pieces inside the roundoff band
+and of the V = 1 pieces next to a hit (tried: blocks of P / 4 fallback lanes, padding culled
+by an empty ray interval: no gain measured at load 7).
 """
 
 from __future__ import annotations
