@@ -57,8 +57,8 @@ if _cache:
 # Measured 2026-12-15 10:30-11:05 (S, CI=true, each module on its own, -n 0), after the
 # modules began sharing the 64-pair kernel programs (`_reference.run` and
 # `chunk_size=_reference.N`) and test_gradients its one batch program per (method, dtype):
-# test_gradients 92, test_scene ~91, test_render 74, test_phantom 64 (+25 tiny eager
-# compiles of _reference.run's host side; fewer seconds), test_agreement 39: + ~25%.
+# test_gradients 92, test_scene ~91, test_render 74, test_phantom 64 (25 of them tiny
+# host-side compiles of < 0.1 s each), test_agreement 39: + ~25%.
 COMPILE_BUDGET = {
     "test_api.py": 190,
     "test_reliability.py": 380,
@@ -73,10 +73,11 @@ COMPILE_BUDGET = {
     "test_phantom.py": 80,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
-# The whole session (all modules, merged over xdist workers): 1442 measured cold (CI=true, two
-# workers, 308 tests, 2026-12-15 08:25 with test_warp and the session's kernel changes), + 25%;
-# the budget keeps the suite from creeping back up as modules are added.
-TOTAL_BUDGET = 1800
+# The whole session (all modules, merged over xdist workers): 1364 measured cold (CI=true, two
+# workers, 307 tests, 2026-12-15 11:15-11:35 at 7745c94 + the working tree of then; 295 of them
+# test_certified's), + 25%; the budget keeps the suite from creeping back up as modules are
+# added.
+TOTAL_BUDGET = 1700
 _BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 
 _counts = collections.Counter()
