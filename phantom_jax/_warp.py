@@ -658,6 +658,7 @@ class WarpScene:
         # looking at boxes entered beyond the best hit plus this margin.
         self.margin = float(1e-3 * np.linalg.norm(hi - lo, axis=-1).max())
         self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
+        self.warm = set()  # the (chunk, method) whose trace program `trace_chunked` has run
 
 
 _SCENES: dict = {}  # id(Scene) -> its WarpScene, dropped when the Scene is collected
@@ -758,6 +759,11 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
 _trace_jit = eqx.filter_jit(trace)  # wscene, method, threads static (not arrays)
 
 
+def _done(job):
+    start, future = job
+    return start, future.result()
+
+
 def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, progress=None):
     """`trace` a chunk of rays at a time (default 2^20, ~0.2 GiB of working set in float32),
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
@@ -792,27 +798,32 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     piece = lambda start: np.int32(min(start, n - chunk))  # the last one moved back to end at n
     run_piece = lambda start: jax.block_until_ready(  # in its thread
         run(Rays(*_slice_rays(args, piece(start), size=chunk))))
+    starts = list(range(0, n, chunk))
     with reporter(progress, n, "pj.trace (warp)") as report:
-        # the first chunk here: compiles the program (and loads the Warp module) once; the
-        # output is shaped from it (jax.eval_shape would trace the program again each call,
-        # ~1/5 of a 65536-ray trace) and written in place, as pj.trace's own host loop does
-        first = run_piece(0)
-        h = _write_rows(_alloc_rows(first, n, lambda x: x), first, piece(0))
-        del first
-        report(min(chunk, n))
-        flight = deque()  # (start, future), at most k
+        out = [None]  # the output, shaped from the first chunk's answer (jax.eval_shape would
+        # trace the program again each call, ~1/5 of a 65536-ray trace), written in place
 
-        def write_oldest(h):
-            start, fut = flight.popleft()
-            h = _write_rows(h, fut.result(), piece(start))
+        def write(start, rows):
+            if out[0] is None:
+                out[0] = _alloc_rows(rows, n, lambda x: x)
+            out[0] = _write_rows(out[0], rows, piece(start))
             report(min(start + chunk, n))
-            return h
 
+        warm = (chunk, method)
+        if warm not in wscene.warm:
+            # the first call of this chunk shape: compile the program (and load the Warp
+            # module) once, here, before the threads share it; later calls start every
+            # chunk in the pool (with two chunks and a first chunk run here, nothing overlaps)
+            write(0, run_piece(0))
+            wscene.warm.add(warm)
+            starts = starts[1:]
+        flight = deque()  # (start, future), at most k, written in order
         with ThreadPoolExecutor(max_workers=k) as pool:
-            for start in range(chunk, n, chunk):
+            for start in starts:
                 flight.append((start, pool.submit(run_piece, start)))
                 if len(flight) >= k:
-                    h = write_oldest(h)
+                    write(*_done(flight.popleft()))
             while flight:
-                h = write_oldest(h)
+                write(*_done(flight.popleft()))
+        h = out[0]
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)

@@ -238,9 +238,12 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     chunked = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48,
                                       progress=lambda done, total: seen.append(done)))
     assert seen == [48, 96, n]
-    for a, b, c in zip(*(jax.tree_util.tree_leaves(x) for x in (h, direct, chunked))):
+    # again, the chunk program now compiled: every chunk starts in the thread pool at once
+    again = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
+    for a, b, c, e in zip(*(jax.tree_util.tree_leaves(x) for x in (h, direct, chunked, again))):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+        np.testing.assert_array_equal(a, e)
     ref, _ = jax.device_get(pj.trace(scene, rays, method=m, return_stats=True))
     assert h.hit.sum() >= N // 2
     np.testing.assert_array_equal(h.hit, ref.hit)
