@@ -84,12 +84,12 @@ def trace_piece(o, d, tmin, tmax, points, radii, m: pj.Phantom, piece: int):
     """The phantom iteration on one piece of one pair, step by step, as the library runs it
     (`Phantom.iterates`, the kernel's own start and step functions).
 
-    **Returns:** a dict with `found`, `t_hit`, `s_hit` (ray-frame depth), `evals`, `phase`
+    **Returns:** a dict with `found`, `t_hit`, `depth_hit` (ray-frame depth), `evals`, `phase`
     (the start that found the hit) and `steps`, a list of `(t, dt, real, kind, phase)` for
     every cone evaluated, `kind` one of "start", "step", "regula falsi", "bisection".
     """
     r = jax.device_get(_iterates_fn(m)(o, d, tmin, tmax, points, radii, piece))
-    out = dict(found=False, t_hit=np.nan, s_hit=np.inf, evals=int(r["evaluations"]), phase=-1, steps=[])
+    out = dict(found=False, t_hit=np.nan, depth_hit=np.inf, evals=int(r["evaluations"]), phase=-1, steps=[])
     if bool(r["skipped"]):
         return out
     prev_phase = 0
@@ -102,7 +102,7 @@ def trace_piece(o, d, tmin, tmax, points, radii, m: pj.Phantom, piece: int):
                 out["phase"] = phase
         prev_phase = min(int(r["phase"][i]), 1) if int(r["phase"][i]) < 2 else prev_phase
     if bool(r["found"][-1]):
-        out.update(found=True, t_hit=float(r["t_hit"]), s_hit=float(r["s_hit"]))
+        out.update(found=True, t_hit=float(r["t_hit"]), depth_hit=float(r["depth_hit"]))
     return out
 
 
@@ -115,7 +115,7 @@ def trace(o, d, points, radii, m: pj.Phantom = pj.Phantom(), tmin=0.0, tmax=np.i
     culled = bool(_culled_fn(m)(o, d, tmin, tmax, points, radii))
     n = m.splits
     pieces = [trace_piece(o, d, tmin, tmax, points, radii, m, i) for i in range(n)]
-    s = [p["s_hit"] if p["found"] else np.inf for p in pieces]
+    s = [p["depth_hit"] if p["found"] else np.inf for p in pieces]
     best = int(np.argmin(s))
     found = pieces[best]["found"]
     return dict(

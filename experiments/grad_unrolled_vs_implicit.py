@@ -65,7 +65,7 @@ def unrolled_depths(x, k_max: int, clamp=0.5):
     def body(t, _):
         h = cone_eval(q, r, t, tiny)
         t_next = jnp.clip(t + jnp.clip(h.dt, -clamp, clamp), 0, 1)
-        return t_next, h.s / dlen
+        return t_next, h.depth / dlen
 
     _, s = jax.lax.scan(body, t0, None, length=k_max)
     return s

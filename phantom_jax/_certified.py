@@ -101,14 +101,13 @@ solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
-Cost (`python experiments/bench_certified.py --n 65536 --before b35c559`, float32
-"general" pairs, x64 off, 2-core CPU, load 5.2 -> 5.4, so ratios only): phantom 7.1e5 pairs/s,
-certified 1.0e5 (7.1x phantom's cost; the goal of 3x is not reached), the method before the
-cheap per-piece tests 7.2e4 (9.8x; the quiet-machine run of the last release: 12.7x). Same
-run, stages: frame + certificate 41%, phantom on the live pieces 14%, refinement 14%, exact
-fallback + finish 31%; 66168 live pieces (1.01 per pair, was 1.18), 8501 pending on 7390
-pairs (V = 0: 3803, V = 1: 4416, unchanged). Against the same method with the contract's
-block (4096), interleaved in one process at load ~5: 12.1x -> 10.3x (median). Hits, s, t,
+Cost (`python experiments/bench_certified.py --n 65536`, float32 "general" pairs, x64 off,
+2-core CPU, quiet machine, load 0.4 -> 1.5): phantom 1.16e6 pairs/s, certified 1.44e5 (8.1x
+phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
+exact 5.1e4. Stages: frame + certificate 22%, phantom on the live pieces 16%, refinement 12%,
+exact fallback + finish 50%; 66168 live pieces (1.01 per pair, was 1.18), 8501 pending on
+7390 pairs (V = 0: 3803, V = 1: 4416, unchanged). Under load 5.2-5.4, one run with
+`--before b35c559` (that revision's module in this package): 9.8x -> 7.1x. Hits, s, t,
 normals, pieces and endpoints bit-identical to before (16384 and 65536 pairs; `iterations`
 and `phantom_steps` fall with the live pieces); 0 hit disagreements with exact (plain
 phantom: 562). Earlier: `_bezier.bern_mul` written out, the fallback's lanes built inside
@@ -432,7 +431,7 @@ class CertifiedPhantom(AbstractMethod):
             it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
                            first_pass=self.first_pass, block=self.block)
             r = vm(ph.piece_result)(it, lanes)
-            return r.found, r.t, r.s, r.second, r.evaluations, r.phantoms
+            return r.found, r.t, r.depth, r.second, r.evaluations, r.phantoms
 
         out = map_live(iterate, flat_live, (lanes, skip), (False, 0.0, 0.0, False, 0, 0),
                        block=cap)
@@ -544,7 +543,7 @@ class CertifiedPhantom(AbstractMethod):
                    phantoms, culled, q, dlen, zmin, zmax, tiny, o, d, points, radii):
             found, s_best, t_best, kind = ph._with_caps(
                 q, lax.stop_gradient(radii), zmin, zmax, tiny, found, s_best, t_best,
-                scale=1 / dlen, allowed=~culled,
+                to_s=1 / dlen, allowed=~culled,
             )
             iterations = jnp.where(culled, 0, jnp.sum(evals) + n + steps)
             # a piece whose iteration reached its cap was solved exactly: only the

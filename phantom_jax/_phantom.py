@@ -94,7 +94,7 @@ def _bezier3(p0, p1, p2, p3, t):
 class ConeEval(eqx.Module):
     """One ray-cone evaluation in the ray-centric frame (the ray is the +z axis)."""
 
-    s: jax.Array  # ray-frame depth of the (near or phantom) cone hit
+    depth: jax.Array  # ray-frame depth of the (near or phantom) cone hit (not Hit.s's units)
     dt: jax.Array  # signed distance of that hit from the cone's base plane, in units of t
     det: jax.Array  # discriminant b^2 - a c: > 0 where the ray meets the cone
     real: jax.Array  # det > 0: a real hit, not a phantom one
@@ -160,7 +160,7 @@ def cone_eval(q, rr, t, tiny, near_only: bool = True) -> ConeEval:
     wx, wy, wz = -c0x - dt * cdx, -c0y - dt * cdy, s - dt * cdz
     wl = jnp.maximum(jnp.sqrt(wx * wx + wy * wy + wz * wz), jnp.sqrt(tiny))
     facing = cd2 * wz < dr * cdz * wl
-    return ConeEval(s=c0z + s, dt=dt, det=det, real=real, facing=facing)
+    return ConeEval(depth=c0z + s, dt=dt, det=det, real=real, facing=facing)
 
 
 # -- early-outs --------------------------------------------------------------------------------
@@ -259,7 +259,7 @@ class _Piece(eqx.Module):
 class _PieceResult(eqx.Module):
     found: jax.Array
     t: jax.Array  # on the piece, in [0, 1]
-    s: jax.Array  # ray-frame depth
+    depth: jax.Array  # ray-frame depth (Hit.s is in units of |d|: depth / |d|)
     second: jax.Array
     evaluations: jax.Array
     phantoms: jax.Array
@@ -348,8 +348,8 @@ class Phantom(AbstractMethod):
             (jnp.abs(h.dt) < tol)
             & h.real
             & ((h.facing | (not self.cull_backfaces)))
-            & (h.s > piece.zmin)
-            & (h.s < piece.zmax)
+            & (h.depth > piece.zmin)
+            & (h.depth < piece.zmax)
             & (t_root >= -tol)
             & (t_root <= 1 + tol)
         )
@@ -473,7 +473,7 @@ class Phantom(AbstractMethod):
         return _PieceResult(
             found=found,
             t=jnp.clip(it.t + it.dt, 0, 1),
-            s=h.s,
+            depth=h.depth,
             second=_flag(it.status, _SECOND),
             evaluations=it.counts & 0xFFFF,
             phantoms=it.counts >> _PHANTOM_SHIFT,
@@ -499,10 +499,10 @@ class Phantom(AbstractMethod):
         s = c[2] + u
         return ok & (s > zmin) & (s < zmax), s
 
-    def _with_caps(self, q, radii, zmin, zmax, tiny, found, s_best, t_best, *, scale=1, allowed=True):
+    def _with_caps(self, q, radii, zmin, zmax, tiny, found, s_best, t_best, *, to_s=1, allowed=True):
         """Merge the flat caps (when `endcaps`) into the best side hit.
 
-        Cap depths are ray-frame distances; `scale` converts them to the units of `s_best`.
+        Cap depths are ray-frame distances; the factor `to_s` converts them to the units of `s_best`.
         **Returns:** `(found, s_best, t_best, kind)`.
         """
         kind = jnp.asarray(geo.SIDE, jnp.int32)
@@ -511,7 +511,7 @@ class Phantom(AbstractMethod):
         for at_end, k in ((False, geo.CAP0), (True, geo.CAP1)):
             chit, cs = self._cap(q, radii, at_end, zmin, zmax, tiny)
             chit = chit & allowed
-            cs = cs * scale
+            cs = cs * to_s
             better = chit & (cs < jnp.where(found, s_best, jnp.inf))
             found = found | chit
             s_best = jnp.where(better, cs, s_best)
@@ -569,7 +569,7 @@ class Phantom(AbstractMethod):
         dtype = points.dtype
         q, dlen, zmin, zmax, tiny = frame
         n = self.splits
-        s_piece = jnp.where(res.found, res.s, jnp.inf)
+        s_piece = jnp.where(res.found, res.depth, jnp.inf)
         best = lanes.argmin(s_piece)
         found = lanes.pick(res.found, best)
         s_best = lanes.pick(s_piece, best)
@@ -619,13 +619,13 @@ class Phantom(AbstractMethod):
     def iterates(self, o, d, tmin, tmax, points, radii, *, steps: int = 64, piece: int = 0):
         """The iteration of one pair's piece as the kernel runs it, step by step.
 
-        **Returns:** a dict of `(steps + 1,)` arrays: `t` (cone base), `dt`, `det`, `s`
-        (ray-frame depth of the cone hit), `phase` (0 / 1 start, 2 decided), `found`,
+        **Returns:** a dict of `(steps + 1,)` arrays: `t` (cone base), `dt`, `det`,
+        `depth` (ray-frame depth of the cone hit), `phase` (0 / 1 start, 2 decided), `found`,
         `running`, `kind` (the step that led to the row: 0 a start at an endpoint, 1 a
         clamped step, 2 regula falsi, 3 bisection, -1 no evaluation), `skipped` (the piece
         was decided at its start: culled or by the skip rule); row 0 is the state after the
         start (kind 0), row i after step i. Rows after the piece is decided repeat its final
-        state with kind -1. `t_hit` / `s_hit`: the answer of the piece (where `found`). For figures (experiments/dt_curves.py):
+        state with kind -1. `t_hit` / `depth_hit`: the answer of the piece (where `found`). For figures (experiments/dt_curves.py):
         the sequence the library computes, from one source.
         """
         pieces, culled, _ = self.pair_pieces(o, d, tmin, tmax, points, radii)
@@ -634,7 +634,7 @@ class Phantom(AbstractMethod):
         def row(it, kind):
             h = self._cone(pc, it.t)
             return dict(
-                t=it.t, dt=it.dt, det=h.det, s=h.s, phase=_phase(it.status),
+                t=it.t, dt=it.dt, det=h.det, depth=h.depth, phase=_phase(it.status),
                 found=_flag(it.status, _FOUND), running=self.piece_running(it), kind=kind,
             )
 
@@ -649,7 +649,7 @@ class Phantom(AbstractMethod):
         out = {k: jnp.concatenate([first[k][None], rows[k]]) for k in first}
         res = self.piece_result(last, pc)
         skipped = (_phase(it0.status) == 2) & ~_flag(it0.status, _FOUND)
-        return dict(out, skipped=skipped, t_hit=res.t, s_hit=res.s, evaluations=res.evaluations)
+        return dict(out, skipped=skipped, t_hit=res.t, depth_hit=res.depth, evaluations=res.evaluations)
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
         """The batch as lanes of pieces, scheduled so a lane's cost follows its own steps.

@@ -406,7 +406,7 @@ def iterate_lanes(method: Phantom, lanes, skip, threads: int = 1):
     return _PieceResult(
         found=(flags & 1) != 0,
         t=fout[:, 0],
-        s=fout[:, 1],
+        depth=fout[:, 1],
         second=(flags & 2) != 0,
         evaluations=iout[:, 1],
         phantoms=iout[:, 2],
