@@ -21,6 +21,10 @@ Usage:
 
 `--before REV` loads `phantom_jax/_certified.py` as it was at git revision REV (run from the
 repository) and times it in the same run, so a before/after ratio comes from one machine state.
+That old module runs against this package's other modules, so REV must use the same
+private interfaces: revisions before the rename of `_PieceResult.s` to `depth` (this
+release's) fail with an AttributeError; time such a tree as a whole instead
+(`git archive REV | tar -x -C DIR` and `PYTHONPATH=DIR`).
 """
 
 from __future__ import annotations
