@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 import phantom_jax as pj
+from phantom_jax._compare import time_call
 
 sys.path.insert(0, os.path.dirname(__file__))
 try:
@@ -67,13 +68,8 @@ def secondary_rays(points, n, seed=1):
 
 
 def timed(f, repeats):
-    jax.block_until_ready(f())
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    """Median wall seconds of `f()` after a warm-up call (the package's one timing loop)."""
+    return time_call(f, repeats=repeats).median_s
 
 
 def main(argv=None):

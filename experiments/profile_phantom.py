@@ -43,7 +43,6 @@ import os
 import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 
@@ -58,15 +57,10 @@ def _uptime():
 
 
 def _median(f, repeats):
-    import jax
+    """Median wall seconds of `f()` after a warm-up call (the package's one timing loop)."""
+    from phantom_jax._compare import time_call
 
-    jax.block_until_ready(f())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return time_call(f, repeats=repeats).median_s
 
 
 def hlo_counts(f, *args):
