@@ -84,7 +84,7 @@ def draw(ax, p, r, title):
         base = c0[None] + np.array([-1, 1])[:, None] * r0 * 1.6 * n[None]
         ax.plot(base[:, 0], base[:, 1], color=col, lw=0.8, ls="--")
         ax.plot(*c0, "o", color=col, ms=4)
-        s = float(h.s)
+        s = float(h.depth)  # ray-frame depth of the cone hit
         ax.plot([s], [0], "x" if real else "+", color=col, ms=8, mew=2)
         ax.annotate(f"s(t{k})" + ("" if real else " phantom"), (s, 0), xytext=(2, -12 - 9 * k),
                     textcoords="offset points", fontsize=7, color=col)
