@@ -94,8 +94,8 @@ the curve's enclosing cylinder or box (conservative bounds) are answered at once
 formed only on the pieces of the others that pass the cheap tests, gathered into blocks
 (`_schedule.map_live`); the live pieces of the whole batch are gathered into one block (two
 when there are more than 2 per pair) and run as lanes of `_schedule.run_lanes` (the plain
-phantom schedule, which compacts the running pieces before each round; blocks of
-`block // 4` pieces, each with its own rounds, stepped whole blocks of mostly finished
+phantom schedule, which compacts the running pieces before each round; the earlier blocks
+of `block // 4` pieces, each with its own rounds, stepped whole blocks of mostly finished
 pieces); only the pieces in doubt are refined; only the pending pieces reach the exact
 solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,

@@ -344,7 +344,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     ):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     m = resolve_method(method, options)
-    if not _is_traced(scene) and _warp_traces(m, scene, return_stats, devices):
+    if _warp_traces(m, scene, return_stats, devices):
         from . import _warp
 
         return _warp.trace_chunked(_warp.scene_for(scene), rays, m, chunk_size, progress)
@@ -384,11 +384,13 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
 
 def _warp_traces(m, scene, return_stats=False, devices=None) -> bool:
     """Whether a trace of `scene` with method `m` goes to the Warp engine (module docstring;
-    also `pj.render`, which builds the WarpScene before its jitted stages)."""
+    also `pj.render`, which builds the WarpScene before its jitted stages). A traced scene
+    (inside `jax.jit`) cannot build its `wp.Bvh`: it takes the JAX traversal."""
     from . import _warp
 
     return (isinstance(m, _warp.WarpPhantom) and m.splits == 1 and not m.endcaps
-            and scene.dtype == jnp.float32 and not return_stats and devices in (None, 1))
+            and scene.dtype == jnp.float32 and not return_stats and devices in (None, 1)
+            and not _is_traced(scene))
 
 
 def _is_traced(*trees) -> bool:

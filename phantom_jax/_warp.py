@@ -624,6 +624,12 @@ def _trace_kernel(dtype_name: str):
     return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), F=F, wp=wp)
 
 
+def _rows(curves):
+    """The segments as the trace kernel reads them: one `(12 + 4)` row of control points and
+    radius coefficients per segment."""
+    return jnp.concatenate([curves.points.reshape(-1, 12), curves.radii.reshape(-1, 4)], axis=1)
+
+
 class WarpScene:
     """A `pj.Scene`'s segments in a `wp.Bvh` (built on the host by Warp, boxes of the control
     points padded by the largest radius coefficient, the bounds `pj.Scene(split=1)` uses).
@@ -650,7 +656,7 @@ class WarpScene:
         self.bvh = wp.Bvh(self._lo, self._hi)
         bid = int(self.bvh.id)
         self.id_halves = np.array([bid & 0xFFFFFFFF, bid >> 32], np.uint32).view(np.int32)
-        self.pr = jnp.asarray(np.concatenate([p.reshape(-1, 12), r], axis=1))
+        self.pr = _rows(scene.curves)
         self.centre = (lo.min(0) + hi.max(0)) / 2
         # how far outside its box a reported hit can lie: phantom's s is its last cone's hit
         # (|dt| < tol of the root, |c'| <= 3 x the control polygon's longest edge <= 3 box
@@ -712,7 +718,7 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     if curves is None:
         curves, pr = wscene.curves, wscene.pr
     else:
-        pr = jnp.concatenate([curves.points.reshape(-1, 12), curves.radii.reshape(-1, 4)], axis=1)
+        pr = _rows(curves)
     o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
     n = o.shape[0]
     tmin = jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1)

@@ -276,3 +276,9 @@ def test_render_with_warp_method_uses_the_warp_trace_float32():
     np.testing.assert_allclose(L.depth[L.hit], ref.s[ref.hit], rtol=1e-6)
     assert ((L.ao >= 0) & (L.ao <= 1)).all() and (L.ao[~L.hit] == 1).all()
     assert (L.ao[L.hit] < 1).any()  # strands occlude each other somewhere
+    # inside jax.jit the scene is traced (no wp.Bvh can be built from it): the JAX traversal
+    # with the Warp pair kernel, the same hits and curves
+    Lj = jax.device_get(jax.jit(lambda sc: pj.render_layers(
+        sc, cam, method=m, ao_samples=0, differentiable=False))(scene))
+    np.testing.assert_array_equal(Lj.hit, L.hit)
+    np.testing.assert_array_equal(Lj.curve, L.curve)
