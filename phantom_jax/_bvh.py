@@ -189,6 +189,165 @@ class Bvh(eqx.Module):
         )
 
 
+class BinaryBvh(eqx.Module):
+    """A binary SAH BVH for a per-ray (scalar) traversal such as the Warp trace's
+    (`sah_binary`). Node k's two children's boxes are `node_box[k] = (lo0, hi0, lo1, hi1)`
+    (12 floats: a parent holds its children's boxes, so one node read tests both);
+    `node_child[k, j]`: `>= 0` an inner node, `EMPTY` no child, else a leaf
+    `-1 - (start << 3 | (count - 1))` holding `prim[start:start + count]`, whose own boxes
+    are `prim_box[start:start + count]` (lo, hi). Node 0 is the root."""
+
+    node_box: np.ndarray  # (nodes, 12) float32
+    node_child: np.ndarray  # (nodes, 2) int32
+    prim_box: np.ndarray  # (prims kept, 6) float32, in leaf order
+    prim: np.ndarray  # (prims kept,) int32, the input index of each
+    depth: int = eqx.field(static=True)  # inner levels (root = 1)
+
+
+def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40) -> BinaryBvh:
+    """A binary BVH over float32 boxes `lo`, `hi` `(R, 3)`, built top down in numpy, one
+    level of the tree per pass (vectorised over all nodes of the level): each node's boxes
+    are sorted by centroid along the node's widest centroid axis, and it is split where the
+    surface area heuristic `A(left) n_left + A(right) n_right` is smallest over every split
+    position of that order (a full sweep, segmented prefix / suffix scans of the boxes), until
+    a node holds at most `leaf_size` (<= 8) boxes. Nodes deeper than `sah_depth` are split at
+    the count median instead, so the depth stays below `sah_depth + log2(R) + 1` (the
+    traversal's stack). The child boxes are the exact float32 min / max of their boxes (no
+    rounding). Boxes with a non-finite or inverted coordinate are dropped (their curves
+    cannot be hit)."""
+    if not 1 <= leaf_size <= 8:
+        raise ValueError(f"leaf_size must be in 1..8, got {leaf_size}")
+    lo = np.asarray(lo, np.float32)
+    hi = np.asarray(hi, np.float32)
+    if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
+        raise ValueError(f"lo and hi must both have shape (R, 3); got {lo.shape}, {hi.shape}")
+    keep = np.all(np.isfinite(lo) & np.isfinite(hi) & (lo <= hi), axis=1)
+    prim = np.nonzero(keep)[0].astype(np.int32)
+    lo, hi = lo[keep], hi[keep]
+    n = len(prim)
+    lo64, hi64 = lo.T.astype(np.float64), hi.T.astype(np.float64)  # (3, n): rows contiguous
+    cen = 0.5 * (lo64 + hi64)
+    order = np.arange(n)
+    big = 4.0 * (float(np.abs(np.concatenate([lo64, hi64], 1)).max(initial=0.0)) + 1.0)
+
+    def leaf(start, count):
+        return -1 - ((start.astype(np.int64) << 3) | (count - 1))
+
+    def area(a, b):
+        e = b - a
+        return e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
+
+    boxes, childs = [], []  # per level, nodes in id order
+    if n <= leaf_size:
+        child = np.array([[leaf(np.int64(0), n) if n else EMPTY, EMPTY]], np.int64)
+        box = np.zeros((1, 12), np.float32)
+        if n:
+            box[0, :3], box[0, 3:6] = lo.min(0), hi.max(0)
+        boxes.append(box), childs.append(child)
+        depth = 1
+    else:
+        gs = np.zeros(1, np.int64)  # the level's inner nodes: first box (in `order`), count
+        cnt = np.array([n], np.int64)
+        next_id, depth = 1, 0
+        while len(gs):
+            depth += 1
+            s = len(gs)
+            local = np.cumsum(cnt) - cnt
+            seg = np.repeat(np.arange(s), cnt)
+            j = np.arange(len(seg)) - local[seg]  # position inside the node
+            pos = gs[seg] + j
+            idx = order[pos]
+            c = cen[:, pos]  # the data arrays are kept in `order`'s order (local gathers)
+            cmin = np.minimum.reduceat(c, local, axis=1)
+            ext = np.maximum.reduceat(c, local, axis=1) - cmin
+            ax = np.argmax(ext, axis=0)
+            axs = ax[seg]
+            pick = lambda a: np.take_along_axis(a, axs[None], 0)[0]
+            key = (pick(c) - cmin[ax, np.arange(s)][seg]) / np.maximum(
+                ext[ax, np.arange(s)][seg], 1e-300)
+            perm = np.argsort(seg + 0.5 * key, kind="stable")
+            idx = idx[perm]
+            order[pos] = idx
+            blo, bhi = lo64[:, pos][:, perm], hi64[:, pos][:, perm]
+            lo64[:, pos], hi64[:, pos], cen[:, pos] = blo, bhi, c[:, perm]
+            off = seg * big
+            a_left = area(np.minimum.accumulate(blo - off, axis=1) + off,
+                          np.maximum.accumulate(bhi + off, axis=1) - off)
+            roff = ((s - 1 - seg) * big)[::-1]
+            a_right = area((np.minimum.accumulate(blo[:, ::-1] - roff, axis=1) + roff)[:, ::-1],
+                           (np.maximum.accumulate(bhi[:, ::-1] + roff, axis=1) - roff)[:, ::-1])
+            n_left = j + 1
+            n_right = cnt[seg] - n_left
+            cost = a_left * n_left + np.append(a_right[1:], 0.0) * n_right
+            cost = np.where(n_right > 0, cost, np.inf)
+            best = np.minimum.reduceat(cost, local)
+            at = np.where(cost == best[seg], j, np.iinfo(np.int64).max)
+            nl = np.minimum.reduceat(at, local) + 1
+            nl = np.where(depth > sah_depth, cnt // 2, nl)
+            # the children: exact float32 boxes over their ranges
+            starts = np.stack([local, local + nl], 1).reshape(-1)
+            box = np.concatenate([np.minimum.reduceat(blo, starts, axis=1),
+                                  np.maximum.reduceat(bhi, starts, axis=1)], 0)
+            boxes.append(box.T.reshape(s, 12))
+            c_gs = np.stack([gs, gs + nl], 1).reshape(-1)
+            c_cnt = np.stack([nl, cnt - nl], 1).reshape(-1)
+            inner = c_cnt > leaf_size
+            child = np.where(inner, next_id + np.cumsum(inner) - 1, leaf(c_gs, c_cnt))
+            childs.append(child.reshape(s, 2))
+            next_id += int(inner.sum())
+            gs, cnt = c_gs[inner], c_cnt[inner]
+    prim_sorted = order.astype(np.int64)
+    return BinaryBvh(
+        node_box=np.concatenate(boxes).astype(np.float32),
+        node_child=np.concatenate(childs).astype(np.int32),
+        prim_box=np.concatenate([lo[prim_sorted], hi[prim_sorted]], 1),
+        prim=prim[prim_sorted],
+        depth=depth,
+    )
+
+
+def collapse4(bvh: BinaryBvh):
+    """A 4-wide BVH from a binary one, for a scalar traversal that tests a node's four child
+    boxes at once (fewer, dependent node loads and branches per ray than the binary walk).
+    Top down, each wide node takes its binary node's two children and opens the inner child
+    of largest surface area until it has four (or only leaves). Returns `(box, child,
+    depth)`: `box (W, 6, 4)` float32, rows lo x, y, z, hi x, y, z of the four children;
+    `child (W, 4)` int32 as `BinaryBvh.node_child` (inner ids are wide ids); `depth` the
+    wide levels (root = 1). A host loop, one pass over the binary nodes."""
+    nb, nc = bvh.node_box, bvh.node_child
+    lo = np.stack([nb[:, 0:3], nb[:, 6:9]], 1)  # (M, 2, 3)
+    hi = np.stack([nb[:, 3:6], nb[:, 9:12]], 1)
+    e = (hi - lo).astype(np.float64)
+    area = e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
+    boxes, childs, level = [], [], []
+    queue = [(0, 1)]  # (binary node, wide depth); its wide id is its place in the queue
+    head = 0
+    while head < len(queue):
+        b, dep = queue[head]
+        head += 1
+        items = [(b, j) for j in range(2) if nc[b, j] != EMPTY]
+        while len(items) < 4:
+            inner = [k for k, (m, j) in enumerate(items) if nc[m, j] >= 0]
+            if not inner:
+                break
+            k = max(inner, key=lambda k: area[items[k]])
+            m, j = items.pop(k)
+            c = int(nc[m, j])
+            items += [(c, jj) for jj in range(2) if nc[c, jj] != EMPTY]
+        box = np.zeros((6, 4), np.float32)
+        child = np.full(4, EMPTY, np.int64)
+        for k, (m, j) in enumerate(items):
+            box[:3, k], box[3:, k] = lo[m, j], hi[m, j]
+            c = int(nc[m, j])
+            if c >= 0:
+                child[k] = len(queue)
+                queue.append((c, dep + 1))
+            else:
+                child[k] = c
+        boxes.append(box), childs.append(child), level.append(dep)
+    return np.stack(boxes), np.stack(childs).astype(np.int32), max(level)
+
+
 # --- traversal (jax) ---------------------------------------------------------------------------
 
 

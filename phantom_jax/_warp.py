@@ -84,10 +84,13 @@ import jax.numpy as jnp
 
 import numpy as np
 
+from . import _bvh
 from . import _geometry as geo
 from ._phantom import Phantom, _PieceResult, _to_lanes
 from ._types import RESULTS
 
+_STACK = 128  # the Warp trace's per-ray node stack (`_bvh.sah_binary` keeps the depth below it)
+_NO_CHILD = 2**24  # a node row's "no child" (children are floats there, exact below 2^24)
 _NIN = 20  # per lane: 12 control-point coordinates, 4 radii, zmin, zmax, tiny, skip
 
 
@@ -471,21 +474,92 @@ def _trace_kernel(dtype_name: str):
     eps = F(float(np.finfo(dtype_name).eps))
     ftiny = F(float(np.finfo(dtype_name).tiny))
 
-    def trace(bvh_id: wp.array(dtype=wp.int32), pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
+    stack_i = wp.types.vector(length=_STACK, dtype=wp.int32)
+    stack_f = wp.types.vector(length=_STACK, dtype=F)
+    empty = wp.int32(_NO_CHILD)
+    widen = F(4.0) * eps  # the slab test's relative widening (as `_bvh._slab`)
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def slab(b: wp.array2d(dtype=F), k: int, col: int, s0: F, s1: F, s2: F, v0: F, v1: F, v2: F,
+             reach: F):
+        """Entry distance into the box b[k, col:col + 6] = (lo, hi) of the ray from (s0, s1,
+        s2) with inverse direction (v0, v1, v2), and whether it enters within [0, reach]."""
+        ta = (b[k, col] - s0) * v0
+        tb = (b[k, col + 3] - s0) * v0
+        tn = wp.min(ta, tb)
+        tf = wp.max(ta, tb)
+        ta = (b[k, col + 1] - s1) * v1
+        tb = (b[k, col + 4] - s1) * v1
+        tn = wp.max(tn, wp.min(ta, tb))
+        tf = wp.min(tf, wp.max(ta, tb))
+        ta = (b[k, col + 2] - s2) * v2
+        tb = (b[k, col + 5] - s2) * v2
+        tn = wp.max(tn, wp.min(ta, tb))
+        tf = wp.min(tf, wp.max(ta, tb))
+        tn = wp.max(tn - widen * wp.abs(tn), F(0.0))
+        tf = wp.min(tf + widen * wp.abs(tf), reach)
+        return tn, tn <= tf
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def row4(b: wp.array2d(dtype=F), k: int, col: int):
+        return wp.vec4(b[k, col], b[k, col + 1], b[k, col + 2], b[k, col + 3])
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def candidate(pr: wp.array2d(dtype=F), c: int, x: wp.array2d(dtype=F), i: int,
+                  o0: F, o1: F, o2: F, e10: F, e11: F, e12: F, e20: F, e21: F, e22: F,
+                  n0: F, n1: F, n2: F, zmin: F, zmax: F, fp: wp.array(dtype=F),
+                  ip: wp.array(dtype=wp.int32)):
+        """Segment c in the ray frame (as `Phantom.pair_pieces`: rows 0-17 of x[i]), its
+        culling, then `run_piece`: (flags, t, ray-frame depth, evaluations, phantoms)."""
+        size = F(0.0)
+        for j in range(4):
+            px = pr[c, 3 * j] - o0
+            py = pr[c, 3 * j + 1] - o1
+            pz = pr[c, 3 * j + 2] - o2
+            qx = px * e10 + py * e11 + pz * e12
+            qy = px * e20 + py * e21 + pz * e22
+            qz = px * n0 + py * n1 + pz * n2
+            x[i, 3 * j] = qx
+            x[i, 3 * j + 1] = qy
+            x[i, 3 * j + 2] = qz
+            size = wp.max(size, wp.max(wp.abs(qx), wp.max(wp.abs(qy), wp.abs(qz))))
+        rmax = wp.max(wp.max(wp.max(pr[c, 12], pr[c, 13]), pr[c, 14]), pr[c, 15])
+        for j in range(4):
+            x[i, 12 + j] = pr[c, 12 + j]
+        size = size + rmax
+        x[i, 18] = (eps * size) * (eps * size) + ftiny
+        culled = F(0.0)
+        if ip[4] != 0:
+            if cylinder_misses(x, i, rmax) or box_misses_z(x, i, rmax, zmin, zmax):
+                culled = F(1.0)
+        x[i, 19] = culled
+        flags = int(0)
+        tp = F(0.0)
+        sp = F(0.0)
+        ev = int(0)
+        ph = int(0)
+        if culled == F(0.0):  # a culled piece never hits: skip its two end cones
+            tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
+        return flags, tp, sp, ev, ph
+
+    def trace(nodes: wp.array2d(dtype=F),
+              boxes: wp.array2d(dtype=F), prims: wp.array(dtype=wp.int32),
+              pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
               fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
               x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
-        """bvh_id: (low, high) 32 bits of the wp.Bvh id; rays[i] = (o, d, tmin, tmax, query start depth, bad); pr[c] = (12 control-point
-        coordinates, 4 radii); x: scratch rows; fout[i] = (t, ray-frame depth);
-        iout[i] = (curve or -1, flags, evaluations, phantom evaluations) of the closest hit."""
+        """nodes, children, boxes, prims: a `_bvh.BinaryBvh`; rays[i] = (o, d, tmin, tmax,
+        query start depth, bad); pr[c] = (12 control-point coordinates, 4 radii); x: scratch
+        rows; fout[i] = (t, ray-frame depth); iout[i] = (curve or -1, flags, evaluations,
+        phantom evaluations) of the closest hit."""
         i = wp.tid()
-        # the Bvh's 64-bit id in two int32 halves (JAX without x64 has no 64-bit scalars)
-        bvh = wp.uint64(wp.uint32(bvh_id[0])) | (wp.uint64(wp.uint32(bvh_id[1])) << wp.uint64(32))
         best_c = int(-1)
         best_s = F(0.0)
         best_t = F(0.0)
         best_f = int(0)
         best_e = int(0)
         best_p = int(0)
+        visits = int(0)
+        tests = int(0)
         if rays[i, 9] == F(0.0):
             o0 = rays[i, 0]
             o1 = rays[i, 1]
@@ -516,58 +590,92 @@ def _trace_kernel(dtype_name: str):
             z0 = rays[i, 8]
             x[i, 16] = zmin
             x[i, 17] = zmax
-            start = wp.vec3(float(o0 + z0 * n0), float(o1 + z0 * n1), float(o2 + z0 * n2))
-            query = wp.bvh_query_ray(bvh, start, wp.vec3(float(n0), float(n1), float(n2)))
-            c = int(0)
+            # the walk: from s = o + z0 n along n, distances from s; a box entered beyond
+            # `reach` holds no closer hit
+            s0 = o0 + z0 * n0
+            s1 = o1 + z0 * n1
+            s2 = o2 + z0 * n2
+            v0 = F(1.0) / wp.where(wp.abs(n0) < F(1e-20), F(1e-20), n0)
+            v1 = F(1.0) / wp.where(wp.abs(n1) < F(1e-20), F(1e-20), n1)
+            v2 = F(1.0) / wp.where(wp.abs(n2) < F(1e-20), F(1e-20), n2)
+            reach = zmax - z0
             found_any = bool(False)
-            reach = zmax - z0  # boxes entered beyond this depth (from the start) are skipped
-            while wp.bvh_query_next(query, c, float(reach)):
-                size = F(0.0)
-                for j in range(4):
-                    px = pr[c, 3 * j] - o0
-                    py = pr[c, 3 * j + 1] - o1
-                    pz = pr[c, 3 * j + 2] - o2
-                    qx = px * e10 + py * e11 + pz * e12
-                    qy = px * e20 + py * e21 + pz * e22
-                    qz = px * n0 + py * n1 + pz * n2
-                    x[i, 3 * j] = qx
-                    x[i, 3 * j + 1] = qy
-                    x[i, 3 * j + 2] = qz
-                    size = wp.max(size, wp.max(wp.abs(qx), wp.max(wp.abs(qy), wp.abs(qz))))
-                rmax = wp.max(wp.max(wp.max(pr[c, 12], pr[c, 13]), pr[c, 14]), pr[c, 15])
-                for j in range(4):
-                    x[i, 12 + j] = pr[c, 12 + j]
-                size = size + rmax
-                x[i, 18] = (eps * size) * (eps * size) + ftiny
-                culled = F(0.0)
-                if ip[4] != 0:
-                    if cylinder_misses(x, i, rmax) or box_misses_z(x, i, rmax, zmin, zmax):
-                        culled = F(1.0)
-                x[i, 19] = culled
-                flags = int(0)
-                tp = F(0.0)
-                sp = F(0.0)
-                ev = int(0)
-                ph = int(0)
-                if culled == F(0.0):  # a culled piece never hits: skip its two end cones
-                    tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
-                if (flags & 1) != 0:
-                    if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
-                        found_any = True
-                        best_c = c
-                        best_s = sp
-                        # a box entered beyond best_s + margin holds no closer hit
-                        reach = wp.min(reach, sp + fp[3] - z0)
-                        best_t = tp
-                        best_f = flags
-                        best_e = ev
-                        best_p = ph
+            st_node = stack_i()
+            st_t = stack_f()
+            top = int(1)  # st_node[0] = 0, the root, at distance 0
+            S0 = wp.vec4(s0, s0, s0, s0)
+            S1 = wp.vec4(s1, s1, s1, s1)
+            S2 = wp.vec4(s2, s2, s2, s2)
+            V0 = wp.vec4(v0, v0, v0, v0)
+            V1 = wp.vec4(v1, v1, v1, v1)
+            V2 = wp.vec4(v2, v2, v2, v2)
+            while top > 0:
+                top -= 1
+                if st_t[top] > reach:  # entered beyond the closest hit so far
+                    continue
+                node = st_node[top]
+                if node >= 0:  # an inner node: its four child boxes, pushed farthest first
+                    ta = wp.cw_mul(row4(nodes, node, 0) - S0, V0)
+                    tb = wp.cw_mul(row4(nodes, node, 12) - S0, V0)
+                    tn = wp.min(ta, tb)
+                    tf = wp.max(ta, tb)
+                    ta = wp.cw_mul(row4(nodes, node, 4) - S1, V1)
+                    tb = wp.cw_mul(row4(nodes, node, 16) - S1, V1)
+                    tn = wp.max(tn, wp.min(ta, tb))
+                    tf = wp.min(tf, wp.max(ta, tb))
+                    ta = wp.cw_mul(row4(nodes, node, 8) - S2, V2)
+                    tb = wp.cw_mul(row4(nodes, node, 20) - S2, V2)
+                    tn = wp.max(tn, wp.min(ta, tb))
+                    tf = wp.min(tf, wp.max(ta, tb))
+                    base = top
+                    for j in range(4):
+                        cj = int(nodes[node, 24 + j])
+                        tnj = wp.max(tn[j] - widen * wp.abs(tn[j]), F(0.0))
+                        tfj = wp.min(tf[j] + widen * wp.abs(tf[j]), reach)
+                        if cj != empty and tnj <= tfj:
+                            p = top
+                            while p > base:  # keep st[base:top] nearest on top
+                                if st_t[p - 1] >= tnj:
+                                    break
+                                st_t[p] = st_t[p - 1]
+                                st_node[p] = st_node[p - 1]
+                                p -= 1
+                            st_t[p] = tnj
+                            st_node[p] = cj
+                            top += 1
+                else:  # a leaf: its segments
+                    code = -1 - node
+                    first = code >> 3
+                    count = (code & 7) + 1
+                    for k in range(first, first + count):
+                        tk = F(0.0)
+                        hk = bool(True)
+                        if count > 1:  # (a one-segment leaf's box is the one just tested)
+                            tk, hk = slab(boxes, k, 0, s0, s1, s2, v0, v1, v2, reach)
+                        if hk:
+                            c = prims[k]
+                            flags, tp, sp, ev, ph = candidate(
+                                pr, c, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
+                                n0, n1, n2, zmin, zmax, fp, ip)
+                            if (flags & 1) != 0:
+                                if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
+                                    found_any = True
+                                    best_c = c
+                                    best_s = sp
+                                    # a box entered beyond best_s + margin holds no closer hit
+                                    reach = wp.min(reach, sp + fp[3] - z0)
+                                    best_t = tp
+                                    best_f = flags
+                                    best_e = ev
+                                    best_p = ph
         fout[i, 0] = best_t
         fout[i, 1] = best_s
         iout[i, 0] = best_c
         iout[i, 1] = best_f
         iout[i, 2] = best_e
         iout[i, 3] = best_p
+        x[i, 0] = F(float(visits))
+        x[i, 1] = F(float(tests))
 
     @wp.func(module=f"pj_trace_{dtype_name}")
     def box_misses_z(x: wp.array2d(dtype=F), i: int, rmax: F, zmin: F, zmax: F):
@@ -621,13 +729,29 @@ def _trace_kernel(dtype_name: str):
         return ok_axis and (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
 
     kern = wp.kernel(trace, module=f"pj_trace_{dtype_name}", enable_backward=False)
-    return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), F=F, wp=wp)
+    return types.SimpleNamespace(jax=wp.jax_kernel(kern, num_outputs=3), kernel=kern, F=F, wp=wp)
 
 
 def _rows(curves):
     """The segments as the trace kernel reads them: one `(12 + 4)` row of control points and
     radius coefficients per segment."""
     return jnp.concatenate([curves.points.reshape(-1, 12), curves.radii.reshape(-1, 4)], axis=1)
+
+
+def _node_rows(bvh) -> np.ndarray:
+    """The trace kernel's node rows `(nodes, 16)` float32: the two child boxes, the two
+    child codes (`_bvh.BinaryBvh.node_child` as floats, `_NO_CHILD` for none), two pad
+    floats: a node in one 64-byte row, one cache line (two arrays were two loads, measured
+    slower)."""
+    box, child, depth = _bvh.collapse4(bvh)
+    if 3 * depth + 1 > _STACK:  # pragma: no cover - sah_binary's median fallback prevents it
+        raise ValueError(f"BVH depth {depth} exceeds the trace's stack ({_STACK})")
+    child = child.astype(np.int64)
+    child = np.where(child == _bvh.EMPTY, _NO_CHILD, child)
+    if np.abs(child).max(initial=0) > _NO_CHILD:
+        raise ValueError("scene too large for the Warp trace's node rows (2^21 segments)")
+    pad = np.zeros((len(child), 4), np.float32)
+    return np.concatenate([box.reshape(-1, 24), child.astype(np.float32), pad], axis=1)
 
 
 class WarpScene:
@@ -637,8 +761,7 @@ class WarpScene:
     Keep it alive while tracing: `trace` passes the Bvh's id into the compiled program.
     """
 
-    def __init__(self, scene):
-        wp = _wp()
+    def __init__(self, scene, leaf_size: int = 1):
         curves = scene.curves
         if curves.dtype != jnp.float32:
             raise ValueError("the Warp trace is float32 only (wp.Bvh boxes are float32)")
@@ -651,12 +774,14 @@ class WarpScene:
         lo = np.nextafter(lo, -np.inf)
         hi = np.nextafter(hi, np.inf)
         self.curves = scene.curves  # not the Scene: `scene_for` caches per live Scene
-        self._lo = wp.array(lo, dtype=wp.vec3, device="cpu")
-        self._hi = wp.array(hi, dtype=wp.vec3, device="cpu")
-        self.bvh = wp.Bvh(self._lo, self._hi)
-        bid = int(self.bvh.id)
-        self.id_halves = np.array([bid & 0xFFFFFFFF, bid >> 32], np.uint32).view(np.int32)
+        bvh = _bvh.sah_binary(lo, hi, leaf_size=leaf_size)
+        if bvh.depth > _STACK:  # pragma: no cover - sah_binary's median fallback prevents it
+            raise ValueError(f"BVH depth {bvh.depth} exceeds the trace's stack ({_STACK})")
+        self.bvh = bvh
+        self.tree = tuple(jnp.asarray(a) for a in (_node_rows(bvh), bvh.prim_box, bvh.prim))
         self.pr = _rows(scene.curves)
+        ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        lo, hi = (lo[ok], hi[ok]) if ok.any() else (np.zeros((1, 3), np.float32),) * 2
         self.centre = (lo.min(0) + hi.max(0)) / 2
         # how far outside its box a reported hit can lie: phantom's s is its last cone's hit
         # (|dt| < tol of the root, |c'| <= 3 x the control polygon's longest edge <= 3 box
@@ -665,6 +790,14 @@ class WarpScene:
         self.margin = float(1e-3 * np.linalg.norm(hi - lo, axis=-1).max())
         self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
         self.warm = set()  # the (chunk, method) whose trace program `trace_chunked` has run
+        self._host = None
+
+    def host_inputs(self):
+        """The BVH arrays and segment rows as Warp host arrays (made once), for `_launch`."""
+        if self._host is None:
+            wp = _wp()
+            self._host = [wp.array(np.asarray(a), device="cpu") for a in (*self.tree, self.pr)]
+        return self._host
 
 
 _SCENES: dict = {}  # id(Scene) -> its WarpScene, dropped when the Scene is collected
@@ -696,37 +829,19 @@ def workers() -> int:
 _MIN_SPLIT = 65536
 
 
-def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1,
-          curves=None):
-    """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
-    Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
-    `threads`: the rays in this many contiguous ranges, each its own Warp launch
-    (`_split_calls`; run one after another by XLA). The answer does not depend on it.
-
-    `curves`: the scene's `pj.Curves` as the caller holds them (e.g. traced inside `jax.jit`,
-    as `pj.render` does); default those `wscene` was built from. The Bvh is `wscene`'s either
-    way, so they must be the same values.
-
-    **Returns:** a `pj.Hit` with `curve`, built by `_geometry.make_hit` from the closest
-    hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
-    """
+def _prepare(wscene: WarpScene, rays, m: Phantom):
+    """The trace kernel's ray rows `(n, 10)`, its settings and the rays' result codes."""
     from ._scene import _ray_code
 
-    m = method or Phantom()
     if m.splits != 1 or m.endcaps or m.certified:
         raise ValueError("the Warp trace supports splits=1, endcaps=False, certified=False")
-    if curves is None:
-        curves, pr = wscene.curves, wscene.pr
-    else:
-        pr = _rows(curves)
     o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
-    n = o.shape[0]
     tmin = jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1)
     tmax = jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1)
     code = _ray_code(o, d, tmin, tmax)
     bad = code != 0
     dlen = jnp.linalg.norm(d, axis=-1)
-    # the query starts at depth min(zmin, 0) clipped to the scene's bounding sphere
+    # the walk starts at depth min(zmin, 0) clipped to the scene's bounding sphere
     reach = jnp.linalg.norm(o - wscene.centre, axis=-1) + wscene.radius
     z0 = jnp.where(tmin < 0, jnp.maximum(tmin * dlen, -reach), 0)
     z0 = jnp.where(bad, 0, z0)
@@ -735,14 +850,13 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     rr = jnp.concatenate([rr, cols[-1]], axis=1)
     fp, ip = _params(m, o.dtype)
     fp = jnp.concatenate([fp, jnp.asarray([wscene.margin], o.dtype)])
-    ids = jnp.asarray(wscene.id_halves, jnp.int32)
-    kern = _trace_kernel("float32").jax
+    return rr, fp, ip, code
 
-    def call(rr, m):
-        return kern(ids, pr, rr, fp, ip, launch_dims=(m,),
-                    output_dims={"x": (m, _NIN), "fout": (m, 2), "iout": (m, 4)})
 
-    x, fout, iout = _split_calls(call, (rr,), n, threads)
+def _finish(rays, m: Phantom, curves, code, fout, iout):
+    """The Hit (`make_hit` at each ray's closest hit) from the trace kernel's outputs."""
+    o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    dlen = jnp.linalg.norm(d, axis=-1)
     curve = iout[:, 0]
     hit = curve >= 0
     c = jnp.maximum(curve, 0)
@@ -762,7 +876,60 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
 
 
+def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int = 1,
+          curves=None, tree=None):
+    """`pj.trace(scene, rays, method)` with the traversal and the phantom iteration in one
+    Warp kernel per ray (splits=1, no end caps). Rays of any batch shape, float32.
+    `threads`: the rays in this many contiguous ranges, each its own Warp launch
+    (`_split_calls`; run one after another by XLA). The answer does not depend on it.
+
+    `curves`: the scene's `pj.Curves` as the caller holds them (e.g. traced inside `jax.jit`,
+    as `pj.render` does); default those `wscene` was built from. `tree`: the BVH arrays
+    (`wscene.tree`, default; passed as arguments so that a jitted program does not hold them
+    as constants). The BVH is `wscene`'s either way, so the curves must be the same values.
+
+    **Returns:** a `pj.Hit` with `curve`, built by `_geometry.make_hit` from the closest
+    hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
+    """
+    m = method or Phantom()
+    if curves is None:
+        curves, pr = wscene.curves, wscene.pr
+    else:
+        pr = _rows(curves)
+    rr, fp, ip, code = _prepare(wscene, rays, m)
+    tree = wscene.tree if tree is None else tree
+    kern = _trace_kernel("float32").jax
+
+    def call(rr, k):
+        return kern(*tree, pr, rr, fp, ip, launch_dims=(k,),
+                    output_dims={"x": (k, _NIN), "fout": (k, 2), "iout": (k, 4)})
+
+    _, fout, iout = _split_calls(call, (rr,), rr.shape[0], threads)
+    return _finish(rays, m, curves, code, fout, iout)
+
+
 _trace_jit = eqx.filter_jit(trace)  # wscene, method, threads static (not arrays)
+_prepare_jit = eqx.filter_jit(_prepare)
+_finish_jit = eqx.filter_jit(_finish)
+
+
+def _launch(wscene: WarpScene, rays, method: Phantom):
+    """`trace` eagerly: the rays' rows and the Hit in two jitted programs, between them the
+    trace kernel launched by `wp.launch` on Warp arrays over host buffers (no XLA custom
+    call: Warp's ctypes call releases the GIL, so launches from several Python threads run
+    at once). Same kernel, same inputs, same `_finish`: the same bits as `trace` (tested)."""
+    wp = _wp()
+    rr, fp, ip, code = _prepare_jit(wscene, rays, method)
+    k = rr.shape[0]
+    host = lambda a: wp.array(np.asarray(a), device="cpu")
+    x = wp.empty((k, _NIN), dtype=wp.float32, device="cpu")
+    fout = wp.empty((k, 2), dtype=wp.float32, device="cpu")
+    iout = wp.empty((k, 4), dtype=wp.int32, device="cpu")
+    wp.launch(_trace_kernel("float32").kernel, dim=k, device="cpu",
+              inputs=[*wscene.host_inputs(), host(rr), host(fp), host(ip)],
+              outputs=[x, fout, iout])
+    return _finish_jit(rays, method, wscene.curves, code, jnp.asarray(fout.numpy()),
+                       jnp.asarray(iout.numpy()))
 
 
 def _done(job):
@@ -794,8 +961,10 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
         chunk = min(chunk, -(-n // k))
     # one compiled program per chunk shape (eagerly, op by op, each small op would compile
     # its own); the curves enter as arguments, not as constants of the program
-    run = lambda r: _trace_jit(wscene, r, method, method.threads, wscene.curves)
-    if n <= chunk or isinstance(rays.origins, jax.core.Tracer):
+    if isinstance(rays.origins, jax.core.Tracer):  # inside jax.jit: the FFI kernel
+        return _trace_jit(wscene, rays, method, method.threads, wscene.curves, wscene.tree)
+    run = lambda r: _launch(wscene, r, method)
+    if n <= chunk:
         return run(rays)
     flat = Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3),
                 jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1),
