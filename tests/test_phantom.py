@@ -120,8 +120,12 @@ def test_tangent_ray(dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_splits_and_options_agree_on_simple_hit(dtype):
+    # the option variants in float64 only: each is its own 64-pair compile (3-5 s), and
+    # float32 adds nothing an option changes (the float32 kernel has its golden cases above);
+    # splits=8, the one that changes the lane layout, in both
     c = tube(dtype)
-    for m in (pj.Phantom(splits=8), pj.Phantom(culling=False), pj.Phantom(normal="cone"), pj.Phantom(normal="radial"), pj.Phantom(bisect_every=0)):
+    variants = (pj.Phantom(culling=False), pj.Phantom(normal="cone"), pj.Phantom(normal="radial"), pj.Phantom(bisect_every=0))
+    for m in (pj.Phantom(splits=8),) + (variants if dtype == np.float64 else ()):
         h = one([0.3, 0.05, 5.0], [0.0, 0.0, -1.0], c, dtype, m)
         assert bool(h.hit)
         np.testing.assert_allclose(float(h.s), 5.0 - np.sqrt(0.01 - 0.0025), rtol=TOL[dtype]["s"])

@@ -64,7 +64,10 @@ def analytic_rows():
     return D_EYE * np.abs(y) / np.sqrt(1 + y**2) < R_TUBE
 
 
-@pytest.mark.parametrize("method", ["phantom", "exact"])
+# "cylinders" (exact on a straight tube) as the second method: it shows the method option
+# reaches the render's trace; every method's trace is checked against the brute-force
+# minimum in test_scene. "exact" here cost ~38 s of compile (its render program) for that.
+@pytest.mark.parametrize("method", ["phantom", "cylinders"])
 def test_tube_silhouette_matches_analytic(scenes, method):
     L = jax.device_get(pj.render_depth(scenes["tube"], CAM, method))
     rows = analytic_rows()
