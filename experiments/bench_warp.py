@@ -216,6 +216,51 @@ def _old_warp(rev):
     return mod
 
 
+def _kernel_launch(mod, ws, rays):
+    """A function that runs `mod`'s trace kernel once on `rays` (inputs prepared here), and
+    one that returns the curve column of its last output. `mod`: this tree's `_warp` or an
+    old one (`_old_warp`, whose kernel takes the wp.Bvh id first)."""
+    import jax
+
+    wp = mod._wp()
+    m = mod.Phantom()
+    if hasattr(mod, "_prepare"):
+        rr, fp, ip, _ = jax.jit(lambda r: mod._prepare(ws, r, m))(rays)
+        head = ws.host_inputs()
+        kern = mod._trace_kernel("float32").kernel
+    else:  # before the own BVH: the wp.Bvh id and the segment rows
+        fp, ip = mod._params(m, np.float32)
+        rr = _old_rows(mod, ws, rays, m)
+        fp = np.concatenate([np.asarray(fp), [ws.margin]]).astype(np.float32)
+        head = [wp.array(np.asarray(a), device="cpu") for a in (ws.id_halves, ws.pr)]
+        kern = mod._trace_kernel("float32").jax.kernel
+    k = rr.shape[0]
+    ins = head + [wp.array(np.asarray(a), device="cpu") for a in (rr, fp, ip)]
+    outs = [wp.empty((k, mod._NIN), dtype=wp.float32, device="cpu"),
+            wp.empty((k, 2), dtype=wp.float32, device="cpu"),
+            wp.empty((k, 4), dtype=wp.int32, device="cpu")]
+    launch = lambda: wp.launch(kern, dim=k, inputs=ins, outputs=outs, device="cpu")
+    return launch, lambda: outs[2].numpy()[:, 0]
+
+
+def _old_rows(mod, ws, rays, m):
+    """The ray rows of an old `_warp.trace` (its code inline, before `_prepare` existed)."""
+    import jax.numpy as jnp
+
+    from phantom_jax._scene import _ray_code
+
+    o, d = jnp.asarray(rays.origins), jnp.asarray(rays.directions)
+    tmin = jnp.broadcast_to(rays.tmin, rays.shape).reshape(-1)
+    tmax = jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1)
+    bad = _ray_code(o, d, tmin, tmax) != 0
+    dlen = jnp.linalg.norm(d, axis=-1)
+    reach = jnp.linalg.norm(o - ws.centre, axis=-1) + ws.radius
+    z0 = jnp.where(bad, 0, jnp.where(tmin < 0, jnp.maximum(tmin * dlen, -reach), 0))
+    cols = [o, d, tmin[:, None], tmax[:, None], z0[:, None]]
+    rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols, axis=1))
+    return np.asarray(jnp.concatenate([rr, bad[:, None].astype(o.dtype)], axis=1))
+
+
 def scene_main(args):
     import jax
 
@@ -236,7 +281,7 @@ def scene_main(args):
     scene = pj.Scene(curves)
     t0 = time.perf_counter()
     wscene = _warp.WarpScene(scene)
-    print(f"wp.Bvh build {time.perf_counter() - t0:.3f} s", flush=True)
+    print(f"WarpScene build (BVH) {time.perf_counter() - t0:.3f} s", flush=True)
     traces = {f"_warp.trace (Warp traversal + phantom), threads={k}":
               jax.jit(lambda r, k=k: _warp.trace(wscene, r, threads=k)) for k in (1, 2)}
     if args.old:
@@ -274,6 +319,14 @@ def scene_main(args):
         for row, f in traces.items():
             rows[row] = n / _median_s(lambda: jax.block_until_ready(f(rays)), args.repeats, row)
             hits[row] = (f(rays), None)
+        # the trace kernel alone (one wp.launch on host arrays, inputs made beforehand)
+        kernels = {"trace kernel only (wp.launch, one thread)": _kernel_launch(_warp, wscene, rays)}
+        if args.old:
+            kernels[f"trace kernel only at {args.old}"] = _kernel_launch(old, oscene, rays)
+        for row, (launch, curve) in kernels.items():
+            rows[row] = n / _median_s(launch, args.repeats, row)
+            same = np.mean(curve() == np.asarray(hits[base][0].curve))
+            print(f"{kind}: {row}: curves = {base}'s {same:.5f}")
         best = max((v for k, v in rows.items() if k.startswith("Embree")), default=float("nan"))
         best_c = max((v / CPU[k] for k, v in rows.items() if k.startswith("Embree")),
                      default=float("nan"))

@@ -309,43 +309,38 @@ def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40) -> BinaryBvh:
 def collapse4(bvh: BinaryBvh):
     """A 4-wide BVH from a binary one, for a scalar traversal that tests a node's four child
     boxes at once (fewer, dependent node loads and branches per ray than the binary walk).
-    Top down, each wide node takes its binary node's two children and opens the inner child
-    of largest surface area until it has four (or only leaves). Returns `(box, child,
-    depth)`: `box (W, 6, 4)` float32, rows lo x, y, z, hi x, y, z of the four children;
-    `child (W, 4)` int32 as `BinaryBvh.node_child` (inner ids are wide ids); `depth` the
-    wide levels (root = 1). A host loop, one pass over the binary nodes."""
-    nb, nc = bvh.node_box, bvh.node_child
-    lo = np.stack([nb[:, 0:3], nb[:, 6:9]], 1)  # (M, 2, 3)
-    hi = np.stack([nb[:, 3:6], nb[:, 9:12]], 1)
-    e = (hi - lo).astype(np.float64)
-    area = e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
-    boxes, childs, level = [], [], []
-    queue = [(0, 1)]  # (binary node, wide depth); its wide id is its place in the queue
-    head = 0
-    while head < len(queue):
-        b, dep = queue[head]
-        head += 1
-        items = [(b, j) for j in range(2) if nc[b, j] != EMPTY]
-        while len(items) < 4:
-            inner = [k for k, (m, j) in enumerate(items) if nc[m, j] >= 0]
-            if not inner:
-                break
-            k = max(inner, key=lambda k: area[items[k]])
-            m, j = items.pop(k)
-            c = int(nc[m, j])
-            items += [(c, jj) for jj in range(2) if nc[c, jj] != EMPTY]
-        box = np.zeros((6, 4), np.float32)
-        child = np.full(4, EMPTY, np.int64)
-        for k, (m, j) in enumerate(items):
-            box[:3, k], box[3:, k] = lo[m, j], hi[m, j]
-            c = int(nc[m, j])
-            if c >= 0:
-                child[k] = len(queue)
-                queue.append((c, dep + 1))
-            else:
-                child[k] = c
-        boxes.append(box), childs.append(child), level.append(dep)
-    return np.stack(boxes), np.stack(childs).astype(np.int32), max(level)
+    A wide node's children are its binary node's grandchildren where the child is inner,
+    the child itself where it is a leaf (vectorised, one pass per two binary levels).
+    Returns `(box, child, depth)`: `box (W, 6, 4)` float32, rows lo x, y, z, hi x, y, z of
+    the four children; `child (W, 4)` int32 as `BinaryBvh.node_child` (inner ids are wide
+    ids, `EMPTY` unused slots); `depth` the wide levels (root = 1)."""
+    nb, nc = bvh.node_box, bvh.node_child.astype(np.int64)
+    slot_box = nb.reshape(-1, 2, 6)  # (M, 2, lo + hi) of each binary node's two children
+    boxes, childs = [], []
+    level = np.zeros(1, np.int64)  # binary nodes that are this wide level's nodes
+    first = 0  # wide id of level[0]
+    depth = 0
+    while len(level):
+        depth += 1
+        s = len(level)
+        c = nc[level]  # (s, 2)
+        inner = (c >= 0) & (c != EMPTY)
+        cc = np.where(inner, c, 0)
+        # the four slots: slot 2k + j is grandchild j of child k, or child k itself (j = 0)
+        g = nc[cc]  # (s, 2, 2)
+        gbox = slot_box[cc]  # (s, 2, 2, 6)
+        own = np.broadcast_to(slot_box[level][:, :, None, :], gbox.shape)
+        own_c = np.stack([c, np.full_like(c, EMPTY)], -1)
+        code = np.where(inner[..., None], g, own_c).reshape(s, 4)
+        box = np.where(inner[..., None, None], gbox, own).reshape(s, 4, 6)
+        nxt = (code >= 0) & (code != EMPTY)
+        ids = first + s + np.cumsum(nxt.reshape(-1)) - 1
+        child = np.where(nxt, ids.reshape(s, 4), code)
+        boxes.append(box.transpose(0, 2, 1).astype(np.float32))
+        childs.append(child)
+        first += s
+        level = code[nxt]
+    return np.concatenate(boxes), np.concatenate(childs).astype(np.int32), depth
 
 
 # --- traversal (jax) ---------------------------------------------------------------------------

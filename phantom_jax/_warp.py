@@ -75,6 +75,7 @@ import dataclasses
 import functools
 import math
 import os
+import threading
 import types
 import weakref
 
@@ -466,9 +467,17 @@ def _params(method: Phantom, dtype):
 
 @functools.lru_cache(maxsize=None)
 def _trace_kernel(dtype_name: str):
-    """Per ray: a `wp.Bvh` ray query over the segments' boxes, the phantom iteration of every
-    candidate (the frame and culling of `Phantom.pair_pieces`, then `run_piece`), closest
-    hit (ties to the lower curve index)."""
+    """Per ray: a walk of the scene's 4-wide BVH (`WarpScene`), the phantom iteration of
+    every candidate (the frame and culling of `Phantom.pair_pieces`, then `run_piece`),
+    closest hit (ties to the lower curve index).
+
+    The walk: a per-ray stack of (node, entry distance) in `_STACK` local slots; the ray's
+    inverse direction computed once (components below 1e-20 in magnitude taken as 1e-20, so
+    no 0 * inf); a node's four child boxes slab-tested together (`wp.vec4`), entry and exit
+    widened by 4 ulps relative (as `_bvh._slab`; the boxes are padded by an ulp too), the hit
+    children pushed farthest first so that the nearest is popped next; a popped node whose
+    entry lies beyond the best hit so far plus `WarpScene.margin` is skipped, and every
+    child test clips at that same bound, which shrinks as hits are found."""
     ns = _kernel(dtype_name)
     wp, F, run_piece = ns.wp, ns.F, ns.run_piece
     eps = F(float(np.finfo(dtype_name).eps))
@@ -478,27 +487,6 @@ def _trace_kernel(dtype_name: str):
     stack_f = wp.types.vector(length=_STACK, dtype=F)
     empty = wp.int32(_NO_CHILD)
     widen = F(4.0) * eps  # the slab test's relative widening (as `_bvh._slab`)
-
-    @wp.func(module=f"pj_trace_{dtype_name}")
-    def slab(b: wp.array2d(dtype=F), k: int, col: int, s0: F, s1: F, s2: F, v0: F, v1: F, v2: F,
-             reach: F):
-        """Entry distance into the box b[k, col:col + 6] = (lo, hi) of the ray from (s0, s1,
-        s2) with inverse direction (v0, v1, v2), and whether it enters within [0, reach]."""
-        ta = (b[k, col] - s0) * v0
-        tb = (b[k, col + 3] - s0) * v0
-        tn = wp.min(ta, tb)
-        tf = wp.max(ta, tb)
-        ta = (b[k, col + 1] - s1) * v1
-        tb = (b[k, col + 4] - s1) * v1
-        tn = wp.max(tn, wp.min(ta, tb))
-        tf = wp.min(tf, wp.max(ta, tb))
-        ta = (b[k, col + 2] - s2) * v2
-        tb = (b[k, col + 5] - s2) * v2
-        tn = wp.max(tn, wp.min(ta, tb))
-        tf = wp.min(tf, wp.max(ta, tb))
-        tn = wp.max(tn - widen * wp.abs(tn), F(0.0))
-        tf = wp.min(tf + widen * wp.abs(tf), reach)
-        return tn, tn <= tf
 
     @wp.func(module=f"pj_trace_{dtype_name}")
     def row4(b: wp.array2d(dtype=F), k: int, col: int):
@@ -542,8 +530,7 @@ def _trace_kernel(dtype_name: str):
             tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
         return flags, tp, sp, ev, ph
 
-    def trace(nodes: wp.array2d(dtype=F),
-              boxes: wp.array2d(dtype=F), prims: wp.array(dtype=wp.int32),
+    def trace(nodes: wp.array2d(dtype=F), prims: wp.array(dtype=wp.int32),
               pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
               fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
               x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
@@ -648,26 +635,21 @@ def _trace_kernel(dtype_name: str):
                     first = code >> 3
                     count = (code & 7) + 1
                     for k in range(first, first + count):
-                        tk = F(0.0)
-                        hk = bool(True)
-                        if count > 1:  # (a one-segment leaf's box is the one just tested)
-                            tk, hk = slab(boxes, k, 0, s0, s1, s2, v0, v1, v2, reach)
-                        if hk:
-                            c = prims[k]
-                            flags, tp, sp, ev, ph = candidate(
-                                pr, c, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
-                                n0, n1, n2, zmin, zmax, fp, ip)
-                            if (flags & 1) != 0:
-                                if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
-                                    found_any = True
-                                    best_c = c
-                                    best_s = sp
-                                    # a box entered beyond best_s + margin holds no closer hit
-                                    reach = wp.min(reach, sp + fp[3] - z0)
-                                    best_t = tp
-                                    best_f = flags
-                                    best_e = ev
-                                    best_p = ph
+                        c = prims[k]
+                        flags, tp, sp, ev, ph = candidate(
+                            pr, c, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
+                            n0, n1, n2, zmin, zmax, fp, ip)
+                        if (flags & 1) != 0:
+                            if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
+                                found_any = True
+                                best_c = c
+                                best_s = sp
+                                # a box entered beyond best_s + margin holds no closer hit
+                                reach = wp.min(reach, sp + fp[3] - z0)
+                                best_t = tp
+                                best_f = flags
+                                best_e = ev
+                                best_p = ph
         fout[i, 0] = best_t
         fout[i, 1] = best_s
         iout[i, 0] = best_c
@@ -739,10 +721,10 @@ def _rows(curves):
 
 
 def _node_rows(bvh) -> np.ndarray:
-    """The trace kernel's node rows `(nodes, 16)` float32: the two child boxes, the two
-    child codes (`_bvh.BinaryBvh.node_child` as floats, `_NO_CHILD` for none), two pad
-    floats: a node in one 64-byte row, one cache line (two arrays were two loads, measured
-    slower)."""
+    """The trace kernel's node rows `(wide nodes, 32)` float32: the four children's boxes as
+    six rows of four (lo x, y, z, hi x, y, z; `_bvh.collapse4`), the four child codes as
+    floats (exact below 2^24; `_NO_CHILD` for none), four pad floats: one node in one
+    128-byte row, read by the kernel as `wp.vec4`s."""
     box, child, depth = _bvh.collapse4(bvh)
     if 3 * depth + 1 > _STACK:  # pragma: no cover - sah_binary's median fallback prevents it
         raise ValueError(f"BVH depth {depth} exceeds the trace's stack ({_STACK})")
@@ -755,16 +737,18 @@ def _node_rows(bvh) -> np.ndarray:
 
 
 class WarpScene:
-    """A `pj.Scene`'s segments in a `wp.Bvh` (built on the host by Warp, boxes of the control
-    points padded by the largest radius coefficient, the bounds `pj.Scene(split=1)` uses).
-
-    Keep it alive while tracing: `trace` passes the Bvh's id into the compiled program.
+    """A `pj.Scene`'s segments in the Warp trace's BVH: boxes of the control points padded by
+    the largest radius coefficient and one float32 ulp (the bounds `pj.Scene(split=1)`
+    uses), a binary SAH tree built in numpy (`_bvh.sah_binary`, one segment per leaf, which
+    measured fastest against 2 and 4) collapsed to 4-wide nodes (`_bvh.collapse4`), stored
+    as one 32-float row per node (`_node_rows`). `tree` holds them as JAX arrays;
+    `host_inputs()` as Warp host arrays for the eager launch.
     """
 
-    def __init__(self, scene, leaf_size: int = 1):
+    def __init__(self, scene):
         curves = scene.curves
         if curves.dtype != jnp.float32:
-            raise ValueError("the Warp trace is float32 only (wp.Bvh boxes are float32)")
+            raise ValueError("the Warp trace is float32 only (its boxes and slab tests are float32)")
         p = np.asarray(curves.points, np.float32).reshape(-1, 4, 3)
         r = np.asarray(curves.radii, np.float32).reshape(-1, 4)
         rmax = r.max(-1, keepdims=True)
@@ -774,11 +758,11 @@ class WarpScene:
         lo = np.nextafter(lo, -np.inf)
         hi = np.nextafter(hi, np.inf)
         self.curves = scene.curves  # not the Scene: `scene_for` caches per live Scene
-        bvh = _bvh.sah_binary(lo, hi, leaf_size=leaf_size)
+        bvh = _bvh.sah_binary(lo, hi, leaf_size=1)
         if bvh.depth > _STACK:  # pragma: no cover - sah_binary's median fallback prevents it
             raise ValueError(f"BVH depth {bvh.depth} exceeds the trace's stack ({_STACK})")
         self.bvh = bvh
-        self.tree = tuple(jnp.asarray(a) for a in (_node_rows(bvh), bvh.prim_box, bvh.prim))
+        self.tree = (jnp.asarray(_node_rows(bvh)), jnp.asarray(bvh.prim))
         self.pr = _rows(scene.curves)
         ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         lo, hi = (lo[ok], hi[ok]) if ok.any() else (np.zeros((1, 3), np.float32),) * 2
@@ -913,6 +897,9 @@ _prepare_jit = eqx.filter_jit(_prepare)
 _finish_jit = eqx.filter_jit(_finish)
 
 
+_SCRATCH = threading.local()
+
+
 def _launch(wscene: WarpScene, rays, method: Phantom):
     """`trace` eagerly: the rays' rows and the Hit in two jitted programs, between them the
     trace kernel launched by `wp.launch` on Warp arrays over host buffers (no XLA custom
@@ -921,8 +908,10 @@ def _launch(wscene: WarpScene, rays, method: Phantom):
     wp = _wp()
     rr, fp, ip, code = _prepare_jit(wscene, rays, method)
     k = rr.shape[0]
-    host = lambda a: wp.array(np.asarray(a), device="cpu")
-    x = wp.empty((k, _NIN), dtype=wp.float32, device="cpu")
+    host = lambda a: wp.array(np.asarray(a), device="cpu", copy=False)  # views, no copies
+    x = getattr(_SCRATCH, "x", None)  # the kernel's scratch rows, kept per thread
+    if x is None or x.shape[0] != k:
+        x = _SCRATCH.x = wp.empty((k, _NIN), dtype=wp.float32, device="cpu")
     fout = wp.empty((k, 2), dtype=wp.float32, device="cpu")
     iout = wp.empty((k, 4), dtype=wp.int32, device="cpu")
     wp.launch(_trace_kernel("float32").kernel, dim=k, device="cpu",

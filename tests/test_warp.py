@@ -282,3 +282,57 @@ def test_render_with_warp_method_uses_the_warp_trace_float32():
         sc, cam, method=m, ao_samples=0, differentiable=False))(scene))
     np.testing.assert_array_equal(Lj.hit, L.hit)
     np.testing.assert_array_equal(Lj.curve, L.curve)
+
+
+def _wide_leaves(box, child):
+    """Every leaf code below each wide node of `_bvh.collapse4`'s tree, with its box."""
+    from phantom_jax import _bvh
+
+    out, stack = [], [(0, None)]
+    while stack:
+        k, parent = stack.pop()
+        for j in range(4):
+            c = int(child[k, j])
+            if c == _bvh.EMPTY:
+                continue
+            b = box[k, :, j]
+            if parent is not None:  # inside the box its parent gave this subtree
+                assert (b[:3] >= parent[:3]).all() and (b[3:] <= parent[3:]).all()
+            if c >= 0:
+                stack.append((c, b))
+            else:
+                out.append((c, b))
+    return out
+
+
+def test_warp_trace_bvh_build():
+    """`_bvh.sah_binary` + `collapse4` (the Warp trace's tree; numpy only, no compile):
+    every finite box in exactly one leaf, non-finite ones dropped, each leaf's box the exact
+    float32 min / max of its boxes, children inside their parent's box, the depth bound
+    that the kernel's stack relies on (also where all boxes coincide, the median fallback),
+    and the empty and one-box scenes."""
+    from phantom_jax import _bvh, _warp
+
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 2, 9, 1000):
+        lo = rng.normal(size=(n, 3)).astype(np.float32)
+        hi = lo + rng.uniform(0, 0.3, (n, 3)).astype(np.float32)
+        if n == 1000:
+            lo[:300], hi[:300] = lo[0], hi[0]  # 300 identical boxes
+            lo[5, 1] = np.nan
+            hi[6, 2] = np.inf
+        bvh = _bvh.sah_binary(lo, hi)
+        keep = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+        assert sorted(bvh.prim.tolist()) == np.nonzero(keep)[0].tolist()
+        np.testing.assert_array_equal(bvh.prim_box, np.concatenate([lo, hi], 1)[bvh.prim])
+        assert bvh.depth <= 40 + np.log2(max(n, 1)) + 1
+        box, child, depth = _bvh.collapse4(bvh)
+        assert 3 * depth + 1 <= _warp._STACK
+        seen = []
+        for c, b in _wide_leaves(box, child):
+            first, count = (-1 - c) >> 3, ((-1 - c) & 7) + 1
+            assert count == 1  # leaf_size 1, the Warp trace's
+            pb = bvh.prim_box[first:first + count]
+            np.testing.assert_array_equal(b, np.concatenate([pb[:, :3].min(0), pb[:, 3:].max(0)]))
+            seen += list(range(first, first + count))
+        assert sorted(seen) == list(range(len(bvh.prim)))
