@@ -240,6 +240,11 @@ def _kernel_launch(mod, ws, rays):
             wp.empty((k, 2), dtype=wp.float32, device="cpu"),
             wp.empty((k, 4), dtype=wp.int32, device="cpu")]
     launch = lambda: wp.launch(kern, dim=k, inputs=ins, outputs=outs, device="cpu")
+    if hasattr(mod, "_prepare"):
+        launch()
+        x = outs[0].numpy()
+        print(f"  wide nodes visited / ray {x[:, 0].mean():.2f}, segments tested / ray "
+              f"{x[:, 1].mean():.2f}", flush=True)
     return launch, lambda: outs[2].numpy()[:, 0]
 
 

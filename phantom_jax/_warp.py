@@ -602,6 +602,7 @@ def _trace_kernel(dtype_name: str):
                     continue
                 node = st_node[top]
                 if node >= 0:  # an inner node: its four child boxes, pushed farthest first
+                    visits += 1
                     ta = wp.cw_mul(row4(nodes, node, 0) - S0, V0)
                     tb = wp.cw_mul(row4(nodes, node, 12) - S0, V0)
                     tn = wp.min(ta, tb)
@@ -636,6 +637,7 @@ def _trace_kernel(dtype_name: str):
                     count = (code & 7) + 1
                     for k in range(first, first + count):
                         c = prims[k]
+                        tests += 1
                         flags, tp, sp, ev, ph = candidate(
                             pr, c, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
                             n0, n1, n2, zmin, zmax, fp, ip)
@@ -656,7 +658,7 @@ def _trace_kernel(dtype_name: str):
         iout[i, 1] = best_f
         iout[i, 2] = best_e
         iout[i, 3] = best_p
-        x[i, 0] = F(float(visits))
+        x[i, 0] = F(float(visits))  # the scratch row's last use: the walk's counts
         x[i, 1] = F(float(tests))
 
     @wp.func(module=f"pj_trace_{dtype_name}")
