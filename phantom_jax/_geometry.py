@@ -181,18 +181,44 @@ def cap_normal(points, at_end: bool):
 # is replaced before dividing (the double-`where`), so no NaN can enter a batch.
 
 
-def _residual(ts, kind, o, d, points, radii):
-    t, s = ts[0], ts[1]
+def _residual_parts(t, s, kind, o, d, points, radii):
+    """F(t, s) and dF/d(t, s) as per-lane scalars `(f0, f1), (j00, j01, j10, j11)`, the
+    Jacobian written out by hand:
+
+        side row  F0 = w.w - r^2:  dF0/dt = -2 (w.c' + r r'),  dF0/ds = 2 w.d
+        cap row   F0 = t - t_c:    dF0/dt = 1,                 dF0/ds = 0
+        F1 = w.c':                 dF1/dt = w.c'' - c'.c',     dF1/ds = d.c'
+
+    (`jax.jacfwd` of the residual gives the same numbers to rounding with ~4x the compiled
+    code: 8167 optimized-HLO lines for the guarded Newton steps of 64 pairs, most of
+    `implicit_root`'s share of every gradient program's compile.)"""
     x = o + s * d
     c = bz.cubic_eval(points, t)
     cp = bz.cubic_deriv(points, t)
     w = x - c
     f1 = lanes.dot(w, cp)
     r = bz.cubic_eval(radii, t)
-    f2 = lanes.norm2(w) - r * r
-    tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
+    rp = bz.cubic_deriv(radii, t)
+    cpp = bz.cubic_deriv2(points, t)
     side = kind == SIDE
-    return jnp.stack([jnp.where(side, f2, t - tc), f1])
+    tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
+    f0 = jnp.where(side, lanes.norm2(w) - r * r, t - tc)
+    j00 = jnp.where(side, -2 * (f1 + r * rp), jnp.ones_like(t))
+    j01 = jnp.where(side, 2 * lanes.dot(w, d), jnp.zeros_like(t))
+    j10 = lanes.dot(w, cpp) - lanes.norm2(cp)
+    j11 = lanes.dot(d, cp)
+    return (f0, f1), (j00, j01, j10, j11)
+
+
+def _residual(ts, kind, o, d, points, radii):
+    """F at `ts = (t, s)`, a `(2,)` array (differentiated by `jax.jvp` for dF/dtheta)."""
+    t, s = ts[0], ts[1]
+    x = o + s * d
+    w = x - bz.cubic_eval(points, t)
+    r = bz.cubic_eval(radii, t)
+    tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
+    f0 = jnp.where(kind == SIDE, lanes.norm2(w) - r * r, t - tc)
+    return jnp.stack([f0, lanes.dot(w, bz.cubic_deriv(points, t))])
 
 
 @jax.custom_jvp
@@ -202,33 +228,41 @@ def implicit_root(ts, kind, active, o, d, points, radii):
 
 
 def _solve2(jac, rhs, ok):
-    """Cramer's rule for the 2 x 2 system jac @ x = rhs (x = 0 where not `ok`)."""
-    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+    """Cramer's rule for the 2 x 2 system jac @ x = rhs, `jac = (j00, j01, j10, j11)`,
+    `rhs = (b0, b1)`: the tuple `(x0, x1)`, zero where not `ok`."""
+    j00, j01, j10, j11 = jac
+    det = j00 * j11 - j01 * j10
     sdet = jnp.where(ok, det, 1)
-    x0 = (rhs[0] * jac[1, 1] - rhs[1] * jac[0, 1]) / sdet
-    x1 = (rhs[1] * jac[0, 0] - rhs[0] * jac[1, 0]) / sdet
-    return jnp.where(ok, jnp.stack([x0, x1]), jnp.zeros_like(rhs))
+    x0 = (rhs[0] * j11 - rhs[1] * j01) / sdet
+    x1 = (rhs[1] * j00 - rhs[0] * j10) / sdet
+    return jnp.where(ok, x0, 0), jnp.where(ok, x1, 0)
 
 
 def _regular(jac, eps):
-    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
-    size = jnp.abs(jac[0, 0] * jac[1, 1]) + jnp.abs(jac[0, 1] * jac[1, 0])
-    return (jnp.abs(det) > 64 * eps * size) & jnp.all(jnp.isfinite(jac))
+    j00, j01, j10, j11 = jac
+    det = j00 * j11 - j01 * j10
+    size = jnp.abs(j00 * j11) + jnp.abs(j01 * j10)
+    finite = jnp.isfinite(j00) & jnp.isfinite(j01) & jnp.isfinite(j10) & jnp.isfinite(j11)
+    return (jnp.abs(det) > 64 * eps * size) & finite
 
 
-def _polish(ts, kind, theta, eps, steps: int = 2):
-    """The root `ts` refined by `steps` guarded Newton steps on the residual."""
-    res = lambda y: _residual(y, kind, *theta)
-    jac0 = jax.jacfwd(res)(ts)
-    row = jnp.abs(jac0[:, 0]) + jnp.abs(jac0[:, 1])
-    row = jnp.where(row > 0, row, 1)
-    size = lambda f: jnp.max(jnp.abs(f) / row)
-    y = ts
+def _polish(t, s, kind, theta, eps, steps: int = 2):
+    """The root `(t, s)` refined by `steps` guarded Newton steps on the residual: `(t, s)`
+    and the Jacobian at the point returned."""
+    f_in, jac_in = _residual_parts(t, s, kind, *theta)
+    j00, j01, j10, j11 = jac_in
+    row0 = jnp.abs(j00) + jnp.abs(j01)
+    row1 = jnp.abs(j10) + jnp.abs(j11)
+    row0, row1 = jnp.where(row0 > 0, row0, 1), jnp.where(row1 > 0, row1, 1)
+    size = lambda f: jnp.maximum(jnp.abs(f[0]) / row0, jnp.abs(f[1]) / row1)
+    y0, y1, f, jac = t, s, f_in, jac_in
     for _ in range(steps):
-        jac = jax.jacfwd(res)(y)
-        y = y - _solve2(jac, res(y), _regular(jac, eps))
-    better = jnp.all(jnp.isfinite(y)) & (size(res(y)) <= size(res(ts)))
-    return jnp.where(better, y, ts)
+        dx0, dx1 = _solve2(jac, f, _regular(jac, eps))
+        y0, y1 = y0 - dx0, y1 - dx1
+        f, jac = _residual_parts(y0, y1, kind, *theta)
+    better = jnp.isfinite(y0) & jnp.isfinite(y1) & (size(f) <= size(f_in))
+    pick = lambda a, b: jnp.where(better, a, b)
+    return pick(y0, t), pick(y1, s), tuple(map(pick, jac, jac_in))
 
 
 @implicit_root.defjvp
@@ -239,12 +273,12 @@ def _implicit_root_jvp(primals, tangents):
     eps = jnp.finfo(ts.dtype).eps
     # lanes that miss (or have no derivative) are replaced before any arithmetic
     live = active & (kind != FIXED)
-    y = jnp.where(live, _polish(ts, kind, theta, eps), ts)
-    jac = jax.jacfwd(lambda v: _residual(v, kind, *theta))(y)
-    _, df = jax.jvp(lambda *th: _residual(y, kind, *th), theta, (do, dd, dp, dr))
+    t, s, jac = _polish(ts[0], ts[1], kind, theta, eps)
+    t, s = jnp.where(live, t, ts[0]), jnp.where(live, s, ts[1])
+    _, df = jax.jvp(lambda *th: _residual(jnp.stack([t, s]), kind, *th), theta, (do, dd, dp, dr))
     ok = live & _regular(jac, eps)
-    dts = -_solve2(jac, df, ok)
-    return ts, dts
+    dt, ds = _solve2(jac, df, ok)
+    return ts, -jnp.stack([dt, ds])
 
 
 # --- assembling a Hit -----------------------------------------------------------------------
