@@ -10,13 +10,14 @@ lazily on first use). Two entry points:
    reduction over pieces, caps and `_geometry.make_hit` (`Phantom.pair_finish`), so the Hit
    has the same fields, result codes and implicit gradients as the pure-JAX phantom. It is
    a method object, so `pj.intersect` and `pj.trace` (as the pair kernel) take it as is.
-2. `WarpScene` + `trace`: a scene traced per ray in one Warp kernel: a `wp.Bvh` ray query
-   over the segments' boxes, for every candidate the frame and culling of
-   `Phantom.pair_pieces` and the same iteration, closest hit (ties to the lower curve
-   index, the ray's own `[tmin, tmax]`; boxes entered beyond the best hit so far plus a
-   margin are skipped (`WarpScene.margin`), which leaves the answer the brute-force minimum
-   of `WarpPhantom` over all curves, tested); the Hit comes from `make_hit` at that hit.
-   float32, splits=1, no end caps.
+2. `WarpScene` + `trace`: a scene traced per ray in one Warp kernel: a front-to-back walk
+   of our own 4-wide BVH over the segments' boxes (built in numpy: `_bvh.sah_binary`,
+   `_bvh.collapse4`; the walk in `_trace_kernel`), for every candidate the frame and
+   culling of `Phantom.pair_pieces` and the same iteration, closest hit (ties to the lower
+   curve index, the ray's own `[tmin, tmax]`; nodes entered beyond the best hit so far plus
+   a margin are skipped (`WarpScene.margin`), which leaves the answer the brute-force
+   minimum of `WarpPhantom` over all curves, tested); the Hit comes from `make_hit` at
+   that hit. float32, splits=1, no end caps.
 
     import phantom_jax as pj
     from phantom_jax import _warp                        # needs `pip install warp-lang`
@@ -47,22 +48,43 @@ JAX); the lanes are handed to Warp as one `(L, 20)` row-major array (a lane's in
 contiguous for its thread); `threads=k` splits the launch into k independent custom calls
 in one XLA program, which XLA's CPU runtime runs one after another on one OS thread (per-OS-
 thread CPU times of one call: all of it on one thread, 1, 2 or 4 launches), so the eager
-`pj.trace` uses the cores from Python threads instead (`trace_chunked`: per-OS-thread CPU
-0.17 + 0.16 s for two halves, against 0.31 + 0.01 s for one call); the Warp trace's boxes
-are the control points' box padded by the largest radius coefficient and one float32 ulp.
+`pj.trace` uses the cores from Python threads instead (`trace_chunked`), and there launches
+the trace kernel itself with `wp.launch` on host arrays (`_launch`: the rays' rows and the
+Hit in two jitted programs around it; same bits as the jitted `trace`, tested), not through
+the XLA custom call, whose launches from two Python threads overlapped weakly (cpu/wall
+1.04-1.34 on a quiet machine); the Warp trace's boxes are the control points' box padded
+by the largest radius coefficient and one float32 ulp.
 
-What limits the Warp trace (curly hair, 16384 rays, CPU time per ray at load ~7, one
-launch): the `wp.Bvh` ray query itself, ~60-67%: 10^4 segments 321 ns (primary) / 695 ns
-(secondary) with no pair test at all, against 382 / 817 ns for the whole Warp kernel and
-~140 ns for the JAX around it (mostly `make_hit`); 0.3-0.7 candidates and ~1-2 cone
-evaluations per ray at 10^4, 0.9-3.9 candidates at 10^5 (6-32% of the rays hit). Embree
-traces the whole ray in less CPU time than this query alone takes (its wide SIMD nodes;
-Warp's CPU query is a scalar binary-tree walk). Measured and not kept: boxes from the
-curve's own extrema (no fewer candidates than the control points' box on this model);
-splitting each segment into 2-4 sub-boxes (candidates 0.40 -> 0.23-0.28 per ray at 10^4, but
-the query no faster at 10^4 and 1.6x slower at 10^5: more, overlapping leaves); leaf sizes
-2 and 4 and the cuBQL builder (within noise); sorting rays by origin Morton code and
-direction octant (within noise: a ray's walk is scalar, the tree fits the caches);
+The Warp trace's BVH (replacing a `wp.Bvh` ray query, whose walk visits every box the ray
+pierces in no particular order): a binary SAH tree from numpy (0.1 s at 10^4 segments,
+~1-2 s at 10^5, ~13 s at 10^6 on a loaded core: one vectorised pass per tree level, memory
+bound), collapsed to 4-wide nodes; the kernel's walk is described at `_trace_kernel`.
+Against the `wp.Bvh` query (same kernel otherwise; bench_warp --scene --old a35c128, one
+run, 262144 rays, curly hair, load ~4.3 on 2 cores): the kernel alone 1.0x on primary rays
+(they mostly miss, 6%: nothing to order, the same boxes pierced) and 1.27x on secondary at
+10^4 segments, 1.0x / 1.4-1.7x at 10^5 (at 10^4, 5.6 wide nodes and 0.33 segment tests per
+primary ray, 9.7 and 0.60 secondary); hits, curves, t and s bit-identical to it. Measured
+and not kept: a binary walk (the nearer child first; the kernel 1.14x slower than 4-wide on
+primary, 1.2-1.25x on secondary), 2 or 4 segments per leaf (within noise, slower), a greedy largest-area
+collapse (same time as the grandchildren rule, 35x slower to build), the children in one
+row with the boxes vs a separate array (no change), pushing the nearest child last vs an
+insertion sort (no change), `-O3` for the module (no change), the wide nodes in depth-first
+instead of breadth-first order (no change at 10^5), each segment as two boxes of its
+halves (de Casteljau; no change at 10^5: the walk, not the segment tests, is the cost:
+without its segment tests the kernel took longer, 2.4 us per secondary ray at 10^5, since
+nothing shrinks the reach).
+
+What limits it (10^4 curly, 262144 rays, one run at load ~4.3): Embree on 2 threads 7.4e6
+primary / 4.4e6 secondary rays per CPU second; the whole jitted `trace` 1.9e6 / 1.1e6
+(0.26x / 0.26x), of which the kernel alone 3.4e6 / 1.6e6 (0.46x / 0.37x) and the JAX
+around it (`_prepare`, mostly `make_hit` in `_finish`) ~40% of the CPU time on primary rays.
+A wide node costs ~45 ns of scalar CPU time here (the kernel without its segment tests, over
+its visits; four slab tests in `wp.vec4`, the pushes):
+Warp's CPU code is scalar per thread, where Embree tests 8 boxes in one AVX instruction
+sequence. Earlier (wp.Bvh) measurements, kept: boxes from the curve's own extrema (no fewer
+candidates than the control points' box on this model); splitting each segment into 2-4
+sub-boxes (fewer candidates, but more overlapping leaves: 1.6x slower at 10^5); the cuBQL
+builder; sorting rays by origin Morton code and direction octant (within noise);
 `make_hit` on the hit rows only (1.19x primary, but XLA fuses the gathered rows differently,
 so the exact normal's last bits, up to 8e-5 where x - c(t) cancels, then depend on the
 batch's shape and hit count: chunked would no longer be bit-identical to one call).
@@ -933,11 +955,13 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
     chunk has the same shape (the last one moved back to end at n), so one program serves.
 
-    Eagerly the chunks run from `workers()` Python threads at once (a Warp CPU launch is one
-    thread, and XLA runs the launches of one program on one OS thread; JAX and the Warp
-    kernel release the GIL), at most that many chunks in flight, written into the output in
-    order; without `chunk_size`, rays of at least `workers() * _MIN_SPLIT` are cut into that
-    many chunks. Each ray's answer is the same bits whatever the chunking (tested)."""
+    Eagerly each chunk is `_launch` (the kernel by `wp.launch`, not the XLA custom call) and
+    the chunks run from `workers()` Python threads at once (a Warp CPU launch is one thread;
+    JAX and Warp's ctypes call release the GIL: a Python loop in another thread kept running
+    through a launch, measured), at most that many chunks in flight, written into the output
+    in order; without `chunk_size`, rays of at least `workers() * _MIN_SPLIT` are cut into
+    that many chunks. Each ray's answer is the same bits whatever the chunking, and the same
+    as the jitted `trace` (tested)."""
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
