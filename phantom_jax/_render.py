@@ -39,7 +39,7 @@ is the depth image for a depth loss (misses `+inf`: use `jnp.where(hit, depth, 0
 
 With `method=pj.WarpPhantom()` (optional `warp-lang`) and a scene the Warp trace supports
 (float32, splits=1, no caps: `_scene._warp_traces`), the primary and AO traces run in the Warp
-trace (`_warp.trace`, its `wp.Bvh` built once per scene before the jitted stages); the
+trace (`_warp.trace`, its BVH built once per scene before the jitted stages); the
 differentiable re-intersection of each pixel's winning curve is the JAX kernel as always.
 
 How: the closest-hit search runs on `stop_gradient` of the scene (a BVH traversal is a

@@ -35,10 +35,11 @@ This module adds the curve bounds and the chunking / sharding of rays:
   loop written in place into the output (`progress=`); under `jax.jit` in a `lax.map`.
 - **The Warp engine.** With `method=pj.WarpPhantom(...)` (optional `warp-lang`), a float32
   scene, `splits=1`, no end caps, `return_stats=False` and one device, the traversal and the
-  phantom iteration run in one Warp kernel per ray (`_warp.trace` over a `wp.Bvh` built once
-  per scene and cached): same hits and curves, floats to rounding (tests/test_warp.py).
-  Eagerly its chunks run from one Python thread per usable core (`_warp.trace_chunked`; XLA
-  runs the Warp launches of one program on one OS thread). Every other case traces with the
+  phantom iteration run in one Warp kernel per ray (`_warp.trace` over its own 4-wide BVH,
+  built in numpy once per scene and cached): same hits and curves, floats to rounding
+  (tests/test_warp.py). Eagerly its chunks run from one Python thread per usable core, each
+  launching the kernel itself (`_warp.trace_chunked`; XLA runs the Warp launches of one
+  program on one OS thread). Every other case traces with the
   JAX traversal below, `WarpPhantom` as its pair kernel.
 - **Devices.** Called eagerly, rays are dealt over the devices a chunk at a time (chunk `p`
   to device `p % ndev`, each device holding a copy of the scene), and each device runs the
@@ -385,7 +386,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
 def _warp_traces(m, scene, return_stats=False, devices=None) -> bool:
     """Whether a trace of `scene` with method `m` goes to the Warp engine (module docstring;
     also `pj.render`, which builds the WarpScene before its jitted stages). A traced scene
-    (inside `jax.jit`) cannot build its `wp.Bvh`: it takes the JAX traversal."""
+    (inside `jax.jit`) cannot build its BVH (numpy, on the host): it takes the JAX traversal."""
     from . import _warp
 
     return (isinstance(m, _warp.WarpPhantom) and m.splits == 1 and not m.endcaps
