@@ -204,15 +204,19 @@ class BinaryBvh(eqx.Module):
     depth: int = eqx.field(static=True)  # inner levels (root = 1)
 
 
-def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40) -> BinaryBvh:
+def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40,
+               morton_above: int = 4096) -> BinaryBvh:
     """A binary BVH over float32 boxes `lo`, `hi` `(R, 3)`, built top down in numpy, one
     level of the tree per pass (vectorised over all nodes of the level): each node's boxes
     are sorted by centroid along the node's widest centroid axis, and it is split where the
     surface area heuristic `A(left) n_left + A(right) n_right` is smallest over every split
     position of that order (a full sweep, segmented prefix / suffix scans of the boxes), until
-    a node holds at most `leaf_size` (<= 8) boxes. Nodes deeper than `sah_depth` are split at
-    the count median instead, so the depth stays below `sah_depth + log2(R) + 1` (the
-    traversal's stack). The child boxes are the exact float32 min / max of their boxes (no
+    a node holds at most `leaf_size` (<= 8) boxes. Nodes of more than `morton_above` boxes
+    are split instead at the highest bit where the Morton codes of their first and last box
+    centre differ (one sort of all boxes by code beforehand; such a split moves nothing, a
+    few vectorised passes per level: the fast, lower-quality top of a big tree). Nodes
+    deeper than `sah_depth` are split at the count median, so the depth stays below
+    `sah_depth + log2(R) + 1` (the traversal's stack). The child boxes are the exact float32 min / max of their boxes (no
     rounding). Boxes with a non-finite or inverted coordinate are dropped (their curves
     cannot be hit)."""
     if not 1 <= leaf_size <= 8:
@@ -246,11 +250,9 @@ def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40) -> BinaryBvh:
         boxes.append(box), childs.append(child)
         depth = 1
     else:
-        gs = np.zeros(1, np.int64)  # the level's inner nodes: first box (in `order`), count
-        cnt = np.array([n], np.int64)
-        next_id, depth = 1, 0
-        while len(gs):
-            depth += 1
+        def sah_split(gs, cnt):
+            """Split position (boxes in the left child) and the two child boxes of each of
+            the nodes (first box gs, count cnt), by the SAH sweep; sorts their boxes."""
             s = len(gs)
             local = np.cumsum(cnt) - cnt
             seg = np.repeat(np.arange(s), cnt)
@@ -262,13 +264,12 @@ def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40) -> BinaryBvh:
             ext = np.maximum.reduceat(c, local, axis=1) - cmin
             ax = np.argmax(ext, axis=0)
             axs = ax[seg]
-            pick = lambda a: np.take_along_axis(a, axs[None], 0)[0]
-            key = (pick(c) - cmin[ax, np.arange(s)][seg]) / np.maximum(
-                ext[ax, np.arange(s)][seg], 1e-300)
+            key = (np.take_along_axis(c, axs[None], 0)[0] - cmin[ax, np.arange(s)][seg]) / (
+                np.maximum(ext[ax, np.arange(s)][seg], 1e-300))
             perm = np.argsort(seg + 0.5 * key, kind="stable")
-            idx = idx[perm]
-            order[pos] = idx
-            blo, bhi = lo64[:, pos][:, perm], hi64[:, pos][:, perm]
+            order[pos] = idx[perm]
+            src = pos[perm]
+            blo, bhi = lo64[:, src], hi64[:, src]
             lo64[:, pos], hi64[:, pos], cen[:, pos] = blo, bhi, c[:, perm]
             off = seg * big
             a_left = area(np.minimum.accumulate(blo - off, axis=1) + off,
@@ -284,11 +285,50 @@ def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40) -> BinaryBvh:
             at = np.where(cost == best[seg], j, np.iinfo(np.int64).max)
             nl = np.minimum.reduceat(at, local) + 1
             nl = np.where(depth > sah_depth, cnt // 2, nl)
-            # the children: exact float32 boxes over their ranges
+            return nl, child_boxes(blo, bhi, local, nl)
+
+        def child_boxes(blo, bhi, local, nl):
+            """The exact float32 boxes of the children [local, local + nl), [local + nl, ..)
+            of nodes whose boxes are the columns of blo, bhi from `local` on: (s, 12)."""
             starts = np.stack([local, local + nl], 1).reshape(-1)
             box = np.concatenate([np.minimum.reduceat(blo, starts, axis=1),
                                   np.maximum.reduceat(bhi, starts, axis=1)], 0)
-            boxes.append(box.T.reshape(s, 12))
+            return box.T.reshape(-1, 12)
+
+        def morton_split(gs, cnt):
+            """The split of big nodes at the highest Morton bit where their first and last
+            box differ (their boxes stay in Morton order, nothing moves); equal codes, and
+            nodes deeper than sah_depth, at the count median."""
+            last = gs + cnt - 1
+            x = code[gs] ^ code[last]
+            h = np.frexp(np.maximum(x, 1).astype(np.float64))[1].astype(np.int64) - 1
+            h = np.where((x >> np.maximum(h, 0).astype(np.uint64)) == 0, h - 1, h)  # rounding
+            target = (code[last] >> h.astype(np.uint64)) << h.astype(np.uint64)
+            nl = np.searchsorted(code, target) - gs
+            nl = np.where((x == 0) | (depth > sah_depth), cnt // 2, nl)
+            local = np.cumsum(cnt) - cnt
+            seg = np.repeat(np.arange(len(gs)), cnt)
+            pos = gs[seg] + np.arange(len(seg)) - local[seg]
+            return nl, child_boxes(lo64[:, pos], hi64[:, pos], local, nl)
+
+        use_morton = n > morton_above
+        if use_morton:  # one sort of all boxes by Morton code of their centres
+            m_order = np.argsort(morton_codes(cen.T), kind="stable")
+            code = morton_codes(cen.T)[m_order]
+            order, lo64, hi64, cen = m_order, lo64[:, m_order], hi64[:, m_order], cen[:, m_order]
+        gs = np.zeros(1, np.int64)  # the level's inner nodes: first box (in `order`), count
+        cnt = np.array([n], np.int64)
+        next_id, depth = 1, 0
+        while len(gs):
+            depth += 1
+            s = len(gs)
+            big_node = (cnt > morton_above) if use_morton else np.zeros(s, bool)
+            nl = np.empty(s, np.int64)
+            box = np.empty((s, 12), np.float64)
+            for sel, split in ((~big_node, sah_split), (big_node, morton_split)):
+                if sel.any():
+                    nl[sel], box[sel] = split(gs[sel], cnt[sel])
+            boxes.append(box.astype(np.float32))
             c_gs = np.stack([gs, gs + nl], 1).reshape(-1)
             c_cnt = np.stack([nl, cnt - nl], 1).reshape(-1)
             inner = c_cnt > leaf_size

@@ -310,18 +310,19 @@ def test_warp_trace_bvh_build():
     every finite box in exactly one leaf, non-finite ones dropped, each leaf's box the exact
     float32 min / max of its boxes, children inside their parent's box, the depth bound
     that the kernel's stack relies on (also where all boxes coincide, the median fallback),
-    and the empty and one-box scenes."""
+    with and without the Morton-split top, and the empty and one-box scenes."""
     from phantom_jax import _bvh, _warp
 
     rng = np.random.default_rng(0)
-    for n in (0, 1, 2, 9, 1000):
+    for n, big in ((0, False), (1, False), (2, False), (9, False), (1000, False), (1000, True)):
         lo = rng.normal(size=(n, 3)).astype(np.float32)
         hi = lo + rng.uniform(0, 0.3, (n, 3)).astype(np.float32)
         if n == 1000:
             lo[:300], hi[:300] = lo[0], hi[0]  # 300 identical boxes
             lo[5, 1] = np.nan
             hi[6, 2] = np.inf
-        bvh = _bvh.sah_binary(lo, hi)
+        # the SAH sweep alone, and with the Morton split above 16 boxes
+        bvh = _bvh.sah_binary(lo, hi, morton_above=16 if n == 1000 and big else n)
         keep = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         assert sorted(bvh.prim.tolist()) == np.nonzero(keep)[0].tolist()
         np.testing.assert_array_equal(bvh.prim_box, np.concatenate([lo, hi], 1)[bvh.prim])
