@@ -56,9 +56,10 @@ the XLA custom call, whose launches from two Python threads overlapped weakly (c
 by the largest radius coefficient and one float32 ulp.
 
 The Warp trace's BVH (replacing a `wp.Bvh` ray query, whose walk visits every box the ray
-pierces in no particular order): a binary SAH tree from numpy (0.1 s at 10^4 segments,
-~1-2 s at 10^5, ~13 s at 10^6 on a loaded core: one vectorised pass per tree level, memory
-bound), collapsed to 4-wide nodes; the kernel's walk is described at `_trace_kernel`.
+pierces in no particular order): a binary SAH tree from numpy (0.1-0.2 s at 10^4
+segments, ~1-1.5 s at 10^5 on a loaded core: one vectorised pass per tree level, memory
+bound; above 2^18 segments Morton splits down to 64-box nodes first, 10^6 in ~6-8 s, where
+`wp.Bvh` took 1.1 s), collapsed to 4-wide nodes; the kernel's walk is described at `_trace_kernel`.
 Against the `wp.Bvh` query (same kernel otherwise; bench_warp --scene --old a35c128, one
 run, 262144 rays, curly hair, load ~4.3 on 2 cores): the kernel alone 1.0x on primary rays
 (they mostly miss, 6%: nothing to order, the same boxes pierced) and 1.27x on secondary at
