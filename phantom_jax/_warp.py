@@ -928,6 +928,9 @@ _finish_jit = eqx.filter_jit(_finish)
 
 
 _SCRATCH = threading.local()
+# the eager trace's chunks: `_launch` (True) or the jitted `trace`, its kernel an XLA custom
+# call (False); the same bits either way. bench_warp --scene times both eager rows.
+_EAGER_LAUNCH = True
 
 
 def _launch(wscene: WarpScene, rays, method: Phantom):
@@ -984,7 +987,10 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     # its own); the curves enter as arguments, not as constants of the program
     if isinstance(rays.origins, jax.core.Tracer):  # inside jax.jit: the FFI kernel
         return _trace_jit(wscene, rays, method, method.threads, wscene.curves, wscene.tree)
-    run = lambda r: _launch(wscene, r, method)
+    if _EAGER_LAUNCH:
+        run = lambda r: _launch(wscene, r, method)
+    else:  # the jitted trace, its kernel an XLA custom call (bench_warp measures both)
+        run = lambda r: _trace_jit(wscene, r, method, method.threads, wscene.curves, wscene.tree)
     if n <= chunk:
         return run(rays)
     flat = Rays(rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3),

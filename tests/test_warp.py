@@ -218,7 +218,8 @@ def test_warp_trace_equals_brute_force_float32():
 
 def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     """`pj.trace(scene, rays, method=WarpPhantom())` is the Warp trace (cached per scene);
-    eagerly in chunks it gives the same bits as one call; its hits and curves equal
+    eagerly (`wp.launch`, or the jitted trace per chunk) in chunks it gives the same bits as
+    one jitted call; its hits and curves equal
     `pj.trace` with the JAX traversal (`return_stats=True` keeps the JAX traversal)."""
     from phantom_jax import _warp
 
@@ -240,10 +241,18 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     assert seen == [48, 96, n]
     # again, the chunk program now compiled: every chunk starts in the thread pool at once
     again = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
-    for a, b, c, e in zip(*(jax.tree_util.tree_leaves(x) for x in (h, direct, chunked, again))):
+    # the eager chunks through the jitted trace (the XLA custom call) instead of wp.launch
+    _warp._EAGER_LAUNCH = False
+    try:
+        ffi = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
+    finally:
+        _warp._EAGER_LAUNCH = True
+    for a, b, c, e, f in zip(*(jax.tree_util.tree_leaves(x)
+                               for x in (h, direct, chunked, again, ffi))):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
         np.testing.assert_array_equal(a, e)
+        np.testing.assert_array_equal(a, f)
     ref, _ = jax.device_get(pj.trace(scene, rays, method=m, return_stats=True))
     assert h.hit.sum() >= N // 2
     np.testing.assert_array_equal(h.hit, ref.hit)
