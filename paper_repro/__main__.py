@@ -15,6 +15,7 @@ reported and the others still run; the exit status is then 1.
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import inspect
 import json
@@ -415,21 +416,32 @@ def write_readme(path, doc):
     path.write_text(text)
 
 
+def _parse(argv):
+    p = argparse.ArgumentParser(
+        prog="python -m paper_repro",
+        description="Run every experiment (figures/ and the generated part of paper_repro/README.md).")
+    p.add_argument("--quick", action="store_true", help="the small version (what CI runs)")
+    p.add_argument("--only", type=lambda s: set(s.split(",")), default=None,
+                   help="comma-separated script names: run those only (updates their entries)")
+    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes (default 2, or 1 on a one-core machine)")
+    p.add_argument("--no-readme", action="store_true", help="do not rewrite the README part")
+    p.add_argument("--readme-only", action="store_true",
+                   help="only rewrite the README part from figures/numbers.json")
+    p.add_argument("--worker", type=pathlib.Path, help=argparse.SUPPRESS)  # internal
+    return p.parse_args(argv)
+
+
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    quick = "--quick" in argv
-    if "--readme-only" in argv:  # regenerate the README part from figures/numbers.json
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    quick, only, jobs = args.quick, args.only, args.jobs
+    if args.readme_only:  # regenerate the README part from figures/numbers.json
         write_readme(README, json.loads((FIGURES / "numbers.json").read_text()))
         return 0
-    only = None
-    if "--only" in argv:
-        only = set(argv[argv.index("--only") + 1].split(","))
-    if "--worker" in argv:  # one of the processes of a parallel run: results to a file only
-        out = pathlib.Path(argv[argv.index("--worker") + 1])
+    if args.worker is not None:  # one of the processes of a parallel run: results to a file only
         results, total, device = run_all(quick, only, exclusive=False)
-        out.write_text(json.dumps({"results": results, "device": device}))
+        args.worker.write_text(json.dumps({"results": results, "device": device}))
         return 0
-    jobs = int(argv[argv.index("--jobs") + 1]) if "--jobs" in argv else min(2, os.cpu_count() or 1)
     cpu0 = _cpu()
     if jobs > 1:
         results, total, device = run_parallel(quick, only, jobs)
@@ -463,7 +475,7 @@ def main(argv=None):
                    partial_runs=(prev.get("partial_runs", []) + [run])[-5:])
     path.write_text(json.dumps(doc, indent=1))
     print(f"wrote {path}", flush=True)
-    if "--no-readme" not in argv:
+    if not args.no_readme:
         write_readme(README, doc)
         print(f"wrote {README} (generated part)", flush=True)
     print(f"paper_repro: total {total:.0f} s wall, {cpu:.0f} s CPU (user+sys, this process and its workers)", flush=True)
