@@ -21,9 +21,9 @@ pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one
 `_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted) in one launch and
 in two (XLA runs them one after another), Embree on the same curves and rays. The row
 "pj.trace WarpPhantom" is the eager call a user writes (`_warp.trace_chunked`: chunks from
-`_warp.workers()` Python threads, each chunk launching the kernel by `wp.launch`); the row
-"eager, chunks via the XLA custom call" the same with the jitted trace per chunk
-(`_warp._EAGER_LAUNCH = False`, what the eager path was before); "trace kernel only" one
+`_warp.workers()` Python threads, each the jitted trace, its kernel an XLA custom call); the
+row "eager, chunks by wp.launch" the same with each chunk launching the kernel itself
+(`_warp._EAGER_LAUNCH = True`); "trace kernel only" one
 `wp.launch` of the kernel on inputs prepared beforehand (with its wide-node visits and
 segment tests per ray). `--old REV`: also git revision REV's `_warp.py` (loaded beside the
 working tree's, its Warp modules renamed): its jitted `trace`, its `trace_chunked` (what its
@@ -324,16 +324,17 @@ def scene_main(args):
             # return_stats: the JAX traversal (pair tests per ray), skipped with --no-jax
             hits[name] = ((pj.trace(scene, rays, m), None) if args.no_jax
                           else pj.trace(scene, rays, m, return_stats=True))
-        # the same eager call, its chunks through the jitted trace (the XLA custom call)
-        row = "pj.trace WarpPhantom (eager, chunks via the XLA custom call)"
-        _warp._EAGER_LAUNCH = False
+        # the same eager call, each chunk launching the kernel by wp.launch (_warp._launch)
+        row = "pj.trace WarpPhantom (eager, chunks by wp.launch)"
+        default = _warp._EAGER_LAUNCH
+        _warp._EAGER_LAUNCH = True
         try:
             m = _warp.WarpPhantom()
             rows[row] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),
                                       args.repeats, row)
             hits[row] = (pj.trace(scene, rays, m), None)
         finally:
-            _warp._EAGER_LAUNCH = True
+            _warp._EAGER_LAUNCH = default
         base = eager if args.no_jax else "pj.trace Phantom"
         for row, f in traces.items():
             rows[row] = n / _median_s(lambda: jax.block_until_ready(f(rays)), args.repeats, row)

@@ -48,11 +48,12 @@ JAX); the lanes are handed to Warp as one `(L, 20)` row-major array (a lane's in
 contiguous for its thread); `threads=k` splits the launch into k independent custom calls
 in one XLA program, which XLA's CPU runtime runs one after another on one OS thread (per-OS-
 thread CPU times of one call: all of it on one thread, 1, 2 or 4 launches), so the eager
-`pj.trace` uses the cores from Python threads instead (`trace_chunked`), and there launches
-the trace kernel itself with `wp.launch` on host arrays (`_launch`: the rays' rows and the
-Hit in two jitted programs around it; same bits as the jitted `trace`, tested), not through
-the XLA custom call, whose launches from two Python threads overlapped weakly (cpu/wall
-1.04-1.34 on a quiet machine); the Warp trace's boxes are the control points' box padded
+`pj.trace` uses the cores from Python threads instead (`trace_chunked`; its chunks' kernels
+then ran on two XLA threads); `_launch` (`_EAGER_LAUNCH`, off) launches the trace kernel
+itself with `wp.launch` on host arrays instead (the rays' rows and the Hit in two jitted
+programs around it; same bits, tested), tried because the eager threads overlapped weakly
+(cpu/wall 1.04-1.34 on a quiet machine), not shown better on the loaded one (see
+`_EAGER_LAUNCH`); the Warp trace's boxes are the control points' box padded
 by the largest radius coefficient and one float32 ulp.
 
 The Warp trace's BVH (replacing a `wp.Bvh` ray query, whose walk visits every box the ray
@@ -929,8 +930,13 @@ _finish_jit = eqx.filter_jit(_finish)
 
 _SCRATCH = threading.local()
 # the eager trace's chunks: `_launch` (True) or the jitted `trace`, its kernel an XLA custom
-# call (False); the same bits either way. bench_warp --scene times both eager rows.
-_EAGER_LAUNCH = True
+# call (False, the default); the same bits either way (tested). bench_warp --scene times
+# both eager rows in one run. On 2 loaded cores (this process got about one core's share:
+# cpu/wall <= 1, so overlap could not show) `_launch` took 1.06-1.18x the CPU time per ray
+# (262144 rays, 10^4 curly, load 6.6), and the custom-call path already ran the two chunks'
+# kernels on two XLA threads (per-OS-thread CPU 0.32 + 0.31 s, tf_XLAEigen): nothing showed
+# that `_launch` overlaps better, so the default stays; a quiet-machine run may flip it.
+_EAGER_LAUNCH = False
 
 
 def _launch(wscene: WarpScene, rays, method: Phantom):
@@ -964,11 +970,11 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
     chunk has the same shape (the last one moved back to end at n), so one program serves.
 
-    Eagerly each chunk is `_launch` (the kernel by `wp.launch`, not the XLA custom call) and
-    the chunks run from `workers()` Python threads at once (a Warp CPU launch is one thread;
-    JAX and Warp's ctypes call release the GIL: a Python loop in another thread kept running
-    through a launch, measured), at most that many chunks in flight, written into the output
-    in order; without `chunk_size`, rays of at least `workers() * _MIN_SPLIT` are cut into
+    Eagerly each chunk is the jitted `trace` (or `_launch`, the kernel by `wp.launch`, with
+    `_EAGER_LAUNCH`) and the chunks run from `workers()` Python threads at once (a Warp CPU
+    launch is one thread; JAX and Warp's ctypes call release the GIL: a Python loop in
+    another thread kept running through either, measured), at most that many chunks in
+    flight, written into the output in order; without `chunk_size`, rays of at least `workers() * _MIN_SPLIT` are cut into
     that many chunks. Each ray's answer is the same bits whatever the chunking, and the same
     as the jitted `trace` (tested)."""
     from collections import deque

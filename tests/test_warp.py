@@ -218,8 +218,8 @@ def test_warp_trace_equals_brute_force_float32():
 
 def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     """`pj.trace(scene, rays, method=WarpPhantom())` is the Warp trace (cached per scene);
-    eagerly (`wp.launch`, or the jitted trace per chunk) in chunks it gives the same bits as
-    one jitted call; its hits and curves equal
+    eagerly in chunks (each the jitted trace, or `wp.launch`: `_EAGER_LAUNCH`) it gives the
+    same bits as one jitted call; its hits and curves equal
     `pj.trace` with the JAX traversal (`return_stats=True` keeps the JAX traversal)."""
     from phantom_jax import _warp
 
@@ -241,12 +241,13 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     assert seen == [48, 96, n]
     # again, the chunk program now compiled: every chunk starts in the thread pool at once
     again = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
-    # the eager chunks through the jitted trace (the XLA custom call) instead of wp.launch
-    _warp._EAGER_LAUNCH = False
+    # the eager chunks by wp.launch (_warp._launch) instead of the jitted trace
+    default = _warp._EAGER_LAUNCH
+    _warp._EAGER_LAUNCH = not default
     try:
         ffi = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
     finally:
-        _warp._EAGER_LAUNCH = True
+        _warp._EAGER_LAUNCH = default
     for a, b, c, e, f in zip(*(jax.tree_util.tree_leaves(x)
                                for x in (h, direct, chunked, again, ffi))):
         np.testing.assert_array_equal(a, b)
