@@ -185,7 +185,9 @@ def unit(v, fallback=None):
 
     No NaN in the value or the gradient (the denominator is replaced before dividing).
     """
-    n2 = functools.reduce(jnp.add, [v[..., i] * v[..., i] for i in range(v.shape[-1])])[..., None]
+    n2 = functools.reduce(jnp.add, [v[..., i] * v[..., i] for i in range(v.shape[-1])])
+    if v.ndim > 1:  # a single vector (one lane) keeps n2 a scalar: under vmap a (1,) axis
+        n2 = n2[..., None]  # made XLA transpose (B, 1, 3) intermediates
     ok = n2 > 0
     if fallback is None:
         fallback = jnp.zeros_like(v)

@@ -14,7 +14,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _bezier as bz
 from . import _lanes as lanes
 from . import _frame
 from ._types import RESULTS, Hit, mask_misses
@@ -114,8 +113,78 @@ def sanitize_pair(bad, o, d, tmin, tmax, points, radii):
 
 # --- normals ------------------------------------------------------------------------------
 
+# The normal, the hit point and the implicit derivative's residual are written on per-lane
+# coordinate lists `[x, y, z]` (each control coordinate taken by one `points[i, k]`): under
+# the batch-last vmap of `batch_kernel`, a per-lane scalar times a `(3,)` vector, or
+# `points[i]` then `[k]`, makes JAX move the batch axis first, and XLA transposed the
+# `(B, 3)` intermediates back. Measured on 4096 lanes, make_hit: 17 transposes before, 0
+# now; its linearization on 64 pairs 22174 optimized-HLO lines before (with jacfwd), 3420
+# now. The arithmetic is that of `_bezier` and `_frame.unit`; XLA may round the normal
+# differently in the last bits (float32 "thin" family: |dn| <= 1.2e-4, the same error
+# against float64 as before).
 
-_safe_unit = _frame.unit
+
+def _coords(v):
+    """A `(3,)` vector as its list of three per-lane scalars."""
+    return [v[k] for k in range(3)]
+
+
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit3(v):
+    """`_frame.unit` on a coordinate list: `v / |v|`, zeros where `|v| = 0`."""
+    n2 = _dot3(v, v)
+    ok = n2 > 0
+    root = jnp.sqrt(jnp.where(ok, n2, 1))
+    return [jnp.where(ok, x / root, jnp.zeros_like(x)) for x in v]
+
+
+def _bez3(p, t, order: int = 0):
+    """`_bezier.cubic_eval` (order 0), `cubic_deriv` (1) or `cubic_deriv2` (2) of one coordinate's
+    four control values `p` (a list of per-lane scalars), the same arithmetic."""
+    u = 1 - t
+    if order == 2:
+        return 6 * (u * (p[2] - 2 * p[1] + p[0]) + t * (p[3] - 2 * p[2] + p[1]))
+    if order == 1:
+        d0, d1, d2 = p[1] - p[0], p[2] - p[1], p[3] - p[2]
+        a, b = u * d0 + t * d1, u * d1 + t * d2
+        return 3 * (u * a + t * b)
+    a, b, c = u * p[0] + t * p[1], u * p[1] + t * p[2], u * p[2] + t * p[3]
+    a, b = u * a + t * b, u * b + t * c
+    return u * a + t * b
+
+
+def _columns(points):
+    """The `(4, 3)` control points as three coordinate lists of four per-lane scalars (each
+    taken by one `points[i, k]`: under vmap, `points[i][k]` transposes the row first)."""
+    return [[points[i, k] for i in range(4)] for k in range(3)]
+
+
+def _swept_normal3(points, radii, t, x, mode: str):
+    if mode not in ("exact", "cone", "radial"):
+        raise ValueError(f"normal must be 'exact', 'cone' or 'radial', got {mode!r}")
+    cols = _columns(points)
+    rad = [radii[i] for i in range(4)]
+    c = [_bez3(p, t) for p in cols]
+    cp = [_bez3(p, t, 1) for p in cols]
+    r = _bez3(rad, t)
+    rp = _bez3(rad, t, 1)
+    cp2 = _dot3(cp, cp)
+    w = [xk - ck for xk, ck in zip(x, c)]
+    along = _dot3(w, cp) / jnp.where(cp2 > 0, cp2, 1)
+    w = [wk - cpk * along for wk, cpk in zip(w, cp)]
+    o1 = [u * r for u in _unit3(w)]
+    if mode == "radial":
+        n = o1
+    elif mode == "cone":
+        n = [cp2 * a - r * rp * b for a, b in zip(o1, cp)]
+    else:
+        cpp = [_bez3(p, t, 2) for p in cols]
+        g = cp2 - _dot3(cpp, o1)
+        n = [g * a - r * rp * b for a, b in zip(o1, cp)]
+    return _unit3(n)
 
 
 def swept_normal(points, radii, t, x, mode: str = "exact"):
@@ -125,31 +194,18 @@ def swept_normal(points, radii, t, x, mode: str = "exact"):
     "exact": $n \\propto (|c'|^2 - c'' \\cdot o_1)\\, o_1 - r r' c'$ (the normal of the
     envelope, as in the OptiX SDK's `curve.h`); "cone" drops $c''$; "radial" is $o_1$.
     """
-    c = bz.cubic_eval(points, t)
-    cp = bz.cubic_deriv(points, t)
-    r = bz.cubic_eval(radii, t)
-    rp = bz.cubic_deriv(radii, t)
-    cp2 = lanes.norm2(cp)
-    w = x - c
-    w = w - cp * (lanes.dot(w, cp) / jnp.where(cp2 > 0, cp2, 1))
-    o1 = _safe_unit(w) * r
-    if mode == "radial":
-        n = o1
-    elif mode == "cone":
-        n = cp2 * o1 - r * rp * cp
-    elif mode == "exact":
-        cpp = bz.cubic_deriv2(points, t)
-        n = (cp2 - lanes.dot(cpp, o1)) * o1 - r * rp * cp
-    else:
-        raise ValueError(f"normal must be 'exact', 'cone' or 'radial', got {mode!r}")
-    return _safe_unit(n)
+    return jnp.stack(_swept_normal3(points, radii, t, _coords(x), mode))
+
+
+def _cap_normal3(points, at_end: bool):
+    t = jnp.ones((), points.dtype) if at_end else jnp.zeros((), points.dtype)
+    cp = [_bez3(p, t, 1) for p in _columns(points)]
+    return _unit3(cp if at_end else [-v for v in cp])
 
 
 def cap_normal(points, at_end: bool):
     """Outward normal of the flat cap at t = 0 (`-c'(0)`) or t = 1 (`+c'(1)`)."""
-    t = jnp.ones((), points.dtype) if at_end else jnp.zeros((), points.dtype)
-    cp = bz.cubic_deriv(points, t)
-    return _safe_unit(cp if at_end else -cp)
+    return jnp.stack(_cap_normal3(points, at_end))
 
 
 # --- implicit differentiation at the root ----------------------------------------------------
@@ -192,33 +248,36 @@ def _residual_parts(t, s, kind, o, d, points, radii):
     (`jax.jacfwd` of the residual gives the same numbers to rounding with ~4x the compiled
     code: 8167 optimized-HLO lines for the guarded Newton steps of 64 pairs, most of
     `implicit_root`'s share of every gradient program's compile.)"""
-    x = o + s * d
-    c = bz.cubic_eval(points, t)
-    cp = bz.cubic_deriv(points, t)
-    w = x - c
-    f1 = lanes.dot(w, cp)
-    r = bz.cubic_eval(radii, t)
-    rp = bz.cubic_deriv(radii, t)
-    cpp = bz.cubic_deriv2(points, t)
+    cols = _columns(points)
+    rad = [radii[i] for i in range(4)]
+    x = [ok + s * dk for ok, dk in zip(_coords(o), _coords(d))]
+    c = [_bez3(p, t) for p in cols]
+    cp = [_bez3(p, t, 1) for p in cols]
+    w = [xk - ck for xk, ck in zip(x, c)]
+    f1 = _dot3(w, cp)
+    r = _bez3(rad, t)
+    rp = _bez3(rad, t, 1)
+    cpp = [_bez3(p, t, 2) for p in cols]
     side = kind == SIDE
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
-    f0 = jnp.where(side, lanes.norm2(w) - r * r, t - tc)
+    f0 = jnp.where(side, _dot3(w, w) - r * r, t - tc)
     j00 = jnp.where(side, -2 * (f1 + r * rp), jnp.ones_like(t))
-    j01 = jnp.where(side, 2 * lanes.dot(w, d), jnp.zeros_like(t))
-    j10 = lanes.dot(w, cpp) - lanes.norm2(cp)
-    j11 = lanes.dot(d, cp)
+    j01 = jnp.where(side, 2 * _dot3(w, _coords(d)), jnp.zeros_like(t))
+    j10 = _dot3(w, cpp) - _dot3(cp, cp)
+    j11 = _dot3(_coords(d), cp)
     return (f0, f1), (j00, j01, j10, j11)
 
 
 def _residual(ts, kind, o, d, points, radii):
     """F at `ts = (t, s)`, a `(2,)` array (differentiated by `jax.jvp` for dF/dtheta)."""
     t, s = ts[0], ts[1]
-    x = o + s * d
-    w = x - bz.cubic_eval(points, t)
-    r = bz.cubic_eval(radii, t)
+    cols = _columns(points)
+    x = [ok + s * dk for ok, dk in zip(_coords(o), _coords(d))]
+    w = [xk - _bez3(p, t) for xk, p in zip(x, cols)]
+    r = _bez3([radii[i] for i in range(4)], t)
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
-    f0 = jnp.where(kind == SIDE, lanes.norm2(w) - r * r, t - tc)
-    return jnp.stack([f0, lanes.dot(w, bz.cubic_deriv(points, t))])
+    f0 = jnp.where(kind == SIDE, _dot3(w, w) - r * r, t - tc)
+    return jnp.stack([f0, _dot3(w, [_bez3(p, t, 1) for p in cols])])
 
 
 @jax.custom_jvp
@@ -320,16 +379,15 @@ def make_hit(
     ts = jax.lax.stop_gradient(ts)
     ts = implicit_root(ts, kind, hit, o, d, points, radii)
     t_h, s_h = ts[0], ts[1]
-    x = o + s_h * d
+    x = [ok + s_h * dk for ok, dk in zip(_coords(o), _coords(d))]
     if normal is None:
-        n_side = swept_normal(points, radii, t_h, x, normal_mode)
-        n = jnp.where(
-            kind == CAP0,
-            cap_normal(points, False),
-            jnp.where(kind == CAP1, cap_normal(points, True), n_side),
-        )
+        n_side = _swept_normal3(points, radii, t_h, x, normal_mode)
+        cap0, cap1 = _cap_normal3(points, False), _cap_normal3(points, True)
+        n = jnp.stack([jnp.where(kind == CAP0, a, jnp.where(kind == CAP1, b, c))
+                       for a, b, c in zip(cap0, cap1, n_side)])
     else:
         n = normal
+    x = jnp.stack(x)
     i32 = lambda v, default: jnp.asarray(default if v is None else v, jnp.int32)
     h = Hit(
         hit=hit, s=s_h, t=jnp.clip(t_h, 0, 1), point=x, normal=n,

@@ -319,6 +319,14 @@ def miss_hit(shape, dtype) -> Hit:
     )
 
 
+def _where_vector(keep, v, zero):
+    """`jnp.where(keep, v, zero)` for one pair's `(3,)` vector, per coordinate (a scalar
+    `keep` against a vector made XLA transpose the batch-last lanes under vmap)."""
+    if v.ndim != 1:
+        return jnp.where(keep, v, zero)
+    return jnp.stack([jnp.where(keep, v[k], zero) for k in range(v.shape[0])])
+
+
 def mask_misses(keep, h: Hit) -> Hit:
     """`h` where `keep`, the miss placeholders of `miss_hit` elsewhere, for ONE pair (`keep` a
     scalar; vmap it for a batch). The answer fields (`hit`, `s`, `t`, `point`, `normal`,
@@ -331,8 +339,8 @@ def mask_misses(keep, h: Hit) -> Hit:
         hit=h.hit & keep,
         s=jnp.where(keep, h.s, jnp.asarray(jnp.inf, dtype)),
         t=jnp.where(keep, h.t, zero).astype(dtype),
-        point=jnp.where(keep, h.point, zero).astype(dtype),
-        normal=jnp.where(keep, h.normal, zero).astype(dtype),
+        point=_where_vector(keep, h.point, zero).astype(dtype),
+        normal=_where_vector(keep, h.normal, zero).astype(dtype),
         endpoint=i32(h.endpoint, -1),
         piece=i32(h.piece, -1),
     )
