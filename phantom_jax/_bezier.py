@@ -208,13 +208,21 @@ def sign_variations(a):
     """Number of sign changes in the coefficient sequence, zeros skipped (Descartes' rule).
 
     The number of roots in the open interval (0, 1), with multiplicity, is this count minus
-    an even number. `a` is `(n + 1,)`; the result is int32.
-    """
-    count = jnp.zeros((), jnp.int32)
-    last = jnp.zeros((), a.dtype)  # sign of the last nonzero coefficient, 0 before any
-    for i in range(a.shape[0]):
-        s = jnp.sign(a[i])
-        count = count + ((s * last) < 0).astype(jnp.int32)
-        last = jnp.where(s != 0, s, last)
-    return count
+    an even number. `a` is `(n + 1,)` (trailing axes broadcast elementwise); the result is
+    int32.
 
+    Written as whole-sequence array ops (a few per call, not a few per coefficient: this
+    runs in every isolation step, and XLA copies it into each fusion that consumes it):
+    `last[i]`, the sign of the last nonzero coefficient up to `i`, is a prefix scan with the
+    associative "the right one unless it is 0", done by doubling in ceil(log2(n + 1))
+    shifts; a change is counted at `i` where `sign(a[i]) * last[i - 1] < 0`. The count is
+    an integer, so it equals the coefficient-by-coefficient loop's exactly.
+    """
+    s = jnp.sign(a)
+    last = s
+    shift = 1
+    while shift < a.shape[0]:
+        prev = jnp.concatenate([jnp.zeros_like(last[:shift]), last[:-shift]], axis=0)
+        last = jnp.where(last != 0, last, prev)
+        shift *= 2
+    return jnp.sum((s[1:] * last[:-1]) < 0, axis=0, dtype=jnp.int32)

@@ -87,13 +87,16 @@ from . import _geometry as geo
 from . import _roots
 from ._base import AbstractMethod, register
 from ._frame import box_misses, flat_cap, ray_frame
-from ._schedule import run_lanes
+from ._schedule import map_live, run_lanes
 from ._types import RESULTS, Hit
 
 _DEGREE = 10  # degree of G
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
 _ISO_FIRST_PASS = 8  # isolation steps per round of the lane schedule (`_schedule.run_lanes`)
 _ISO_BLOCK = 8192  # pairs per block of a round
+_POLISH_PASS = 4  # Newton-bisection steps per round of the polishing lanes
+_POLISH_BLOCK = 8192  # lanes per block of a round
+_SAMPLE_BLOCK = 1024  # lanes per block of the sampled cluster fallback (rare)
 
 
 def _is_double(dtype) -> bool:
@@ -256,16 +259,14 @@ class _Pair(eqx.Module):
 
 class Candidates(eqx.Module):
     """Every candidate crossing of one pair (`Exact.candidates`): two per isolation slot
-    (front, back; slot-major), then the two end caps when `endcaps`. (Fields in this order:
-    the order of the dict it replaced, so the traced program is unchanged.)"""
+    (front, back; slot-major), then the two end caps when `endcaps`."""
 
     accept: jax.Array  # on the surface, on its branch, in (tmin, tmax), facing (if culling)
     brackets: tuple  # the isolation's output (lo, hi, kind), `(K,)` each
     kind: jax.Array  # SIDE, CAP0 or CAP1 (`_geometry`)
     polish_steps: jax.Array  # Newton-bisection steps of the brackets' polishing
-    s: jax.Array  # ray parameter, world units (inf where not `valid`)
+    s: jax.Array  # ray parameter, world units (inf where not `accept`)
     t: jax.Array  # curve parameter
-    valid: jax.Array  # on the surface, on its branch
     iterations: jax.Array | None = None  # isolation + polishing steps (+ 1 for a box cull)
     complete: jax.Array | None = None  # the isolation finished within max_steps
 
@@ -396,13 +397,23 @@ class Exact(AbstractMethod):
         2. Isolation: `_roots.isolation_step` in the lane schedule of `_schedule.run_lanes`
            (rounds of `_ISO_FIRST_PASS` steps on the pairs still running, gathered into
            blocks of `_ISO_BLOCK`).
-        3. The simple brackets (kind 1) of all pairs are gathered into one flat batch, one
-           bracket per lane, and polished and tested there (in rounds of at most B).
-        4. Pairs with a cluster (kind 2, rare: a ray in a normal plane) are gathered and run
-           through `_from_brackets`, the per-pair path, in rounds.
-        The arithmetic per bracket is the per-pair path's, so the answers are those of
-        `candidates` (same brackets, same polish, same tests) up to the last-bit rounding of
-        the compiled program.
+        3. Polishing: every bracket becomes polishing lanes (`_solve_lanes`): a simple one
+           (kind 1) one lane, a cluster (kind 2, rare: a ray in a normal plane) two, front
+           and back. The lanes of all pairs are gathered into one flat batch (in rounds of
+           at most B lanes), stepped by Newton-bisection in the lane schedule of `run_lanes`,
+           and tested there; the first minimal candidate per pair wins.
+        `candidates` runs the same lanes on one pair, so the answers are the same (same
+        brackets, same polish, same tests) up to the last-bit rounding of the compiled
+        program (XLA CPU contracts a * b + c into a fused multiply-add where its fusions
+        allow, so the rounding follows the program's fusion).
+
+        One traced polishing loop and one candidate test serve both kinds of bracket (they
+        were two: the simple brackets' flat batch, and the clusters' pairs through the
+        per-pair path with its own loop, samples and candidates), and the polishing steps
+        only its running lanes (it was one while loop over the round, as long as its slowest
+        lane): measured against that kernel (2-core CPU, load ~6, ratios only) the 64-pair
+        float64 program has 35% fewer optimized HLO lines, and 65536 "general" pairs run
+        ~1.5x faster (float64, min of 5).
 
         Measured against the previous kernel (vmap of the per-pair path with a coefficient
         stack), same process, alternating, 2-core CPU at load ~13 (ratios only), 16384 pairs
@@ -412,7 +423,6 @@ class Exact(AbstractMethod):
         dtype = points.dtype
         n = o.shape[-1]
         depth, max_steps, polish_iters = self._settings(dtype)
-        eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
         vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         o_, d_, pts, rad, tmin_, tmax_ = jax.lax.stop_gradient((o, d, points, radii, tmin, tmax))
 
@@ -432,61 +442,45 @@ class Exact(AbstractMethod):
             block=_ISO_BLOCK,
         )
         lo, hi, kind = st.lo, st.hi, st.kind  # (K, B)
-        has_cluster = jnp.any(kind == 2, axis=0)
 
-        # 3. simple brackets, one per lane
+        # 3. every bracket's polishing lanes (simple: one; cluster: front and back), flat,
+        #    in rounds of at most n lanes
         nk = _DEGREE
-        flat_kind = kind.reshape(-1)  # slot-major: index = slot * n + pair
-        pair_of = jnp.tile(jnp.arange(n, dtype=jnp.int32), nk)
-        slot_of = jnp.repeat(jnp.arange(nk, dtype=jnp.int32), n)
-        todo0 = (flat_kind == 1) & ~has_cluster[pair_of]
-        flat_lo, flat_hi = lo.reshape(-1), hi.reshape(-1)
-        xtol = 2 * eps
+        nl = 2 * nk * n  # lane index = (branch * nk + slot) * n + pair
+        kind_of = jnp.tile(kind.reshape(-1), 2)
+        lo_of, hi_of = jnp.tile(lo.reshape(-1), 2), jnp.tile(hi.reshape(-1), 2)
+        branch_of = jnp.repeat(jnp.arange(2, dtype=jnp.int32), nk * n)
+        slot_of = jnp.tile(jnp.repeat(jnp.arange(nk, dtype=jnp.int32), n), 2)
+        pair_of = jnp.tile(jnp.arange(n, dtype=jnp.int32), 2 * nk)
+        todo0 = ((kind_of == 1) & (branch_of == 0)) | (kind_of == 2)
         inf = jnp.asarray(jnp.inf, dtype)
-
-        def solve_bracket(a, b, pr: _Pair, ow, dw, pw, rw, tlo, thi):
-            # mode 0 (G) as data, not a constant: the same program as the per-pair path,
-            # so the same rounding (a constant lets XLA simplify the selects differently)
-            mode = (a > 2).astype(jnp.int32)
-            val = lambda t: _lane_value(pr.ps, pr.rs, t, mode)
-            fd = lambda t: jax.jvp(val, (t,), (jnp.ones_like(t),))
-            t, _, k = _roots.newton_bisect_tol(fd, a, b, max_iters=polish_iters, xtol=xtol)
-            t = jnp.clip(t, 0, 1)
-            out = []
-            for sg in (1, -1):
-                s_c, ok = _candidate(pr, self.band, t, jnp.int32(sg), True, True)
-                s_fin = jnp.where(ok, s_c, 0)
-                acc = ok & (s_fin > tlo) & (s_fin < thi)
-                if self.cull_backfaces:
-                    acc = acc & _facing_side(pw, rw, ow, dw, t, s_fin)
-                out.append(jnp.where(acc, s_c, inf))
-            return t, out[0], out[1], k
-
-        cap = n
         take = lambda x, i: jnp.take(x, i, axis=-1, mode="clip")
 
         def one_round(carry):
             todo, s_slot, t_slot, psteps = carry
-            idx = jnp.nonzero(todo, size=cap, fill_value=nk * n)[0]
-            live = idx < nk * n
-            pi = take(pair_of, idx)
-            si = take(slot_of, idx)
+            idx = jnp.nonzero(todo, size=n, fill_value=nl)[0]
+            live = idx < nl
+            pi, si, bi = take(pair_of, idx), take(slot_of, idx), take(branch_of, idx)
             sub = jax.tree_util.tree_map(lambda x: take(x, pi), (pair, o_, d_, pts, rad, tmin_, tmax_))
-            t, s_f, s_b, k = jax.vmap(solve_bracket, in_axes=(0, 0, -1, -1, -1, -1, -1, -1, -1))(
-                take(flat_lo, idx), take(flat_hi, idx), *sub
-            )
+            kd = take(kind_of, idx)
+            t, s2, k = self._solve_lanes(sub[0], take(lo_of, idx), take(hi_of, idx), kd, bi, live, *sub[1:])
+            # a simple lane holds both branches of its slot, a cluster lane its own
+            simple = kd == 1
+            b0 = jnp.where(simple, 0, bi)
             pi_w = jnp.where(live, pi, n)  # out of range: dropped
-            t_slot = t_slot.at[si, pi_w].set(t, mode="drop")
-            s_slot = s_slot.at[0, si, pi_w].set(s_f, mode="drop")
-            s_slot = s_slot.at[1, si, pi_w].set(s_b, mode="drop")
-            psteps = psteps.at[pi_w].add(k.astype(jnp.int32), mode="drop")
-            todo = todo.at[jnp.where(live, idx, nk * n)].set(False, mode="drop")
+            pi_1 = jnp.where(live & simple, pi, n)
+            s_slot = s_slot.at[b0, si, pi_w].set(s2[0], mode="drop")
+            t_slot = t_slot.at[b0, si, pi_w].set(t, mode="drop")
+            s_slot = s_slot.at[1, si, pi_1].set(s2[1], mode="drop")
+            t_slot = t_slot.at[1, si, pi_1].set(t, mode="drop")
+            psteps = psteps.at[pi_w].add(k, mode="drop")
+            todo = todo.at[jnp.where(live, idx, nl)].set(False, mode="drop")
             return todo, s_slot, t_slot, psteps
 
         carry0 = (
             todo0,
             jnp.full((2, nk, n), inf),
-            jnp.zeros((nk, n), dtype),
+            jnp.zeros((2, nk, n), dtype),
             jnp.zeros((n,), jnp.int32),
         )
         carry = lax.while_loop(lambda c: jnp.any(c[0]), one_round, carry0)
@@ -496,43 +490,16 @@ class Exact(AbstractMethod):
         best_ord = jnp.argmin(key, axis=0)
         best_s = jnp.take_along_axis(key, best_ord[None], axis=0)[0]
         found = jnp.isfinite(best_s)
-        best_t = jnp.take_along_axis(t_slot, (best_ord // 2)[None], axis=0)[0]
+        t_key = jnp.transpose(t_slot, (1, 0, 2)).reshape(2 * nk, n)
+        best_t = jnp.take_along_axis(t_key, best_ord[None], axis=0)[0]
         best_kind = jnp.full((n,), geo.SIDE, jnp.int32)
-
-        # 4. pairs with a cluster: the per-pair path
-        cap_c = min(n, max(64, n // 64))
-
-        def cluster_round(carry):
-            todo, found, best_s, best_t, best_kind, psteps = carry
-            idx = jnp.nonzero(todo, size=cap_c, fill_value=n)[0]
-            live = idx < n
-            sub = jax.tree_util.tree_map(
-                lambda x: take(x, idx), (pair, lo, hi, kind, o_, d_, pts, rad, tmin_, tmax_)
-            )
-            c = vm(lambda *a: self._from_brackets(*a))(*sub)
-            key = jnp.where(c.accept, c.s, jnp.inf)  # (C, n_sub)
-            j = jnp.argmin(key, axis=0)
-            pick = lambda x: jnp.take_along_axis(x, j[None], axis=0)[0]
-            i_w = jnp.where(live, idx, n)
-            found = found.at[i_w].set(jnp.any(c.accept, axis=0), mode="drop")
-            best_s = best_s.at[i_w].set(pick(key), mode="drop")
-            best_t = best_t.at[i_w].set(pick(c.t), mode="drop")
-            best_kind = best_kind.at[i_w].set(pick(c.kind), mode="drop")
-            psteps = psteps.at[i_w].set(c.polish_steps.astype(jnp.int32), mode="drop")
-            todo = todo.at[i_w].set(False, mode="drop")
-            return todo, found, best_s, best_t, best_kind, psteps
-
-        carry = (has_cluster, found, best_s, best_t, best_kind, psteps)
-        carry = lax.while_loop(lambda c: jnp.any(c[0]), cluster_round, carry)
-        _, found, best_s, best_t, best_kind, psteps = carry
 
         # end caps (after the side candidates in the per-pair order: ties go to the side)
         if self.endcaps:
             caps_s, caps_ok = vm(lambda pr: _caps(pr, self.cull_backfaces))(pair)
-            cap_done = has_cluster  # the per-pair path already merged its caps
             for end, kcap in ((0, geo.CAP0), (1, geo.CAP1)):
                 cs = caps_s[end]
-                acc = caps_ok[end] & (cs > tmin_) & (cs < tmax_) & ~cap_done
+                acc = caps_ok[end] & (cs > tmin_) & (cs < tmax_)
                 better = acc & (cs < best_s)
                 found = found | acc
                 best_s = jnp.where(better, cs, best_s)
@@ -553,9 +520,9 @@ class Exact(AbstractMethod):
         """Every candidate crossing of one pair, before the first one is chosen (for tests,
         diagnostics and `solve_piece`; `kernel` is the method).
 
-        **Returns:** a `Candidates`: `t`, `s` (world units, inf where invalid), `kind`,
-        `valid` (on the surface, on its branch), `accept` (also in (tmin, tmax) and facing),
-        one entry per candidate (2 per isolated bracket, then the caps); and the scalars
+        **Returns:** a `Candidates`: `t`, `s` (world units, inf where not accepted), `kind`,
+        `accept` (on the surface, on its branch, in (tmin, tmax) and facing), one entry per
+        candidate (2 per isolated bracket, then the caps); and the scalars
         `iterations`, `complete`, plus the isolation output `brackets = (lo, hi, kind)`.
         """
         o_, d_, pts, rad, tmin, tmax = jax.lax.stop_gradient((o, d, points, radii, tmin, tmax))
@@ -588,88 +555,138 @@ class Exact(AbstractMethod):
         return jnp.any(c.accept), c.t[best], key[best], c.iterations, c.complete
 
     def _from_brackets(self, pair: _Pair, lo, hi, kind, o_, d_, pts, rad, tmin, tmax) -> Candidates:
-        """The candidates of one pair from its isolated brackets (every slot; the clusters'
-        path of `batch_kernel`, and `candidates`)."""
+        """The candidates of one pair from its isolated brackets (`candidates`): the lanes of
+        `_solve_lanes` on the pair's (slot, branch) grid."""
         dtype = pair.g.dtype
-        eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
-        depth, _, polish_iters = self._settings(dtype)
-        ps, rs = pair.ps, pair.rs
-        # --- polishing: two lanes per bracket, (front, back) -----------------------------
-        # kind 1: lane 0 polishes G on [lo, hi], lane 1 reuses its root.
-        # kind 2: lane b polishes F_front / F_back on the widened bracket when it changes
-        #         sign there; otherwise the least |F| of a few samples is taken.
-        leaf = jnp.ldexp(jnp.ones((), dtype), -depth)
-        widen = jnp.maximum(hi - lo, leaf)
-        wlo = jnp.clip(lo - widen, 0, 1)
-        whi = jnp.clip(hi + widen, 0, 1)
-        is1 = kind == 1
-        is2 = kind == 2
-        sigma = jnp.asarray([1, -1], jnp.int32)  # +1 front, -1 back
-        mode_f = jnp.where(sigma == 1, 1, 2)  # F mode of each lane column
-        lane_mode = jnp.where(is1[:, None], 0, mode_f[None, :])  # (K, 2)
-        lane_lo = jnp.where(is1[:, None], lo[:, None], wlo[:, None]) * jnp.ones((1, 2), dtype)
-        lane_hi = jnp.where(is1[:, None], hi[:, None], whi[:, None]) * jnp.ones((1, 2), dtype)
-
-        val = lambda t, m: _lane_value(ps, rs, t, m)
-        f_lo = jax.vmap(jax.vmap(val))(lane_lo, lane_mode)
-        f_hi = jax.vmap(jax.vmap(val))(lane_hi, lane_mode)
-        sign_change = (f_lo <= 0) != (f_hi <= 0)
-        solve = (is1[:, None] & (sigma[None, :] == 1)) | (is2[:, None] & sign_change)
-        # a lane that does not solve gets a zero-width bracket: it stops after one step
-        s_lo = lane_lo
-        s_hi = jnp.where(solve, lane_hi, lane_lo)
-        xtol = 2 * eps
-
-        def polish(a, b, m):
-            fd = lambda t: jax.jvp(lambda tt: val(tt, m), (t,), (jnp.ones_like(t),))
-            return _roots.newton_bisect_tol(fd, a, b, max_iters=polish_iters, xtol=xtol)
-
-        t_sol, _, k_sol = jax.vmap(jax.vmap(polish))(s_lo, s_hi, lane_mode)
-        polish_steps = jnp.sum(jnp.where(solve, k_sol, 0))
-
-        # samples for cluster lanes without a sign change
-        frac = jnp.linspace(0, 1, _SAMPLES, dtype=dtype)
-        t_samp = wlo[:, None] + (whi - wlo)[:, None] * frac[None, :]  # (K, S)
-        f_samp = jax.vmap(
-            lambda ts: jax.vmap(lambda m: jax.vmap(lambda t: val(t, m))(ts))(mode_f)
-        )(t_samp)  # (K, 2, S)
-        t_best = jnp.take_along_axis(
-            t_samp[:, None, :], jnp.argmin(jnp.abs(f_samp), axis=-1)[..., None], axis=-1
-        )[..., 0]  # (K, 2)
-
-        t_lane = jnp.where(
-            is1[:, None], t_sol[:, :1] * jnp.ones((1, 2), dtype), jnp.where(solve, t_sol, t_best)
-        )
-        t_lane = jnp.clip(t_lane, 0, 1)
-
-        # --- candidates ----------------------------------------------------------------------
-        def candidate(t, sg, k1, certified):
-            return _candidate(pair, self.band, t, sg, k1, certified)
-
-        sg_grid = jnp.broadcast_to(sigma[None, :], lane_mode.shape)
-        k1_grid = jnp.broadcast_to(is1[:, None], lane_mode.shape)
-        used = jnp.broadcast_to((is1 | is2)[:, None], lane_mode.shape)
-        s_side, ok_side = jax.vmap(jax.vmap(candidate))(t_lane, sg_grid, k1_grid, solve)
-        ok_side = ok_side & used
-        t_all = t_lane.reshape(-1)
-        s_all = s_side.reshape(-1)
-        ok_all = ok_side.reshape(-1)
+        nk = lo.shape[0]
+        lane = lambda x: jnp.stack([x, x], axis=-1).reshape(x.shape[:-1] + (2 * nk,))
+        # lanes slot-major, (front, back) within a slot; the pair's data on every lane
+        bcast = lambda x: jnp.broadcast_to(x[..., None], x.shape + (2 * nk,))
+        lanes_lo, lanes_hi, lanes_kind = lane(lo), lane(hi), lane(kind)
+        branch = jnp.tile(jnp.arange(2, dtype=jnp.int32), nk)
+        live = (lanes_kind == 2) | ((lanes_kind == 1) & (branch == 0))
+        sub = jax.tree_util.tree_map(bcast, (pair, o_, d_, pts, rad, tmin, tmax))
+        t, s2, k = self._solve_lanes(sub[0], lanes_lo, lanes_hi, lanes_kind, branch, live, *sub[1:])
+        # a simple slot's front lane holds both of its candidates
+        simple = (lanes_kind == 1).reshape(nk, 2)
+        t2, s2 = t.reshape(nk, 2), s2.reshape(2, nk, 2)
+        t_all = jnp.where(simple, t2[:, :1], t2).reshape(-1)
+        s_all = jnp.where(simple, jnp.stack([s2[0, :, 0], s2[1, :, 0]], -1), s2[0]).reshape(-1)
+        accept = jnp.isfinite(s_all)
         kind_all = jnp.full(t_all.shape, geo.SIDE, jnp.int32)
-
         if self.endcaps:
             caps_s, caps_ok = _caps(pair, self.cull_backfaces)
+            caps_acc = caps_ok & (caps_s > tmin) & (caps_s < tmax)
             t_all = jnp.concatenate([t_all, jnp.asarray([0.0, 1.0], dtype)])
-            s_all = jnp.concatenate([s_all, caps_s])
-            ok_all = jnp.concatenate([ok_all, caps_ok])
+            s_all = jnp.concatenate([s_all, jnp.where(caps_acc, caps_s, jnp.inf)])
+            accept = jnp.concatenate([accept, caps_acc])
             kind_all = jnp.concatenate([kind_all, jnp.asarray([geo.CAP0, geo.CAP1], jnp.int32)])
-
-        # --- facing and interval ---------------------------------------------------------
-        s_fin = jnp.where(ok_all, s_all, 0)
-        accept = ok_all & (s_fin > tmin) & (s_fin < tmax)
-        if self.cull_backfaces:
-            face = jax.vmap(lambda t, s: _facing_side(pts, rad, o_, d_, t, s))(t_all, s_fin)
-            accept = accept & jnp.where(kind_all == geo.SIDE, face, True)
         return Candidates(
-            accept=accept, brackets=(lo, hi, kind), kind=kind_all, polish_steps=polish_steps,
-            s=s_all, t=t_all, valid=ok_all,
+            accept=accept, brackets=(lo, hi, kind), kind=kind_all, polish_steps=jnp.sum(k),
+            s=s_all, t=t_all,
         )
+
+    def _solve_lanes(self, pair: _Pair, lo, hi, kind, branch, live, o_, d_, pts, rad, tmin, tmax):
+        """Polish and test polishing lanes (lane axis last; `pair` and the world-frame data
+        gathered to each lane): a simple bracket (kind 1) is one lane, which polishes G and
+        yields both branches' candidates; a cluster (kind 2) is two lanes, `branch` 0 front
+        and 1 back (module docstring). `live` marks real lanes (others do no work).
+
+        Newton-bisection steps all lanes in the lane schedule of `_schedule.run_lanes`
+        (rounds of `_POLISH_PASS` steps on the lanes still running, blocks of
+        `_POLISH_BLOCK`); the sampled fallback of a cluster lane without a sign change runs on
+        those lanes only (`_schedule.map_live`).
+
+        **Returns:** `(t, s, steps)`: the lane's root, `s` `(2, L)` the world-frame ray
+        parameter of its accepted candidates (inf where none; row 0 the lane's own branch,
+        front for a simple lane, row 1 a simple lane's back branch) and its polishing steps
+        (0 where it does not solve).
+        """
+        dtype = lo.dtype
+        eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
+        depth, _, polish_iters = self._settings(dtype)
+        leaf = jnp.ldexp(jnp.ones((), dtype), -depth)
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        xtol = 2 * eps
+
+        ln = vm(lambda ps, rs, a, b, kd, br: _lane_bracket(ps, rs, a, b, kd, br, leaf))(
+            pair.ps, pair.rs, lo, hi, kind, branch
+        )
+        solve = ln.solve & live
+        state = vm(lambda a, b, fa, fb, dn: _roots.newton_start(a, b, fa, fb, done=dn))(
+            ln.lo, ln.hi, ln.f_lo, ln.f_hi, ~solve
+        )
+
+        def step(st, x):
+            ps, rs, mode = x
+            val = lambda t: _lane_value(ps, rs, t, mode)
+            fd = lambda t: jax.jvp(val, (t,), (jnp.ones_like(t),))
+            return _roots.newton_step(fd, st, xtol)
+
+        state = run_lanes(
+            vm(step), vm(lambda st: _roots.newton_running(st, polish_iters)), state,
+            (pair.ps, pair.rs, ln.mode), first_pass=_POLISH_PASS, block=_POLISH_BLOCK,
+        )
+        t_sol, steps = state[2], state[4]
+        sample = live & (kind == 2) & ~solve
+        t_best = map_live(
+            vm(_lane_samples), sample, (pair.ps, pair.rs, ln.wlo, ln.whi, ln.mode), 0.0,
+            block=_SAMPLE_BLOCK,
+        )
+        t = jnp.clip(jnp.where(solve, t_sol, t_best), 0, 1)
+
+        simple = kind == 1
+        cull = self.cull_backfaces
+
+        def hits(pr: _Pair, t, simple, br, certified, o1, d1, p1, r1, lo1, hi1):
+            # the lane's own branch (front for a simple lane) and a simple lane's back branch
+            def one(sg):
+                s_c, ok = _candidate(pr, self.band, t, sg, simple, certified)
+                s_fin = jnp.where(ok, s_c, 0)
+                acc = ok & (s_fin > lo1) & (s_fin < hi1)
+                if cull:
+                    acc = acc & _facing_side(p1, r1, o1, d1, t, s_fin)
+                return jnp.where(acc, s_c, jnp.inf)
+
+            return jnp.stack([one(jnp.where(simple | (br == 0), 1, -1)), one(jnp.int32(-1))])
+
+        s2 = vm(hits)(pair, t, simple, branch, solve, o_, d_, pts, rad, tmin, tmax)
+        s2 = jnp.where(live & (kind > 0), s2, jnp.inf)
+        return t, s2, jnp.where(solve, steps, 0)
+
+
+def _lane_bracket(ps, rs, lo, hi, kind, branch, leaf) -> "_LaneBracket":
+    """The polishing lane of one bracket and branch (module docstring): kind 1 polishes G
+    on `[lo, hi]`; kind 2 polishes its branch's factor on the bracket widened by its width
+    (at least `leaf`) when the factor changes sign there."""
+    widen = jnp.maximum(hi - lo, leaf)
+    wlo = jnp.clip(lo - widen, 0, 1)
+    whi = jnp.clip(hi + widen, 0, 1)
+    is1 = kind == 1
+    mode = jnp.where(is1, 0, jnp.where(branch == 0, 1, 2)).astype(jnp.int32)
+    a = jnp.where(is1, lo, wlo)
+    b = jnp.where(is1, hi, whi)
+    f_lo = _lane_value(ps, rs, a, mode)
+    f_hi = _lane_value(ps, rs, b, mode)
+    sign_change = (f_lo <= 0) != (f_hi <= 0)
+    solve = (is1 & (branch == 0)) | ((kind == 2) & sign_change)
+    return _LaneBracket(lo=a, hi=b, wlo=wlo, whi=whi, mode=mode, f_lo=f_lo, f_hi=f_hi, solve=solve)
+
+
+class _LaneBracket(eqx.Module):
+    lo: jax.Array  # the bracket polished
+    hi: jax.Array
+    wlo: jax.Array  # a cluster's widened bracket (sampled when its factor shows no sign change)
+    whi: jax.Array
+    mode: jax.Array  # `_lane_value` mode: 0 G, 1 F_front, 2 F_back
+    f_lo: jax.Array  # the mode's value at lo, hi
+    f_hi: jax.Array
+    solve: jax.Array  # polished by Newton-bisection
+
+
+def _lane_samples(ps, rs, wlo, whi, mode):
+    """The sampled point of least |F| of a cluster lane whose factor shows no sign change."""
+    frac = jnp.linspace(0, 1, _SAMPLES, dtype=wlo.dtype)
+    t_samp = wlo + (whi - wlo) * frac
+    f = jax.vmap(lambda t: _lane_value(ps, rs, t, mode))(t_samp)
+    return t_samp[jnp.argmin(jnp.abs(f))]

@@ -100,26 +100,44 @@ def newton_bisect(f, lo, hi, *, max_iters: int, xtol=None):
     """
     flo, _ = f(lo)
     fhi, _ = f(hi)
-    if xtol is None:
-        swap = flo > 0
-    else:
-        same = (flo > 0) == (fhi > 0)
-        # a: the side with f <= 0; without a sign change all steps move one end, so put the
-        # end nearer zero where the iterates converge (a if f > 0 throughout, b otherwise)
-        swap = jnp.where(same, jnp.where(flo > 0, fhi < flo, fhi > flo), flo > 0)
-    a = jnp.where(swap, hi, lo)
-    b = jnp.where(swap, lo, hi)
-    t0 = 0.5 * (lo + hi)
+    init = newton_start(lo, hi, flo, fhi, oriented=xtol is not None)
     body = _newton_bisect_body(f, xtol)
-    init = (a, b, t0, jnp.zeros((), bool), jnp.int32(0))
     if xtol is None:
         _, _, t, _, k = lax.fori_loop(0, max_iters, lambda i, s: body(s), init)
         t = jnp.where(flo == 0, lo, jnp.where(fhi == 0, hi, t))
     else:
-        cond = lambda s: (~s[3]) & (s[4] < max_iters)
-        _, _, t, _, k = lax.while_loop(cond, body, init)
+        _, _, t, _, k = lax.while_loop(lambda s: newton_running(s, max_iters), body, init)
     ft, _ = f(t)
     return t, ft, k
+
+
+def newton_start(lo, hi, flo, fhi, *, oriented: bool = True, done=False):
+    """The initial state `(a, b, t, done, k)` of `newton_bisect` on `[lo, hi]` from the values
+    `flo`, `fhi` of `f` at its ends (for callers that step lanes themselves with
+    `newton_step`); `oriented` is `newton_bisect`'s orientation rule with `xtol` (see there),
+    False its fixed-count rule. `done` marks a lane that takes no step."""
+    if oriented:
+        same = (flo > 0) == (fhi > 0)
+        # a: the side with f <= 0; without a sign change all steps move one end, so put the
+        # end nearer zero where the iterates converge (a if f > 0 throughout, b otherwise)
+        swap = jnp.where(same, jnp.where(flo > 0, fhi < flo, fhi > flo), flo > 0)
+    else:
+        swap = flo > 0
+    a = jnp.where(swap, hi, lo)
+    b = jnp.where(swap, lo, hi)
+    t0 = 0.5 * (lo + hi)
+    return (a, b, t0, jnp.asarray(done, bool), jnp.zeros(jnp.shape(done), jnp.int32))
+
+
+def newton_running(state, max_iters: int):
+    """Whether a `newton_start` state still steps (not converged, under `max_iters`)."""
+    return (~state[3]) & (state[4] < max_iters)
+
+
+def newton_step(f, state, xtol):
+    """One step of `newton_bisect` with `xtol` on a `newton_start` state (a lane that is done
+    is unchanged)."""
+    return _newton_bisect_body(f, xtol)(state)
 
 
 def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
