@@ -99,7 +99,7 @@ def frame_scalars(o, d, points):
     rows = (e1, e2, n)
     q = tuple(
         tuple(
-            (points[i][0] - o[0]) * r[0] + (points[i][1] - o[1]) * r[1] + (points[i][2] - o[2]) * r[2]
+            (points[i, 0] - o[0]) * r[0] + (points[i, 1] - o[1]) * r[1] + (points[i, 2] - o[2]) * r[2]
             for r in rows
         )
         for i in range(4)
