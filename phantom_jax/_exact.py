@@ -409,15 +409,19 @@ class Exact(AbstractMethod):
 
         One traced polishing loop and one candidate test serve both kinds of bracket (they
         were two: the simple brackets' flat batch, and the clusters' pairs through the
-        per-pair path with its own loop, samples and candidates), and the polishing steps
-        only its running lanes (it was one while loop over the round, as long as its slowest
-        lane): measured against that kernel (2-core CPU, load ~6, ratios only) the 64-pair
-        float64 program has 35% fewer optimized HLO lines, and 65536 "general" pairs run
-        ~1.5x faster (float64, min of 5).
+        per-pair path with its own loop, samples and candidates); the polishing steps only
+        its running lanes (it was one while loop over the round, as long as its slowest
+        lane), and a Newton step below `xtol` at an end of the bracket ends it
+        (`_roots._newton_bisect_body`'s `stall_stop`: 20.6 -> 6.4 steps per root, float64).
+        Measured against that kernel (2-core CPU, load ~5, ratios only): the 64-pair float64
+        program 30738 -> ~19800 optimized HLO lines; 65536 "general" pairs
+        (experiments/bench_methods.py) float64 2.6e4 -> 4.7e4 pairs/s (0.057x -> 0.11x
+        phantom's pairs/s in the same runs), float32 2.1e4 -> 3.8e4; hit flags identical on
+        the six families, s within 3 ulp.
 
-        Measured against the previous kernel (vmap of the per-pair path with a coefficient
-        stack), same process, alternating, 2-core CPU at load ~13 (ratios only), 16384 pairs
-        of the "general" family: float64 996 -> 16 560 pairs/s (16.6x), float32
+        Before that (the kernel before the staged schedule: vmap of the per-pair path with a
+        coefficient stack), same process, alternating, 2-core CPU at load ~13 (ratios only),
+        16384 pairs of the "general" family: float64 996 -> 16 560 pairs/s (16.6x), float32
         1056 -> 6601 pairs/s (6.3x); hit flags identical, max |ds|/s 1.3e-14 (float64).
         """
         dtype = points.dtype
@@ -621,7 +625,7 @@ class Exact(AbstractMethod):
             ps, rs, mode = x
             val = lambda t: _lane_value(ps, rs, t, mode)
             fd = lambda t: jax.jvp(val, (t,), (jnp.ones_like(t),))
-            return _roots.newton_step(fd, st, xtol)
+            return _roots.newton_step(fd, st, xtol, stall_stop=True)
 
         state = run_lanes(
             vm(step), vm(lambda st: _roots.newton_running(st, polish_iters)), state,

@@ -48,10 +48,17 @@ def stable_quadratic(a, b, c):
     return lo, hi, real
 
 
-def _newton_bisect_body(f, xtol):
+def _newton_bisect_body(f, xtol, stall_stop: bool = False):
     """One step of bracketed Newton-bisection on state `(a, b, t, done, k)`: `a` the side with
     f <= 0, `b` the other; Newton from `t`, bisection when the Newton point leaves the
-    bracket (pbrt-v4 `NewtonBisection`). A lane that is `done` is unchanged."""
+    bracket (pbrt-v4 `NewtonBisection`). A lane that is `done` is unchanged.
+
+    `stall_stop` (with `xtol`): a Newton step of at most `xtol` also ends the search at `t`
+    when the Newton point is not strictly inside the bracket. Without it such a step (at a
+    root reached from one side, `t` is an end of the bracket and the Newton point falls on
+    or beyond it) turns into bisection, which then halves the far end down to `xtol`:
+    measured on the "general" family, float64, 20.6 steps per root, most of them that
+    bisection; with it 6.4 (`Exact`)."""
 
     def body(state):
         a, b, t, done, k = state
@@ -59,14 +66,19 @@ def _newton_bisect_body(f, xtol):
         a_n = jnp.where(ft <= 0, t, a)
         b_n = jnp.where(ft > 0, t, b)
         safe = jnp.where(dft == 0, 1, dft)
-        tn = t - ft / safe
-        inside = (dft != 0) & (tn > jnp.minimum(a_n, b_n)) & (tn < jnp.maximum(a_n, b_n))
-        tn = jnp.where(inside, tn, 0.5 * (a_n + b_n))
+        t_newton = t - ft / safe
+        inside = (dft != 0) & (t_newton > jnp.minimum(a_n, b_n)) & (t_newton < jnp.maximum(a_n, b_n))
+        tn = jnp.where(inside, t_newton, 0.5 * (a_n + b_n))
         if xtol is None:
             conv = jnp.zeros((), bool)
         else:
             conv = (ft == 0) | (jnp.abs(tn - t) <= xtol) | (jnp.abs(b_n - a_n) <= xtol)
-            tn = jnp.where(ft == 0, t, tn)
+            stay = ft == 0
+            if stall_stop:
+                stalled = (dft != 0) & (jnp.abs(t_newton - t) <= xtol) & ~inside
+                conv = conv | stalled
+                stay = stay | stalled
+            tn = jnp.where(stay, t, tn)
         keep = lambda new, old: jnp.where(done, old, new)
         return (keep(a_n, a), keep(b_n, b), keep(tn, t), done | conv,
                 k + (~done).astype(jnp.int32))
@@ -134,10 +146,10 @@ def newton_running(state, max_iters: int):
     return (~state[3]) & (state[4] < max_iters)
 
 
-def newton_step(f, state, xtol):
+def newton_step(f, state, xtol, *, stall_stop: bool = False):
     """One step of `newton_bisect` with `xtol` on a `newton_start` state (a lane that is done
-    is unchanged)."""
-    return _newton_bisect_body(f, xtol)(state)
+    is unchanged); `stall_stop`: see `_newton_bisect_body`."""
+    return _newton_bisect_body(f, xtol, stall_stop)(state)
 
 
 def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
