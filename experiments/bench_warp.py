@@ -27,7 +27,8 @@ row "eager, chunks by wp.launch" the same with each chunk launching the kernel i
 `wp.launch` of the kernel on inputs prepared beforehand (with its wide-node visits and
 segment tests per ray). `--old REV`: also git revision REV's `_warp.py` (loaded beside the
 working tree's, its Warp modules renamed): its jitted `trace`, its `trace_chunked` (what its
-pj.trace ran) and its kernel alone, for an A/B in the same process.
+pj.trace ran) and its kernel alone, for an A/B in the same process; in pair mode its
+WarpPhantom through pj.intersect (threads 1 and 2).
 
 Every row also prints cpu/wall (process CPU seconds over wall seconds of the timed call):
 about 1 for one busy core, about 2 for both (on a quiet machine), and rays per CPU second
@@ -36,7 +37,7 @@ whatever its thread count (cpu/wall ~0.4-0.5 at load 10 on 2 cores, numpy's GIL-
 two threads the same), so there the per-CPU-second column is the steadier one; on a quiet
 machine rays / s is the answer.
 
-    python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2]
+    python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2] [--old REV]
     python experiments/bench_warp.py --scene 10000 [--side 128] [--old REV] [--no-jax]
 """
 
@@ -85,7 +86,8 @@ def main(argv=None):
     ap.add_argument("--no-embree", action="store_true")
     ap.add_argument("--scene", type=int, default=0, help="segments of a curly-hair scene")
     ap.add_argument("--side", type=int, default=128, help="scene mode: side^2 rays per kind")
-    ap.add_argument("--old", default=None, help="scene mode: also the _warp.trace of this git revision")
+    ap.add_argument("--old", default=None,
+                    help="also this git revision's _warp (scene mode: its trace; pair mode: its WarpPhantom)")
     ap.add_argument("--no-jax", action="store_true",
                     help="scene mode: skip the pure-JAX traversal (pj.trace Phantom, pair tests)")
     args = ap.parse_args(argv)
@@ -122,6 +124,11 @@ def main(argv=None):
     methods = {"pj.Phantom (pure JAX)": pj.Phantom(splits=args.splits),
                "WarpPhantom (pj.intersect)": _warp.WarpPhantom(splits=args.splits),
                "WarpPhantom(threads=2) (pj.intersect)": _warp.WarpPhantom(splits=args.splits, threads=2)}
+    if args.old:  # the old tree's WarpPhantom, loaded beside this one (same process, A/B)
+        old = _old_warp(args.old)
+        methods[f"WarpPhantom at {args.old} (pj.intersect)"] = old.WarpPhantom(splits=args.splits)
+        methods[f"WarpPhantom(threads=2) at {args.old} (pj.intersect)"] = old.WarpPhantom(
+            splits=args.splits, threads=2)
     for name, m in methods.items():
         out = {}
 
@@ -192,8 +199,7 @@ def main(argv=None):
         print(f"Warp vs Embree: hit flags equal {np.mean(np.asarray(hw.hit) == emb['hit']):.6f}; "
               f"JAX vs Embree {np.mean(np.asarray(hj.hit) == emb['hit']):.6f}")
         best = max(v for k, v in rows.items() if k.startswith("Embree"))
-        for k in ("pj.Phantom (pure JAX)", "WarpPhantom (pj.intersect)",
-                  "WarpPhantom(threads=2) (pj.intersect)", "Warp iteration only (lanes ready)"):
+        for k in [k for k in rows if not k.startswith("Embree") and "half" not in k]:
             print(f"ratio {k} / Embree best: {rows[k] / best:.3f}")
     print(f"load before {load0}, after {load1}")
 

@@ -39,7 +39,20 @@ per evaluation).
 Arithmetic: the same operations in the same order as `cone_eval` / `Phantom._step`. The
 compilers differ (XLA vs Warp's LLVM: fused multiply-adds, division), so results agree to
 rounding, not bit for bit: `tests/test_warp.py` checks equal hit flags, result codes and
-iteration counts, and s, t, normals at rounding level on the families.
+iteration counts, and s, t, normals at rounding level on the families. One reordering that
+changes no answer: a cone's `facing` test (a square root) is evaluated only where the
+acceptance reads it (back faces culled, real cone hit, |dt| < tol), not on every step
+(Hits bit-identical to a21baac's on the families in both dtypes, splits 1/4/8,
+caps, and the trace; bench_warp --old a21baac, 2^20 rays, load ~6: pj.intersect 1.06x
+per CPU second, threads=1 and 2 alike).
+
+Measured and not kept (bench_warp --old a21baac, 2^20 rays, one run, load ~5): the whole
+pair in one Warp kernel on the pairs' raw rows (frame, culling, pieces by blossoms, the
+iteration and the reduction over pieces; JAX keeping only the guard, caps and `make_hit`):
+0.94x of this path per CPU second (2^18: 0.95x): XLA computes the frame and culling
+vectorised across lanes (~54 ns a pair with the (L, 20) transpose) where the scalar Warp
+code took ~100 ns more; the iteration (~10.6 cone evaluations a ray on that setting, ~48
+ns each, latency-bound) is the cost, and `make_hit` ~50 ns a ray.
 
 Choices made here (the issues are silent): one compiled Warp module per dtype (~5 s, cached
 on disk in Warp's kernel cache), the Phantom settings are runtime inputs; no backward
@@ -166,8 +179,10 @@ def _kernel(dtype_name: str):
         return u * a + t * b, F(3.0) * (b - a)
 
     @wp.func(module=mod)
-    def cone(x: wp.array2d(dtype=F), i: int, t: F, near_only: bool):
-        """cone_eval: returns (depth s, dt, real, facing)."""
+    def cone(x: wp.array2d(dtype=F), i: int, t: F, near_only: bool, tol: F):
+        """cone_eval: returns (depth s, dt, real, facing). `facing` (a square root) is
+        computed only where `accepts` reads it (near_only, real and |dt| < tol; False
+        elsewhere, where `accepts` does not depend on it): the same answers."""
         tiny = x[i, 18]
         c0x, cdx = bez(x[i, 0], x[i, 3], x[i, 6], x[i, 9], t)
         c0y, cdy = bez(x[i, 1], x[i, 4], x[i, 7], x[i, 10], t)
@@ -210,11 +225,13 @@ def _kernel(dtype_name: str):
         else:
             s = b / safe_c
         dt = (s * cdz - cdd) / wp.max(cd2, tiny)
-        wx = -c0x - dt * cdx
-        wy = -c0y - dt * cdy
-        wz = s - dt * cdz
-        wl = wp.max(wp.sqrt(wx * wx + wy * wy + wz * wz), wp.sqrt(tiny))
-        facing = cd2 * wz < dr * cdz * wl
+        facing = bool(False)
+        if near_only and real and wp.abs(dt) < tol:
+            wx = -c0x - dt * cdx
+            wy = -c0y - dt * cdy
+            wz = s - dt * cdz
+            wl = wp.max(wp.sqrt(wx * wx + wy * wy + wz * wz), wp.sqrt(tiny))
+            facing = cd2 * wz < dr * cdz * wl
         return c0z + s, dt, real, facing
 
     @wp.func(module=mod)
@@ -259,8 +276,8 @@ def _kernel(dtype_name: str):
         dt = F(0.0)
         s_hit = F(0.0)
         decided = x[i, 19] != F(0.0)  # culled beforehand
-        s0, dt0, real0, facing0 = cone(x, i, F(0.0), NEAR_ONLY)
-        s1, dt1, real1, facing1 = cone(x, i, F(1.0), NEAR_ONLY)
+        s0, dt0, real0, facing0 = cone(x, i, F(0.0), NEAR_ONLY, TOL)
+        s1, dt1, real1, facing1 = cone(x, i, F(1.0), NEAR_ONLY, TOL)
         if not real0:
             phantoms += 1
         if not real1:
@@ -333,7 +350,7 @@ def _kernel(dtype_name: str):
                     k = 0
                     bracketed = bool(False)
                     t = t_other
-                    sn, dtn, realn, facingn = cone(x, i, t, NEAR_ONLY)
+                    sn, dtn, realn, facingn = cone(x, i, t, NEAR_ONLY, TOL)
                     dt = dtn
                     if accepts(x, i, t, sn, dtn, realn, facingn, TOL, ONE_TOL, NEAR_ONLY):
                         found = True
@@ -345,7 +362,7 @@ def _kernel(dtype_name: str):
                 else:
                     decided = True
             else:
-                sn, dtn, realn, facingn = cone(x, i, t_next, NEAR_ONLY)
+                sn, dtn, realn, facingn = cone(x, i, t_next, NEAR_ONLY, TOL)
                 evals += 1
                 if not realn:
                     phantoms += 1
