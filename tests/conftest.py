@@ -66,7 +66,7 @@ COMPILE_BUDGET = {
     "test_helpers.py": 100,
     "test_agreement.py": 50,
     "test_exact.py": 35,
-    "test_baselines.py": 40,
+    "test_baselines.py": 55,  # 43 on its own at 509ae2c (E; the old tree too): + ~25%
     "test_warp.py": 150,
     "test_scene.py": 115,
     "test_render.py": 95,
