@@ -21,9 +21,9 @@ pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one
 `_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted) in one launch and
 in two (XLA runs them one after another), Embree on the same curves and rays. The row
 "pj.trace WarpPhantom" is the eager call a user writes (`_warp.trace_chunked`: chunks from
-`_warp.workers()` Python threads, each the jitted trace, its kernel an XLA custom call); the
-row "eager, chunks by wp.launch" the same with each chunk launching the kernel itself
-(`_warp._EAGER_LAUNCH = True`); "trace kernel only" one
+`_warp.workers()` Python threads, each launching the kernel itself by `wp.launch`, the
+default `_warp._EAGER_LAUNCH = True`); the row "eager, chunks as the jitted trace" the same
+with each chunk the jitted trace, its kernel an XLA custom call; "trace kernel only" one
 `wp.launch` of the kernel on inputs prepared beforehand (with its wide-node visits and
 segment tests per ray). `--old REV`: also git revision REV's `_warp.py` (loaded beside the
 working tree's, its Warp modules renamed): its jitted `trace`, its `trace_chunked` (what its
@@ -330,10 +330,12 @@ def scene_main(args):
             # return_stats: the JAX traversal (pair tests per ray), skipped with --no-jax
             hits[name] = ((pj.trace(scene, rays, m), None) if args.no_jax
                           else pj.trace(scene, rays, m, return_stats=True))
-        # the same eager call, each chunk launching the kernel by wp.launch (_warp._launch)
-        row = "pj.trace WarpPhantom (eager, chunks by wp.launch)"
+        # the same eager call with the other chunk kind (_warp._EAGER_LAUNCH flipped): each
+        # chunk the kernel by wp.launch (_warp._launch), or the jitted trace (custom call)
         default = _warp._EAGER_LAUNCH
-        _warp._EAGER_LAUNCH = True
+        row = ("pj.trace WarpPhantom (eager, chunks as the jitted trace: custom call)" if default
+               else "pj.trace WarpPhantom (eager, chunks by wp.launch)")
+        _warp._EAGER_LAUNCH = not default
         try:
             m = _warp.WarpPhantom()
             rows[row] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),

@@ -61,12 +61,11 @@ JAX); the lanes are handed to Warp as one `(L, 20)` row-major array (a lane's in
 contiguous for its thread); `threads=k` splits the launch into k independent custom calls
 in one XLA program, which XLA's CPU runtime runs one after another on one OS thread (per-OS-
 thread CPU times of one call: all of it on one thread, 1, 2 or 4 launches), so the eager
-`pj.trace` uses the cores from Python threads instead (`trace_chunked`; its chunks' kernels
-then ran on two XLA threads); `_launch` (`_EAGER_LAUNCH`, off) launches the trace kernel
-itself with `wp.launch` on host arrays instead (the rays' rows and the Hit in two jitted
-programs around it; same bits, tested), tried because the eager threads overlapped weakly
-(cpu/wall 1.04-1.34 on a quiet machine), not shown better on the loaded one (see
-`_EAGER_LAUNCH`); the Warp trace's boxes are the control points' box padded
+`pj.trace` uses the cores from Python threads instead (`trace_chunked`); each eager chunk
+launches the trace kernel itself with `wp.launch` on host arrays (`_launch`,
+`_EAGER_LAUNCH`; the rays' rows and the Hit in two jitted programs around it; same bits as
+the jitted trace, tested), because chunks through the XLA custom call overlapped weakly
+(cpu/wall 1.08-1.24 on the quiet machine against 1.75-1.88 for `_launch`); the Warp trace's boxes are the control points' box padded
 by the largest radius coefficient and one float32 ulp.
 
 The Warp trace's BVH (replacing a `wp.Bvh` ray query, whose walk visits every box the ray
@@ -946,14 +945,14 @@ _finish_jit = eqx.filter_jit(_finish)
 
 
 _SCRATCH = threading.local()
-# the eager trace's chunks: `_launch` (True) or the jitted `trace`, its kernel an XLA custom
-# call (False, the default); the same bits either way (tested). bench_warp --scene times
-# both eager rows in one run. On 2 loaded cores (this process got about one core's share:
-# cpu/wall <= 1, so overlap could not show) `_launch` took 1.06-1.18x the CPU time per ray
-# (262144 rays, 10^4 curly, load 6.6), and the custom-call path already ran the two chunks'
-# kernels on two XLA threads (per-OS-thread CPU 0.32 + 0.31 s, tf_XLAEigen): nothing showed
-# that `_launch` overlaps better, so the default stays; a quiet-machine run may flip it.
-_EAGER_LAUNCH = False
+# the eager trace's chunks: `_launch` (True, the default) or the jitted `trace`, its kernel
+# an XLA custom call (False); the same bits either way (tested). bench_warp --scene times
+# both eager rows in one run. On the quiet machine (2026-12-15 15:28-15:30, load 1.3-1.7
+# with the benchmark's own threads; 262144 curly-hair rays) `_launch` chunks ran at
+# cpu/wall 1.75-1.88 against 1.08-1.24 through the custom call, 1.33-1.69x the rays/s
+# (10^4 and 10^5 segments, primary and secondary rays); on the loaded machine (where the
+# process got about one core) it had cost 1.06-1.18x the CPU per ray, no gain.
+_EAGER_LAUNCH = True
 
 
 def _launch(wscene: WarpScene, rays, method: Phantom):

@@ -241,7 +241,7 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     assert seen == [48, 96, n]
     # again, the chunk program now compiled: every chunk starts in the thread pool at once
     again = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
-    # the eager chunks by wp.launch (_warp._launch) instead of the jitted trace
+    # the other eager chunk kind (_EAGER_LAUNCH flipped: the jitted trace or wp.launch)
     default = _warp._EAGER_LAUNCH
     _warp._EAGER_LAUNCH = not default
     try:
