@@ -21,7 +21,10 @@ import numpy as np
 
 
 def cubic_eval(p, t):
-    """$c(t)$ for control points `p` of shape `(4, ...)` (de Casteljau, stable on [0, 1])."""
+    """$c(t)$ for control points `p` of shape `(4, ...)` (de Casteljau, stable on [0, 1]).
+
+    `p` may also be a sequence of four per-lane values (one coordinate's control values, as
+    `_geometry` passes them), here and in `cubic_deriv` / `cubic_deriv2`: only `p[i]` is read."""
     u = 1 - t
     a = u * p[0] + t * p[1]
     b = u * p[1] + t * p[2]
@@ -33,7 +36,7 @@ def cubic_eval(p, t):
 
 def cubic_deriv(p, t):
     """$c'(t) = 3 \\sum_i B_{i,2}(t) (p_{i+1} - p_i)$."""
-    d = p[1:] - p[:-1]
+    d = [p[1] - p[0], p[2] - p[1], p[3] - p[2]]
     u = 1 - t
     a = u * d[0] + t * d[1]
     b = u * d[1] + t * d[2]
@@ -42,7 +45,7 @@ def cubic_deriv(p, t):
 
 def cubic_deriv2(p, t):
     """$c''(t) = 6 ((1 - t)(p_2 - 2p_1 + p_0) + t (p_3 - 2p_2 + p_1))$."""
-    dd = p[2:] - 2 * p[1:-1] + p[:-2]
+    dd = [p[2] - 2 * p[1] + p[0], p[3] - 2 * p[2] + p[1]]
     return 6 * ((1 - t) * dd[0] + t * dd[1])
 
 

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _bezier as bz
 from . import _lanes as lanes
 from . import _frame
 from ._types import RESULTS, Hit, mask_misses
@@ -119,7 +120,7 @@ def sanitize_pair(bad, o, d, tmin, tmax, points, radii):
 # `points[i]` then `[k]`, makes JAX move the batch axis first, and XLA transposed the
 # `(B, 3)` intermediates back. Measured on 4096 lanes, make_hit: 17 transposes before, 0
 # now; its linearization on 64 pairs 22174 optimized-HLO lines before (with jacfwd), 3420
-# now. The arithmetic is that of `_bezier` and `_frame.unit`; XLA may round the normal
+# now. The arithmetic is that of `_frame.unit` (and `_bezier`, which reads the lists); XLA may round the normal
 # differently in the last bits (float32 "thin" family: |dn| <= 1.2e-4, the same error
 # against float64 as before).
 
@@ -141,21 +142,6 @@ def _unit3(v):
     return [jnp.where(ok, x / root, jnp.zeros_like(x)) for x in v]
 
 
-def _bez3(p, t, order: int = 0):
-    """`_bezier.cubic_eval` (order 0), `cubic_deriv` (1) or `cubic_deriv2` (2) of one coordinate's
-    four control values `p` (a list of per-lane scalars), the same arithmetic."""
-    u = 1 - t
-    if order == 2:
-        return 6 * (u * (p[2] - 2 * p[1] + p[0]) + t * (p[3] - 2 * p[2] + p[1]))
-    if order == 1:
-        d0, d1, d2 = p[1] - p[0], p[2] - p[1], p[3] - p[2]
-        a, b = u * d0 + t * d1, u * d1 + t * d2
-        return 3 * (u * a + t * b)
-    a, b, c = u * p[0] + t * p[1], u * p[1] + t * p[2], u * p[2] + t * p[3]
-    a, b = u * a + t * b, u * b + t * c
-    return u * a + t * b
-
-
 def _columns(points):
     """The `(4, 3)` control points as three coordinate lists of four per-lane scalars (each
     taken by one `points[i, k]`: under vmap, `points[i][k]` transposes the row first)."""
@@ -167,10 +153,10 @@ def _swept_normal3(points, radii, t, x, mode: str):
         raise ValueError(f"normal must be 'exact', 'cone' or 'radial', got {mode!r}")
     cols = _columns(points)
     rad = [radii[i] for i in range(4)]
-    c = [_bez3(p, t) for p in cols]
-    cp = [_bez3(p, t, 1) for p in cols]
-    r = _bez3(rad, t)
-    rp = _bez3(rad, t, 1)
+    c = [bz.cubic_eval(p, t) for p in cols]
+    cp = [bz.cubic_deriv(p, t) for p in cols]
+    r = bz.cubic_eval(rad, t)
+    rp = bz.cubic_deriv(rad, t)
     cp2 = _dot3(cp, cp)
     w = [xk - ck for xk, ck in zip(x, c)]
     along = _dot3(w, cp) / jnp.where(cp2 > 0, cp2, 1)
@@ -181,7 +167,7 @@ def _swept_normal3(points, radii, t, x, mode: str):
     elif mode == "cone":
         n = [cp2 * a - r * rp * b for a, b in zip(o1, cp)]
     else:
-        cpp = [_bez3(p, t, 2) for p in cols]
+        cpp = [bz.cubic_deriv2(p, t) for p in cols]
         g = cp2 - _dot3(cpp, o1)
         n = [g * a - r * rp * b for a, b in zip(o1, cp)]
     return _unit3(n)
@@ -199,7 +185,7 @@ def swept_normal(points, radii, t, x, mode: str = "exact"):
 
 def _cap_normal3(points, at_end: bool):
     t = jnp.ones((), points.dtype) if at_end else jnp.zeros((), points.dtype)
-    cp = [_bez3(p, t, 1) for p in _columns(points)]
+    cp = [bz.cubic_deriv(p, t) for p in _columns(points)]
     return _unit3(cp if at_end else [-v for v in cp])
 
 
@@ -251,13 +237,13 @@ def _residual_parts(t, s, kind, o, d, points, radii):
     cols = _columns(points)
     rad = [radii[i] for i in range(4)]
     x = [ok + s * dk for ok, dk in zip(_coords(o), _coords(d))]
-    c = [_bez3(p, t) for p in cols]
-    cp = [_bez3(p, t, 1) for p in cols]
+    c = [bz.cubic_eval(p, t) for p in cols]
+    cp = [bz.cubic_deriv(p, t) for p in cols]
     w = [xk - ck for xk, ck in zip(x, c)]
     f1 = _dot3(w, cp)
-    r = _bez3(rad, t)
-    rp = _bez3(rad, t, 1)
-    cpp = [_bez3(p, t, 2) for p in cols]
+    r = bz.cubic_eval(rad, t)
+    rp = bz.cubic_deriv(rad, t)
+    cpp = [bz.cubic_deriv2(p, t) for p in cols]
     side = kind == SIDE
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
     f0 = jnp.where(side, _dot3(w, w) - r * r, t - tc)
@@ -273,11 +259,11 @@ def _residual(ts, kind, o, d, points, radii):
     t, s = ts[0], ts[1]
     cols = _columns(points)
     x = [ok + s * dk for ok, dk in zip(_coords(o), _coords(d))]
-    w = [xk - _bez3(p, t) for xk, p in zip(x, cols)]
-    r = _bez3([radii[i] for i in range(4)], t)
+    w = [xk - bz.cubic_eval(p, t) for xk, p in zip(x, cols)]
+    r = bz.cubic_eval([radii[i] for i in range(4)], t)
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
     f0 = jnp.where(kind == SIDE, _dot3(w, w) - r * r, t - tc)
-    return jnp.stack([f0, _dot3(w, [_bez3(p, t, 1) for p in cols])])
+    return jnp.stack([f0, _dot3(w, [bz.cubic_deriv(p, t) for p in cols])])
 
 
 @jax.custom_jvp
