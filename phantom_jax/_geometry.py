@@ -130,13 +130,9 @@ def _coords(v):
     return [v[k] for k in range(3)]
 
 
-def _dot3(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
 def _unit3(v):
     """`_frame.unit` on a coordinate list: `v / |v|`, zeros where `|v| = 0`."""
-    n2 = _dot3(v, v)
+    n2 = lanes.dot(v, v)
     ok = n2 > 0
     root = jnp.sqrt(jnp.where(ok, n2, 1))
     return [jnp.where(ok, x / root, jnp.zeros_like(x)) for x in v]
@@ -157,9 +153,9 @@ def _swept_normal3(points, radii, t, x, mode: str):
     cp = [bz.cubic_deriv(p, t) for p in cols]
     r = bz.cubic_eval(rad, t)
     rp = bz.cubic_deriv(rad, t)
-    cp2 = _dot3(cp, cp)
+    cp2 = lanes.dot(cp, cp)
     w = [xk - ck for xk, ck in zip(x, c)]
-    along = _dot3(w, cp) / jnp.where(cp2 > 0, cp2, 1)
+    along = lanes.dot(w, cp) / jnp.where(cp2 > 0, cp2, 1)
     w = [wk - cpk * along for wk, cpk in zip(w, cp)]
     o1 = [u * r for u in _unit3(w)]
     if mode == "radial":
@@ -168,7 +164,7 @@ def _swept_normal3(points, radii, t, x, mode: str):
         n = [cp2 * a - r * rp * b for a, b in zip(o1, cp)]
     else:
         cpp = [bz.cubic_deriv2(p, t) for p in cols]
-        g = cp2 - _dot3(cpp, o1)
+        g = cp2 - lanes.dot(cpp, o1)
         n = [g * a - r * rp * b for a, b in zip(o1, cp)]
     return _unit3(n)
 
@@ -240,17 +236,17 @@ def _residual_parts(t, s, kind, o, d, points, radii):
     c = [bz.cubic_eval(p, t) for p in cols]
     cp = [bz.cubic_deriv(p, t) for p in cols]
     w = [xk - ck for xk, ck in zip(x, c)]
-    f1 = _dot3(w, cp)
+    f1 = lanes.dot(w, cp)
     r = bz.cubic_eval(rad, t)
     rp = bz.cubic_deriv(rad, t)
     cpp = [bz.cubic_deriv2(p, t) for p in cols]
     side = kind == SIDE
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
-    f0 = jnp.where(side, _dot3(w, w) - r * r, t - tc)
+    f0 = jnp.where(side, lanes.dot(w, w) - r * r, t - tc)
     j00 = jnp.where(side, -2 * (f1 + r * rp), jnp.ones_like(t))
-    j01 = jnp.where(side, 2 * _dot3(w, _coords(d)), jnp.zeros_like(t))
-    j10 = _dot3(w, cpp) - _dot3(cp, cp)
-    j11 = _dot3(_coords(d), cp)
+    j01 = jnp.where(side, 2 * lanes.dot(w, _coords(d)), jnp.zeros_like(t))
+    j10 = lanes.dot(w, cpp) - lanes.dot(cp, cp)
+    j11 = lanes.dot(_coords(d), cp)
     return (f0, f1), (j00, j01, j10, j11)
 
 
@@ -262,8 +258,8 @@ def _residual(ts, kind, o, d, points, radii):
     w = [xk - bz.cubic_eval(p, t) for xk, p in zip(x, cols)]
     r = bz.cubic_eval([radii[i] for i in range(4)], t)
     tc = jnp.where(kind == CAP1, 1, 0).astype(t.dtype)
-    f0 = jnp.where(kind == SIDE, _dot3(w, w) - r * r, t - tc)
-    return jnp.stack([f0, _dot3(w, [bz.cubic_deriv(p, t) for p in cols])])
+    f0 = jnp.where(kind == SIDE, lanes.dot(w, w) - r * r, t - tc)
+    return jnp.stack([f0, lanes.dot(w, [bz.cubic_deriv(p, t) for p in cols])])
 
 
 @jax.custom_jvp

@@ -28,9 +28,10 @@ def _elements(x):
 
 
 def dot(a, b):
-    """$\\sum_i a_i b_i$ over the first axis (e.g. two `(3,)` vectors of one lane)."""
+    """$\\sum_i a_i b_i$ over the first axis (e.g. two `(3,)` vectors of one lane, or two
+    lists of per-lane coordinates)."""
     acc = a[0] * b[0]
-    for i in range(1, a.shape[0]):
+    for i in range(1, len(a)):
         acc = acc + a[i] * b[i]
     return acc
 
