@@ -22,9 +22,26 @@ import gc
 import os
 import time
 
-import jax
+# XLA's CPU compiler lowers fusions to LLVM IR by one of two emitters. The default (MLIR-based
+# "fusion emitters") costs this suite ~1.9x the compile time of the classic elemental emitters,
+# and compile is most of the suite's time: measured 2026-12-18 from a fresh clone (CI=true, two
+# workers, quiet 2-core machine) 567 s (845 s compiling) with the default against 343 s (443 s
+# compiling) with the classic emitters, all 308 tests passing both ways. Both emitters lower the
+# same optimized HLO with IEEE arithmetic, and the tests compare programs with each other and
+# with numpy, never with a stored bit pattern from one emitter, so the suite checks the same
+# properties either way. (LLVM -O0 would compile faster still, but it changes rounding between
+# programs: bit-identity tests failed there, so it is not used.) The tests set the flag in
+# every process they start (tests/test_scene.py's two-device subprocess too);
+# PHANTOM_JAX_TEST_XLA_DEFAULTS=1 runs the suite with XLA's defaults, as users get them
+# (python -m paper_repro --quick in .ci/run always does).
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+if os.environ.get("PHANTOM_JAX_TEST_XLA_DEFAULTS", "").lower() not in ("1", "true"):
+    if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+import jax  # noqa: E402 (after XLA_FLAGS: the CPU backend reads them when it starts)
 import pytest
-from jax import monitoring
+from jax import monitoring  # noqa: E402
 
 # float64 must be available for the float64 half of every test; float32 tests pass float32
 # arrays explicitly, so enabling x64 changes nothing for them.
@@ -203,6 +220,7 @@ def pytest_terminal_summary(terminalreporter):
     )
     tr = terminalreporter
     tr.section("compile requests per test module (tests/conftest.py)")
+    tr.write_line(f"XLA_FLAGS: {os.environ.get('XLA_FLAGS', '(XLA defaults)')!r}")
     for m in sorted(_counts, key=lambda m: -_counts[m]):
         budget = COMPILE_BUDGET.get(m, DEFAULT_BUDGET) if m.startswith("test_") else "-"
         tr.write_line(f"{m:28s} {_counts[m]:5d} compiles (budget {budget}), "

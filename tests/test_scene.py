@@ -186,7 +186,8 @@ def test_bvh_invariants():
 _SHARDED = textwrap.dedent(
     """
     import os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    # the parent's XLA_FLAGS (tests/conftest.py's compile flags) plus two host devices
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np, phantom_jax as pj
@@ -216,8 +217,7 @@ _SHARDED = textwrap.dedent(
 
 
 def test_sharded_equals_one_device():
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env = dict(os.environ)  # XLA_FLAGS included: the subprocess compiles as this process does
     r = subprocess.run(
         [sys.executable, "-c", _SHARDED, os.path.dirname(__file__)],
         capture_output=True, text=True, env=env, timeout=600,
