@@ -128,7 +128,7 @@ def run_all(quick: bool, only=None, exclusive=True):
         try:
             mod = load(name, path)
             if not callable(getattr(mod, "main", None)):
-                print(f"  skipped: no main()", flush=True)
+                print("  skipped: no main()", flush=True)
                 continue
             need = [p for p in inspect.signature(mod.main).parameters.values()
                     if p.name != "quick" and p.default is p.empty

@@ -183,8 +183,16 @@ def box_misses_scalars(q, rmax, zmin, zmax):
 def unit(v, fallback=None):
     """`v / |v|` along the last axis, or `fallback` (zeros by default) where `|v| = 0`.
 
-    No NaN in the value or the gradient (the denominator is replaced before dividing).
+    `v` may also be a list of per-lane coordinates (`_geometry`'s layout); the result is then
+    a list too. No NaN in the value or the gradient (the denominator is replaced before
+    dividing).
     """
+    if isinstance(v, (list, tuple)):
+        n2 = lanes.dot(v, v)
+        ok = n2 > 0
+        root = jnp.sqrt(jnp.where(ok, n2, 1))
+        fallback = [jnp.zeros_like(x) for x in v] if fallback is None else fallback
+        return [jnp.where(ok, x / root, f) for x, f in zip(v, fallback)]
     n2 = functools.reduce(jnp.add, [v[..., i] * v[..., i] for i in range(v.shape[-1])])
     if v.ndim > 1:  # a single vector (one lane) keeps n2 a scalar: under vmap a (1,) axis
         n2 = n2[..., None]  # made XLA transpose (B, 1, 3) intermediates

@@ -130,14 +130,6 @@ def _coords(v):
     return [v[k] for k in range(3)]
 
 
-def _unit3(v):
-    """`_frame.unit` on a coordinate list: `v / |v|`, zeros where `|v| = 0`."""
-    n2 = lanes.dot(v, v)
-    ok = n2 > 0
-    root = jnp.sqrt(jnp.where(ok, n2, 1))
-    return [jnp.where(ok, x / root, jnp.zeros_like(x)) for x in v]
-
-
 def _columns(points):
     """The `(4, 3)` control points as three coordinate lists of four per-lane scalars (each
     taken by one `points[i, k]`: under vmap, `points[i][k]` transposes the row first)."""
@@ -157,7 +149,7 @@ def _swept_normal3(points, radii, t, x, mode: str):
     w = [xk - ck for xk, ck in zip(x, c)]
     along = lanes.dot(w, cp) / jnp.where(cp2 > 0, cp2, 1)
     w = [wk - cpk * along for wk, cpk in zip(w, cp)]
-    o1 = [u * r for u in _unit3(w)]
+    o1 = [u * r for u in _frame.unit(w)]
     if mode == "radial":
         n = o1
     elif mode == "cone":
@@ -166,7 +158,7 @@ def _swept_normal3(points, radii, t, x, mode: str):
         cpp = [bz.cubic_deriv2(p, t) for p in cols]
         g = cp2 - lanes.dot(cpp, o1)
         n = [g * a - r * rp * b for a, b in zip(o1, cp)]
-    return _unit3(n)
+    return _frame.unit(n)
 
 
 def swept_normal(points, radii, t, x, mode: str = "exact"):
@@ -182,7 +174,7 @@ def swept_normal(points, radii, t, x, mode: str = "exact"):
 def _cap_normal3(points, at_end: bool):
     t = jnp.ones((), points.dtype) if at_end else jnp.zeros((), points.dtype)
     cp = [bz.cubic_deriv(p, t) for p in _columns(points)]
-    return _unit3(cp if at_end else [-v for v in cp])
+    return _frame.unit(cp if at_end else [-v for v in cp])
 
 
 def cap_normal(points, at_end: bool):
