@@ -3,7 +3,11 @@ the seeded families (the strongly bent one included) and on a constructed hidden
 that plain phantom misses; the certificate itself; the cost accounting.
 
 All intersections are float64 batches of `N` pairs through `pj.intersect` (its internal jit
-is cached per method and shape, so each method compiles once for the module).
+is cached per method and shape, so each method compiles once for the module). Every
+certified call goes through `certified`: the hit and its gradient from one program. The
+certified method's gradient program holds its forward program, and each costs ~20-40 s of
+compile (most of this module's time), so the forward is not compiled a second time on its
+own; the values are the forward's (what `pj.intersect` returns under `jax.value_and_grad`).
 """
 
 import jax
@@ -16,6 +20,24 @@ from phantom_jax import _certified, _geometry
 
 N = 64
 CERT = pj.Phantom(certified=True)
+
+
+@jax.jit
+def certified(rays, curves):
+    """`pj.intersect(rays, curves, CERT)` and the gradient of the sum of its hits' `s`
+    (misses count 0) with respect to the radii, `(Hit, (N, 4))`, from one program."""
+
+    def total_s(radii):
+        h = pj.intersect(rays, pj.Curves(curves.points, radii), CERT)
+        return jnp.where(h.hit, h.s, 0).sum(), h
+
+    (_, h), g = jax.value_and_grad(total_s, has_aux=True)(curves.radii)
+    return h, g
+
+
+def cert(rays, curves):
+    """The certified Hit of a batch (numpy), through `certified`."""
+    return jax.device_get(certified(rays, curves)[0])
 
 
 def hidden_root_batch(n=N):
@@ -32,8 +54,7 @@ def hidden_root_batch(n=N):
 
 def agree(rays, curves):
     he = jax.device_get(pj.intersect(rays, curves, "exact"))
-    hc = jax.device_get(pj.intersect(rays, curves, CERT))
-    return he, hc
+    return he, cert(rays, curves)
 
 
 def check_agreement(he, hc, name):
@@ -85,7 +106,7 @@ def test_certificate_never_skips_a_piece_with_a_root():
 
 def test_iterations_count_certificate_and_cone_work():
     rays, curves = pj.families.make_family("general", N, seed=21)
-    hc = jax.device_get(pj.intersect(rays, curves, CERT))
+    hc = cert(rays, curves)
     plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom()))
     culled = plain.iterations == 0  # the enclosing cylinder / box rule out any hit
     assert culled.any() and (~culled).any()
@@ -98,10 +119,10 @@ def test_iterations_count_certificate_and_cone_work():
 
 
 def test_bad_input_and_gradient():
-    rays, curves = hidden_root_batch()  # the shapes of the tests above: no new forward compile
+    rays, curves = hidden_root_batch()  # the shapes of the tests above: no new compile
     o = np.array(rays.origins)
     o[::3, 0] = np.nan
-    h = jax.device_get(pj.intersect(pj.Rays(o, rays.directions), curves, CERT))
+    h = cert(pj.Rays(o, rays.directions), curves)
     assert (h.result[::3] == pj.RESULTS.nonfinite_input).all() and not h.hit[::3].any()
     assert h.hit[1::3].all()
     # the implicit derivative at the root is the exact method's: the reference is
@@ -109,8 +130,7 @@ def test_bad_input_and_gradient():
     # gradient computes, without compiling the gradient of its solve)
     he = jax.device_get(pj.intersect(rays, curves, "exact"))
     assert he.hit.all()
-    g = np.asarray(jax.grad(
-        lambda r: pj.intersect(rays, pj.Curves(curves.points, r), CERT).s.sum())(curves.radii))
+    g = np.asarray(certified(rays, curves)[1])  # every pair hits: the gradient of sum(s)
 
     def s_at_exact_root(r):
         hit = jax.vmap(lambda o_, d_, p_, r_, t_, s_: _geometry.make_hit(
