@@ -138,7 +138,7 @@ def bent_scene_curves():
 # derivatives from the one custom_jvp `_geometry.make_hit` at its root), and the exact
 # method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
 # ~25 s grad-of-render compile for no code path of its own. The reference below is still
-# the exact method's (the forward program of test_tube_silhouette_matches_analytic).
+# the exact method's (its render forward program is compiled for this reference alone).
 @pytest.mark.parametrize("method", ["phantom"])
 def test_depth_loss_gradient_matches_finite_differences(scenes, method):
     curves = bent_scene_curves()
@@ -165,4 +165,7 @@ def test_depth_loss_gradient_matches_finite_differences(scenes, method):
         fd = (loss(curves.points + h * vp, curves.radii + h * vr, "exact")
               - loss(curves.points - h * vp, curves.radii - h * vr, "exact")) / (2 * h)
         ad = np.sum(gp * vp) + np.sum(gr * vr)
-        assert abs(ad - float(fd)) <= 1e-4 * (1 + abs(float(fd))), (ad, float(fd))
+        # measured 2026-12-18: |ad - fd| / (1 + |fd|) = 1.5e-9 and 7.1e-10 (phantom's own
+        # differences would be 1.2e-5 and 2.0e-5: its depth is the surface's to its
+        # tolerance, not to roundoff, which is why the reference is exact's); ~6x headroom
+        assert abs(ad - float(fd)) <= 1e-8 * (1 + abs(float(fd))), (ad, float(fd))
