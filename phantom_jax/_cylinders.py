@@ -55,6 +55,13 @@ def _cone_roots(a_pt, b_pt, ra, rb, cull: bool):
     whether the root lies on the piece (and faces the ray when `cull`).
     """
     dtype = a_pt.dtype
+    # solved about the piece's middle depth z0 (the ray origin moved to sigma = z0): about
+    # the ray origin, |w|^2 - h0^2 - (r_a + k h0)^2 cancels the square of the distance to
+    # the piece down to the square of the radius, and a thin tube far along the ray lost
+    # its hits to roundoff in float32
+    z0 = 0.5 * (a_pt[2] + b_pt[2])
+    up = jnp.asarray([0.0, 0.0, 1.0], dtype)
+    a_pt, b_pt = a_pt - z0 * up, b_pt - z0 * up
     axis = b_pt - a_pt
     length = jnp.sqrt(jnp.sum(axis * axis))
     ok_len = length > 0
@@ -80,20 +87,24 @@ def _cone_roots(a_pt, b_pt, ra, rb, cull: bool):
     ok = real & ok_len & on_piece
     if cull:
         ok = ok & (n[:, 2] < 0)
-    return sig, jnp.clip(frac, 0, 1), n, ok
+    return sig + z0, jnp.clip(frac, 0, 1), n, ok
 
 
 def _sphere_roots(c, r, cull: bool):
     """Crossings of the z axis with the sphere of centre `c`, radius `r` (ray frame)."""
     dtype = c.dtype
-    lo, hi, real = stable_quadratic(jnp.ones((), dtype), -2 * c[2], jnp.sum(c * c) - r * r)
+    # about the centre's depth, as `_cone_roots`: sigma^2 = r^2 - c_x^2 - c_y^2
+    z0 = c[2]
+    c = c.at[2].set(0)
+    lo, hi, real = stable_quadratic(jnp.ones((), dtype), jnp.zeros((), dtype),
+                                    c[0] * c[0] + c[1] * c[1] - r * r)
     sig = jnp.stack([lo, hi])
     x = sig[:, None] * jnp.asarray([0.0, 0.0, 1.0], dtype)
     n = unit(x - c, jnp.broadcast_to(-jnp.asarray([0.0, 0.0, 1.0], dtype), (2, 3)))
     ok = real & (r > 0) & jnp.isfinite(sig)
     if cull:
         ok = ok & (n[:, 2] < 0)
-    return sig, n, ok
+    return sig + z0, n, ok
 
 
 def _disc_root(c, axis_out, r, cull: bool):

@@ -24,7 +24,7 @@ DTYPES = (np.float32, np.float64)
 TOL = {np.float32: 2e-4, np.float64: 1e-9}
 # every call is padded to this batch size, tests/_reference.py's: one compile per method and
 # dtype, shared with the other modules' `_reference.run` calls of the same method
-from _reference import N as _N  # noqa: E402
+from _reference import N as _N, run  # noqa: E402
 
 _RAYS = 32  # rays of the own-surface property test
 
@@ -473,3 +473,23 @@ def test_cpa_ridders_close_to_converged():
     np.testing.assert_array_equal(a.hit, b.hit)
     np.testing.assert_allclose(a.t[a.hit], b.t[b.hit], atol=1e-4)
     np.testing.assert_allclose(a.s[a.hit], b.s[b.hit], rtol=1e-4)
+
+
+def test_cylinders_float32_agrees_with_float64_on_thin_tubes():
+    """Thin tubes far along the ray (the "thin" family): float32 cylinders give the float64
+    answer. (Their quadratic solved about the ray origin cancelled the square of the distance
+    to the piece down to the square of the radius: 14% of the float32 hit flags differed from
+    float64 on 16384 pairs. Solved about the piece's middle depth: 1 of 16384.) Measured on
+    these 1024 pairs (280 hit): 0 flags differ, max |ds| 1.0e-5 where both hit (s from 1.1 to
+    9.5); before the change 123 flags differed. Bounds: 2 flags and 1e-4 in s."""
+    rays, curves = pj.families.make_family("thin", 1024, seed=5)
+    h = {}
+    for dt in DTYPES:
+        cast = lambda x: np.asarray(x, dt)
+        h[dt] = run(pj.Rays(cast(rays.origins), cast(rays.directions)),
+                    pj.Curves(cast(curves.points), cast(curves.radii)), CYL8)
+    h32, h64 = h[np.float32], h[np.float64]
+    assert h64.hit.sum() > 100
+    assert np.sum(h32.hit != h64.hit) <= 2
+    both = h32.hit & h64.hit
+    np.testing.assert_allclose(h32.s[both], h64.s[both], atol=1e-4)
