@@ -30,6 +30,11 @@
 #   fillers of the fixed-cylinder renderers); `endcaps=True` adds flat discs at $c(0)$ and
 #   $c(1)$ orthogonal to the end pieces.
 # - Back faces (outward normal along the ray) are culled unless `cull_backfaces=False`.
+# - Each cone (and joint sphere) is solved with the ray origin moved to its middle depth
+#   (A, B shifted by -z0 e_z, z0 the mean depth of the two end centres; z0 added back to the
+#   roots). About the ray origin the constant term cancels |w|^2 down to the squared radius,
+#   and thin tubes far along the ray lost their hits in float32 (16384 "thin" pairs: 14% of
+#   the float32 hit flags differed from float64; now 0.01%).
 
 from __future__ import annotations
 

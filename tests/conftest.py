@@ -40,7 +40,7 @@ if os.environ.get("PHANTOM_JAX_TEST_XLA_DEFAULTS", "").lower() not in ("1", "tru
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 import jax  # noqa: E402 (after XLA_FLAGS: the CPU backend reads them when it starts)
-import pytest
+import pytest  # noqa: E402
 from jax import monitoring  # noqa: E402
 
 # float64 must be available for the float64 half of every test; float32 tests pass float32
