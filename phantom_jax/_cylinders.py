@@ -60,10 +60,7 @@ def _cone_roots(a_pt, b_pt, ra, rb, cull: bool):
     whether the root lies on the piece (and faces the ray when `cull`).
     """
     dtype = a_pt.dtype
-    # solved about the piece's middle depth z0 (the ray origin moved to sigma = z0): about
-    # the ray origin, |w|^2 - h0^2 - (r_a + k h0)^2 cancels the square of the distance to
-    # the piece down to the square of the radius, and a thin tube far along the ray lost
-    # its hits to roundoff in float32
+    # solved about the piece's middle depth z0 (module header: float32 roundoff)
     z0 = 0.5 * (a_pt[2] + b_pt[2])
     up = jnp.asarray([0.0, 0.0, 1.0], dtype)
     a_pt, b_pt = a_pt - z0 * up, b_pt - z0 * up
@@ -84,9 +81,9 @@ def _cone_roots(a_pt, b_pt, ra, rb, cull: bool):
     h = h0 + sig * a[2]
     rad = ra + k * h
     frac = h / safe_len
-    x = sig[:, None] * jnp.asarray([0.0, 0.0, 1.0], dtype)
+    x = sig[:, None] * up
     radial = x - a_pt - h[:, None] * a
-    u = unit(radial, jnp.broadcast_to(-jnp.asarray([0.0, 0.0, 1.0], dtype), (2, 3)))
+    u = unit(radial, jnp.broadcast_to(-up, (2, 3)))
     n = unit(u - k * a, u)
     on_piece = (frac >= 0) & (frac <= 1) & (rad >= 0) & jnp.isfinite(sig)
     ok = real & ok_len & on_piece
