@@ -11,7 +11,7 @@ Layers (STYLE.md item 10):
   ray moves s by delta/|d|; sideways or along the axis: ds = 0; exact's ds/dr = -1 on a
   tilted tube at the double root of a ray in a normal plane);
 - misses have exactly zero gradient; no NaN in a batch mixing hits, misses, grazing and
-  exactly tangent rays, in float32 and float64;
+  exactly tangent rays, in float32 and float64 (directional derivatives in float64);
 - float32 gradients agree with float64 ones;
 - the gradient of a batch loss == (phantom) vmap of per-pair grads == a Python loop of
   per-pair grads;
@@ -58,7 +58,7 @@ def _pad(x):
 
 
 @functools.cache
-def _program(method):
+def _program(method, tangents: bool = True):
     """The one batch program per (method, dtype) that the tests share (jit compiles it once
     per dtype; every call is `N` pairs): from ONE linearization of the batch call,
 
@@ -66,11 +66,15 @@ def _program(method):
     - the gradients of two batch losses (the transposed linearization, vmapped over two
       cotangents): every differentiable field at once (misses masked), and the raw s
       (+inf on misses; for a batch of independent pairs, its gradient is each pair's ds);
-    - the directional derivatives of (s masked, t, point) along each of `vs`'s tangents.
+    - with `tangents`, the directional derivatives of (s masked, t, point) along each of
+      `vs`'s tangents (the forward-mode half: the float64 finite-difference check uses it).
 
     It replaces three programs per dtype (a jvp of the batch, a vjp of the batch, vmap(grad)
     of 8 pairs), each 40-50 s of compile for "exact" at load ~5; this one costs about 1.5x one
-    of them (2026-12-15, loaded 2-core machine)."""
+    of them (2026-12-15, loaded 2-core machine). The float32 tests run it without `tangents`
+    (`_run`): the directional derivatives are the same linear map as the gradients (JAX
+    transposes the one linearization), and the forward half costs ~1/3 of the program's
+    compile (exact, float32, 64 pairs, quiet machine: 9.2 s with it, 6.1 s for a plain grad)."""
 
     def fields(o, d, p, r):
         h = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), method)
@@ -85,23 +89,28 @@ def _program(method):
         raw = (jnp.ones_like(s), jnp.zeros_like(t), jnp.zeros_like(x), jnp.zeros_like(n))
         cts = jax.tree_util.tree_map(lambda u, v: jnp.stack([u, v]), total, raw)
         g = jax.vmap(pull)(cts)
-        ds, dt, dx, _ = jax.vmap(lambda v: lin(*v))(vs)
         primal = (hit, jnp.where(hit, s, 0.0), t, x)
-        tangents = (jnp.where(hit, ds, 0.0), dt, dx)
-        return primal, tuple(a[0] for a in g), tuple(a[1] for a in g), tangents
+        if not tangents:
+            return primal, tuple(a[0] for a in g), tuple(a[1] for a in g), ()
+        ds, dt, dx, _ = jax.vmap(lambda v: lin(*v))(vs)
+        along = (jnp.where(hit, ds, 0.0), dt, dx)
+        return primal, tuple(a[0] for a in g), tuple(a[1] for a in g), along
 
     return f
 
 
 def _run(method, theta, vs=None):
-    """`_program(method)` on a batch `(n,)` (n <= N): padded to N, cut back to n."""
+    """`_program(method)` on a batch `(n,)` (n <= N): padded to N, cut back to n. Float32
+    batches run the program without directional derivatives (`vs` must be None)."""
     n = len(theta[0])
     theta = tuple(jnp.asarray(_pad(x)) for x in theta)
+    forward = theta[0].dtype != np.float32
+    assert forward or vs is None, "float32 runs have no directional derivatives"
     if vs is None:  # no directional derivatives wanted: zero tangents (of the one shape)
         vs = tuple(jnp.zeros((len(GROUPS),) + x.shape, x.dtype) for x in theta)
     else:
         vs = tuple(jnp.asarray(np.moveaxis(_pad(np.moveaxis(v, 1, 0)), 0, 1)) for v in vs)
-    out = jax.device_get(_program(method)(theta, vs))
+    out = jax.device_get(_program(method, forward)(theta, vs))
     primal, g_total, g_raw, tang = out
     return (tuple(a[:n] for a in primal), tuple(a[:n] for a in g_total),
             tuple(a[:n] for a in g_raw), tuple(a[:, :n] for a in tang))
@@ -301,7 +310,9 @@ def test_misses_zero_and_no_nan(method, dtype):
     p = np.concatenate([p, np.stack([pt, pt])])
     r = np.concatenate([r, np.stack([rt, rt])])
     rng = np.random.default_rng(8)
-    vs = tuple(rng.normal(size=(len(GROUPS),) + x.shape).astype(dtype) for x in (o, d, p, r))
+    vs = None  # float32: gradients only (`_program`)
+    if dtype == np.float64:
+        vs = tuple(rng.normal(size=(len(GROUPS),) + x.shape).astype(dtype) for x in (o, d, p, r))
     (hit, *_), g1, g2, tang = _run(method, (o, d, p, r), vs)
     assert 0 < hit.sum() < len(hit) - 1 and not hit[-1]
     for g in (*g1, *g2):
@@ -310,7 +321,8 @@ def test_misses_zero_and_no_nan(method, dtype):
         assert np.all(g[~hit] == 0)
     for g in tang:
         assert np.all(np.isfinite(g))
-    assert np.all(tang[0][:, ~hit] == 0)  # ds of a miss (s masked)
+    if tang:
+        assert np.all(tang[0][:, ~hit] == 0)  # ds of a miss (s masked)
 
 
 @pytest.mark.parametrize("method", METHODS)
