@@ -39,9 +39,16 @@
 #   paper's subdivision down to small intervals; `bisections=0` is the bare one-step answer.
 # - The elimination in step 3 is applied once to the whole segment (not per subinterval of the
 #   isolation), and uses $D - r^2$ rather than $D - r_{max}^2$ (tighter, same cost).
-# - The normal is radial: the hit point minus $c(t^*)$, made orthogonal to $c'(t^*)$; -d/|d|
-#   when the point is on the axis. CPA has no facing, so `cull_backfaces` is accepted and
-#   ignored; end caps are not supported (`endcaps=True` raises).
+# - The normal is radial at the point where the ray enters the sphere of radius $r(t^*)$
+#   about $c(t^*)$ (the hit point itself with `surface=True`): that point minus $c(t^*)$,
+#   made orthogonal to $c'(t^*)$; -d/|d| when the point is on the axis. (Until 2026-12-20 it
+#   was taken at the reported point also with the default `surface=False`, the closest point,
+#   where it is nearly perpendicular to the ray, so CPA's 1 + 4 AO hair renders had almost
+#   no diffuse term. Angle to exact's normal, p99 over the hits of 16384 float32 pairs:
+#   "general" 103 -> 64 degrees, "hits" 104 -> 64; `surface=True` 63 for both: CPA's t* is
+#   not the hit's t, so its normals stay approximate.)
+#   CPA has no facing, so `cull_backfaces` is accepted and ignored; end caps are not
+#   supported (`endcaps=True` raises).
 
 from __future__ import annotations
 
@@ -216,8 +223,9 @@ class CPA(AbstractMethod):
         d_all = c_all[:, 0] ** 2 + c_all[:, 1] ** 2
         inside = d_all <= r_all * r_all
         z_all = c_all[:, 2]
+        z_entry = z_all - jnp.sqrt(jnp.maximum(r_all * r_all - d_all, 0))
         if self.surface:
-            z_all = z_all - jnp.sqrt(jnp.maximum(r_all * r_all - d_all, 0))
+            z_all = z_entry
         s_all = z_all / dlen
         valid = use & inside & (s_all > tmin) & (s_all < tmax)
         best = jnp.argmin(jnp.where(valid, s_all, jnp.inf))
@@ -228,7 +236,11 @@ class CPA(AbstractMethod):
         x = o_c + s_star * d_c
         c_w = bz.cubic_eval(points_c, t_star)
         cp_w = bz.cubic_deriv(points_c, t_star)
-        normal = _radial_normal(x, c_w, cp_w, d_c)
+        # the normal where the ray enters the sphere of radius r(t*) about c(t*): the hit
+        # point itself with `surface`; the closest point's own radial direction would be
+        # perpendicular to the ray (module comment)
+        x_n = x if self.surface else o_c + jnp.where(hit, z_entry[best] / dlen, 0) * d_c
+        normal = _radial_normal(x_n, c_w, cp_w, d_c)
         iterations = steps + jnp.where(culled, 0, refine_cost * n_refined)
         return geo.make_hit(
             hit=hit,

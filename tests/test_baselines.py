@@ -168,7 +168,9 @@ def test_golden_straight_tube(dtype):
         assert np.isinf(h.s[2]) and np.all(h.result == 0)
         np.testing.assert_allclose(h.t[:2], 0.4, atol=10 * tol, err_msg=str(method))
         np.testing.assert_allclose(np.linalg.norm(h.normal[:2], axis=1), 1, atol=tol)
-        if method in (CYL8, LIN, CPA_SURF):  # the tube's outward normal (0, y, chord) / r
+        # the tube's outward normal (0, y, chord) / r; CPA's at the ray's entry into the sphere
+        # about c(t*) also where it reports the axis depth
+        if method in (CYL8, LIN, CPA_SURF, CPA_AXIS, CPA_CONV):
             want_n = np.stack([np.zeros(2), ys[:2], chord[:2]], -1) / R_TUBE
             np.testing.assert_allclose(h.normal[:2], want_n, atol=20 * tol, err_msg=str(method))
     # tmin / tmax are open bounds
@@ -269,6 +271,7 @@ def test_hits_on_own_surface(dtype):
             assert dist <= r + tol
             if method.surface:
                 np.testing.assert_allclose(dist, r, atol=tol)
+            assert h.normal[k] @ d[k] < 0  # the normal at the sphere's entry faces the ray
 
 
 # --- convergence to the swept tube ----------------------------------------------------------
