@@ -73,8 +73,9 @@ def _program(method, tangents: bool = True):
     of 8 pairs), each 40-50 s of compile for "exact" at load ~5; this one costs about 1.5x one
     of them (2026-12-15, loaded 2-core machine). The float32 tests run it without `tangents`
     (`_run`): the directional derivatives are the same linear map as the gradients (JAX
-    transposes the one linearization), and the forward half costs ~1/3 of the program's
-    compile (exact, float32, 64 pairs, quiet machine: 9.2 s with it, 6.1 s for a plain grad)."""
+    transposes the one linearization). Measured 2026-12-20: the float32 program's compile
+    13.1 -> 10.9 s (exact) and 8.8 -> 8.4 s (phantom) in one process, and this module alone
+    (`-n 0`, two alternating runs each) 81.7 s, 84.4 s -> 65.2 s, 69.5 s."""
 
     def fields(o, d, p, r):
         h = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), method)
