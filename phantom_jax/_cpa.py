@@ -41,12 +41,12 @@
 #   isolation), and uses $D - r^2$ rather than $D - r_{max}^2$ (tighter, same cost).
 # - The normal is radial at the point where the ray enters the sphere of radius $r(t^*)$
 #   about $c(t^*)$ (the hit point itself with `surface=True`): that point minus $c(t^*)$,
-#   made orthogonal to $c'(t^*)$; -d/|d| when the point is on the axis. (Until 2026-12-20 it
-#   was taken at the reported point also with the default `surface=False`, the closest point,
-#   where it is nearly perpendicular to the ray, so CPA's 1 + 4 AO hair renders had almost
-#   no diffuse term. Angle to exact's normal, p99 over the hits of 16384 float32 pairs:
-#   "general" 103 -> 64 degrees, "hits" 104 -> 64; `surface=True` 63 for both: CPA's t* is
-#   not the hit's t, so its normals stay approximate.)
+#   made orthogonal to $c'(t^*)$; -d/|d| when the point is on the axis. Taken at the
+#   closest point (the reported point with the default `surface=False`) it would be nearly
+#   perpendicular to the ray: renders would get no diffuse term, and its angle to exact's
+#   normal was 103 degrees at p99 (hits of 16384 float32 "general" pairs) against 64 at the
+#   entry point (`surface=True`: 63; CPA's t* is not the hit's t, so its normals stay
+#   approximate).
 #   CPA has no facing, so `cull_backfaces` is accepted and ignored; end caps are not
 #   supported (`endcaps=True` raises).
 
@@ -236,8 +236,8 @@ class CPA(AbstractMethod):
         x = o_c + s_star * d_c
         c_w = bz.cubic_eval(points_c, t_star)
         cp_w = bz.cubic_deriv(points_c, t_star)
-        # the normal where the ray enters the sphere of radius r(t*) about c(t*): the hit
-        # point itself with `surface`; the closest point's own radial direction would be
+        # the normal where the ray enters the sphere of radius r(t*) about c(t*) (the hit
+        # point itself with `surface`); at the closest point the radial direction would be
         # perpendicular to the ray (module comment)
         x_n = x if self.surface else o_c + jnp.where(hit, z_entry[best] / dlen, 0) * d_c
         normal = _radial_normal(x_n, c_w, cp_w, d_c)
