@@ -44,7 +44,7 @@ import numpy as np
 import phantom_jax as pj
 from phantom_jax import families
 from phantom_jax._certified import CertifiedPhantom
-from phantom_jax._compare import device_string, time_call
+from phantom_jax._compare import add_cpu_devices_arg, device_string, time_call, use_cpu_devices
 
 
 def _load():
@@ -87,6 +87,7 @@ def main(argv=None):
     p.add_argument("--family", default="general")
     p.add_argument("--no-exact", action="store_true", help="skip the exact oracle (agreement)")
     p.add_argument("--before", default=None, help="git revision of the method to compare with")
+    add_cpu_devices_arg(p)
     a = p.parse_args(argv)
     n, repeats = (16384, 3) if a.quick else (a.n, a.repeats)
     dtype = np.dtype(a.dtype).type
@@ -170,4 +171,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    use_cpu_devices(sys.argv[1:])
     main(sys.argv[1:])

@@ -47,6 +47,7 @@ import numpy as np
 
 import phantom_jax as pj
 from phantom_jax import families
+from phantom_jax._compare import add_cpu_devices_arg, use_cpu_devices
 from phantom_jax._compare import time_call  # the one timing loop (experiments/_style.time_call)
 
 PAPER = {"phantom / cpa": 1.25, "cylinders / phantom": 1.05, "cpa / linearized": 5.0}
@@ -71,11 +72,13 @@ def main(argv=None):
     p.add_argument("--methods", default=",".join(pj.available_methods()))
     p.add_argument("--dtypes", default="float32,float64")
     add_embree_args(p)
+    add_cpu_devices_arg(p)
     a = p.parse_args(argv)
     peer = embree_peer(a.embree)
     n, exact_n, repeats = (20_000, 20_000, 2) if a.quick else (a.n, a.exact_n, a.repeats)
     dev = jax.devices()[0]
-    print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}), jax {jax.__version__}, "
+    print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}) x {len(jax.devices())} "
+          f"(pj.intersect splits each chunk over them), jax {jax.__version__}, "
           f"{os.cpu_count()} cores; median of {repeats} after warm-up", flush=True)
     print(f"load before {tuple(round(x, 2) for x in os.getloadavg())}", flush=True)
     results = {}
@@ -152,4 +155,5 @@ def embree_single_curve(peer, n, repeats, threads, methods=("phantom",)):
 
 
 if __name__ == "__main__":
+    use_cpu_devices(sys.argv[1:])
     main(sys.argv[1:])

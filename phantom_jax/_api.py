@@ -23,6 +23,16 @@ Called eagerly, the chunks run in a host loop (one compiled call per chunk, opti
 `progress=`). Under `jax.jit`, `jax.vmap` or autodiff (traced inputs) the same three steps
 run in a `lax.fori_loop` (or once, when one chunk holds the batch), so the call stays
 traceable.
+
+**Devices.** With several devices (`devices=`, default all of `jax.devices()`; on a CPU,
+`jax.config.update("jax_num_cpu_devices", os.cpu_count())` before JAX starts makes one host
+device per core), each chunk's pairs are split evenly over them by `jax.shard_map`
+(`_sharded_batch`): one SPMD program, compiled once, each device running the kernel on its
+share. A pair's answer depends only on the pair, so hit flags, result codes and iteration
+counts equal the one-device answer; floats agree to rounding (XLA fuses the partitioned
+program on its own). On this 2-core CPU two host devices run the phantom kernel 1.8x faster
+than one device with XLA's two intra-op threads (README, "Speed"): XLA parallelises a
+small fusion inside a loop badly, a device per core does not.
 """
 
 from __future__ import annotations
@@ -36,6 +46,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _geometry as geo
 from . import _memory
@@ -62,6 +74,39 @@ def _guarded_batch(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> H
     args = geo.sanitize_pair(code != 0, o, d, tmin, tmax, points, radii)  # batch-minor as is
     h = method.batch_kernel(*args)
     return _batch_minor(_override_bad)(h, code)
+
+
+def _pair_spec(x):
+    """The batch-minor axis split over the mesh's "pairs" axis."""
+    return PartitionSpec(*(None,) * (x.ndim - 1), "pairs")
+
+
+def _mesh(ndev: int) -> Mesh:
+    return Mesh(np.asarray(jax.devices()[:ndev]), ("pairs",))
+
+
+def _sharded_batch(method: AbstractMethod, ndev: int, *args) -> Hit:
+    """`_guarded_batch` with the pairs (the last axis) split evenly over the first `ndev` of
+    `jax.devices()` by `jax.shard_map` (padded with copies of the last pair to a multiple of
+    `ndev`, and cut back); `ndev` = 1 is `_guarded_batch` itself."""
+    if ndev == 1:
+        return _guarded_batch(method, *args)
+    n = args[0].shape[-1]
+    pad = -n % ndev
+    if pad:
+        edge = lambda a: jnp.broadcast_to(a[..., -1:], a.shape[:-1] + (pad,))
+        args = tuple(jnp.concatenate([a, edge(a)], axis=-1) for a in args)
+    local = jax.eval_shape(
+        partial(_guarded_batch, method),
+        *(jax.ShapeDtypeStruct(a.shape[:-1] + (a.shape[-1] // ndev,), a.dtype) for a in args),
+    )
+    f = jax.shard_map(
+        partial(_guarded_batch, method), mesh=_mesh(ndev),
+        in_specs=tuple(_pair_spec(a) for a in args),
+        out_specs=jax.tree_util.tree_map(_pair_spec, local), check_vma=False,
+    )
+    h = f(*args)
+    return jax.tree_util.tree_map(lambda x: x[..., :n], h) if pad else h
 
 
 def _batch_minor(f):
@@ -146,15 +191,37 @@ def _write_impl(out: Hit, h: Hit, start) -> Hit:
 # the method, dtype and chunk) apart from the gather and the write (cheap; they depend on the
 # call's shapes), so a new batch shape costs no kernel compile once the chunk shape is known.
 _gather = jax.jit(_gather_impl, static_argnames="chunk")
-_kernel = eqx.filter_jit(_guarded_batch)
+_kernel = eqx.filter_jit(_sharded_batch)
 _write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
 _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
 _alloc = jax.jit(miss_hit, static_argnums=(0, 1))
 
 
-def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress) -> Hit:
+@functools.lru_cache(maxsize=None)
+def _sharded_gather(ndev: int):
+    """`_gather` whose output is split over `ndev` devices: each device gathers its share of
+    the chunk's pairs from its replica of the sources."""
+    mesh = _mesh(ndev)
+    spec = lambda *dims: NamedSharding(mesh, PartitionSpec(*dims))
+    out = (spec(None, "pairs"),) * 2 + (spec("pairs"),) * 2 + (spec(None, None, "pairs"), spec(None, "pairs"))
+    return jax.jit(_gather_impl, static_argnames="chunk", out_shardings=out)
+
+
+def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, ndev: int) -> Hit:
+    # several devices: a chunk is a multiple of ndev pairs (the gather clips the indices of
+    # the few pairs past n; their answers are dropped); each device keeps a replica of the
+    # caller's (un-broadcast) arrays and gathers its share of each chunk, and the chunk's
+    # answer comes back to the first device, where the output lives
+    chunk = -(-min(chunk, n) // ndev) * ndev
+    if ndev == 1:
+        gather, home = _gather, (lambda h: h)
+    else:
+        src = jax.device_put(src, NamedSharding(_mesh(ndev), PartitionSpec()))
+        gather, home_dev = _sharded_gather(ndev), jax.devices()[0]
+        home = lambda h: jax.device_put(h, home_dev)
     if chunk >= n:
-        out = _finish(_kernel(method, *_gather(src, np.int32(0), chunk=n)))
+        h = home(_kernel(method, ndev, *gather(src, np.int32(0), chunk=chunk)))
+        out = _finish(h if chunk == n else _cut(h, n))
         if progress:
             with reporter(progress, n, "pj.intersect") as report:
                 jax.block_until_ready(out)
@@ -165,24 +232,27 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress) -> Hi
     with reporter(progress, n, "pj.intersect") as report:
         for j in range(k):
             start = np.int32(min(j * chunk, n - chunk))  # the last chunk ends at n
-            h = _kernel(method, *_gather(src, start, chunk=chunk))
-            out = _write(out, h, start)
+            h = _kernel(method, ndev, *gather(src, start, chunk=chunk))
+            out = _write(out, home(h), start)
             # one chunk in flight at a time: bounded memory, and honest progress
             jax.block_until_ready(out.s)
             report(min((j + 1) * chunk, n))
     return out
 
 
+_cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), static_argnums=1)
+
+
 @eqx.filter_jit  # one primitive for the caller's trace: under a bare vmap or grad, the
 # kernel is not run op by op (n, chunk and dtype are static)
-def _run_traced(method, src: _Sources, n: int, chunk: int, dtype) -> Hit:
+def _run_traced(method, src: _Sources, n: int, chunk: int, dtype, ndev: int) -> Hit:
     if chunk >= n:
-        h = _guarded_batch(method, *_gather_impl(src, 0, n))
+        h = _sharded_batch(method, ndev, *_gather_impl(src, 0, n))
         return jax.tree_util.tree_map(_from_minor, h)
 
     def body(j, out):
         start = jnp.minimum(j * chunk, n - chunk).astype(jnp.int32)
-        h = _guarded_batch(method, *_gather_impl(src, start, chunk))
+        h = _sharded_batch(method, ndev, *_gather_impl(src, start, chunk))
         return _write_impl(out, h, start)
 
     return jax.lax.fori_loop(0, -(-n // chunk), body, miss_hit((n,), dtype))
@@ -204,7 +274,7 @@ def _check_types(rays, curves):
 
 
 def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
-              memory_limit=None, progress=None, **options) -> Hit:
+              memory_limit=None, progress=None, devices: int | None = None, **options) -> Hit:
     """Intersect rays with tube curves.
 
     **Arguments:**
@@ -217,13 +287,18 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
       object such as `pj.Phantom(splits=8)`.
     - `chunk_size`: optional int, pairs intersected at a time. Default: chosen from the
       memory budget (the largest power of two that fits, at most
-      `_memory.PREFERRED_CHUNK` = 65536; the whole batch when it is smaller).
+      `_memory.PREFERRED_CHUNK` = 65536 per device; the whole batch when it is smaller).
     - `memory_limit`: optional bytes (a number, or a string such as `"4GiB"`) the call may
       add. Default: `$PHANTOM_JAX_MEMORY_LIMIT`, else 70% of the available memory
       (`MemAvailable`). `MemoryError` (with the numbers, before anything is allocated) only
       when the output plus one chunk cannot fit. See docs/memory.md.
     - `progress`: `None`/`False` (default), `True` (a text bar on stderr) or a callable
       `progress(done, total)` called after each chunk of an eager call (not under `jax.jit`).
+    - `devices`: how many of `jax.devices()` each chunk's pairs are split over (default
+      all; 1 runs on the default device alone). Hit flags, result codes and iterations
+      equal the one-device answer, floats agree to rounding (module docstring). On a CPU,
+      `jax.config.update("jax_num_cpu_devices", k)` before JAX starts gives `k` host devices.
+      Called eagerly the answer is placed on the first device.
     - `**options`: fields of the method (`splits=8` with "phantom" is `pj.Phantom(splits=8)`).
 
     **Returns:** a `pj.Hit` of the broadcast batch shape.
@@ -254,7 +329,14 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     dtype = rays.dtype
     if n == 0:
         return miss_hit(batch, dtype)
-    plan = _memory.plan_chunk(m, dtype, n, chunk_size=chunk_size, memory_limit=memory_limit)
+    ndev = len(jax.devices()) if devices is None else devices
+    if isinstance(ndev, bool) or not isinstance(ndev, (int, np.integer)) or not 1 <= ndev <= len(jax.devices()):
+        raise ValueError(f"devices must be an int in 1..{len(jax.devices())} (jax.devices()), got {devices!r}")
+    ndev = int(ndev)
+    # the preferred chunk per device (measured, 2 host devices on 2 cores, phantom float32:
+    # chunks of 65536 pairs split in two ran 1.4-1.8x one device, of 131072 1.9-2.4x)
+    plan = _memory.plan_chunk(m, dtype, n, chunk_size=chunk_size, memory_limit=memory_limit,
+                              preferred=_memory.PREFERRED_CHUNK * ndev)
     if n > _MAX_PAIRS:
         raise ValueError(
             f"{n} pairs in one call is more than {_MAX_PAIRS} (pair indices are int32); "
@@ -262,9 +344,9 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
         )
     src = _Sources.build(rays, curves, batch)
     if _is_traced(rays, curves):
-        h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype))
+        h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype), ndev)
         return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
-    h = _run_eager(m, src, n, plan.chunk, dtype, progress)
+    h = _run_eager(m, src, n, plan.chunk, dtype, progress, ndev)
     if len(batch) == 1:
         return h
     # eagerly a reshape is a new buffer: donated, the output is reshaped in place instead of

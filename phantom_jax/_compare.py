@@ -12,6 +12,7 @@ each ended by `block_until_ready`.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import jax
@@ -110,10 +111,40 @@ def time_call(f, *args, repeats: int = 3) -> Timing:
     return Timing(out, float(np.median(times)), first)
 
 
+def use_cpu_devices(argv) -> int:
+    """For a benchmark's `__main__`: start JAX with `K` host devices from `--cpu-devices K` in
+    `argv` (default: one per core, `os.cpu_count()`), so that `pj.intersect` and `pj.trace`
+    split their pairs and rays over the cores (`_api` module docstring). Must run before JAX
+    computes anything; when JAX has started already (a benchmark's `main` called from another
+    script), nothing changes. **Returns:** the number of devices JAX will use."""
+    k = os.cpu_count() or 1
+    for i, a in enumerate(argv):
+        if a.startswith("--cpu-devices="):
+            k = int(a.split("=", 1)[1])
+        elif a == "--cpu-devices" and i + 1 < len(argv):
+            k = int(argv[i + 1])
+    try:
+        jax.config.update("jax_num_cpu_devices", k)
+    except RuntimeError:  # the backend is up already: keep its devices
+        return len(jax.devices())
+    return k
+
+
+def add_cpu_devices_arg(parser) -> None:
+    """`--cpu-devices K` for a benchmark's argument parser (read by `use_cpu_devices`)."""
+    parser.add_argument(
+        "--cpu-devices", type=int, default=None,
+        help="host devices JAX starts with on a CPU (default: one per core; 1: JAX's default "
+             "single device, its intra-op threads then share the cores)")
+
+
 def device_string(dtype=None) -> str:
     """`platform:device_kind` of the default device, and the dtype when given."""
-    dev = jax.devices()[0]
+    devs = jax.devices()
+    dev = devs[0]
     s = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    if len(devs) > 1:
+        s = f"{s} x {len(devs)} devices"
     return s if dtype is None else f"{s}, {np.dtype(dtype).name}"
 
 

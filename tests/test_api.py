@@ -5,6 +5,11 @@ flattens to 64 pairs), the shape `pj.intersect` is compiled for once per method 
 for every test module; the single-pair tests share the one-pair program.
 """
 
+import os
+import subprocess
+import sys
+import textwrap
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -226,6 +231,68 @@ def test_chunked_equals_unchunked():
     np.testing.assert_allclose(a.point, b.point, atol=1e-12)
     with pytest.raises(ValueError, match="chunk_size"):
         pj.intersect(rays, curves, chunk_size=0)
+
+
+_TWO_DEVICES = textwrap.dedent(
+    """
+    import functools, sys
+    import jax
+    jax.config.update("jax_num_cpu_devices", 2)
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp, numpy as np, phantom_jax as pj
+    assert len(jax.devices()) == 2
+    ref = np.load(sys.argv[1])  # the parent's one-device answer (its 64-pair program)
+    rays, curves = pj.families.make_family("general", 64, seed=6)
+    # 63 pairs: the split pads one; cylinders: the cheapest kernel to compile (the split
+    # does not depend on the method)
+    two = pj.intersect(rays[:63], curves[:63], "cylinders")  # the default: both devices
+    assert two.s.sharding.device_set == {jax.devices()[0]}  # eagerly, back on the first
+    for f in ("hit", "result", "iterations", "endpoint", "piece"):
+        np.testing.assert_array_equal(ref[f][:63], getattr(two, f), err_msg=f)
+    for f in ("s", "t", "point", "normal"):  # the partitioned program: floats to rounding
+        np.testing.assert_allclose(ref[f][:63], getattr(two, f), rtol=1e-12, atol=1e-12, err_msg=f)
+
+    # under jit and grad, rays and curves laid out over both devices: moving the origin (or
+    # the curve) by e d moves the hit by -e (+e) in s, exactly, so per pair the gradient of s
+    # dotted with d is -1 (+1 summed over the control points) on a hit, 0 on a miss
+    sh = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(jax.devices()), ("r",)),
+                                    jax.sharding.PartitionSpec("r"))
+    o, p = (jax.device_put(x, sh) for x in (rays.origins, curves.points))
+
+    @jax.jit
+    @functools.partial(jax.value_and_grad, argnums=(0, 1), has_aux=True)
+    def depth(o, p):
+        h = pj.intersect(pj.Rays(o, rays.directions), pj.Curves(p, curves.radii), "phantom")
+        return jnp.sum(jnp.where(h.hit, h.s, 0.0)), h.hit
+
+    (_, hit), (g_o, g_p) = depth(o, p)
+    hit, d = np.asarray(hit), rays.directions
+    assert 5 < hit.sum() < 59
+    np.testing.assert_allclose(np.sum(g_o * d, -1), np.where(hit, -1.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nkj,nj->n", g_p, d), np.where(hit, 1.0, 0.0), atol=1e-12)
+    print("OK", int(two.hit.sum()))
+    """
+)
+
+
+def test_two_devices_equal_one_device(tmp_path):
+    """On two host devices each chunk's pairs are split over both: eagerly, hit flags, result
+    codes and iterations equal the one-device answer and floats agree to rounding; under jit
+    and grad with the inputs laid out over both devices, the gradients of s obey the exact
+    translation identities on every pair. `devices=` is checked."""
+    rays, curves = pj.families.make_family("general", N, seed=6)
+    one = run(rays, curves, "cylinders")  # this module's 64-pair program
+    assert 5 < int(one.hit.sum()) < N - 5
+    ref = tmp_path / "one.npz"
+    np.savez(ref, **{f: getattr(one, f) for f in ("hit", "result", "iterations", "endpoint",
+                                                  "piece", "s", "t", "point", "normal")})
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(ref)], capture_output=True,
+                       text=True, env=dict(os.environ), timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.startswith("OK")
+    for bad in (0, len(jax.devices()) + 1, 1.5, True):
+        with pytest.raises(ValueError, match="devices"):
+            pj.intersect(rays[:2], curves[:2], devices=bad)
 
 
 # --- curve constructors ------------------------------------------------------------------------
