@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 import phantom_jax as pj
-from phantom_jax._compare import time_call
+from phantom_jax._compare import add_cpu_devices_arg, time_call, use_cpu_devices
 
 sys.path.insert(0, os.path.dirname(__file__))
 try:
@@ -82,6 +82,7 @@ def main(argv=None):
     ap.add_argument("--split", type=int, nargs="*", default=[1], help="Scene(split=...) values")
     ap.add_argument("--lanes", type=int, nargs="*", default=[0],
                     help="trace(lanes=...) values; 0 = all rays of a chunk at once (default)")
+    add_cpu_devices_arg(ap)
     args = ap.parse_args(argv)
     sizes = args.sizes or ([10**4] if args.quick else [10**4, 10**5])
     methods = args.methods or (["phantom"] if args.quick else pj.available_methods())
@@ -137,4 +138,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    use_cpu_devices(sys.argv[1:])
     main()
