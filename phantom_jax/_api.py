@@ -197,27 +197,19 @@ _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch
 _alloc = jax.jit(miss_hit, static_argnums=(0, 1))
 
 
-@functools.lru_cache(maxsize=None)
-def _sharded_gather(ndev: int):
-    """`_gather` whose output is split over `ndev` devices: each device gathers its share of
-    the chunk's pairs from its replica of the sources."""
-    mesh = _mesh(ndev)
-    spec = lambda *dims: NamedSharding(mesh, PartitionSpec(*dims))
-    out = (spec(None, "pairs"),) * 2 + (spec("pairs"),) * 2 + (spec(None, None, "pairs"), spec(None, "pairs"))
-    return jax.jit(_gather_impl, static_argnames="chunk", out_shardings=out)
-
-
 def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, ndev: int) -> Hit:
     # several devices: a chunk is a multiple of ndev pairs (the gather clips the indices of
-    # the few pairs past n; their answers are dropped); each device keeps a replica of the
-    # caller's (un-broadcast) arrays and gathers its share of each chunk, and the chunk's
-    # answer comes back to the first device, where the output lives
+    # the few pairs past n; their answers are dropped), gathered where the caller's arrays
+    # are and split over the devices (only a chunk is ever copied: replicating the sources
+    # on every device was a few ms per chunk faster but would hold the caller's arrays
+    # ndev times), and its answer comes back to the first device, where the output lives
     chunk = -(-min(chunk, n) // ndev) * ndev
     if ndev == 1:
         gather, home = _gather, (lambda h: h)
     else:
-        src = jax.device_put(src, NamedSharding(_mesh(ndev), PartitionSpec()))
-        gather, home_dev = _sharded_gather(ndev), jax.devices()[0]
+        mesh, home_dev = _mesh(ndev), jax.devices()[0]
+        split = lambda a: jax.device_put(a, NamedSharding(mesh, _pair_spec(a)))
+        gather = lambda *a, **k: tuple(map(split, _gather(*a, **k)))
         home = lambda h: jax.device_put(h, home_dev)
     if chunk >= n:
         h = home(_kernel(method, ndev, *gather(src, np.int32(0), chunk=chunk)))
