@@ -19,8 +19,10 @@ budget is taken from already excludes them, and they are never broadcast to all 
 The budget is `memory_limit=` (bytes) when given, else `$PHANTOM_JAX_MEMORY_LIMIT`, else
 `_AVAILABLE_FRACTION` of the available memory (`available_bytes`: `MemAvailable` from
 `/proc/meminfo`, capped by a cgroup limit; `sysconf` free pages on other platforms). The
-chunk is the largest that fits, capped at `PREFERRED_CHUNK` (a larger chunk is not faster)
-and rounded down to a power of two (so that few chunk shapes are ever compiled).
+chunk is the largest that fits, capped at `PREFERRED_CHUNK` (a larger chunk is not faster;
+`pj.intersect` on several devices asks for `PREFERRED_CHUNK` per device, each chunk being
+split over them) and rounded down to a power of two (so that few chunk shapes are ever
+compiled).
 `MemoryError` is raised, before anything is allocated, only when the output plus one chunk of
 one pair cannot fit. See docs/memory.md for the measurements behind the constants.
 """
