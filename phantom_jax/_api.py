@@ -30,9 +30,10 @@ device per core), each chunk's pairs are split evenly over them by `jax.shard_ma
 (`_sharded_batch`): one SPMD program, compiled once, each device running the kernel on its
 share. A pair's answer depends only on the pair, so hit flags, result codes and iteration
 counts equal the one-device answer; floats agree to rounding (XLA fuses the partitioned
-program on its own). On this 2-core CPU two host devices run the phantom kernel 1.8x faster
-than one device with XLA's two intra-op threads (README, "Speed"): XLA parallelises a
-small fusion inside a loop badly, a device per core does not.
+program on its own). On this 2-core CPU two host devices run phantom 1.3-1.4x faster end to
+end than one device with XLA's two intra-op threads (2^18 float32 pairs; its kernel alone on
+a 131072-pair chunk 1.9-2.4x; README, "Speed"): XLA's threads share out the small fusions
+inside the lane loop at a loss, a device per core runs them on its own core.
 """
 
 from __future__ import annotations
