@@ -291,7 +291,9 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
       all; 1 runs on the default device alone). Hit flags, result codes and iterations
       equal the one-device answer, floats agree to rounding (module docstring). On a CPU,
       `jax.config.update("jax_num_cpu_devices", k)` before JAX starts gives `k` host devices.
-      Called eagerly the answer is placed on the first device.
+      Called eagerly the answer is placed on the first device. Under `jax.jit` with inputs
+      committed to one device, pass `devices=1` (JAX refuses a program that mixes that
+      device with a multi-device split: "Received incompatible devices").
     - `**options`: fields of the method (`splits=8` with "phantom" is `pj.Phantom(splits=8)`).
 
     **Returns:** a `pj.Hit` of the broadcast batch shape.
