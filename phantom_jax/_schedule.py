@@ -9,7 +9,8 @@ cost follow the work of its live lanes instead:
 
 - `run_lanes(step, running, state, inputs)`: lanes of an iteration, in rounds. Each round
   gathers the running lanes to the front and steps them a fixed number of times, `block`
-  lanes at a time (a block's state stays in cache); rounds repeat while any lane runs, so
+  lanes at a time (a block's state stays in cache; `block_size` keeps a block off multiples
+  of 512 lanes, where its fields alias in the cache); rounds repeat while any lane runs, so
   only as many blocks run as there are live lanes, and a lane that has finished stops
   costing anything at the next round.
 - `map_live(f, live, args, fill)`: a function applied only to the live entries of a batch,
@@ -35,10 +36,22 @@ def _put(tree, idx, sub):
     return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y, mode="drop"), tree, sub)
 
 
+def block_size(block: int, n: int) -> int:
+    """The lanes a block of `block` (at most `n`) really holds: a multiple of 512 lanes is
+    cut by 32. A block's per-lane fields are laid out one after another, so with a multiple
+    of 512 lanes every field starts at a multiple of 2 KiB (float32; 4 KiB float64) and the
+    ~25 fields a step reads at one lane index fall into the same few L1 cache sets, more than
+    the cache has ways. Measured on this CPU (phantom's 10-step block loop, float32, one
+    core): 4096 lanes 2.0e7 lane-steps/s, 4064 4.1-4.7e7, 3968 4.4e7; 2048 2.0e7, 2000
+    3.7e7; 3072 2.5e7, 3040 4.3e7; 8192 2.1e7, 8000 3.7e7."""
+    blk = min(block, n)
+    return blk - 32 if blk >= 512 and blk % 512 == 0 else blk
+
+
 def _blocks(live, block: int):
     """Indices of the live lanes first (padded with `n`), the block size and block count."""
     n = live.shape[-1]
-    blk = min(block, n)
+    blk = block_size(block, n)
     # `jnp.nonzero(live, size=n + blk, fill_value=n)` written as one int32 prefix sum and one
     # scatter: nonzero takes two prefix sums and a bincount, in int64 under jax_enable_x64
     # (measured: about a fifth of the phantom lane loop's time went to it)
@@ -101,7 +114,7 @@ def map_live(f, live, args, fill, *, block: int = 4096):
     **Returns:** the outputs, `(..., L)` per leaf.
     """
     n = live.shape[-1]
-    blk = min(block, n)
+    blk = block_size(block, n)
     shapes = jax.eval_shape(f, *_take(args, jnp.zeros((blk,), jnp.int32)))
     out = jax.tree_util.tree_map(
         lambda sd, v: jnp.full(sd.shape[:-1] + (n,), v, sd.dtype), shapes, fill
