@@ -93,9 +93,9 @@ from ._types import RESULTS, Hit
 _DEGREE = 10  # degree of G
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
 _ISO_FIRST_PASS = 8  # isolation steps per round of the lane schedule (`_schedule.run_lanes`)
-_ISO_BLOCK = 8192  # pairs per block of a round
+_ISO_BLOCK = 8192  # pairs per block of a round (stepped as 8160: _schedule.block_size)
 _POLISH_PASS = 4  # Newton-bisection steps per round of the polishing lanes
-_POLISH_BLOCK = 8192  # lanes per block of a round
+_POLISH_BLOCK = 8192  # lanes per block of a round (8160 likewise)
 _SAMPLE_BLOCK = 1024  # lanes per block of the sampled cluster fallback (rare)
 
 

@@ -236,7 +236,8 @@ class Linearized(AbstractMethod):
     - `first_pass`: batch scheduling only (answers do not depend on it): DFS steps per round
       between two gatherings of the lanes still walking (`_schedule.run_lanes`; 0: one round
       of blocks, each until its lanes are done). Default 3 (measured below).
-    - `block`: batch scheduling only: lanes are stepped `block` at a time. Default 16384.
+    - `block`: batch scheduling only: lanes are stepped `block` at a time (a multiple of 512
+      as 32 fewer: `_schedule.block_size`). Default 16384.
 
     `Hit.iterations`: boxes visited (adaptive: every node of the walk, leaves included) or
     segments tested (`2**fixed_depth`). `Hit.piece`: the leaf's index at its depth.

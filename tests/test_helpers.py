@@ -78,3 +78,20 @@ def test_isolate_roots_finds_close_and_double_roots():
         for r in set(roots):
             assert any((k > 0) and (l - 1e-7 <= r <= h + 1e-7) for l, h, k in zip(lo, hi, kind)), (roots, r)
         assert bool(complete)
+
+
+def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
+    """A block of a multiple of 512 lanes is stepped as 32 fewer (its fields would alias in
+    the cache), and a schedule over such blocks still reaches every live lane once."""
+    from phantom_jax import _schedule
+
+    assert _schedule.block_size(4096, 10**6) == 4064
+    assert _schedule.block_size(8192, 10**6) == 8160
+    assert _schedule.block_size(1024, 1024) == 992
+    assert _schedule.block_size(4096, 1000) == 1000
+    assert _schedule.block_size(4000, 10**6) == 4000
+    assert _schedule.block_size(64, 64) == 64
+    live = rng.uniform(size=3000) < 0.6  # 1800 live lanes: two blocks of 992 lanes
+    x = jnp.arange(3000.0)
+    out = _schedule.map_live(lambda v: 2 * v, jnp.asarray(live), (x,), -1.0, block=1024)
+    np.testing.assert_array_equal(np.asarray(out), np.where(live, 2 * np.arange(3000.0), -1.0))
