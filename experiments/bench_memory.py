@@ -70,7 +70,7 @@ src = _api._Sources.build(pj.Rays(rays.origins[:, None], rays.directions[:, None
                                   rays.tmin[:, None], rays.tmax[:, None]), curves,
                           (n_rays, m_curves))
 args = _api._gather(src, np.int32(0), chunk=min(chunk, n))
-compiled = _api._kernel.lower(m, 1, *args).compile()  # cached: the call compiled it (one device)
+compiled = _api._kernel.lower(m, (jax.devices()[0],), *args).compile()  # cached: the call compiled it
 ma = getattr(compiled, "compiled", compiled).memory_analysis()
 emit(dict(meas, method=method, dtype=dtype, n=n, chunk=min(chunk, n), hwm0=hwm0,
           hits=int(np.asarray(h.hit).sum()), xla_arg=ma.argument_size_in_bytes,

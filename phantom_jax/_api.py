@@ -82,14 +82,15 @@ def _pair_spec(x):
     return PartitionSpec(*(None,) * (x.ndim - 1), "pairs")
 
 
-def _mesh(ndev: int) -> Mesh:
-    return Mesh(np.asarray(jax.devices()[:ndev]), ("pairs",))
+def _mesh(devs: tuple) -> Mesh:
+    return Mesh(np.asarray(devs), ("pairs",))
 
 
-def _sharded_batch(method: AbstractMethod, ndev: int, *args) -> Hit:
-    """`_guarded_batch` with the pairs (the last axis) split evenly over the first `ndev` of
-    `jax.devices()` by `jax.shard_map` (padded with copies of the last pair to a multiple of
-    `ndev`, and cut back); `ndev` = 1 is `_guarded_batch` itself."""
+def _sharded_batch(method: AbstractMethod, devs: tuple, *args) -> Hit:
+    """`_guarded_batch` with the pairs (the last axis) split evenly over the devices `devs`
+    by `jax.shard_map` (padded with copies of the last pair to a multiple of their number,
+    and cut back); one device is `_guarded_batch` itself."""
+    ndev = len(devs)
     if ndev == 1:
         return _guarded_batch(method, *args)
     n = args[0].shape[-1]
@@ -102,7 +103,7 @@ def _sharded_batch(method: AbstractMethod, ndev: int, *args) -> Hit:
         *(jax.ShapeDtypeStruct(a.shape[:-1] + (a.shape[-1] // ndev,), a.dtype) for a in args),
     )
     f = jax.shard_map(
-        partial(_guarded_batch, method), mesh=_mesh(ndev),
+        partial(_guarded_batch, method), mesh=_mesh(devs),
         in_specs=tuple(_pair_spec(a) for a in args),
         out_specs=jax.tree_util.tree_map(_pair_spec, local), check_vma=False,
     )
@@ -198,22 +199,23 @@ _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch
 _alloc = jax.jit(miss_hit, static_argnums=(0, 1))
 
 
-def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, ndev: int) -> Hit:
+def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs: tuple) -> Hit:
     # several devices: a chunk is a multiple of ndev pairs (the gather clips the indices of
     # the few pairs past n; their answers are dropped), gathered where the caller's arrays
     # are and split over the devices (only a chunk is ever copied: replicating the sources
     # on every device was a few ms per chunk faster but would hold the caller's arrays
     # ndev times), and its answer comes back to the first device, where the output lives
+    ndev = len(devs)
     chunk = -(-min(chunk, n) // ndev) * ndev
     if ndev == 1:
         gather, home = _gather, (lambda h: h)
     else:
-        mesh, home_dev = _mesh(ndev), jax.devices()[0]
+        mesh, home_dev = _mesh(devs), devs[0]
         split = lambda a: jax.device_put(a, NamedSharding(mesh, _pair_spec(a)))
         gather = lambda *a, **k: tuple(map(split, _gather(*a, **k)))
         home = lambda h: jax.device_put(h, home_dev)
     if chunk >= n:
-        h = home(_kernel(method, ndev, *gather(src, np.int32(0), chunk=chunk)))
+        h = home(_kernel(method, devs, *gather(src, np.int32(0), chunk=chunk)))
         out = _finish(h if chunk == n else _cut(h, n))
         if progress:
             with reporter(progress, n, "pj.intersect") as report:
@@ -225,7 +227,7 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, ndev:
     with reporter(progress, n, "pj.intersect") as report:
         for j in range(k):
             start = np.int32(min(j * chunk, n - chunk))  # the last chunk ends at n
-            h = _kernel(method, ndev, *gather(src, start, chunk=chunk))
+            h = _kernel(method, devs, *gather(src, start, chunk=chunk))
             out = _write(out, home(h), start)
             # one chunk in flight at a time: bounded memory, and honest progress
             jax.block_until_ready(out.s)
@@ -238,14 +240,14 @@ _cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), sta
 
 @eqx.filter_jit  # one primitive for the caller's trace: under a bare vmap or grad, the
 # kernel is not run op by op (n, chunk and dtype are static)
-def _run_traced(method, src: _Sources, n: int, chunk: int, dtype, ndev: int) -> Hit:
+def _run_traced(method, src: _Sources, n: int, chunk: int, dtype, devs: tuple) -> Hit:
     if chunk >= n:
-        h = _sharded_batch(method, ndev, *_gather_impl(src, 0, n))
+        h = _sharded_batch(method, devs, *_gather_impl(src, 0, n))
         return jax.tree_util.tree_map(_from_minor, h)
 
     def body(j, out):
         start = jnp.minimum(j * chunk, n - chunk).astype(jnp.int32)
-        h = _sharded_batch(method, ndev, *_gather_impl(src, start, chunk))
+        h = _sharded_batch(method, devs, *_gather_impl(src, start, chunk))
         return _write_impl(out, h, start)
 
     return jax.lax.fori_loop(0, -(-n // chunk), body, miss_hit((n,), dtype))
@@ -287,8 +289,9 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
       when the output plus one chunk cannot fit. See docs/memory.md.
     - `progress`: `None`/`False` (default), `True` (a text bar on stderr) or a callable
       `progress(done, total)` called after each chunk of an eager call (not under `jax.jit`).
-    - `devices`: how many of `jax.devices()` each chunk's pairs are split over (default
-      all; 1 runs on the default device alone). Hit flags, result codes and iterations
+    - `devices`: how many devices each chunk's pairs are split over (default all: of
+      `jax.devices()` under a trace, of this process's `jax.local_devices()` eagerly, the
+      same on one host; 1 runs on the default device alone). Hit flags, result codes and iterations
       equal the one-device answer, floats agree to rounding (module docstring). On a CPU,
       `jax.config.update("jax_num_cpu_devices", k)` before JAX starts gives `k` host devices.
       Called eagerly the answer is placed on the first device. Under `jax.jit` with inputs
@@ -324,10 +327,16 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     dtype = rays.dtype
     if n == 0:
         return miss_hit(batch, dtype)
-    ndev = len(jax.devices()) if devices is None else devices
-    if isinstance(ndev, bool) or not isinstance(ndev, (int, np.integer)) or not 1 <= ndev <= len(jax.devices()):
-        raise ValueError(f"devices must be an int in 1..{len(jax.devices())} (jax.devices()), got {devices!r}")
-    ndev = int(ndev)
+    # the devices: under a trace all of jax.devices(), eagerly this process's own (one host:
+    # the same), as pj.trace
+    traced = _is_traced(rays, curves)
+    pool = jax.devices() if traced else jax.local_devices()
+    ndev = len(pool) if devices is None else devices
+    if (isinstance(ndev, bool) or not isinstance(ndev, (int, np.integer))
+            or not 1 <= ndev <= len(pool)):
+        raise ValueError(f"devices must be an int in 1..{len(pool)} (the devices JAX has "
+                         f"here), got {devices!r}")
+    devs = tuple(pool[: int(ndev)])
     # the preferred chunk per device (measured, 2 host devices on 2 cores, phantom float32:
     # chunks of 65536 pairs split in two ran 1.4-1.8x one device, of 131072 1.9-2.4x)
     plan = _memory.plan_chunk(m, dtype, n, chunk_size=chunk_size, memory_limit=memory_limit,
@@ -338,10 +347,10 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
             "split the batch on the host"
         )
     src = _Sources.build(rays, curves, batch)
-    if _is_traced(rays, curves):
-        h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype), ndev)
+    if traced:
+        h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype), devs)
         return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
-    h = _run_eager(m, src, n, plan.chunk, dtype, progress, ndev)
+    h = _run_eager(m, src, n, plan.chunk, dtype, progress, devs)
     if len(batch) == 1:
         return h
     # eagerly a reshape is a new buffer: donated, the output is reshaped in place instead of
