@@ -91,7 +91,7 @@ def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
     assert _schedule.block_size(4096, 1000) == 1000
     assert _schedule.block_size(4000, 10**6) == 4000
     assert _schedule.block_size(64, 64) == 64
-    live = rng.uniform(size=3000) < 0.6  # 1800 live lanes: two blocks of 992 lanes
+    live = rng.uniform(size=3000) < 0.6  # about 1800 live lanes: two blocks of 992 lanes
     x = jnp.arange(3000.0)
     out = _schedule.map_live(lambda v: 2 * v, jnp.asarray(live), (x,), -1.0, block=1024)
     np.testing.assert_array_equal(np.asarray(out), np.where(live, 2 * np.arange(3000.0), -1.0))
