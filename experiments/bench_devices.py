@@ -4,7 +4,7 @@ What it measures: JAX starts with `--cpu-devices K` host devices (default one pe
 each round times `pj.intersect(..., devices=1)` and `pj.intersect(..., devices=K)` (and,
 with the optional `bench` extra, Embree 4 round curves with `--embree-threads` threads in
 both packet modes) back to back, so every rate of a row comes from the same machine state.
-Medians of `--rounds` rounds after one warm-up call each. Two settings: the speed issue's
+Medians of `--rounds` rounds after one warm-up call each (`_compare.time_alternating`). Two settings: the speed issue's
 (2^`--log2n` float32 rays at one bent, tapered curve, `_embree.bent_tapered_curve`) and
 2^`--log2p` float32 pairs of the seeded "general" family for `--methods`.
 
@@ -18,11 +18,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import jax
 
-from phantom_jax._compare import add_cpu_devices_arg, use_cpu_devices
+from phantom_jax._compare import add_cpu_devices_arg, time_alternating, use_cpu_devices
 
 if __name__ == "__main__":
     use_cpu_devices(sys.argv[1:])
@@ -33,19 +32,6 @@ import phantom_jax as pj
 from phantom_jax import families
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-
-def _rounds(calls: dict, rounds: int) -> dict:
-    """Median seconds of each call, the calls alternating within each round."""
-    for f in calls.values():
-        f()
-    times = {k: [] for k in calls}
-    for _ in range(rounds):
-        for k, f in calls.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
-    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def main(argv=None):
@@ -68,7 +54,7 @@ def main(argv=None):
     cp, cr = _embree.bent_tapered_curve(np.float32)
     o, d = _embree.rays_at_curve(n_rays, cp, cr, seed=0, dtype=np.float32)
     rays, curves = pj.Rays(o, d), pj.Curves(cp, cr)
-    run = lambda r, c, m, dev: (lambda: jax.block_until_ready(pj.intersect(r, c, m, devices=dev)))
+    run = lambda r, c, m, dev: (lambda: pj.intersect(r, c, m, devices=dev))
     calls = {f"phantom, {dev} device{'s' if dev > 1 else ''}": run(rays, curves, "phantom", dev)
              for dev in sorted({1, k})}
     if _embree.available():
@@ -78,7 +64,7 @@ def main(argv=None):
                 lambda packet=packet: scene.intersect(o, d, threads=a.embree_threads, packet=packet))
     else:
         print(f"(Embree peer skipped: {_embree.why_unavailable()})")
-    sec = _rounds(calls, rounds)
+    sec = time_alternating(calls, rounds)
     emb = [n_rays / s for name, s in sec.items() if name.startswith("Embree")]
     print(f"\n## {n_rays} rays at one bent, tapered curve\n")
     print("| call | rays / s | / Embree (best mode) |")
@@ -92,7 +78,7 @@ def main(argv=None):
     print("| method | 1 device, pairs / s | " + (f"{k} devices, pairs / s | gain |" if k > 1 else ""))
     print("|---|---|" + ("---|---|" if k > 1 else ""))
     for m in a.methods.split(","):
-        sec = _rounds({dev: run(r2, c2, m, dev) for dev in sorted({1, k})}, rounds)
+        sec = time_alternating({dev: run(r2, c2, m, dev) for dev in sorted({1, k})}, rounds)
         row = f"| {m} | {n_pairs / sec[1]:.3g} |"
         if k > 1:
             row += f" {n_pairs / sec[k]:.3g} | {sec[1] / sec[k]:.2f}x |"

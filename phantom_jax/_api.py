@@ -196,6 +196,7 @@ _gather = jax.jit(_gather_impl, static_argnames="chunk")
 _kernel = eqx.filter_jit(_sharded_batch)
 _write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
 _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
+_cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), static_argnums=1)
 _alloc = jax.jit(miss_hit, static_argnums=(0, 1))
 
 
@@ -233,9 +234,6 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
             jax.block_until_ready(out.s)
             report(min((j + 1) * chunk, n))
     return out
-
-
-_cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), static_argnums=1)
 
 
 @eqx.filter_jit  # one primitive for the caller's trace: under a bare vmap or grad, the

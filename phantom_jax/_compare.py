@@ -111,6 +111,21 @@ def time_call(f, *args, repeats: int = 3) -> Timing:
     return Timing(out, float(np.median(times)), first)
 
 
+def time_alternating(calls: dict, rounds: int) -> dict:
+    """`time_call` for calls that must share one machine state: one warm-up call each, then
+    `rounds` rounds in which every call runs once, in turn (each ended by
+    `jax.block_until_ready`). **Returns:** `{name: median seconds}`."""
+    for f in calls.values():
+        jax.block_until_ready(f())
+    times = {k: [] for k in calls}
+    for _ in range(rounds):
+        for k, f in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            times[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
 def use_cpu_devices(argv) -> int:
     """For a benchmark's `__main__`: start JAX with `K` host devices from `--cpu-devices K` in
     `argv` (default: one per core, `os.cpu_count()`), so that `pj.intersect` and `pj.trace`

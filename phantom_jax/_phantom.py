@@ -295,8 +295,8 @@ class Phantom(AbstractMethod):
       thousand running lanes or fewer, and each still steps whole blocks (measured, 65536
       float32 "general" pairs, one run at load ~9: 16384 -> 4096 is 1.46x less CPU time with
       splits=1, 1.08x with splits=4; 2048 no better). A multiple of 512 lanes is stepped as
-      32 lanes fewer (4096 as 4064: `_schedule.block_size`, where the fields of a
-      power-of-two block alias in the L1 cache; 1.2-1.25x for this kernel, answers equal).
+      32 lanes fewer (4096 as 4064: `_schedule.block_size`; the fields of such a block
+      alias in the L1 cache; 1.2-1.25x for this kernel, answers equal).
     - `certified`: never hide a root: the `CertifiedPhantom` method (`_certified.py`) with
       these settings. Default False.
 
