@@ -404,14 +404,11 @@ def _exact(o, d, points, radii, chunk=8192):
 
 
 def _median_s(f, repeats):
-    """A warm-up call, then the median wall time of `repeats` calls (f blocks until done)."""
-    f()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    """`phantom_jax._compare.time_call`'s median seconds of `f()` (the package's one timing
+    loop: a warm-up call, then the median of `repeats`, each ended by block_until_ready)."""
+    from phantom_jax._compare import time_call
+
+    return time_call(f, repeats=repeats).median_s
 
 
 def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
@@ -572,14 +569,10 @@ def self_check(quick: bool = False, threads: int = 2) -> bool:
 
     # 3. rays/s on the single-curve setting (warm: one call first)
     for packet in (16, 1):
-        one.intersect(o2, d2, threads=threads, packet=packet)
-        ts = []
-        for _ in range(3 if quick else 5):
-            t0 = time.perf_counter()
-            one.intersect(o2, d2, threads=threads, packet=packet)
-            ts.append(time.perf_counter() - t0)
+        reps = 3 if quick else 5
+        sec = _median_s(lambda: one.intersect(o2, d2, threads=threads, packet=packet), reps)
         print(f"rays/s, one bent tapered curve, {n_curve} rays, rtcIntersect{packet}, {threads} threads: "
-              f"{n_curve / np.median(ts):.3g} (median of {len(ts)})", flush=True)
+              f"{n_curve / sec:.3g} (median of {reps})", flush=True)
     print(f"load after {os.getloadavg()}")
     ok = not failures
     if failures:

@@ -7,6 +7,8 @@ optional `bench` extra is available, see experiments/_embree.py).
     .venv/bin/python experiments/bench_scene.py             # 10^4 and 10^5, every method
     .venv/bin/python experiments/bench_scene.py --quick --split 1 2 4   # split bounds: pair
         # tests and node visits per ray (exact counts, load-independent) per Scene(split=k)
+    .venv/bin/python experiments/bench_scene.py --builder sah linear    # both BVH builders
+        # (Scene(builder=...)) on the same curves and rays, in one run
 
 Timings: one warm-up call (compile), then the median of `--repeats` calls, each
 `block_until_ready`. Numbers under load mean little: `uptime` is printed before and after.
@@ -80,6 +82,8 @@ def main(argv=None):
     ap.add_argument("--rays", type=int, default=None, help="rays per kind (a square count)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--split", type=int, nargs="*", default=[1], help="Scene(split=...) values")
+    ap.add_argument("--builder", nargs="*", default=["sah"], choices=["sah", "linear"],
+                    help="Scene(builder=...) values (default sah, the Scene default)")
     ap.add_argument("--lanes", type=int, nargs="*", default=[0],
                     help="trace(lanes=...) values; 0 = all rays of a chunk at once (default)")
     add_cpu_devices_arg(ap)
@@ -103,12 +107,12 @@ def main(argv=None):
         flat = pts.reshape(-1, 3)
         kinds = {"primary": camera_rays(flat, side), "secondary": secondary_rays(flat, n_rays)}
         emb = _embree.EmbreeCurves(pts, rad) if emb_ok else None
-        for split in args.split:
+        for split, builder in [(sp, b) for sp in args.split for b in args.builder]:
             t = time.perf_counter()
-            scene = pj.Scene(curves, split=split)
+            scene = pj.Scene(curves, split=split, builder=builder)
             jax.block_until_ready(scene.bvh.node_lo)
             build = time.perf_counter() - t
-            print(f"\n== curly_hair {len(pts)} segments, split={split}: build {build:.3f} s "
+            print(f"\n== curly_hair {len(pts)} segments, split={split}, builder={builder}: build {build:.3f} s "
                   f"({scene.bvh.node_lo.shape[0]} nodes, depth {scene.bvh.depth})"
                   + (f"; embree build {emb.build_s:.3f} s" if emb is not None else ""))
             for kind, (o, d) in kinds.items():

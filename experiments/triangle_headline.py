@@ -1,8 +1,8 @@
 """The paper's headline, phantom at about two-thirds of ray-triangle speed, on the same strands.
 
 The curly-hair model (`pj.models.curly_hair`, float32) is traced three ways with the same
-primary rays, in the same BVH core (`phantom_jax._bvh`: build, width 4, leaf size 4, the same
-traversal rounds and pair batching) and the same execution model (XLA on this machine):
+primary rays, in the same BVH core (`phantom_jax._bvh`: the SAH build of `pj.Scene`'s
+default, width 4, one box per leaf, the same traversal rounds and pair batching) and the same execution model (XLA on this machine):
 
 - the curves themselves with "phantom" (`pj.trace`);
 - camera-facing ribbons (`_triangles.ribbons`, 4 sub-segments per curve, two-sided), the

@@ -19,12 +19,17 @@ is ignored whatever it returns, so `pair_fn` may (and `pj.intersect`'s guarded k
 reject it at once. The closest hit is the smallest `s` among hits; ties go to the lower
 `prim`.
 
-**Build (numpy, on the host).** The build is a handful of vectorised passes (a sort and
+**Build (numpy, on the host).** The build is a handful of vectorised passes (sorts and
 reductions), which numpy runs at memory speed on one core and XLA would compile anew for
-every scene size; it runs once per scene, outside `jit`. Steps: Morton codes (21 bits per
-axis) of the box centres, a stable argsort, leaves of `leaf_size` consecutive boxes, then a
-complete `width`-wide tree by grouping consecutive nodes level by level (a linear BVH:
-Lauterbach et al. 2009, widened). Boxes are rounded outward to the scene dtype and padded
+every scene size; it runs once per scene, outside `jit`. Two builders give the same layout:
+`Bvh.build(..., builder="linear")` (the default of this generic core): Morton codes (21 bits
+per axis) of the box centres, a stable argsort, leaves of `leaf_size` consecutive boxes,
+then a complete `width`-wide tree by grouping consecutive nodes level by level (a linear
+BVH: Lauterbach et al. 2009, widened); `builder="sah"` (`Bvh.from_sah`, the default of
+`pj.Scene` and `TriangleScene`): the binary surface-area-heuristic tree of `sah_tree`, one
+box per leaf, collapsed to 4-wide nodes (`collapse4`), which bounds long thin curves far
+more tightly than leaves of Morton neighbours (docs/scenes.md: 10-30x fewer pair tests per
+ray on curly hair). Boxes are rounded outward to the scene dtype and padded
 by a few ulps of the scene's magnitude, so a float32 slab test never cuts a hit off.
 Boxes that are not finite (NaN / Inf control points) are dropped: such a curve cannot be
 hit (`pj.intersect` gives it `hit=False`), so the closest hit is unchanged.
@@ -123,9 +128,20 @@ class Bvh(eqx.Module):
         return self.depth * (self.width - 1) + 1
 
     @classmethod
-    def build(cls, lo, hi, prim=None, *, width: int = 4, leaf_size: int = 4, dtype=None) -> "Bvh":
+    def build(cls, lo, hi, prim=None, *, width: int = 4, leaf_size: int = 4, dtype=None,
+              builder: str = "linear") -> "Bvh":
         """Build from boxes `lo`, `hi` `(R, 3)`; `prim` `(R,)` maps a box to its primitive
-        id (default `arange(R)`; several boxes may name one primitive, e.g. split bounds)."""
+        id (default `arange(R)`; several boxes may name one primitive, e.g. split bounds).
+
+        `builder`: "linear" (the default here: Morton order, leaves of `leaf_size`
+        consecutive boxes, any `width`; the module docstring) or "sah" (`Bvh.from_sah`: the
+        binary SAH tree of `sah_tree` collapsed to 4-wide nodes; `width` must be 4 and
+        `leaf_size` at most 8). The same closest hits either way; "sah" costs a slower build
+        and traces faster (docs/scenes.md)."""
+        if builder == "sah":
+            return cls.from_sah(lo, hi, prim, leaf_size=leaf_size, width=width, dtype=dtype)
+        if builder != "linear":
+            raise ValueError(f'builder must be "linear" or "sah", got {builder!r}')
         lo = np.asarray(lo, np.float64)
         hi = np.asarray(hi, np.float64)
         if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
@@ -187,6 +203,80 @@ class Bvh(eqx.Module):
             width=width,
             leaf_size=leaf_size,
         )
+
+
+    @classmethod
+    def from_sah(cls, lo, hi, prim=None, *, leaf_size: int = 1, width: int = 4,
+                 dtype=None) -> "Bvh":
+        """The same layout from a surface-area-heuristic build: `sah_tree` (binary, leaves
+        of at most `leaf_size` boxes) collapsed to 4-wide nodes by `collapse4`.
+
+        The SAH sweep runs on float32 boxes: each box is first rounded outward to float32
+        (so a float64 scene's boxes only grow), and the node boxes are then rounded outward
+        to `dtype` and padded as in `build`. A leaf holds a binary leaf's boxes (its
+        `leaf_prim` row padded with -1 to `leaf_size`).
+
+        Why: the linear build's leaves are `leaf_size` Morton-consecutive boxes, and a ray
+        that enters a leaf's (union) box tests every one of them; SAH leaves of single
+        boxes cut the pair tests per ray ~10-25x and the node visits ~1.5-2x on the curly
+        hair scenes (docs/scenes.md), for a build ~5-10x slower (still seconds at 10^6)."""
+        if width != 4:
+            raise ValueError(f'builder="sah" makes 4-wide nodes; got width={width}')
+        lo = np.asarray(lo, np.float64)
+        hi = np.asarray(hi, np.float64)
+        if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
+            raise ValueError(f"lo and hi must both have shape (R, 3); got {lo.shape}, {hi.shape}")
+        if not 1 <= leaf_size <= 8:
+            raise ValueError(f'builder="sah" needs 1 <= leaf_size <= 8; got {leaf_size}')
+        dtype = np.dtype(dtype or np.float32)
+        prim = np.arange(len(lo), dtype=np.int32) if prim is None else np.asarray(prim, np.int32)
+        with np.errstate(invalid="ignore", over="ignore"):
+            lo32 = np.nextafter(lo.astype(np.float32), np.float32(-np.inf))
+            hi32 = np.nextafter(hi.astype(np.float32), np.float32(np.inf))
+        bin_ = sah_tree(lo32, hi32, leaf_size=leaf_size)
+        box, child, depth = collapse4(bin_)
+        child = child.astype(np.int64)
+        is_leaf = (child < 0) & (child != EMPTY)
+        code = np.where(is_leaf, -1 - child, 0)
+        start, count = code >> 3, (code & 7) + 1
+        # leaves numbered in node order; row k holds the prims of the k-th leaf slot
+        leaf_id = np.cumsum(is_leaf.reshape(-1)).reshape(child.shape) - 1
+        node_child = np.where(is_leaf, -(leaf_id + 1), child)
+        n_leaf = int(is_leaf.sum())
+        leaf_prim = np.full((max(n_leaf, 1), leaf_size), -1, np.int32)
+        if n_leaf:
+            st, ct = start[is_leaf], count[is_leaf]
+            j = np.arange(leaf_size)
+            take = j[None, :] < ct[:, None]
+            src = np.where(take, st[:, None] + j[None, :], 0)
+            leaf_prim[:n_leaf] = np.where(take, prim[bin_.prim[src]], -1)
+        n_lo = box[:, 0:3, :].transpose(0, 2, 1).astype(np.float64)
+        n_hi = box[:, 3:6, :].transpose(0, 2, 1).astype(np.float64)
+        n_lo, n_hi = _round_out(n_lo, n_hi, dtype)
+        empty = node_child == EMPTY
+        n_lo[empty], n_hi[empty] = np.inf, -np.inf
+        return cls(
+            node_lo=jnp.asarray(n_lo),
+            node_hi=jnp.asarray(n_hi),
+            node_child=jnp.asarray(node_child.astype(np.int32)),
+            leaf_prim=jnp.asarray(leaf_prim),
+            depth=depth,
+            width=4,
+            leaf_size=leaf_size,
+        )
+
+
+FULL_SAH = 2**18
+"""Boxes up to which `sah_tree` splits every node by the full SAH sweep; above, the nodes of
+more than 64 boxes are split at Morton bits (10^6 curly-hair segments: ~4 s instead of
+~12 s, measured 2026-12-20)."""
+
+
+def sah_tree(lo, hi, leaf_size: int = 1) -> "BinaryBvh":
+    """`sah_binary` with the package's one rule for big scenes (`FULL_SAH`); the tree of
+    both `Bvh.from_sah` (the JAX traversal) and the Warp trace."""
+    big = len(lo) > FULL_SAH
+    return sah_binary(lo, hi, leaf_size=leaf_size, morton_above=64 if big else max(len(lo), 1))
 
 
 class BinaryBvh(eqx.Module):

@@ -28,6 +28,14 @@ This module adds the curve bounds and the chunking / sharding of rays:
   tight box becomes its own BVH entry that names the whole segment (the kernel still runs on
   the whole segment; a ray that reaches two pieces of one segment tests it twice, which
   changes nothing but cost). Measured in docs/scenes.md.
+- **The tree.** By default (`builder="sah"`) a binary tree split by the surface area
+  heuristic over the segments' boxes, one box per leaf, collapsed to 4-wide nodes
+  (`_bvh.Bvh.from_sah`; the tree the Warp trace walks too); `builder="linear"` is the
+  Morton-order tree with leaves of 4 consecutive boxes (`_bvh.Bvh.build`), ~5-10x faster
+  to build. Measured on curly hair, phantom, float32 (docs/scenes.md): the SAH tree cut
+  the pair tests per ray from 10.3 to 0.40 (10^4 segments, camera rays) and from 50.5 to
+  5.6 (10^5, secondary rays), 2-3x the rays/s for phantom and 6-8x for exact, the same
+  hits and curves.
 - **Rays in bounded memory.** Rays are flattened and processed a chunk at a time, the chunk
   chosen from the memory budget (`_memory.plan_trace`; `chunk_size=` overrides, `memory_limit=`
   sets the budget; docs/memory.md), so the call adds the output plus one chunk's stacks,
@@ -119,7 +127,12 @@ class Scene(eqx.Module):
     - `curves`: `pj.Curves` of batch shape `(M,)`.
     - `split`: pieces of `t` per segment whose boxes enter the BVH (default 1); see the
       module docstring and docs/scenes.md for when splitting pays.
-    - `width`, `leaf_size`: BVH node width and leaf size (defaults 4 and 4, measured).
+    - `builder`: how the BVH is built (`_bvh.Bvh.build`): "sah" (default; a binary
+      surface-area-heuristic tree over the boxes collapsed to 4-wide nodes, one box per
+      leaf) or "linear" (Morton order, leaves of consecutive boxes: ~5-10x faster to build,
+      ~2-7x slower to trace on the curly-hair scenes; docs/scenes.md). Same hits either way.
+    - `width`, `leaf_size`: BVH node width and leaf size: default 4 and 1 for "sah" (which
+      makes 4-wide nodes only, leaves of at most 8 boxes), 4 and 4 for "linear" (measured).
 
     Built eagerly on the host (not under `jit`); a Scene is a pytree and can be passed to
     jitted functions.
@@ -128,7 +141,8 @@ class Scene(eqx.Module):
     curves: Curves
     bvh: Bvh
 
-    def __init__(self, curves: Curves, *, split: int = 1, width: int = 4, leaf_size: int = 4):
+    def __init__(self, curves: Curves, *, split: int = 1, builder: str = "sah", width: int = 4,
+                 leaf_size: int | None = None):
         if not isinstance(curves, Curves):
             raise ValueError(f"curves must be a pj.Curves, got {type(curves).__name__}")
         if len(curves.shape) != 1:
@@ -137,7 +151,10 @@ class Scene(eqx.Module):
             raise ValueError(f"split must be a positive int, got {split!r}")
         lo, hi, seg = segment_bounds(curves.points, curves.radii, split)
         self.curves = curves
-        self.bvh = Bvh.build(lo, hi, seg, width=width, leaf_size=leaf_size, dtype=curves.dtype)
+        if leaf_size is None:
+            leaf_size = 1 if builder == "sah" else 4
+        self.bvh = Bvh.build(lo, hi, seg, width=width, leaf_size=leaf_size, dtype=curves.dtype,
+                             builder=builder)
 
     @property
     def dtype(self):

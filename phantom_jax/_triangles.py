@@ -402,19 +402,24 @@ class TriangleScene(eqx.Module):
     **Arguments:**
 
     - `tris`: `Triangles`.
-    - `width`, `leaf_size`: BVH node width and leaf size (the `pj.Scene` defaults).
+    - `builder`, `width`, `leaf_size`: the BVH builder, node width and leaf size, with the
+      `pj.Scene` defaults ("sah", 4, and 1 for "sah" / 4 for "linear"), so that curves and
+      triangles are traced through the same kind of tree.
     """
 
     tris: Triangles
     bvh: object
 
-    def __init__(self, tris: Triangles, *, width: int = 4, leaf_size: int = 4):
+    def __init__(self, tris: Triangles, *, builder: str = "sah", width: int = 4,
+                 leaf_size: int | None = None):
         from ._bvh import Bvh
 
         lo, hi = (np.asarray(x) for x in tris.bounds())
         self.tris = tris
+        if leaf_size is None:
+            leaf_size = 1 if builder == "sah" else 4
         self.bvh = Bvh.build(lo, hi, width=width, leaf_size=leaf_size,
-                             dtype=tris.vertices.dtype)
+                             dtype=tris.vertices.dtype, builder=builder)
 
     @property
     def nbytes(self) -> int:

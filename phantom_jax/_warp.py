@@ -127,7 +127,6 @@ from ._phantom import Phantom, _PieceResult, _to_lanes
 from ._types import RESULTS
 
 _STACK = 128  # the Warp trace's per-ray node stack (`_bvh.sah_binary` keeps the depth below it)
-_FULL_SAH = 2**18  # segments up to which the Warp trace's BVH is built by SAH sweeps alone
 _NO_CHILD = 2**24  # a node row's "no child" (children are floats there, exact below 2^24)
 _NIN = 20  # per lane: 12 control-point coordinates, 4 radii, zmin, zmax, tiny, skip
 
@@ -801,11 +800,11 @@ class WarpScene:
         lo = np.nextafter(lo, -np.inf)
         hi = np.nextafter(hi, np.inf)
         self.curves = scene.curves  # not the Scene: `scene_for` caches per live Scene
-        # the full SAH sweep up to 2^18 segments (~1-1.5 s at 10^5 on a loaded core); above,
-        # Morton splits down to 64-box nodes, SAH below them (10^6: ~6-8 s instead of ~13-15
-        # s; at 10^5 it cost 1.45x -> 1.66x of the kernel's secondary-ray speed vs wp.Bvh)
-        big = len(lo) > _FULL_SAH
-        bvh = _bvh.sah_binary(lo, hi, leaf_size=1, morton_above=64 if big else len(lo))
+        # `_bvh.sah_tree`: the full SAH sweep up to 2^18 segments (~1-1.5 s at 10^5 on a
+        # loaded core); above, Morton splits down to 64-box nodes, SAH below them (10^6: ~6-8
+        # s instead of ~13-15 s; at 10^5 it cost 1.45x -> 1.66x of the kernel's secondary-ray
+        # speed vs wp.Bvh)
+        bvh = _bvh.sah_tree(lo, hi, leaf_size=1)
         if bvh.depth > _STACK:  # pragma: no cover - sah_binary's median fallback prevents it
             raise ValueError(f"BVH depth {bvh.depth} exceeds the trace's stack ({_STACK})")
         self.bvh = bvh

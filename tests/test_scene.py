@@ -138,20 +138,39 @@ def test_trace_under_jit_and_batch_shape():
         pj.trace(scene, pj.Rays(rays.origins.astype(jnp.float32), rays.directions.astype(jnp.float32)))
 
 
-def test_split_bounds_same_answer():
+def test_split_bounds_and_builders_same_answer():
+    """Split bounds and the linear tree find the very pairs the default (SAH) tree finds; the
+    SAH tree's single-box leaves need fewer pair tests than the linear tree's leaves of 4."""
     curves, scene, rays = _case(np.float64)
     h1, st1 = pj.trace(scene, rays, "cylinders", return_stats=True)
     h4, st4 = pj.trace(pj.Scene(curves, split=4), rays, "cylinders", return_stats=True)
-    np.testing.assert_array_equal(h1.curve, h4.curve)
-    np.testing.assert_array_equal(h1.s, h4.s)
-    assert int(jnp.sum(st1["pair_tests"])) > 0
+    hl, stl = pj.trace(pj.Scene(curves, builder="linear"), rays, "cylinders", return_stats=True)
+    for h in (h4, hl):
+        np.testing.assert_array_equal(h1.curve, h.curve)
+        np.testing.assert_array_equal(h1.s, h.s)
+        np.testing.assert_array_equal(h1.result, h.result)
+    tests_sah, tests_lin = int(jnp.sum(st1["pair_tests"])), int(jnp.sum(stl["pair_tests"]))
+    assert 0 < tests_sah < tests_lin / 2, (tests_sah, tests_lin)
 
 
-def test_bvh_invariants():
+def test_bad_builder_options():
+    curves, *_ = _case(np.float64)
+    with pytest.raises(ValueError, match="builder"):
+        pj.Scene(curves, builder="octree")
+    with pytest.raises(ValueError, match="width"):
+        pj.Scene(curves, builder="sah", width=8)
+    with pytest.raises(ValueError, match="leaf_size"):
+        pj.Scene(curves, builder="sah", leaf_size=9)
+
+
+@pytest.mark.parametrize("builder,leaf_size", [("linear", 4), ("sah", 1), ("sah", 3)])
+def test_bvh_invariants(builder, leaf_size):
     pts, rad, *_ = _ARR
     for split in (1, 3):
         lo, hi, seg = segment_bounds(pts, rad, split)
-        bvh = Bvh.build(lo, hi, seg, width=4, leaf_size=4, dtype=np.float32)
+        bvh = Bvh.build(lo, hi, seg, width=4, leaf_size=leaf_size, dtype=np.float32,
+                        builder=builder)
+        assert bvh.leaf_prim.shape[1] == leaf_size
         nlo, nhi = np.asarray(bvh.node_lo, np.float64), np.asarray(bvh.node_hi, np.float64)
         child, leaf = np.asarray(bvh.node_child), np.asarray(bvh.leaf_prim)
         # every finite box is referenced exactly once, in a leaf whose box contains it
