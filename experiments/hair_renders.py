@@ -11,6 +11,14 @@ wall time, warm) and pair tests per primary ray (`pj.trace(..., return_stats=Tru
 Figures: figures/hair_renders.png (rows = models, columns = methods) and
 figures/hair_renders_diff.png (red = false hit, blue = false miss, grey = depth error).
 
+CPA's images are darker by design, not by a shading bug: its reported point is the ray's
+closest approach to the centre line (`pj.CPA`'s default `surface=False`), which lies inside
+the tube, so its AO rays start inside the tube they hit and CPA (which has no facing) finds
+that tube again on many of them (the same depth error shows in the diff figure, p99 ~2 radii).
+Measured (curly_hair 2000 segments, 48 x 48, 42 hit pixels, 4 AO rays each): mean AO on the
+hit pixels 0.96 with exact, 0.77 with `pj.CPA()`, 0.97 with `pj.CPA(surface=True)`, whose
+point is where the ray enters the sphere of radius r(t*) about c(t*).
+
 `python experiments/hair_renders.py [--quick]`; the quick mode renders two models at 32 x 32
 with phantom and exact only (CI). Numbers printed and returned by `main`.
 """
@@ -138,8 +146,10 @@ def main(quick: bool = False):
     # figures
     fig, axes = plt.subplots(len(models), len(methods), figsize=(2.0 * len(methods), 2.0 * len(models)),
                              squeeze=False)
-    fig2, axes2 = plt.subplots(len(models), len(methods), figsize=(2.0 * len(methods), 2.0 * len(models)),
-                               squeeze=False)
+    # three title lines per panel: taller rows and room between them, so that a row's
+    # titles do not run into the panels above
+    fig2, axes2 = plt.subplots(len(models), len(methods), figsize=(2.0 * len(methods), 2.5 * len(models)),
+                               squeeze=False, gridspec_kw=dict(hspace=0.6))
     for i, name in enumerate(models):
         for j, m in enumerate(methods):
             L, E = images[name, m]
