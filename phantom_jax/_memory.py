@@ -312,7 +312,9 @@ def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
 #   (a larger `kernel_batch` adds the method's `W` per extra pair);
 # - W_t: the traversal's working set per ray of a chunk (stack, candidate buffer, the
 #   compacted candidate list of `buffer * leaf_size` pairs per ray, the lanes' state and
-#   payload; measured at the defaults `buffer=32`, `leaf_size=4`);
+#   payload; measured at the defaults `buffer=32`, `leaf_size=4` of the linear tree; the SAH
+#   tree's leaves of one box make that list 4x shorter and the stack ~1.5x longer, less per
+#   ray in all, so the table over-estimates it: docs/memory.md);
 # - H_t: the output Hit per ray plus `curve` (int32), plus 8 B of `return_stats` counts.
 #
 # (method, dtype) -> (F_t, W_t), measured by `experiments/bench_memory.py --trace` (fresh
