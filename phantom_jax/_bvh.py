@@ -28,7 +28,7 @@ then a complete `width`-wide tree by grouping consecutive nodes level by level (
 BVH: Lauterbach et al. 2009, widened); `builder="sah"` (`Bvh.from_sah`, the default of
 `pj.Scene` and `TriangleScene`): the binary surface-area-heuristic tree of `sah_tree`, one
 box per leaf, collapsed to 4-wide nodes (`collapse4`), which bounds long thin curves far
-more tightly than leaves of Morton neighbours (docs/scenes.md: 10-30x fewer pair tests per
+more tightly than leaves of Morton neighbours (docs/scenes.md: 8-30x fewer pair tests per
 ray on curly hair). Boxes are rounded outward to the scene dtype and padded
 by a few ulps of the scene's magnitude, so a float32 slab test never cuts a hit off.
 Boxes that are not finite (NaN / Inf control points) are dropped: such a curve cannot be
@@ -204,7 +204,6 @@ class Bvh(eqx.Module):
             leaf_size=leaf_size,
         )
 
-
     @classmethod
     def from_sah(cls, lo, hi, prim=None, *, leaf_size: int = 1, width: int = 4,
                  dtype=None) -> "Bvh":
@@ -218,8 +217,8 @@ class Bvh(eqx.Module):
 
         Why: the linear build's leaves are `leaf_size` Morton-consecutive boxes, and a ray
         that enters a leaf's (union) box tests every one of them; SAH leaves of single
-        boxes cut the pair tests per ray ~10-25x and the node visits ~1.5-2x on the curly
-        hair scenes (docs/scenes.md), for a build ~5-10x slower (still seconds at 10^6)."""
+        boxes cut the pair tests per ray 8-30x and the node visits 1.3-2x on the curly hair
+        scenes (docs/scenes.md), for a build 2-11x slower (still seconds at 10^6)."""
         if width != 4:
             raise ValueError(f'builder="sah" makes 4-wide nodes; got width={width}')
         lo = np.asarray(lo, np.float64)

@@ -31,10 +31,10 @@ This module adds the curve bounds and the chunking / sharding of rays:
 - **The tree.** By default (`builder="sah"`) a binary tree split by the surface area
   heuristic over the segments' boxes, one box per leaf, collapsed to 4-wide nodes
   (`_bvh.Bvh.from_sah`; the tree the Warp trace walks too); `builder="linear"` is the
-  Morton-order tree with leaves of 4 consecutive boxes (`_bvh.Bvh.build`), ~5-10x faster
+  Morton-order tree with leaves of 4 consecutive boxes (`_bvh.Bvh.build`), 2-11x faster
   to build. Measured on curly hair, phantom, float32 (docs/scenes.md): the SAH tree cut
   the pair tests per ray from 10.3 to 0.40 (10^4 segments, camera rays) and from 50.5 to
-  5.6 (10^5, secondary rays), 2-3x the rays/s for phantom and 6-8x for exact, the same
+  5.6 (10^5, secondary rays), 1.8-4x the rays/s for phantom and 7-9x for exact, the same
   hits and curves.
 - **Rays in bounded memory.** Rays are flattened and processed a chunk at a time, the chunk
   chosen from the memory budget (`_memory.plan_trace`; `chunk_size=` overrides, `memory_limit=`
@@ -129,8 +129,8 @@ class Scene(eqx.Module):
       module docstring and docs/scenes.md for when splitting pays.
     - `builder`: how the BVH is built (`_bvh.Bvh.build`): "sah" (default; a binary
       surface-area-heuristic tree over the boxes collapsed to 4-wide nodes, one box per
-      leaf) or "linear" (Morton order, leaves of consecutive boxes: ~5-10x faster to build,
-      ~2-7x slower to trace on the curly-hair scenes; docs/scenes.md). Same hits either way.
+      leaf) or "linear" (Morton order, leaves of consecutive boxes: 2-11x faster to build,
+      2-9x slower to trace on the curly-hair scenes; docs/scenes.md). Same hits either way.
     - `width`, `leaf_size`: BVH node width and leaf size: default 4 and 1 for "sah" (which
       makes 4-wide nodes only, leaves of at most 8 boxes), 4 and 4 for "linear" (measured).
 
