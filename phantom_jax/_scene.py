@@ -130,7 +130,7 @@ class Scene(eqx.Module):
     - `builder`: how the BVH is built (`_bvh.Bvh.build`): "sah" (default; a binary
       surface-area-heuristic tree over the boxes collapsed to 4-wide nodes, one box per
       leaf) or "linear" (Morton order, leaves of consecutive boxes: 2-11x faster to build,
-      2-9x slower to trace on the curly-hair scenes; docs/scenes.md). Same hits either way.
+      1.8-9x slower to trace on the curly-hair scenes; docs/scenes.md). Same hits either way.
     - `width`, `leaf_size`: BVH node width and leaf size: default 4 and 1 for "sah" (which
       makes 4-wide nodes only, leaves of at most 8 boxes), 4 and 4 for "linear" (measured).
 
