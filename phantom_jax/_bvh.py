@@ -98,6 +98,14 @@ def morton_codes(centres: np.ndarray) -> np.ndarray:
     return (_spread21(q[:, 0]) << np.uint64(2)) | (_spread21(q[:, 1]) << np.uint64(1)) | _spread21(q[:, 2])
 
 
+def _box_arrays(lo, hi, dtype):
+    """`lo`, `hi` as `dtype` arrays, checked to be boxes `(R, 3)` (every builder's input)."""
+    lo, hi = np.asarray(lo, dtype), np.asarray(hi, dtype)
+    if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
+        raise ValueError(f"lo and hi must both have shape (R, 3); got {lo.shape}, {hi.shape}")
+    return lo, hi
+
+
 def _round_out(lo: np.ndarray, hi: np.ndarray, dtype):
     """Boxes in `dtype`, rounded outward and padded by a few ulps of the scene magnitude."""
     dtype = np.dtype(dtype)
@@ -142,10 +150,7 @@ class Bvh(eqx.Module):
             return cls.from_sah(lo, hi, prim, leaf_size=leaf_size, width=width, dtype=dtype)
         if builder != "linear":
             raise ValueError(f'builder must be "linear" or "sah", got {builder!r}')
-        lo = np.asarray(lo, np.float64)
-        hi = np.asarray(hi, np.float64)
-        if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
-            raise ValueError(f"lo and hi must both have shape (R, 3); got {lo.shape}, {hi.shape}")
+        lo, hi = _box_arrays(lo, hi, np.float64)
         if width < 2 or leaf_size < 1:
             raise ValueError(f"need width >= 2 and leaf_size >= 1; got {width}, {leaf_size}")
         dtype = np.dtype(dtype or np.float32)
@@ -221,13 +226,8 @@ class Bvh(eqx.Module):
         scenes (docs/scenes.md), for a build 2-11x slower (still seconds at 10^6)."""
         if width != 4:
             raise ValueError(f'builder="sah" makes 4-wide nodes; got width={width}')
-        lo = np.asarray(lo, np.float64)
-        hi = np.asarray(hi, np.float64)
-        if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
-            raise ValueError(f"lo and hi must both have shape (R, 3); got {lo.shape}, {hi.shape}")
-        if not 1 <= leaf_size <= 8:
-            raise ValueError(f'builder="sah" needs 1 <= leaf_size <= 8; got {leaf_size}')
-        dtype = np.dtype(dtype or np.float32)
+        lo, hi = _box_arrays(lo, hi, np.float64)
+        dtype = np.dtype(dtype or np.float32)  # (sah_binary checks leaf_size)
         prim = np.arange(len(lo), dtype=np.int32) if prim is None else np.asarray(prim, np.int32)
         with np.errstate(invalid="ignore", over="ignore"):
             lo32 = np.nextafter(lo.astype(np.float32), np.float32(-np.inf))
@@ -310,10 +310,7 @@ def sah_binary(lo, hi, leaf_size: int = 1, sah_depth: int = 40,
     cannot be hit)."""
     if not 1 <= leaf_size <= 8:
         raise ValueError(f"leaf_size must be in 1..8, got {leaf_size}")
-    lo = np.asarray(lo, np.float32)
-    hi = np.asarray(hi, np.float32)
-    if lo.ndim != 2 or lo.shape[1] != 3 or hi.shape != lo.shape:
-        raise ValueError(f"lo and hi must both have shape (R, 3); got {lo.shape}, {hi.shape}")
+    lo, hi = _box_arrays(lo, hi, np.float32)
     keep = np.all(np.isfinite(lo) & np.isfinite(hi) & (lo <= hi), axis=1)
     prim = np.nonzero(keep)[0].astype(np.int32)
     lo, hi = lo[keep], hi[keep]
