@@ -84,8 +84,6 @@ def main(argv=None):
     ap.add_argument("--split", type=int, nargs="*", default=[1], help="Scene(split=...) values")
     ap.add_argument("--builder", nargs="*", default=["sah"], choices=["sah", "linear"],
                     help="Scene(builder=...) values (default sah, the Scene default)")
-    ap.add_argument("--lanes", type=int, nargs="*", default=[0],
-                    help="trace(lanes=...) values; 0 = all rays of a chunk at once (default)")
     add_cpu_devices_arg(ap)
     args = ap.parse_args(argv)
     sizes = args.sizes or ([10**4] if args.quick else [10**4, 10**5])
@@ -123,8 +121,8 @@ def main(argv=None):
                     ref = emb.intersect(o, d, threads=2)
                     line["embree"] = n_rays / te
                     print(f"  {kind:9s} embree     {n_rays / te:12.0f} rays/s  hits {int(ref['hit'].sum())}")
-                for m, lanes in [(m, ln) for m in methods for ln in args.lanes]:
-                    kw = {"lanes": lanes} if lanes else {}
+                for m in methods:
+                    kw = {}
                     tt = timed(lambda: pj.trace(scene, rays, m, **kw), args.repeats)
                     h, st = pj.trace(scene, rays, m, return_stats=True, **kw)
                     tests = float(np.mean(st["pair_tests"]))
@@ -133,7 +131,7 @@ def main(argv=None):
                     if emb is not None:
                         agree = np.mean(np.asarray(h.hit) == ref["hit"])
                         extra = f"  hit agreement with embree {agree:.4f}  embree/ours {line['embree'] * tt / n_rays:.1f}x"
-                    label = m if not lanes else f"{m}/l{lanes}"
+                    label = m
                     print(f"  {kind:9s} {label:10s} {n_rays / tt:12.0f} rays/s  hits {int(np.sum(h.hit))}  "
                           f"pair tests/ray {tests:.1f}  node visits/ray {visits:.1f}{extra}", flush=True)
         if emb is not None:

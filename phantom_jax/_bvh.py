@@ -42,21 +42,26 @@ slot). `leaf_prim` `(leaves, leaf_size)` holds primitive ids, `-1` padding.
 per-ray loop over the tree (a vmapped while loop runs every lane until the slowest finishes,
 and the kernel's own loops multiply that). So the work is split in rounds:
 
-1. box-only traversal: all rays of a chunk step together; a step pops one node per ray from
+1. box-only traversal: the rays of a chunk step together; a step pops one node per ray from
    a fixed-size per-ray stack (`depth * (width - 1) + 1` entries, each with its entry
    distance), tests its `width` child boxes against `[tmin, min(tmax, best)]`, pushes the
    inner children nearest-on-top and appends the leaf children to a per-ray candidate
    buffer of `buffer` leaves. The step loop runs until every ray has an empty stack or a
-   full buffer.
+   full buffer. In a chunk of 2048 rays or more, once at most 1/8 of the rays are still
+   stepping, they are gathered into a block of 1/8 of the chunk (`blocks`) and stepped
+   there (and written back when they are done): a step costs about its block's size, and a
+   round's slowest ray takes 5-10x the mean ray's steps.
 2. the candidates of all rays (ray, prim) are compacted into one flat batch
    (`jnp.nonzero(..., size=...)`) and `pair_fn` runs on slices of `kernel_batch` pairs;
    after each slice the per-ray best is updated by scatter-min (`s`, then the lowest prim
    with that `s`), and candidates whose leaf box starts beyond the new best are skipped.
 3. traversal resumes with the shrunk bound; rounds repeat until every stack is empty.
 
-With `lanes < N` (persistent lanes) only `lanes` rays are in flight; a lane whose ray is
-finished writes its answer out and takes the next ray, so the step loop does not run to the
-slowest ray of all `N`.
+A step is written for how XLA on a CPU executes it: each child's slab test is its own
+`(N,)` array (no `(N, W, 3)` reductions), the children tested by one step are pushed by the
+next (so they are loop-carried arrays, computed once: fused into the ranking that places
+them, XLA recomputed every child's test for every slot), and a push is one flat scatter per
+array (stack, distances, buffer, buffer distances). docs/scenes.md has the measurements.
 
 Shapes are fixed (ray chunk, stack, buffer, kernel batch), so one compile per
 (chunk size, scene shape, dtype, method).
@@ -64,13 +69,14 @@ Shapes are fixed (ray chunk, stack, buffer, kernel batch), so one compile per
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 EMPTY = np.iinfo(np.int32).max
-_PUSH = "scatter"  # how children are pushed: "scatter" or "select" (measured in docs/scenes.md)
 
 
 # --- build (numpy) ---------------------------------------------------------------------------
@@ -481,23 +487,130 @@ class ClosestHits(eqx.Module):
     node_visits: jax.Array
 
 
-def _slab(lo, hi, o, inv, t0, t1, eps):
-    """Entry / exit distances of rays (N, 1, 3) into boxes (N, W, 3), clipped to [t0, t1]."""
-    a = (lo - o) * inv
-    b = (hi - o) * inv
-    tn = jnp.max(jnp.minimum(a, b), axis=-1)
-    tf = jnp.min(jnp.maximum(a, b), axis=-1)
-    # widen by a few ulps (robust slab test; the boxes are padded too)
-    tn = tn - 4 * eps * jnp.abs(tn)
-    tf = tf + 4 * eps * jnp.abs(tf)
-    tn = jnp.maximum(tn, t0[:, None])
-    tf = jnp.minimum(tf, t1[:, None])
-    return tn, tf, tn <= tf
+def _children(row, child, o, inv, t0, t1, act, eps):
+    """Slab tests of one node's W child boxes per lane, written on per-lane columns.
+
+    `row` `(N, 6 W)` (the node's `boxes` row), `child` `(N, W)`, `o`, `inv` `(N, 3)`, `t0`,
+    `t1`, `act` `(N,)`. Returns per child k an `(N,)` array: the entry distance into its box
+    clipped to `[t0, t1]`, NaN where the box is missed (or the lane is not `act`, or the
+    slot is `EMPTY`). Each quantity is its own `(N,)` array (structure of arrays), so XLA
+    fuses a child's test into one loop over the lanes instead of reducing `(N, W, 3)`
+    tensors over their last axis. The boxes are padded and the test widened by 4 ulps
+    (relative), so float rounding never cuts a hit off.
+    """
+    W = child.shape[1]
+    out = []
+    for k in range(W):
+        tn = tf = None
+        for ax in range(3):
+            a = (row[:, ax * W + k] - o[:, ax]) * inv[:, ax]
+            b = (row[:, (3 + ax) * W + k] - o[:, ax]) * inv[:, ax]
+            lo_, hi_ = jnp.minimum(a, b), jnp.maximum(a, b)
+            tn = lo_ if tn is None else jnp.maximum(tn, lo_)
+            tf = hi_ if tf is None else jnp.minimum(tf, hi_)
+        tn = jnp.maximum(tn - 4 * eps * jnp.abs(tn), t0)
+        tf = jnp.minimum(tf + 4 * eps * jnp.abs(tf), t1)
+        h = (tn <= tf) & act & (child[:, k] != EMPTY)
+        out.append(jnp.where(h, tn, jnp.nan))
+    return out
+
+
+def _push(tr, S, K):
+    """The pending children of a lane block into its stack (hit inner nodes, nearest on top)
+    and its buffer (hit leaves, in child order): one flat scatter per array. Child k goes
+    `rank[k]` slots above the lane's stack top (`lrank[k]` above `cnt`): the hit ones first,
+    by rank, the others after them, above the new top, where nothing is read (the stack and
+    the buffer have W spare slots per lane, so every index is in bounds and each lane's W
+    indices are distinct)."""
+    tn, child = tr["pend_t"], tr["pend_c"]
+    W = len(tn)
+    i32 = lambda x: x.astype(jnp.int32)
+    hit = [x == x for x in tn]  # not NaN
+    inner = [h & (c >= 0) for h, c in zip(hit, child)]
+    leaf = [h & (c < 0) for h, c in zip(hit, child)]
+    n_inner = sum(i32(x) for x in inner)
+    n_leaf = sum(i32(x) for x in leaf)
+    # inner child k: the number of hit inner children farther than k (ties: the lower index
+    # is farther), a permutation of 0 .. n_inner - 1
+    far = [sum(i32(inner[j] & ((tn[j] > tn[k]) | ((tn[j] == tn[k]) & (j < k))))
+               for j in range(W) if j != k) for k in range(W)]
+    rank = [jnp.where(inner[k], far[k], n_inner + sum(i32(~inner[j]) for j in range(k)))
+            for k in range(W)]
+    lrank = [jnp.where(leaf[k], sum(i32(leaf[j]) for j in range(k)),
+                       n_leaf + sum(i32(~leaf[j]) for j in range(k)))
+             for k in range(W)]
+    rows = jnp.arange(tn[0].shape[0], dtype=jnp.int32)
+    at = jnp.concatenate([rows * (S + W) + tr["sp"] + r for r in rank])
+    lat = jnp.concatenate([rows * (K + W) + tr["cnt"] + r for r in lrank])
+    put = lambda a, i, v: a.reshape(-1).at[i].set(
+        jnp.concatenate(v), unique_indices=True, mode="promise_in_bounds").reshape(a.shape)
+    return dict(
+        tr, stack=put(tr["stack"], at, child), stack_t=put(tr["stack_t"], at, tn),
+        sp=tr["sp"] + n_inner, buf=put(tr["buf"], lat, [-(x + 1) for x in child]),
+        buf_t=put(tr["buf_t"], lat, tn), cnt=tr["cnt"] + n_leaf,
+    )
+
+
+def _pop_and_test(tr, bvh, boxes, S, K, eps):
+    """Each lane of the block that may (non-empty stack, room in the buffer) pops its top
+    node; a node entered beyond the lane's bound is dropped, the others' W child boxes are
+    slab-tested (`_children`) and become the lane's pending children."""
+    W = bvh.width
+    sp = tr["sp"]
+    rows = jnp.arange(sp.shape[0], dtype=jnp.int32)
+    active = (sp > 0) & (tr["cnt"] <= K - W)
+    top = rows * (S + W) + jnp.maximum(sp - 1, 0)
+    node = tr["stack"].reshape(-1)[top]
+    act = active & (tr["stack_t"].reshape(-1)[top] <= tr["ub"])
+    # the rows are gathered at the popped slot as it is (clipped: a lane that pops nothing
+    # reads a stale slot, and `act` masks its tests), so that the gathers' index is the
+    # pop's own output and XLA does not recompute the pop for every element
+    child = jnp.take(bvh.node_child, node, axis=0, mode="clip")
+    row = jnp.take(boxes, node, axis=0, mode="clip")
+    tn = _children(row, child, tr["o"], tr["inv"], tr["t0"], tr["ub"], act, eps)
+    return dict(tr, sp=sp - active.astype(jnp.int32), visits=tr["visits"] + act.astype(jnp.int32),
+                pend_t=tuple(tn), pend_c=tuple(child[:, k] for k in range(W)))
+
+
+def _live(tr, K, W):
+    """Lanes with children to push or a node they may pop."""
+    pending = functools.reduce(jnp.logical_or, [x == x for x in tr["pend_t"]])
+    return pending | ((tr["sp"] > 0) & (tr["cnt"] <= K - W))
+
+
+def _traverse(tr, step, live, blocks):
+    """Steps the lane block `tr` until no lane is live, compacting the live lanes into a
+    block of `blocks[1]` lanes once no more are live, and so on down `blocks` (a lane
+    block's step costs about its size, so the step loop no longer runs every lane of the
+    chunk until its slowest ray is done). The compacted lanes are written back when they
+    are done. Lanes and their answers are the same as without compaction."""
+    if len(blocks) == 1:
+        return jax.lax.while_loop(lambda t: jnp.any(live(t)), step, tr)
+    b = blocks[1]
+    tr = jax.lax.while_loop(lambda t: jnp.sum(live(t)) > b, step, tr)
+    n = tr["sp"].shape[0]
+    (idx,) = jnp.nonzero(live(tr), size=b, fill_value=n)
+    pad = idx >= n  # filler rows: a stale copy of the last lane, made idle
+    sub = jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), tr)
+    sub = dict(sub, sp=jnp.where(pad, 0, sub["sp"]),
+               pend_t=tuple(jnp.where(pad, jnp.nan, x) for x in sub["pend_t"]))
+    sub = _traverse(sub, step, live, blocks[1:])
+    return jax.tree_util.tree_map(lambda a, v: a.at[idx].set(v, mode="drop"), tr, sub)
+
+
+# Lane blocks of the step loop: a chunk's lanes, then its live lanes compacted into a block
+# of 1/8 of the chunk (when that is at least `_MIN_BLOCK` lanes: chunks of 2048 rays and
+# more, such as the default 4096). Measured (docs/scenes.md): one level gets most of the
+# gain of two to four (1/8 then 1/64, 1/4 ... 1/64, 1/2 ... 1/128: within the run-to-run
+# spread), and a level adds 1-4 s to the compile of a trace program (exact, float64, 256
+# rays: 10.0 -> 13.6 s), which small calls would not earn back.
+_BLOCK_DIVISORS = (8,)
+_MIN_BLOCK = 256
 
 
 def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
                  kernel_batch: int | None = None, shrink_tmax: bool = False,
-                 push: str = _PUSH, lanes: int | None = None) -> ClosestHits:
+                 blocks: tuple[int, ...] | None = None) -> ClosestHits:
     """Closest hit per ray over the primitives of `bvh` (one chunk of rays, inside jit).
 
     **Arguments:**
@@ -514,23 +627,28 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
       ray's full interval, so the answer can differ from the brute-force minimum; off by
       default (the candidates are pruned by their box entry distance either way, which is
       exact).
-    - `push`: "scatter" (default) or "select", how children enter the stack.
-    - `lanes`: with `lanes < N`, persistent lanes: `lanes` rays are traced at a time and a
-      lane whose ray is finished takes the next ray of the N, so the step loop does not
-      wait for the slowest ray of all N. Default `N` (all rays at once).
+    - `blocks`: the lane blocks the step loop's live lanes are compacted into, decreasing,
+      each below `N` (`_traverse`). Default: `(N // 8,)` when that is at least 256 lanes.
+      `()` steps all `N` lanes until the slowest ray's round is done. The answer does not
+      depend on it.
     """
     n = o.shape[0]
     dtype = o.dtype
-    nl = n if lanes is None else max(1, min(lanes, n))
-    refill = nl < n
+    if blocks is None:
+        blocks = tuple(b for b in (n // q for q in _BLOCK_DIVISORS) if b >= _MIN_BLOCK)
+    blocks = tuple(int(b) for b in blocks)
+    if any(b < 1 for b in blocks) or list(blocks) != sorted(set(blocks), reverse=True) or (
+            blocks and blocks[0] >= n):
+        raise ValueError(f"blocks must be decreasing positive lane counts below {n}, got {blocks}")
+    blocks = (n,) + blocks  # the chunk's lanes first
     W, L, K, S = bvh.width, bvh.leaf_size, max(buffer, bvh.width), bvh.stack_size
-    P = nl * K * L
+    P = n * K * L
     cap = min(kernel_batch or 4096, P)
     eps = jnp.finfo(dtype).eps
     tiny = jnp.asarray(1e-30, dtype)
     inf = jnp.asarray(jnp.inf, dtype)
     big = jnp.iinfo(jnp.int32).max
-    ok_all = jnp.all(jnp.isfinite(o) & jnp.isfinite(d), axis=1) & (tmin <= tmax)
+    ok = jnp.all(jnp.isfinite(o) & jnp.isfinite(d), axis=1) & (tmin <= tmax)
 
     shp = jax.eval_shape(
         pair_fn,
@@ -540,139 +658,45 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
         jax.ShapeDtypeStruct((cap,), dtype),
         jax.ShapeDtypeStruct((cap,), jnp.int32),
     )[2]
-    zeros = lambda m: jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape[:-1] + (m,), x.dtype), shp)
-    slot = jnp.arange(S)
     kslot = jnp.arange(K)
-    lrows = jnp.arange(nl)
+    inv = 1.0 / jnp.where(jnp.abs(d) < tiny, jnp.where(d < 0, -tiny, tiny), d)
+    # the child boxes as one row per node, coordinate-major: (nodes, 6 W) = lo x of the W
+    # children, lo y, lo z, hi x, hi y, hi z (one row gather per step, then per-lane columns)
+    nn = bvh.node_lo.shape[0]
+    boxes = jnp.concatenate([jnp.swapaxes(bvh.node_lo, 1, 2).reshape(nn, 3 * W),
+                             jnp.swapaxes(bvh.node_hi, 1, 2).reshape(nn, 3 * W)], axis=1)
 
-    def _inv(ld):
-        return 1.0 / jnp.where(jnp.abs(ld) < tiny, jnp.where(ld < 0, -tiny, tiny), ld)
+    # The step loop is pipelined by one half step: a step first pushes the children that
+    # the previous step's pop tested (`pend_t`: per child k of the W, its entry distance,
+    # NaN where the box is missed; `pend_c`: its id), then pops and tests the next node.
+    # The tested children are loop-carried arrays, so XLA computes each child's slab test
+    # once; written in one step, every fusion that ranks the children (and every scatter
+    # index) recomputed all W slab tests for each child it placed (measured 3-5x slower).
+    def step(tr):
+        return _pop_and_test(_push(tr, S, K), bvh, boxes, S, K, eps)
 
-    fixed = (o, d, _inv(d), tmin, tmax)
+    live = lambda tr: _live(tr, K, W)
 
-    def lane_rays(ray):
-        if not refill:  # lane i is ray i throughout
-            return fixed
-        r = jnp.clip(ray, 0, n - 1)
-        return o[r], d[r], _inv(d[r]), tmin[r], tmax[r]
-
-    # lane state: ray id, stack, best so far
-    ray0 = jnp.arange(nl, dtype=jnp.int32)
+    # ray state across rounds: the stack, the best so far
     st = dict(
-        ray=ray0,
-        stack=jnp.zeros((nl, S), jnp.int32),
-        stack_t=jnp.full((nl, S), -inf, dtype),
-        sp=jnp.where(ok_all[:nl], 1, 0).astype(jnp.int32),
-        best_s=jnp.full((nl,), inf, dtype),
-        best_p=jnp.full((nl,), -1, jnp.int32),
-        payload=zeros(nl),
-        tests=jnp.zeros((nl,), jnp.int32),
-        visits=jnp.zeros((nl,), jnp.int32),
+        stack=jnp.zeros((n, S + W), jnp.int32),
+        stack_t=jnp.full((n, S + W), -inf, dtype),
+        sp=ok.astype(jnp.int32),
+        best_s=jnp.full((n,), inf, dtype),
+        best_p=jnp.full((n,), -1, jnp.int32),
+        payload=jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape[:-1] + (n,), x.dtype), shp),
+        tests=jnp.zeros((n,), jnp.int32),
+        visits=jnp.zeros((n,), jnp.int32),
     )
-    # outputs (refill mode only: lanes write their ray's answer when it is finished)
-    out = dict(
-        s=jnp.full((n,), inf, dtype), p=jnp.full((n,), -1, jnp.int32), payload=zeros(n),
-        tests=jnp.zeros((n,), jnp.int32), visits=jnp.zeros((n,), jnp.int32),
-    ) if refill else None
-    nxt = jnp.asarray(nl, jnp.int32)
-
-    def finish_and_refill(st, out, nxt, cnt):
-        """Lanes whose ray is done (empty stack, no pending candidates) write it out and
-        take the next ray of the queue (or go idle, ray -1)."""
-        done = (st["ray"] >= 0) & (st["sp"] == 0) & (cnt == 0)
-        tgt = jnp.where(done, st["ray"], n)
-        out = dict(
-            s=out["s"].at[tgt].set(st["best_s"], mode="drop"),
-            p=out["p"].at[tgt].set(st["best_p"], mode="drop"),
-            payload=jax.tree_util.tree_map(
-                lambda a, v: a.at[..., tgt].set(v, mode="drop"), out["payload"], st["payload"]
-            ),
-            tests=out["tests"].at[tgt].set(st["tests"], mode="drop"),
-            visits=out["visits"].at[tgt].set(st["visits"], mode="drop"),
-        )
-        new = nxt + jnp.cumsum(done).astype(jnp.int32) - 1
-        new = jnp.where(new < n, new, -1)
-        ray = jnp.where(done, new, st["ray"])
-        nxt = nxt + jnp.sum(done).astype(jnp.int32)
-        fresh = done & (ray >= 0)
-        ok = fresh & ok_all[jnp.clip(ray, 0, n - 1)]
-        st = dict(
-            ray=ray,
-            stack=jnp.where(fresh[:, None], 0, st["stack"]),
-            stack_t=jnp.where(fresh[:, None], -inf, st["stack_t"]),
-            sp=jnp.where(fresh, ok.astype(jnp.int32), st["sp"]),
-            best_s=jnp.where(fresh, inf, st["best_s"]),
-            best_p=jnp.where(fresh, -1, st["best_p"]),
-            payload=jax.tree_util.tree_map(
-                lambda a: jnp.where(fresh, jnp.zeros((), a.dtype), a), st["payload"]
-            ),
-            tests=jnp.where(fresh, 0, st["tests"]),
-            visits=jnp.where(fresh, 0, st["visits"]),
-        )
-        return st, out, nxt
-
-    def step(c):
-        st, out, nxt, buf, buf_t, cnt = c
-        if refill:
-            st, out, nxt = finish_and_refill(st, out, nxt, cnt)
-        lo_, ld, inv, t0, t1 = lane_rays(st["ray"])
-        stack, stack_t, sp = st["stack"], st["stack_t"], st["sp"]
-        active = (sp > 0) & (cnt <= K - W)
-        top = jnp.maximum(sp - 1, 0)
-        node = jnp.take_along_axis(stack, top[:, None], axis=1)[:, 0]
-        nt = jnp.take_along_axis(stack_t, top[:, None], axis=1)[:, 0]
-        ub = jnp.minimum(t1, st["best_s"])
-        act = active & (nt <= ub)
-        sp = sp - active.astype(jnp.int32)
-        node = jnp.where(act, node, 0)
-        child = bvh.node_child[node]
-        tn, tf, h = _slab(bvh.node_lo[node], bvh.node_hi[node], lo_[:, None, :], inv[:, None, :], t0, ub, eps)
-        h = h & act[:, None] & (child != EMPTY)
-        leaf = h & (child < 0)
-        inner = h & (child >= 0)
-        j = jnp.arange(W)
-        farther = (tn[:, None, :] > tn[:, :, None]) | (
-            (tn[:, None, :] == tn[:, :, None]) & (j[None, None, :] < j[None, :, None])
-        )
-        pos = sp[:, None] + jnp.sum(farther & inner[:, None, :], axis=-1)
-        lpos = cnt[:, None] + jnp.cumsum(leaf, axis=1) - 1
-        if push == "scatter":
-            r2 = jnp.broadcast_to(lrows[:, None], (nl, W))
-            pos = jnp.where(inner, pos, S)
-            stack = stack.at[r2, pos].set(child, mode="drop")
-            stack_t = stack_t.at[r2, pos].set(tn, mode="drop")
-            lpos = jnp.where(leaf, lpos, K)
-            buf = buf.at[r2, lpos].set(-(child + 1), mode="drop")
-            buf_t = buf_t.at[r2, lpos].set(tn, mode="drop")
-        else:
-            for k in range(W):
-                put = inner[:, k, None] & (slot[None, :] == pos[:, k, None])
-                stack = jnp.where(put, child[:, k, None], stack)
-                stack_t = jnp.where(put, tn[:, k, None], stack_t)
-                putl = leaf[:, k, None] & (kslot[None, :] == lpos[:, k, None])
-                buf = jnp.where(putl, -(child[:, k, None] + 1), buf)
-                buf_t = jnp.where(putl, tn[:, k, None], buf_t)
-        st = dict(st, stack=stack, stack_t=stack_t,
-                  sp=sp + jnp.sum(inner, axis=1).astype(jnp.int32),
-                  visits=st["visits"] + act.astype(jnp.int32))
-        cnt = cnt + jnp.sum(leaf, axis=1).astype(jnp.int32)
-        return st, out, nxt, buf, buf_t, cnt
-
-    def traverse_cond(c):
-        st, out, nxt, buf, buf_t, cnt = c
-        go = jnp.any((st["sp"] > 0) & (cnt <= K - W))
-        if refill:  # a finished lane with rays left in the queue
-            go = go | jnp.any((st["ray"] >= 0) & (st["sp"] == 0) & (cnt == 0))
-        return go
 
     def kernels(st, buf, buf_t, cnt):
-        ray_l = jnp.clip(st["ray"], 0, n - 1)
-        prim = bvh.leaf_prim[buf]  # (nl, K, L)
-        ub = jnp.minimum(tmax[ray_l], st["best_s"])
+        buf, buf_t = buf[:, :K], buf_t[:, :K]
+        prim = bvh.leaf_prim[buf]  # (n, K, L)
+        ub = jnp.minimum(tmax, st["best_s"])
         valid = (kslot[None, :] < cnt[:, None])[..., None] & (prim >= 0)
         valid = valid & (buf_t <= ub[:, None])[..., None]
         prim = prim.reshape(-1)
-        pt = jnp.broadcast_to(buf_t[..., None], (nl, K, L)).reshape(-1)
+        pt = jnp.broadcast_to(buf_t[..., None], (n, K, L)).reshape(-1)
         valid = valid.reshape(-1)
         count = jnp.sum(valid)
         (idx,) = jnp.nonzero(valid, size=P, fill_value=0)
@@ -681,26 +705,25 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
         def one(c):
             i, best_s, best_p, payload, tests = c
             sl = jax.lax.dynamic_slice(idx, (i * cap,), (cap,))
-            lane = (sl // (K * L)).astype(jnp.int32)
-            ray = ray_l[lane]
+            ray = (sl // (K * L)).astype(jnp.int32)
             pr = prim[sl]
-            ubl = jnp.minimum(tmax[ray], best_s[lane])
+            ubl = jnp.minimum(tmax[ray], best_s[ray])
             m = ((i * cap + jnp.arange(cap)) < count) & (pt[sl] <= ubl)
             hi_ = ubl if shrink_tmax else tmax[ray]
             lo_ = jnp.where(m, tmin[ray], jnp.ones((), dtype))  # padding lanes: empty interval
             hi_ = jnp.where(m, hi_, jnp.zeros((), dtype))
             hit, s, pl = pair_fn(o[ray].T, d[ray].T, lo_, hi_, jnp.where(m, pr, 0))
             hit = hit & m
-            tests = tests.at[lane].add(m.astype(jnp.int32))
+            tests = tests.at[ray].add(m.astype(jnp.int32))
             sh = jnp.where(hit, s, inf)
-            new_s = best_s.at[lane].min(sh)
-            cand = hit & (sh == new_s[lane])
+            new_s = best_s.at[ray].min(sh)
+            cand = hit & (sh == new_s[ray])
             keep_old = best_s == new_s
             cur = jnp.where(keep_old, best_p, big)
-            cur = cur.at[lane].min(jnp.where(cand, pr, big))
+            cur = cur.at[ray].min(jnp.where(cand, pr, big))
             old_wins = keep_old & (best_p == cur)
-            win = cand & (pr == cur[lane]) & ~old_wins[lane]
-            tgt = jnp.where(win, lane, nl)
+            win = cand & (pr == cur[ray]) & ~old_wins[ray]
+            tgt = jnp.where(win, ray, n)
             payload = jax.tree_util.tree_map(
                 lambda a, v: a.at[..., tgt].set(v, mode="drop"), payload, pl
             )
@@ -714,35 +737,21 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
         )
         return dict(st, best_s=best_s, best_p=best_p, payload=payload, tests=tests)
 
-    def round_(c):
-        st, out, nxt = c
-        buf = jnp.zeros((nl, K), jnp.int32)
-        buf_t = jnp.full((nl, K), inf, dtype)
-        cnt = jnp.zeros((nl,), jnp.int32)
-        st, out, nxt, buf, buf_t, cnt = jax.lax.while_loop(
-            traverse_cond, step, (st, out, nxt, buf, buf_t, cnt)
+    def round_(st):
+        """Traversal until every ray's buffer is full or its stack empty, then the kernels
+        on the buffered candidates."""
+        tr = dict(
+            stack=st["stack"], stack_t=st["stack_t"], sp=st["sp"], visits=st["visits"],
+            buf=jnp.zeros((n, K + W), jnp.int32), buf_t=jnp.full((n, K + W), inf, dtype),
+            cnt=jnp.zeros((n,), jnp.int32),
+            pend_t=tuple(jnp.full((n,), jnp.nan, dtype) for _ in range(W)),
+            pend_c=tuple(jnp.zeros((n,), jnp.int32) for _ in range(W)),
+            o=o, inv=inv, t0=tmin, ub=jnp.minimum(tmax, st["best_s"]),
         )
-        st = kernels(st, buf, buf_t, cnt)
-        return st, out, nxt
+        tr = _traverse(tr, step, live, blocks)
+        st = dict(st, stack=tr["stack"], stack_t=tr["stack_t"], sp=tr["sp"], visits=tr["visits"])
+        return kernels(st, tr["buf"], tr["buf_t"], tr["cnt"])
 
-    def outer_cond(c):
-        st = c[0]
-        if refill:
-            return jnp.any(st["ray"] >= 0)
-        return jnp.any(st["sp"] > 0)
-
-    if refill:
-        # a last pass writes out the lanes that finished in the final round
-        def outer(c):
-            c = round_(c)
-            st, out, nxt = c
-            st, out, nxt = finish_and_refill(st, out, nxt, jnp.zeros((nl,), jnp.int32))
-            return st, out, nxt
-
-        st, out, nxt = jax.lax.while_loop(outer_cond, outer, (st, out, nxt))
-        best_s, best_p, payload, tests, visits = out["s"], out["p"], out["payload"], out["tests"], out["visits"]
-    else:
-        st, _, _ = jax.lax.while_loop(outer_cond, round_, (st, out, nxt))
-        best_s, best_p, payload = st["best_s"], st["best_p"], st["payload"]
-        tests, visits = st["tests"], st["visits"]
-    return ClosestHits(best_p >= 0, best_s, best_p, payload, tests, visits)
+    st = jax.lax.while_loop(lambda st: jnp.any(st["sp"] > 0), round_, st)
+    return ClosestHits(st["best_p"] >= 0, st["best_s"], st["best_p"], st["payload"], st["tests"],
+                       st["visits"])

@@ -175,7 +175,7 @@ def _ray_code(o, d, tmin, tmax):
     return jax.vmap(lambda *a: geo.check_pair(*a, pts, rad))(o, d, tmin, tmax)
 
 
-def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax, push, lanes):
+def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax):
     """Closest hits of flat rays (N, 3): one chunk, one device."""
     points = scene.curves.points
     radii = scene.curves.radii
@@ -188,7 +188,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
 
     r = closest_hits(
         scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,
-        shrink_tmax=shrink_tmax, push=push, lanes=lanes,
+        shrink_tmax=shrink_tmax, 
     )
     h = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), r.payload)
     hit = r.hit
@@ -215,7 +215,7 @@ DEFAULT_CHUNK = _memory.PREFERRED_TRACE_CHUNK  # rays per device, when memory al
 
 
 @eqx.filter_jit
-def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, push, lanes, ndev):
+def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, ndev):
     n = o.shape[0]
     per = chunk * ndev
     k = -(-n // per)
@@ -233,7 +233,7 @@ def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shr
         nl = o.shape[0]
         kl = nl // chunk
         sp = lambda a: a.reshape((kl, chunk) + a.shape[1:])
-        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax, push, lanes)
+        f = lambda xs: _trace_flat(method, scene, *xs, buffer, kernel_batch, shrink_tmax)
         out = jax.lax.map(f, tuple(sp(a) for a in (o, d, tmin, tmax)))
         return jax.tree_util.tree_map(lambda x: x.reshape((nl,) + x.shape[2:]), out)
 
@@ -311,7 +311,7 @@ def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
 def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None = None,
           memory_limit=None, progress=None, buffer: int = 32, kernel_batch: int | None = None,
           shrink_tmax: bool = False, devices: int | None = None, return_stats: bool = False,
-          push: str = "scatter", lanes: int | None = None, **options):
+          **options):
     """The closest hit of each ray over all curves of `scene`.
 
     **Arguments:**
@@ -336,11 +336,6 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
       the answer is bit-identical to `devices=1` with the same `chunk_size`; under `jax.jit`
       only up to rounding (module docstring).
     - `return_stats`: also return `{"pair_tests": (...,), "node_visits": (...,)}` per ray.
-    - `lanes`: persistent lanes per chunk (`closest_hits(lanes=...)`): `lanes` rays of a
-      chunk are traced at a time, a finished lane taking the next ray. Default None (all
-      rays of the chunk at once).
-    - `push`: how the traversal pushes children, "scatter" (default, measured ~2x faster
-      on 2 CPU cores) or "select".
 
     **Returns:** a `pj.Hit` of `rays.shape` with `curve` set (see the module docstring).
     Works under `jax.jit` (there the chunks run in a `lax.map` inside the caller's program).
@@ -385,7 +380,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
             m, rays.dtype, n, chunk_size=chunk_size, memory_limit=memory_limit,
             kernel_batch=kernel_batch, ndev=ndev, stats=return_stats,
         ).chunk
-    settings = (buffer, kernel_batch, shrink_tmax, push, lanes)
+    settings = (buffer, kernel_batch, shrink_tmax)
     if n == 0 or _is_traced(scene, rays):
         out, stats = _trace_all(m, scene, *args, chunk, *settings, ndev)
         back = lambda x: x[:n].reshape(shape + x.shape[1:])

@@ -514,7 +514,7 @@ def _trace_kernel(dtype_name: str):
     The walk: a per-ray stack of (node, entry distance) in `_STACK` local slots; the ray's
     inverse direction computed once (components below 1e-20 in magnitude taken as 1e-20, so
     no 0 * inf); a node's four child boxes slab-tested together (`wp.vec4`), entry and exit
-    widened by 4 ulps relative (as `_bvh._slab`; the boxes are padded by an ulp too), the hit
+    widened by 4 ulps relative (as `_bvh._children`; the boxes are padded by an ulp too), the hit
     children pushed farthest first so that the nearest is popped next; a popped node whose
     entry lies beyond the best hit so far plus `WarpScene.margin` is skipped, and every
     child test clips at that same bound, which shrinks as hits are found."""
@@ -526,7 +526,7 @@ def _trace_kernel(dtype_name: str):
     stack_i = wp.types.vector(length=_STACK, dtype=wp.int32)
     stack_f = wp.types.vector(length=_STACK, dtype=F)
     empty = wp.int32(_NO_CHILD)
-    widen = F(4.0) * eps  # the slab test's relative widening (as `_bvh._slab`)
+    widen = F(4.0) * eps  # the slab test's relative widening (as `_bvh._children`)
 
     @wp.func(module=f"pj_trace_{dtype_name}")
     def row4(b: wp.array2d(dtype=F), k: int, col: int):

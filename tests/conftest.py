@@ -85,7 +85,7 @@ COMPILE_BUDGET = {
     "test_exact.py": 35,
     "test_baselines.py": 55,  # 43 on its own at 509ae2c (E; the old tree too): + ~25%
     "test_warp.py": 150,
-    "test_scene.py": 115,
+    "test_scene.py": 125,  # 116 at 2026-12-20 20:30: +9 for test_traversal_compaction_same_answer
     "test_render.py": 95,
     "test_phantom.py": 80,
 }

@@ -129,11 +129,6 @@ def test_trace_under_jit_and_batch_shape():
     h2 = pj.trace(scene, r2, "cylinders")  # same flat shape: no new compile of the traversal
     assert h2.curve.shape == (16, 16)
     np.testing.assert_array_equal(h2.curve.reshape(-1), eager.curve)
-    # persistent lanes (64 lanes take the 256 rays in turn): the same answers
-    h3 = pj.trace(scene, rays, "cylinders", lanes=64)
-    np.testing.assert_array_equal(h3.curve, eager.curve)
-    np.testing.assert_array_equal(h3.result, eager.result)
-    np.testing.assert_allclose(h3.s, eager.s, rtol=1e-12)
     with pytest.raises(ValueError, match="dtype"):
         pj.trace(scene, pj.Rays(rays.origins.astype(jnp.float32), rays.directions.astype(jnp.float32)))
 
@@ -200,6 +195,77 @@ def test_bvh_invariants(builder, leaf_size):
                 assert inside.any()
     with pytest.raises(ValueError):
         Bvh.build(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+def _box_problem(seed=4, m=3000, n=512):
+    """Random boxes as the primitives of a generic BVH, and rays among them (some starting
+    inside, some with a finite tmax), float64."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(0, 1, (m, 3))
+    h = rng.uniform(0.002, 0.03, (m, 3))
+    lo, hi = c - h, c + h
+    o = rng.uniform(-0.2, 1.2, (n, 3))
+    d = rng.normal(size=(n, 3))
+    d[:8] = [[1, 0, 0], [0, 1, 0], [0, 0, -1], [1e-300, 1, 0]] * 2  # axis-parallel rays
+    tmin = np.zeros(n)
+    tmax = np.where(rng.uniform(size=n) < 0.3, rng.uniform(0.05, 1.0, n), np.inf)
+    return lo, hi, o, d, tmin, tmax
+
+
+def _box_entry(lo, hi, o, d):
+    """Entry and exit distances of rays (..., 3) into boxes (..., 3) (numpy; the pair
+    function below computes the same)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(np.abs(d) < 1e-30, np.where(d < 0, -1e-30, 1e-30), d)
+    a, b = (lo - o) * inv, (hi - o) * inv
+    return np.minimum(a, b).max(-1), np.maximum(a, b).min(-1)
+
+
+def test_traversal_compaction_same_answer():
+    """The step loop's lane compaction (`closest_hits(blocks=...)`) changes nothing: the
+    closest box (a pair function that hits a primitive's own box, s = the entry distance)
+    is the brute-force minimum over all boxes, and hits, s, prims and the per-ray counts
+    are identical without compaction, with the default blocks, and with three levels."""
+    from phantom_jax._bvh import closest_hits
+
+    lo, hi, o, d, tmin, tmax = _box_problem()
+    bvh = Bvh.build(lo, hi, width=4, leaf_size=1, builder="sah", dtype=np.float64)
+    blo, bhi = jnp.asarray(lo), jnp.asarray(hi)
+
+    def pair_fn(po, pd, pt0, pt1, prim):
+        bl, bh = blo[prim].T, bhi[prim].T
+        inv = 1.0 / jnp.where(jnp.abs(pd) < 1e-30, jnp.where(pd < 0, -1e-30, 1e-30), pd)
+        a, b = (bl - po) * inv, (bh - po) * inv
+        tn = jnp.max(jnp.minimum(a, b), axis=0)
+        tf = jnp.min(jnp.maximum(a, b), axis=0)
+        s = jnp.maximum(tn, pt0)
+        hit = (s <= jnp.minimum(tf, pt1))
+        return hit, s, s
+
+    run = jax.jit(lambda blocks: closest_hits(bvh, jnp.asarray(o), jnp.asarray(d), jnp.asarray(tmin),
+                                              jnp.asarray(tmax), pair_fn, blocks=blocks),
+                  static_argnums=0)
+    outs = {b: jax.device_get(run(b)) for b in [(), None, (128, 16, 2)]}
+    ref = outs[None]
+    for b, r in outs.items():
+        for f in ("hit", "s", "prim", "pair_tests", "node_visits"):
+            np.testing.assert_array_equal(getattr(r, f), getattr(ref, f), err_msg=f"blocks={b}: {f}")
+    # brute force: the nearest box whose [entry, exit] meets [tmin, tmax]
+    tn, tf = _box_entry(lo[None], hi[None], o[:, None], d[:, None])
+    s = np.maximum(tn, tmin[:, None])
+    ok = s <= np.minimum(tf, tmax[:, None])
+    best = np.where(ok, s, np.inf).min(1)
+    np.testing.assert_array_equal(ref.hit, np.isfinite(best))
+    assert 0.2 < ref.hit.mean() < 0.95  # a mix of hits and misses
+    np.testing.assert_allclose(ref.s[ref.hit], best[ref.hit], rtol=1e-12)
+    first = np.argmax(ok & (s == best[:, None]), axis=1)
+    unique = (ok & (np.abs(s - best[:, None]) <= 1e-12 * np.abs(best[:, None]))).sum(1) == 1
+    np.testing.assert_array_equal(ref.prim[ref.hit & unique], first[ref.hit & unique])
+    # rays differ in length (what compaction is for)
+    assert (ref.node_visits > 0).all() and ref.node_visits.max() > 2 * ref.node_visits.mean()
+    with pytest.raises(ValueError, match="blocks"):
+        closest_hits(bvh, jnp.asarray(o), jnp.asarray(d), jnp.asarray(tmin), jnp.asarray(tmax),
+                     pair_fn, blocks=(8, 64))
 
 
 _SHARDED = textwrap.dedent(
