@@ -61,7 +61,8 @@ A step is written for how XLA on a CPU executes it: each child's slab test is it
 `(N,)` array (no `(N, W, 3)` reductions), the children tested by one step are pushed by the
 next (so they are loop-carried arrays, computed once: fused into the ranking that places
 them, XLA recomputed every child's test for every slot), and a push is one flat scatter per
-array (stack, distances, buffer, buffer distances). docs/scenes.md has the measurements.
+array (a ray's stack and buffer are one row: ids, and entry distances). docs/scenes.md has the
+measurements.
 
 Shapes are fixed (ray chunk, stack, buffer, kernel batch), so one compile per
 (chunk size, scene shape, dtype, method).
@@ -516,39 +517,38 @@ def _children(row, child, o, inv, t0, t1, act, eps):
 
 
 def _push(tr, S, K):
-    """The pending children of a lane block into its stack (hit inner nodes, nearest on top)
-    and its buffer (hit leaves, in child order): one flat scatter per array. Child k goes
-    `rank[k]` slots above the lane's stack top (`lrank[k]` above `cnt`): the hit ones first,
-    by rank, the others after them, above the new top, where nothing is read (the stack and
-    the buffer have W spare slots per lane, so every index is in bounds and each lane's W
-    indices are distinct)."""
+    """The pending children of a lane block into its rows: the hit inner nodes onto the
+    stack (nearest on top), the hit leaves into the buffer (in child order), one flat
+    scatter per array (`slot`: ids, `slot_t`: entry distances). A lane's row is its stack,
+    `S + W` slots, then its buffer, `K + W` slots (leaf k is stored as leaf id -(id + 1)).
+    Every child is written to a slot of its own: the hit inner ones `rank` above the
+    stack top, the missed ones above them (above the new top, where nothing is read), the
+    leaves above `cnt` in the buffer; W spare slots in each part keep every index in
+    bounds."""
     tn, child = tr["pend_t"], tr["pend_c"]
     W = len(tn)
     i32 = lambda x: x.astype(jnp.int32)
     hit = [x == x for x in tn]  # not NaN
     inner = [h & (c >= 0) for h, c in zip(hit, child)]
     leaf = [h & (c < 0) for h, c in zip(hit, child)]
+    miss = [~h for h in hit]
     n_inner = sum(i32(x) for x in inner)
-    n_leaf = sum(i32(x) for x in leaf)
     # inner child k: the number of hit inner children farther than k (ties: the lower index
     # is farther), a permutation of 0 .. n_inner - 1
     far = [sum(i32(inner[j] & ((tn[j] > tn[k]) | ((tn[j] == tn[k]) & (j < k))))
                for j in range(W) if j != k) for k in range(W)]
-    rank = [jnp.where(inner[k], far[k], n_inner + sum(i32(~inner[j]) for j in range(k)))
-            for k in range(W)]
-    lrank = [jnp.where(leaf[k], sum(i32(leaf[j]) for j in range(k)),
-                       n_leaf + sum(i32(~leaf[j]) for j in range(k)))
-             for k in range(W)]
-    rows = jnp.arange(tn[0].shape[0], dtype=jnp.int32)
-    at = jnp.concatenate([rows * (S + W) + tr["sp"] + r for r in rank])
-    lat = jnp.concatenate([rows * (K + W) + tr["cnt"] + r for r in lrank])
-    put = lambda a, i, v: a.reshape(-1).at[i].set(
+    before = lambda xs, k: sum(i32(xs[j]) for j in range(k)) if k else jnp.zeros_like(n_inner)
+    row = jnp.arange(tn[0].shape[0], dtype=jnp.int32) * (S + W + K + W)
+    sp, cnt = tr["sp"], tr["cnt"]
+    at = [row + jnp.where(inner[k], sp + far[k],
+                          jnp.where(leaf[k], S + W + cnt + before(leaf, k), sp + n_inner + before(miss, k)))
+          for k in range(W)]
+    at = jnp.concatenate(at)
+    ids = [jnp.where(leaf[k], -(child[k] + 1), child[k]) for k in range(W)]
+    put = lambda a, v: a.reshape(-1).at[at].set(
         jnp.concatenate(v), unique_indices=True, mode="promise_in_bounds").reshape(a.shape)
-    return dict(
-        tr, stack=put(tr["stack"], at, child), stack_t=put(tr["stack_t"], at, tn),
-        sp=tr["sp"] + n_inner, buf=put(tr["buf"], lat, [-(x + 1) for x in child]),
-        buf_t=put(tr["buf_t"], lat, tn), cnt=tr["cnt"] + n_leaf,
-    )
+    return dict(tr, slot=put(tr["slot"], ids), slot_t=put(tr["slot_t"], tn), sp=sp + n_inner,
+                cnt=cnt + sum(i32(x) for x in leaf))
 
 
 def _pop_and_test(tr, bvh, boxes, S, K, eps):
@@ -559,9 +559,9 @@ def _pop_and_test(tr, bvh, boxes, S, K, eps):
     sp = tr["sp"]
     rows = jnp.arange(sp.shape[0], dtype=jnp.int32)
     active = (sp > 0) & (tr["cnt"] <= K - W)
-    top = rows * (S + W) + jnp.maximum(sp - 1, 0)
-    node = tr["stack"].reshape(-1)[top]
-    act = active & (tr["stack_t"].reshape(-1)[top] <= tr["ub"])
+    top = rows * (S + W + K + W) + jnp.maximum(sp - 1, 0)
+    node = tr["slot"].reshape(-1)[top]
+    act = active & (tr["slot_t"].reshape(-1)[top] <= tr["ub"])
     # the rows are gathered at the popped slot as it is (clipped: a lane that pops nothing
     # reads a stale slot, and `act` masks its tests), so that the gathers' index is the
     # pop's own output and XLA does not recompute the pop for every element
@@ -679,8 +679,8 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
 
     # ray state across rounds: the stack, the best so far
     st = dict(
-        stack=jnp.zeros((n, S + W), jnp.int32),
-        stack_t=jnp.full((n, S + W), -inf, dtype),
+        slot=jnp.zeros((n, S + W + K + W), jnp.int32),  # per ray: stack, then buffer (`_push`)
+        slot_t=jnp.full((n, S + W + K + W), -inf, dtype),
         sp=ok.astype(jnp.int32),
         best_s=jnp.full((n,), inf, dtype),
         best_p=jnp.full((n,), -1, jnp.int32),
@@ -689,8 +689,8 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
         visits=jnp.zeros((n,), jnp.int32),
     )
 
-    def kernels(st, buf, buf_t, cnt):
-        buf, buf_t = buf[:, :K], buf_t[:, :K]
+    def kernels(st, cnt):
+        buf, buf_t = st["slot"][:, S + W:S + W + K], st["slot_t"][:, S + W:S + W + K]
         prim = bvh.leaf_prim[buf]  # (n, K, L)
         ub = jnp.minimum(tmax, st["best_s"])
         valid = (kslot[None, :] < cnt[:, None])[..., None] & (prim >= 0)
@@ -741,16 +741,15 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
         """Traversal until every ray's buffer is full or its stack empty, then the kernels
         on the buffered candidates."""
         tr = dict(
-            stack=st["stack"], stack_t=st["stack_t"], sp=st["sp"], visits=st["visits"],
-            buf=jnp.zeros((n, K + W), jnp.int32), buf_t=jnp.full((n, K + W), inf, dtype),
-            cnt=jnp.zeros((n,), jnp.int32),
+            slot=st["slot"], slot_t=st["slot_t"], sp=st["sp"], visits=st["visits"],
+            cnt=jnp.zeros((n,), jnp.int32),  # the buffer starts empty (stale slots unread)
             pend_t=tuple(jnp.full((n,), jnp.nan, dtype) for _ in range(W)),
             pend_c=tuple(jnp.zeros((n,), jnp.int32) for _ in range(W)),
             o=o, inv=inv, t0=tmin, ub=jnp.minimum(tmax, st["best_s"]),
         )
         tr = _traverse(tr, step, live, blocks)
-        st = dict(st, stack=tr["stack"], stack_t=tr["stack_t"], sp=tr["sp"], visits=tr["visits"])
-        return kernels(st, tr["buf"], tr["buf_t"], tr["cnt"])
+        st = dict(st, slot=tr["slot"], slot_t=tr["slot_t"], sp=tr["sp"], visits=tr["visits"])
+        return kernels(st, tr["cnt"])
 
     st = jax.lax.while_loop(lambda st: jnp.any(st["sp"] > 0), round_, st)
     return ClosestHits(st["best_p"] >= 0, st["best_s"], st["best_p"], st["payload"], st["tests"],
