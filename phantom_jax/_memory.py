@@ -314,7 +314,11 @@ def plan_chunk(method, dtype, n: int, *, chunk_size=None, memory_limit=None,
 #   compacted candidate list of `buffer * leaf_size` pairs per ray, the lanes' state and
 #   payload; measured at the defaults `buffer=32`, `leaf_size=4` of the linear tree; the SAH
 #   tree's leaves of one box make that list 4x shorter and the stack ~1.5x longer, less per
-#   ray in all, so the table over-estimates it: docs/memory.md);
+#   ray in all, so the table over-estimates it: docs/memory.md; the traversal step of
+#   2026-12-20 evening keeps a ray's stack and buffer in one row, 2 x 74 slots at 10^5
+#   segments, plus 8 pending-child arrays and a compacted block of 1/8 of the chunk: about
+#   1.3 KB per float32 ray with the candidate list, counted from the shapes, under every
+#   W_t of the table);
 # - H_t: the output Hit per ray plus `curve` (int32), plus 8 B of `return_stats` counts.
 #
 # (method, dtype) -> (F_t, W_t), measured by `experiments/bench_memory.py --trace` (fresh
