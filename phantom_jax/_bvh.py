@@ -579,11 +579,12 @@ def _live(tr, K, W):
 
 
 def _traverse(tr, step, live, blocks):
-    """Steps the lane block `tr` until no lane is live, compacting the live lanes into a
-    block of `blocks[1]` lanes once no more are live, and so on down `blocks` (a lane
-    block's step costs about its size, so the step loop no longer runs every lane of the
-    chunk until its slowest ray is done). The compacted lanes are written back when they
-    are done. Lanes and their answers are the same as without compaction."""
+    """Steps the lane block `tr` until no lane is live. Once at most `blocks[1]` lanes
+    are live, they are gathered into a block of that many lanes (filler rows idle) and
+    stepped there, and so on down `blocks` (a step costs about its block's size, so the
+    step loop does not run every lane of the chunk until its slowest ray is done); the
+    compacted lanes are written back when they are done. Every lane takes the same steps
+    as without compaction, so the answers are the same."""
     if len(blocks) == 1:
         return jax.lax.while_loop(lambda t: jnp.any(live(t)), step, tr)
     b = blocks[1]
