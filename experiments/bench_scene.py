@@ -122,17 +122,15 @@ def main(argv=None):
                     line["embree"] = n_rays / te
                     print(f"  {kind:9s} embree     {n_rays / te:12.0f} rays/s  hits {int(ref['hit'].sum())}")
                 for m in methods:
-                    kw = {}
-                    tt = timed(lambda: pj.trace(scene, rays, m, **kw), args.repeats)
-                    h, st = pj.trace(scene, rays, m, return_stats=True, **kw)
+                    tt = timed(lambda: pj.trace(scene, rays, m), args.repeats)
+                    h, st = pj.trace(scene, rays, m, return_stats=True)
                     tests = float(np.mean(st["pair_tests"]))
                     visits = float(np.mean(st["node_visits"]))
                     extra = ""
                     if emb is not None:
                         agree = np.mean(np.asarray(h.hit) == ref["hit"])
                         extra = f"  hit agreement with embree {agree:.4f}  embree/ours {line['embree'] * tt / n_rays:.1f}x"
-                    label = m
-                    print(f"  {kind:9s} {label:10s} {n_rays / tt:12.0f} rays/s  hits {int(np.sum(h.hit))}  "
+                    print(f"  {kind:9s} {m:10s} {n_rays / tt:12.0f} rays/s  hits {int(np.sum(h.hit))}  "
                           f"pair tests/ray {tests:.1f}  node visits/ray {visits:.1f}{extra}", flush=True)
         if emb is not None:
             emb.close()

@@ -188,7 +188,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
 
     r = closest_hits(
         scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,
-        shrink_tmax=shrink_tmax, 
+        shrink_tmax=shrink_tmax,
     )
     h = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), r.payload)
     hit = r.hit
