@@ -21,11 +21,8 @@ pair-test and node-visit counts per ray as the first (printed: `same`). Variants
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
-import subprocess
 import sys
-import tempfile
 import time
 
 import jax
@@ -38,6 +35,7 @@ from phantom_jax._base import resolve_method
 from phantom_jax._compare import device_string
 
 sys.path.insert(0, os.path.dirname(__file__))
+from _revisions import module_at  # noqa: E402
 from bench_scene import camera_rays, secondary_rays, uptime  # noqa: E402
 
 CHUNK = 4096
@@ -45,17 +43,7 @@ CHUNK = 4096
 
 def _old_bvh(rev):
     """Git revision `rev`'s `phantom_jax/_bvh.py` as a module of its own."""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    src = subprocess.run(["git", "show", f"{rev}:phantom_jax/_bvh.py"], cwd=root,
-                         capture_output=True, text=True, check=True).stdout
-    path = os.path.join(tempfile.mkdtemp(), "_bvh_old.py")
-    with open(path, "w") as f:
-        f.write(src)
-    spec = importlib.util.spec_from_file_location("phantom_jax._bvh_old", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return module_at(rev, "phantom_jax/_bvh.py", "phantom_jax._bvh_old")
 
 
 def _never(po, pd, pt0, pt1, prim):

@@ -207,23 +207,13 @@ def main(argv=None):
 def _old_warp(rev):
     """`phantom_jax/_warp.py` at git revision `rev` as module `phantom_jax._warp_old` (its
     Warp modules renamed, so that both trees' kernels coexist in this process)."""
-    import importlib.util
-    import subprocess
-    import tempfile
+    from _revisions import module_at
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    src = subprocess.run(["git", "-C", root, "show", f"{rev}:phantom_jax/_warp.py"],
-                         capture_output=True, text=True, check=True).stdout
-    src = src.replace('f"pj_phantom_{dtype_name}"', 'f"pjold_phantom_{dtype_name}"')
-    src = src.replace('f"pj_trace_{dtype_name}"', 'f"pjold_trace_{dtype_name}"')
-    path = os.path.join(tempfile.mkdtemp(), "_warp_old.py")  # Warp reads kernels from a file
-    with open(path, "w") as f:
-        f.write(src)
-    spec = importlib.util.spec_from_file_location("phantom_jax._warp_old", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    def rename(src):
+        src = src.replace('f"pj_phantom_{dtype_name}"', 'f"pjold_phantom_{dtype_name}"')
+        return src.replace('f"pj_trace_{dtype_name}"', 'f"pjold_trace_{dtype_name}"')
+
+    return module_at(rev, "phantom_jax/_warp.py", "phantom_jax._warp_old", rename)
 
 
 def _kernel_launch(mod, ws, rays):
