@@ -466,10 +466,11 @@ def print_single_curve(res: dict) -> None:
     """Print `bench_single_curve`'s result as a small markdown table and the ratios."""
     import jax
 
-    dev = jax.devices()[0]
+    from phantom_jax._compare import device_string
+
     print(f"\n## {res['n']} float32 rays at one bent, tapered curve: pj.intersect vs Embree "
           f"{res['version'] // 10000}.{res['version'] // 100 % 100}.{res['version'] % 100} round Bezier curves\n")
-    print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}) x {len(jax.devices())}, dtype float32, Embree threads "
+    print(f"device {device_string('float32')}, Embree threads "
           f"{res['threads']}, {os.cpu_count()} cores, load before {tuple(round(x, 2) for x in res['load'][0])}, "
           f"after {tuple(round(x, 2) for x in res['load'][1])}; Embree hit rate {res['hit_rate']:.3f}, "
           f"scene build {res['build_s'] * 1e3:.1f} ms\n")

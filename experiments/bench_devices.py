@@ -45,8 +45,10 @@ def main(argv=None):
     add_cpu_devices_arg(p)
     a = p.parse_args(argv)
     n_rays, n_pairs, rounds = (1 << 16, 1 << 16, 3) if a.quick else (1 << a.log2n, 1 << a.log2p, a.rounds)
+    from phantom_jax._compare import device_string
+
     k = len(jax.devices())
-    print(f"device {jax.devices()[0].platform} x {k}, jax {jax.__version__}, {os.cpu_count()} "
+    print(f"device {device_string()}, jax {jax.__version__}, {os.cpu_count()} "
           f"cores, float32, medians of {rounds} alternating rounds; load before "
           f"{tuple(round(x, 2) for x in os.getloadavg())}", flush=True)
     import _embree

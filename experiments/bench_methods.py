@@ -76,8 +76,9 @@ def main(argv=None):
     a = p.parse_args(argv)
     peer = embree_peer(a.embree)
     n, exact_n, repeats = (20_000, 20_000, 2) if a.quick else (a.n, a.exact_n, a.repeats)
-    dev = jax.devices()[0]
-    print(f"device {dev.platform} ({getattr(dev, 'device_kind', '')}) x {len(jax.devices())} "
+    from phantom_jax._compare import device_string
+
+    print(f"device {device_string()} "
           f"(pj.intersect splits each chunk over them), jax {jax.__version__}, "
           f"{os.cpu_count()} cores; median of {repeats} after warm-up", flush=True)
     print(f"load before {tuple(round(x, 2) for x in os.getloadavg())}", flush=True)

@@ -26,12 +26,12 @@ import jax
 import numpy as np
 
 import phantom_jax as pj
-from phantom_jax._compare import add_cpu_devices_arg, time_call, use_cpu_devices
+from phantom_jax._compare import add_cpu_devices_arg, device_string, time_call, use_cpu_devices
 
 sys.path.insert(0, os.path.dirname(__file__))
 try:
     import _embree
-except Exception:  # the optional peer: never required
+except ImportError:  # the optional peer: never required
     _embree = None
 
 
@@ -92,8 +92,8 @@ def main(argv=None):
     side = int(round(np.sqrt(n_rays)))
     n_rays = side * side
     print(f"uptime before: {uptime()}")
-    print(f"jax {jax.__version__}, device {jax.devices()[0].device_kind} x{len(jax.devices())}, "
-          f"float32, {n_rays} rays per kind, median of {args.repeats}")
+    print(f"jax {jax.__version__}, device {device_string('float32')}, "
+          f"{n_rays} rays per kind, median of {args.repeats}")
     emb_ok = _embree is not None and _embree.available()
     print(f"embree: {'available' if emb_ok else 'not available'}"
           + ("" if emb_ok or _embree is None else f" ({_embree.why_unavailable()})"))

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +31,7 @@ import numpy as np
 import phantom_jax as pj
 from phantom_jax import _bvh, _scene
 from phantom_jax._base import resolve_method
-from phantom_jax._compare import device_string
+from phantom_jax._compare import device_string, time_call
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _revisions import module_at  # noqa: E402
@@ -76,12 +75,8 @@ def _program(closest_hits, method):
 
 
 def _median(f, repeats):
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    """Median wall seconds of `f()` (`phantom_jax._compare.time_call`: a warm-up call first)."""
+    return time_call(f, repeats=repeats).median_s
 
 
 def main(argv=None):

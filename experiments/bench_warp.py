@@ -61,19 +61,14 @@ CPU = {}  # row -> cpu/wall of its median call
 
 
 def _median_s(f, repeats, row=None):
-    """A warm-up call, then the median wall time of `repeats` calls; records the cpu/wall
-    ratio of that median call under `row`."""
-    f()
-    ts, cs = [], []
-    for _ in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
-    i = int(np.argsort(ts)[len(ts) // 2])
+    """Median wall seconds of `f()` (`phantom_jax._compare.time_call`: a warm-up call, then
+    `repeats`); records the cpu/wall ratio of that median call under `row`."""
+    from phantom_jax._compare import time_call
+
+    tm = time_call(f, repeats=repeats)
     if row is not None:
-        CPU[row] = cs[i] / ts[i]
-    return ts[i]
+        CPU[row] = tm.cpu_per_wall
+    return tm.median_s
 
 
 @float32_only
@@ -102,8 +97,9 @@ def main(argv=None):
 
     n = 1 << args.log2n
     load0 = os.getloadavg()
-    dev = jax.devices()[0]
-    print(f"device {dev.platform}, float32, x64 {jax.config.jax_enable_x64}, n = {n}, "
+    from phantom_jax._compare import device_string
+
+    print(f"device {device_string('float32')}, x64 {jax.config.jax_enable_x64}, n = {n}, "
           f"splits = {args.splits}, {os.cpu_count()} cores, load before {load0}", flush=True)
     cp, cr = _embree.bent_tapered_curve(np.float32)
     o, d = _embree.rays_at_curve(n, cp, cr, seed=0, dtype=np.float32)
@@ -273,14 +269,15 @@ def scene_main(args):
     import phantom_jax as pj
     from phantom_jax import _warp
 
+    from phantom_jax._compare import device_string
+
     load0 = os.getloadavg()
-    dev = jax.devices()[0]
     hair = pj.models.curly_hair(n_segments=args.scene, seed=0)
     curves = hair.to_curves()
     pts, rad = np.asarray(curves.points), np.asarray(curves.radii)
     flat = pts.reshape(-1, 3)
     n = args.side * args.side
-    print(f"device {dev.platform}, float32, x64 {jax.config.jax_enable_x64}, curly hair "
+    print(f"device {device_string('float32')}, x64 {jax.config.jax_enable_x64}, curly hair "
           f"{len(pts)} segments, {n} rays per kind, {os.cpu_count()} cores, load before {load0}",
           flush=True)
     scene = pj.Scene(curves)

@@ -26,7 +26,6 @@ with phantom and exact only (CI). Numbers printed and returned by `main`.
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 
@@ -62,17 +61,12 @@ def camera_for(curves, size: int, fov: float = 40.0):
 
 
 def timed(f, repeats: int = 3):
-    """`(result, median seconds)`: one warm-up call, then `repeats` timed calls, each ended by
-    `jax.block_until_ready`."""
-    import jax
+    """`(result, median seconds)` of `f()` by `phantom_jax._compare.time_call` (one warm-up
+    call, then `repeats` timed calls, each ended by `jax.block_until_ready`)."""
+    from phantom_jax._compare import time_call
 
-    out = jax.block_until_ready(f())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t0)
-    return out, float(np.median(ts))
+    tm = time_call(f, repeats=repeats)
+    return tm.result, tm.median_s
 
 
 def hit_radius(curves, curve, t):
@@ -130,9 +124,10 @@ def main(quick: bool = False):
     methods = ("phantom", "exact") if quick else METHODS
     n_seg = 1000 if quick else 10**4
     size = 32 if quick else 256
-    dev = jax.devices()[0]
+    from phantom_jax._compare import device_string
+
     print(f"hair_renders: {len(models)} models x {n_seg} segments, {size}x{size}, 1 + 4 AO, "
-          f"float32, device {dev.platform}:{getattr(dev, 'device_kind', '')}", flush=True)
+          f"device {device_string('float32')}", flush=True)
     results, images = {}, {}
     for name in models:
         curves = load_curves(name, n_seg)

@@ -160,4 +160,6 @@ if __name__ == "__main__":
     t0 = time.time()
     res = main(quick=a.quick)
     print(json.dumps(res, indent=1, default=float))
-    print(f"device: {jax.devices()[0]}, {time.time() - t0:.1f} s")
+    from phantom_jax._compare import device_string
+
+    print(f"device: {device_string()}, {time.time() - t0:.1f} s")

@@ -173,12 +173,12 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", False)
     import phantom_jax as pj
     from phantom_jax import _memory, families
+    from phantom_jax._compare import device_string
     import _embree
 
     if a.quick:
         a.log2n, a.log2p, a.repeats = 16, 16, 1
-    dev = jax.devices()[0]
-    print(f"device {dev.platform}, float32, x64 {jax.config.jax_enable_x64}, jax {jax.__version__}, "
+    print(f"device {device_string('float32')}, x64 {jax.config.jax_enable_x64}, jax {jax.__version__}, "
           f"{os.cpu_count()} cores, phantom_jax from {os.path.dirname(pj.__file__)}")
     print(f"uptime before: {_uptime()}", flush=True)
     out = {}

@@ -87,13 +87,7 @@ def trace_speed(curves, rays, meths, repeats, scene_split=True):
     if eb is not None:
         sc = eb.EmbreeCurves(np.asarray(curves.points, np.float32), np.asarray(curves.radii, np.float32))
         o, d = np.asarray(rays.origins, np.float32), np.asarray(rays.directions, np.float32)
-        sc.intersect(o, d)
-        ts = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            r = sc.intersect(o, d)
-            ts.append(time.perf_counter() - t0)
-        sec = float(np.median(ts))
+        r, sec = timed(lambda: sc.intersect(o, d), repeats)
         out["embree (peer)"] = {"rays_per_s": n / sec, "hit_fraction": float(np.mean(r["hit"]))}
         print(f"  {'embree (peer)':26s} {n / sec:10.4g} rays/s", flush=True)
     else:

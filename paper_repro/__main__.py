@@ -115,9 +115,10 @@ def run_all(quick: bool, only=None, exclusive=True):
         scripts = [s for s in scripts if s[0] in only]
     results = {}
     t_all = time.perf_counter()
-    dev = jax.devices()[0]
-    print(f"paper_repro: {len(scripts)} experiments, quick={quick}, device "
-          f"{dev.platform}:{getattr(dev, 'device_kind', '')}", flush=True)
+    from phantom_jax._compare import device_string
+
+    device = device_string()
+    print(f"paper_repro: {len(scripts)} experiments, quick={quick}, device {device}", flush=True)
     for k, (name, path) in enumerate(scripts):
         print(f"[{k + 1}/{len(scripts)}] {name} ...", flush=True)
         t0 = time.perf_counter()
@@ -153,7 +154,7 @@ def run_all(quick: bool, only=None, exclusive=True):
         print(f"[{k + 1}/{len(scripts)}] {name} done in {entry['seconds']:.0f} s wall, {entry['cpu_seconds']:.0f} s CPU "
               f"({'ok' if entry['ok'] else 'FAILED'}); {time.perf_counter() - t_all:.0f} s so far", flush=True)
     total = time.perf_counter() - t_all
-    return results, total, f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+    return results, total, device
 
 
 def _cpu():

@@ -95,20 +95,25 @@ class Timing:
     result: object  # the warm-up call's return value
     median_s: float  # median wall seconds of the timed calls
     first_s: float  # wall seconds of the warm-up call (compile included)
+    cpu_per_wall: float = float("nan")  # process CPU seconds / wall seconds of the median call
 
 
 def time_call(f, *args, repeats: int = 3) -> Timing:
     """Time `f(*args)` the one way every benchmark here does: one warm-up call (compiling),
-    then the median wall time of `repeats` calls, each ended by `jax.block_until_ready`."""
+    then the median wall time of `repeats` calls, each ended by `jax.block_until_ready`
+    (and the process's CPU time over the wall time of that median call: how many threads
+    it kept busy)."""
     t0 = time.perf_counter()
     out = jax.block_until_ready(f(*args))
     first = time.perf_counter() - t0
-    times = []
+    times, cpus = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         jax.block_until_ready(f(*args))
         times.append(time.perf_counter() - t0)
-    return Timing(out, float(np.median(times)), first)
+        cpus.append(time.process_time() - c0)
+    mid = int(np.argsort(times)[len(times) // 2])
+    return Timing(out, float(np.median(times)), first, cpus[mid] / max(times[mid], 1e-12))
 
 
 def time_alternating(calls: dict, rounds: int) -> dict:

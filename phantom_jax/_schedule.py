@@ -123,4 +123,4 @@ def map_live(f, live, args, fill, *, block: int = 4096):
     def body(idx, out):
         return _put(out, idx, f(*_take(args, idx)))
 
-    return _over_live_blocks(live, blk, out, body)
+    return _over_live_blocks(live, block, out, body)  # (its blocks are `blk` lanes)
