@@ -108,9 +108,9 @@ def render_bench(n_seg=10**5, size=512, meths=None):
     meths = meths or methods(False)
     out = {}
     print(f"render benchmark: curly_hair {n_seg} segments, {size}x{size}, 1 + 4 AO, float32", flush=True)
-    # warm-up (compiles): a 128 x 128 image of the same framing traces ray chunks of the
-    # full image's size (4096 rays) when enough of its pixels hit; the timed render counts
-    # the compiles it still made, and says so
+    # warm-up (compiles): the same render once (a smaller image of the same framing left
+    # ~20 image-shaped programs to the timed render, and none of the Warp render's
+    # 2^18-pixel chunk programs); the timed render counts the compiles it still made
     from jax import monitoring
 
     compiles = [0, 0.0]
@@ -121,9 +121,8 @@ def render_bench(n_seg=10**5, size=512, meths=None):
             compiles[1] += dur
 
     monitoring.register_event_duration_secs_listener(count)
-    small = camera_for(curves, min(128, size))
     for name, m in meths.items():
-        pj.render_layers(scene, small, m, ao_samples=4, differentiable=False, progress=False)
+        pj.render_layers(scene, cam, m, ao_samples=4, differentiable=False, progress=False)
         c0, s0 = compiles
         t0 = time.perf_counter()
         L = jax.block_until_ready(pj.render_layers(scene, cam, m, ao_samples=4, differentiable=False,

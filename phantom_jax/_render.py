@@ -26,7 +26,7 @@ Choices where the issue is silent
   so an image does not depend on the chunk size and is the same run to run.
 - Chunks: `chunk_size` pixels at a time (default 16384; with 4 AO rays a chunk traces
   81920 rays), one jitted call per chunk, so a 1024 x 1024 render needs the memory of one
-  chunk, not of the image. A bar (`progress=True`, or a callable) reports chunks; by default
+  chunk, not of the image. With the eager Warp trace the default is 2^18 pixels. A bar (`progress=True`, or a callable) reports chunks; by default
   it turns on by itself for images of more than 2^18 pixels.
 - The camera: vertical field of view `fov_degrees`, square pixels, rays through pixel
   centres, row 0 at the top of the image; directions are unit length, so `s` is a distance.
@@ -39,7 +39,9 @@ is the depth image for a depth loss (misses `+inf`: use `jnp.where(hit, depth, 0
 
 With `method=pj.WarpPhantom()` (optional `warp-lang`) and a scene the Warp trace supports
 (float32, splits=1, no caps: `_scene._warp_traces`), the primary and AO traces run in the Warp
-trace (`_warp.trace`, its BVH built once per scene before the jitted stages); the
+trace (its BVH built once per scene before the jitted stages): eagerly, between the jitted
+stages, where the rays are concrete (`_warp.trace_chunked`, chunks from several threads;
+inside `jax.jit` XLA runs the Warp FFI calls one at a time), else `_warp.trace`; the
 differentiable re-intersection of each pixel's winning curve is the JAX kernel as always.
 
 How: the closest-hit search runs on `stop_gradient` of the scene (a BVH traversal is a
@@ -236,10 +238,8 @@ def _primary(scene, method, o, d, wscene):
     return _trace(scene, Rays(o, d), method, wscene)
 
 
-@eqx.filter_jit
-def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance,
-               wscene):
-    """The AO factor per pixel: `1 - (occluded AO rays) / ao_samples` (1 on a miss)."""
+def _ao_rays(scene, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance) -> Rays:
+    """The `ao_samples` AO rays of every pixel (pixel-major; tmax 0 on a miss)."""
     dtype = o.dtype
     curves = _scene_curves(scene)
     safe = jnp.maximum(curve, 0)
@@ -251,10 +251,44 @@ def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, a
     org = offset_origin(p[:, None, :], n[:, None, :], dirs, radius[:, None])
     tmax = jnp.where(hit, ao_distance, 0)
     c = o.shape[0]
-    ao_rays = Rays(org.reshape(c * ao_samples, 3), dirs.reshape(c * ao_samples, 3), 0.0,
-                   jnp.repeat(tmax, ao_samples))
-    occ = _trace(scene, ao_rays, method, wscene)[0].reshape(c, ao_samples)
+    return Rays(org.reshape(c * ao_samples, 3), dirs.reshape(c * ao_samples, 3), 0.0,
+                jnp.repeat(tmax, ao_samples))
+
+
+@eqx.filter_jit
+def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance,
+               wscene):
+    """The AO factor per pixel: `1 - (occluded AO rays) / ao_samples` (1 on a miss)."""
+    ao_rays = _ao_rays(scene, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance)
+    occ = _trace(scene, ao_rays, method, wscene)[0]
+    return _ao_of(hit, occ, ao_samples, o.dtype)
+
+
+def _ao_of(hit, occluded, ao_samples, dtype):
+    occ = occluded.reshape(hit.shape[0], ao_samples)
     return jnp.where(hit, 1 - jnp.mean(occ.astype(dtype), axis=1), 1).astype(dtype)
+
+
+_ao_rays_jit = eqx.filter_jit(_ao_rays)
+_ao_of_jit = jax.jit(_ao_of, static_argnums=(2, 3))
+
+
+def _warp_eager(rays: Rays, wscene) -> bool:
+    """The Warp trace runs eagerly, outside the jitted stages (`_warp.trace_chunked`: its
+    chunks from several threads; inside `jax.jit` XLA runs the Warp FFI calls one at a
+    time), wherever the rays are concrete arrays."""
+    return wscene is not None and not isinstance(rays.origins, jax.core.Tracer)
+
+
+def _warp_fields(wscene, rays: Rays, method):
+    """The eager Warp trace of a render chunk's rays, one piece per thread (`trace_chunked`
+    by itself splits only from 2 x 65536 rays; a chunk of 16384 pixels has 16384 primary and
+    65536 AO rays). The same bits as one piece (tested there)."""
+    from . import _warp
+
+    n = rays.shape[0]
+    h = _warp.trace_chunked(wscene, rays, method)
+    return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
 
 
 @jax.jit
@@ -272,7 +306,11 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
     # implicit gradients), which gives the same hit and attaches d(hit)/d(curve). Three
     # separate jitted stages, so a gradient recompiles only the re-intersection.
     fixed = jax.lax.stop_gradient(scene)
-    hit, s, t, n, curve, iters = _primary(fixed, method, o, d, wscene)
+    eager = _warp_eager(Rays(o, d), wscene)
+    if eager:
+        hit, s, t, n, curve, iters = _warp_fields(wscene, Rays(o, d), method)
+    else:
+        hit, s, t, n, curve, iters = _primary(fixed, method, o, d, wscene)
     if differentiable:
         curves = _scene_curves(scene)
         again = intersect(Rays(o, d), curves[jnp.maximum(curve, 0)], method)
@@ -282,22 +320,40 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         n = jnp.where(ok[:, None], again.normal, n)
     if ao_samples > 0:
         sg = jax.lax.stop_gradient  # AO visibility is piecewise constant: no gradient
-        ao = _occlusion(fixed, method, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
-                        ao_samples, ao_distance, wscene)
+        if eager:
+            ao_rays = _ao_rays_jit(fixed, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
+                                   ao_samples, ao_distance)
+            occ = _warp_fields(wscene, ao_rays, method)[0]
+            ao = _ao_of_jit(hit, occ, ao_samples, o.dtype)
+        else:
+            ao = _occlusion(fixed, method, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
+                            ao_samples, ao_distance, wscene)
     else:
         ao = jnp.ones(hit.shape, o.dtype)
     rgb, depth = _shade(d, hit, s, n, ao, albedo, ambient, background)
     return rgb, ao, depth, hit, n, curve, t, iters
 
 
+# Pixels per call of the jitted stages (with 4 AO rays a chunk traces up to 5x as many rays).
+# The eager Warp trace's chunks are larger. Measured (512 x 512, 1 + 4 AO, 10^5-segment curly
+# model, warm, medians of 5 alternating renders in one process, 2026-12-20 23:13, 2-core
+# CPU): the Warp trace inside the jitted stages (its FFI call; the render before) 2.06 s,
+# eager with 16384-pixel chunks and each trace split over two threads 1.57 s, eager with
+# 2^16-pixel chunks 1.50 s, with 2^18-pixel chunks 1.33 s (a chunk's fixed costs: the
+# stages' dispatch, the trace's row preparation and output); the same image bits in all.
+_CHUNK = 16384
+_WARP_CHUNK = 2**18
+
+
 def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, seed: int = 0,
                   ao_distance=None, background=(1.0, 1.0, 1.0), albedo=(0.80, 0.62, 0.42),
-                  ambient: float = 0.3, chunk_size: int = 16384, progress=None,
+                  ambient: float = 0.3, chunk_size: int | None = None, progress=None,
                   differentiable: bool = True, **options) -> Layers:
     """Render and return every buffer (`Layers`): image, AO, depth, hit mask, normals, ...
 
     **Arguments:** as `render`, plus `albedo`, `ambient` (see the module docstring),
-    `chunk_size` (pixels per jitted call) and `differentiable` (default True: re-intersect
+    `chunk_size` (pixels per call of the jitted stages; default 16384, 2^18 with the eager
+    Warp trace) and `differentiable` (default True: re-intersect
     each pixel's winning curve with the differentiable kernel, one extra pair test per pixel;
     `False` skips it where no gradient is wanted, e.g. in benchmarks).
 
@@ -310,13 +366,16 @@ def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, 
     ao_samples = int(ao_samples)
     if ao_samples < 0:
         raise ValueError(f"ao_samples must be >= 0, got {ao_samples}")
-    if int(chunk_size) < 1:
+    if chunk_size is not None and int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     dtype = curves.dtype
     if ao_distance is None:
         ao_distance = 0.1 * _bbox_diagonal(curves) if ao_samples else 0.0
     rays = camera.rays(dtype, flat=True)
     n = rays.shape[0]
+    wscene = _warp_scene(scene, m)
+    if chunk_size is None:
+        chunk_size = _CHUNK if wscene is None else _WARP_CHUNK
     chunk = min(int(chunk_size), n)
     k = -(-n // chunk)
     pad = k * chunk - n
@@ -326,7 +385,7 @@ def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, 
     key = jax.random.key(seed)
     col = lambda c: jnp.asarray(np.broadcast_to(np.asarray(c, np.float64), (3,)), dtype)
     args = (ao_samples, jnp.asarray(ao_distance, dtype), col(albedo), jnp.asarray(ambient, dtype),
-            col(background), bool(differentiable), _warp_scene(scene, m))
+            col(background), bool(differentiable), wscene)
     if progress is None and n > 2**18:
         progress = True
     outs = []

@@ -286,6 +286,17 @@ def test_render_with_warp_method_uses_the_warp_trace_float32():
     np.testing.assert_allclose(L.depth[L.hit], ref.s[ref.hit], rtol=1e-6)
     assert ((L.ao >= 0) & (L.ao <= 1)).all() and (L.ao[~L.hit] == 1).all()
     assert (L.ao[L.hit] < 1).any()  # strands occlude each other somewhere
+    # the render traced eagerly, between its jitted stages (`_warp.trace_chunked`, chunks in
+    # threads); the jitted AO stage with the Warp trace inside (its FFI call) gives the same AO
+    rays = cam.rays(jnp.float32, flat=True)
+    wscene = _render._warp_scene(scene, m)
+    assert _render._warp_eager(rays, wscene)
+    h = pj.trace(scene, rays, method=m)
+    ao = _render._occlusion(scene, m, rays.origins, rays.directions, h.hit, h.s, h.t, h.normal,
+                            h.curve, jnp.arange(rays.shape[0], dtype=jnp.uint32),
+                            jax.random.key(0), 4, jnp.float32(0.1) * _render._bbox_diagonal(curves),
+                            wscene)
+    np.testing.assert_array_equal(np.asarray(ao).reshape(L.ao.shape), L.ao)
     # inside jax.jit the scene is traced (no wp.Bvh can be built from it): the JAX traversal
     # with the Warp pair kernel, the same hits and curves
     Lj = jax.device_get(jax.jit(lambda sc: pj.render_layers(
