@@ -95,3 +95,27 @@ def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
     x = jnp.arange(3000.0)
     out = _schedule.map_live(lambda v: 2 * v, jnp.asarray(live), (x,), -1.0, block=1024)
     np.testing.assert_array_equal(np.asarray(out), np.where(live, 2 * np.arange(3000.0), -1.0))
+
+
+def test_time_call_reports_its_calls():
+    """`_compare.time_call` (every benchmark's timing loop): the warm-up call's result, one
+    call more than `repeats` in all, and finite nonnegative timings (a busy loop keeps the
+    process's CPU time near its wall time, so the cpu/wall ratio is positive)."""
+    import time
+
+    from phantom_jax._compare import time_call
+
+    calls = []
+
+    def busy(x):
+        calls.append(x)
+        t0 = time.process_time()
+        while time.process_time() - t0 < 0.005:
+            pass
+        return x * 2
+
+    tm = time_call(busy, np.arange(3), repeats=3)
+    assert len(calls) == 4
+    np.testing.assert_array_equal(tm.result, np.arange(3) * 2)
+    assert 0 <= tm.median_s < 10 and 0 <= tm.first_s < 10
+    assert np.isfinite(tm.cpu_per_wall) and 0 < tm.cpu_per_wall <= 2.5
