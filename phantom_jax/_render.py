@@ -26,8 +26,9 @@ Choices where the issue is silent
   so an image does not depend on the chunk size and is the same run to run.
 - Chunks: `chunk_size` pixels at a time (default 16384; with 4 AO rays a chunk traces
   81920 rays), one jitted call per chunk, so a 1024 x 1024 render needs the memory of one
-  chunk, not of the image. With the eager Warp trace the default is 2^18 pixels. A bar (`progress=True`, or a callable) reports chunks; by default
-  it turns on by itself for images of more than 2^18 pixels.
+  chunk, not of the image (with the eager Warp trace the default is 2^18 pixels). A bar
+  (`progress=True`, or a callable) reports chunks; by default it turns on by itself for
+  images of more than 2^18 pixels.
 - The camera: vertical field of view `fov_degrees`, square pixels, rays through pixel
   centres, row 0 at the top of the image; directions are unit length, so `s` is a distance.
 
@@ -281,12 +282,11 @@ def _warp_eager(rays: Rays, wscene) -> bool:
 
 
 def _warp_fields(wscene, rays: Rays, method):
-    """The eager Warp trace of a render chunk's rays, one piece per thread (`trace_chunked`
-    by itself splits only from 2 x 65536 rays; a chunk of 16384 pixels has 16384 primary and
-    65536 AO rays). The same bits as one piece (tested there)."""
+    """The eager Warp trace of a render chunk's rays (`_warp.trace_chunked`: from 2 x 65536
+    rays on, its pieces run from one Python thread per core; the same bits as the jitted
+    trace, tested there)."""
     from . import _warp
 
-    n = rays.shape[0]
     h = _warp.trace_chunked(wscene, rays, method)
     return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
 
@@ -375,7 +375,7 @@ def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, 
     n = rays.shape[0]
     wscene = _warp_scene(scene, m)
     if chunk_size is None:
-        chunk_size = _CHUNK if wscene is None else _WARP_CHUNK
+        chunk_size = _WARP_CHUNK if _warp_eager(rays, wscene) else _CHUNK
     chunk = min(int(chunk_size), n)
     k = -(-n // chunk)
     pad = k * chunk - n
