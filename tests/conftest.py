@@ -80,7 +80,7 @@ COMPILE_BUDGET = {
     "test_api.py": 190,
     "test_reliability.py": 380,
     "test_gradients.py": 115,
-    "test_helpers.py": 100,
+    "test_helpers.py": 130,  # 90-93 in the suite, 104 on its own (2026-12-21 00:15): + 25%
     "test_agreement.py": 50,
     "test_exact.py": 35,
     "test_baselines.py": 55,  # 43 on its own at 509ae2c (E; the old tree too): + ~25%
