@@ -74,11 +74,6 @@ def _program(closest_hits, method):
     return run
 
 
-def _median(f, repeats):
-    """Median wall seconds of `f()` (`phantom_jax._compare.time_call`: a warm-up call first)."""
-    return time_call(f, repeats=repeats).median_s
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="*", default=[10**4, 10**5])
@@ -125,7 +120,7 @@ def main(argv=None):
                 best = {v: np.inf for v in runs}
                 for _ in range(args.rounds):
                     for v, r in runs.items():
-                        best[v] = min(best[v], _median(lambda: r(scene, oo, dd), args.repeats))
+                        best[v] = min(best[v], time_call(lambda: r(scene, oo, dd), repeats=args.repeats).median_s)
                 cols = "  ".join(f"{v}: {m_rays / t:9.0f}" for v, t in best.items())
                 visits = first[3]
                 print(f"{m_seg:7d} {kind:9s} {label:10s} rays/s  {cols}   same={same}  "

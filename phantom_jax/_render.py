@@ -186,7 +186,10 @@ def _trace(scene, rays: Rays, method, wscene=None):
     if wscene is not None:  # the Warp trace (`_warp_scene`); the scene may be traced here
         from . import _warp
 
-        h = _warp.trace(wscene, rays, method, threads=method.threads, curves=scene.curves)
+        if _warp_eager(rays, wscene):  # concrete rays, between the jitted stages
+            h = _warp.trace_chunked(wscene, rays, method)
+        else:
+            h = _warp.trace(wscene, rays, method, threads=method.threads, curves=scene.curves)
     else:
         h = trace(scene, rays, method)
     return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
@@ -275,20 +278,11 @@ _ao_of_jit = jax.jit(_ao_of, static_argnums=(2, 3))
 
 
 def _warp_eager(rays: Rays, wscene) -> bool:
-    """The Warp trace runs eagerly, outside the jitted stages (`_warp.trace_chunked`: its
-    chunks from several threads; inside `jax.jit` XLA runs the Warp FFI calls one at a
-    time), wherever the rays are concrete arrays."""
+    """The Warp trace runs eagerly, outside the jitted stages (`_trace` then calls
+    `_warp.trace_chunked`: from 2 x 65536 rays on, its pieces run from one Python thread per
+    core; inside `jax.jit` XLA runs the Warp FFI calls one at a time; the same bits either
+    way, tested there), wherever the rays are concrete arrays."""
     return wscene is not None and not isinstance(rays.origins, jax.core.Tracer)
-
-
-def _warp_fields(wscene, rays: Rays, method):
-    """The eager Warp trace of a render chunk's rays (`_warp.trace_chunked`: from 2 x 65536
-    rays on, its pieces run from one Python thread per core; the same bits as the jitted
-    trace, tested there)."""
-    from . import _warp
-
-    h = _warp.trace_chunked(wscene, rays, method)
-    return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
 
 
 @jax.jit
@@ -308,7 +302,7 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
     fixed = jax.lax.stop_gradient(scene)
     eager = _warp_eager(Rays(o, d), wscene)
     if eager:
-        hit, s, t, n, curve, iters = _warp_fields(wscene, Rays(o, d), method)
+        hit, s, t, n, curve, iters = _trace(fixed, Rays(o, d), method, wscene)
     else:
         hit, s, t, n, curve, iters = _primary(fixed, method, o, d, wscene)
     if differentiable:
@@ -323,7 +317,7 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         if eager:
             ao_rays = _ao_rays_jit(fixed, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
                                    ao_samples, ao_distance)
-            occ = _warp_fields(wscene, ao_rays, method)[0]
+            occ = _trace(fixed, ao_rays, method, wscene)[0]
             ao = _ao_of_jit(hit, occ, ao_samples, o.dtype)
         else:
             ao = _occlusion(fixed, method, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
