@@ -434,18 +434,17 @@ class Exact(AbstractMethod):
         pair = vm(self._prepare)(o, d, tmin, tmax, points, radii)
 
         # 2. isolate
-        st = vm(lambda g, c: _roots.isolation_start(g, _DEGREE, c))(pair.g, pair.culled)
-        step = vm(
-            lambda s_, ctx: _roots.isolation_step(
-                s_, ctx[0], ctx[1], max_depth=depth, max_steps=max_steps
-            )
+        # (the walk is lane-generic: stepped on the batch-minor arrays directly, no vmap)
+        st = _roots.isolation_start(pair.g, pair.tol, _DEGREE, pair.culled)
+        step = lambda s_, ctx: _roots.isolation_step(
+            s_, ctx[0], ctx[1], max_depth=depth, max_steps=max_steps
         )
-        running = vm(lambda s_: _roots.isolation_running(s_, max_steps))
+        running = lambda s_: _roots.isolation_running(s_, max_steps)
         st = run_lanes(
             step, running, st, (pair.g, pair.tol), first_pass=min(_ISO_FIRST_PASS, max_steps),
             block=_ISO_BLOCK,
         )
-        lo, hi, kind = st.lo, st.hi, st.kind  # (K, B)
+        lo, hi, kind = _roots.isolation_brackets(st)  # (K, B)
 
         # 3. every bracket's polishing lanes (simple: one; cluster: front and back), flat,
         #    in rounds of at most n lanes

@@ -30,8 +30,8 @@
 # node's rank in visiting order, whose successor `_roots.dfs_successor` finds with bit
 # operations (the package's one bounded-DFS discipline, shared with root isolation). A
 # piece's control points are recomputed from the curve's by de Casteljau restriction to its
-# interval (`_restrict`, the arithmetic of `_roots.bern_restrict`) instead of being halved
-# down a stack: a few dozen flops per lane and step against the (max_depth + 2) x 16 values,
+# interval (`_roots.bern_restrict`, written on the coefficients one by one) instead of being
+# halved down a stack: a few dozen flops per lane and step against the (max_depth + 2) x 16 values,
 # with 6 gathers and 6 scatters, that a stack made every step read and rewrite. The loop cap
 # 2**(max_depth + 1) (the whole tree) is never reached in practice. A batch runs through
 # `_schedule.run_lanes` (`Linearized.batch_kernel`), so its cost follows each lane's own
@@ -80,7 +80,7 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from . import _lanes as lanes
 from ._frame import ray_frame
-from ._roots import dfs_successor
+from ._roots import bern_restrict, dfs_successor
 from ._schedule import run_lanes
 
 _EZ = (0.0, 0.0, 1.0)
@@ -146,22 +146,6 @@ def _min4(c):
 
 def _max4(c):
     return jnp.maximum(jnp.maximum(jnp.maximum(c[0], c[1]), c[2]), c[3])
-
-
-def _restrict(c, lo, width):
-    """The 4 Bernstein coefficients of a cubic `c` (4 scalars) restricted to `[lo, lo +
-    width]`, written out on scalars: the arithmetic of `_roots.bern_restrict` (the right piece
-    of a de Casteljau split at `lo`, then the left piece of that at `width / (1 - lo)`)."""
-    u = 1 - lo
-    a = [u * c[i] + lo * c[i + 1] for i in range(3)]
-    b = [u * a[i] + lo * a[i + 1] for i in range(2)]
-    e = u * b[0] + lo * b[1]
-    right = (e, b[1], a[2], c[3])
-    tau = width / jnp.where(lo < 1, 1 - lo, 1)
-    u = 1 - tau
-    a = [u * right[i] + tau * right[i + 1] for i in range(3)]
-    b = [u * a[i] + tau * a[i + 1] for i in range(2)]
-    return (right[0], a[0], b[0], u * b[0] + tau * b[1])
 
 
 def _halves_min(c):
@@ -377,10 +361,11 @@ class Linearized(AbstractMethod):
 
     def _piece(self, cv: _Curve, node, level):
         """The piece of node `node` at depth `level`: its parameter range and its control
-        points (x, y, z, r; 4 scalars each), restricted from the whole curve's (`_restrict`)."""
+        points (x, y, z, r; 4 scalars each), restricted from the whole curve's
+        (`_roots.bern_restrict`)."""
         width = jnp.ldexp(jnp.ones((), cv.zlo.dtype), -level)
         u0 = node.astype(cv.zlo.dtype) * width
-        return u0, width, [_restrict(c, u0, width) for c in (cv.x, cv.y, cv.z, cv.r)]
+        return u0, width, [bern_restrict(c, u0, width) for c in (cv.x, cv.y, cv.z, cv.r)]
 
     def _leaf(self, c, u0, width, cv, zcap):
         x, y, z, r = c

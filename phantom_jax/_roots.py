@@ -17,6 +17,8 @@ silently dropped.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -157,21 +159,6 @@ def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
     return newton_bisect(f, lo, hi, max_iters=max_iters, xtol=xtol)
 
 
-def _pick(arr, i):
-    """`arr[i]` for a traced scalar `i`, as a one-hot select: under vmap this stays
-    elementwise instead of becoming a gather (much cheaper to compile and run on CPU)."""
-    hot = jnp.arange(arr.shape[0]) == i
-    hot = hot.reshape(hot.shape + (1,) * (arr.ndim - 1))
-    return jnp.sum(jnp.where(hot, arr, jnp.zeros_like(arr)), axis=0)
-
-
-def _put(arr, i, value, pred):
-    """`arr.at[i].set(value)` where `pred`, as a one-hot select (see `_pick`)."""
-    hot = (jnp.arange(arr.shape[0]) == i) & pred
-    hot = hot.reshape(hot.shape + (1,) * (arr.ndim - 1))
-    return jnp.where(hot, jnp.asarray(value, arr.dtype), arr)
-
-
 # --- the bounded depth-first traversal of dyadic intervals -------------------------------
 #
 # One discipline for every subdivision search in the package (root isolation here, the
@@ -219,69 +206,91 @@ def dfs_successor(k, depth, split):
 def bern_restrict(c, lo, width):
     """Bernstein coefficients of `c` (on [0, 1]) restricted to `[lo, lo + width]`: the right
     piece of a de Casteljau split at `lo`, then the left piece of that at
-    `width / (1 - lo)`. Exact (no rounding of the parameter) when `lo = 0`."""
-    _, right = bz.bern_split(c, lo)
+    `width / (1 - lo)`. Exact (no rounding of the parameter) when `lo = 0`.
+
+    `c` is a sequence of the n + 1 coefficients, each an array of the lanes' shape (or an
+    `(n + 1, ...)` array, read row by row); the result is a list of the same length. Written
+    on the coefficients one by one, so that a batch of lanes stays elementwise (a
+    structure of arrays: no small coefficient axis for XLA to lay out and transpose; the
+    adaptive linearization's cubic boxes and the exact method's isolation both use it)."""
+    c = [c[i] for i in range(len(c))]
+    n = len(c) - 1
+    u = 1 - lo
+    b, right = c, [c[n]]
+    for _ in range(n):  # the triangle of the split at lo; its right edge is the right piece
+        b = [u * b[i] + lo * b[i + 1] for i in range(len(b) - 1)]
+        right.append(b[-1])
+    right = right[::-1]
     tau = width / jnp.where(lo < 1, 1 - lo, 1)
-    left, _ = bz.bern_split(right, tau)
+    u = 1 - tau
+    b, left = right, [right[0]]
+    for _ in range(n):  # the split at tau; its left edge is the piece
+        b = [u * b[i] + tau * b[i + 1] for i in range(len(b) - 1)]
+        left.append(b[0])
     return left
 
 
+def _variations(c):
+    """Sign changes of the sequence `c` (a list of lane arrays), zeros skipped: the count of
+    `_bezier.sign_variations`, written as one running "sign of the last nonzero" select
+    per coefficient (elementwise over the lanes)."""
+    last = jnp.sign(c[0])
+    count = jnp.zeros(jnp.shape(c[0]), jnp.int32)
+    for x in c[1:]:
+        s = jnp.sign(x)
+        count = count + ((s * last) < 0).astype(jnp.int32)
+        last = jnp.where(s != 0, s, last)
+    return count
+
+
 class Isolation(eqx.Module):
-    """State of `isolate_roots`' walk, per lane (batch axis last under vmap)."""
+    """State of `isolate_roots`' walk. Lane-generic: every field has the lanes' shape (`()`
+    for one lane, `(B,)` for a batch), the brackets a leading slot axis before it."""
 
     k: jax.Array  # int32 node index at `depth`
     depth: jax.Array  # int32
+    code: jax.Array  # int32 decision bits of the node (k, depth) (`_decide`)
     done: jax.Array  # the walk is over (every interval decided)
     count: jax.Array  # brackets recorded
     steps: jax.Array  # intervals examined
-    lo: jax.Array  # (max_roots,) brackets
+    lo: jax.Array  # (max_roots, *lanes) brackets, but for the latest (`isolation_brackets`)
     hi: jax.Array
-    kind: jax.Array  # (max_roots,) int32: 1 simple, 2 cluster, 0 unused
+    kind: jax.Array  # (max_roots, *lanes) int32: 1 simple, 2 cluster, 0 unused
+    last_lo: jax.Array  # the latest bracket (slot count - 1), written into its row a step later
+    last_hi: jax.Array
+    last_kind: jax.Array
 
 
-def isolation_start(coeffs, max_roots: int, skip=False) -> Isolation:
-    """The walk's initial state (at the root); `skip` marks a lane decided in advance (no
-    root: a culled pair), which then costs no step."""
-    dtype = coeffs.dtype
-    z = jnp.zeros((), jnp.int32)
-    return Isolation(
-        k=z, depth=z, done=jnp.asarray(skip, bool), count=z, steps=z,
-        lo=jnp.zeros((max_roots,), dtype), hi=jnp.zeros((max_roots,), dtype),
-        kind=jnp.zeros((max_roots,), jnp.int32),
-    )
+# decision bits of one node of the walk (`_decide`)
+_SIMPLE, _UNDECIDED, _END_LO, _END_HI = 1, 2, 4, 8
 
 
-def isolation_running(st: Isolation, max_steps: int):
-    max_roots = st.lo.shape[0]
-    return (~st.done) & (st.steps < max_steps) & (st.count < max_roots)
+def _decide(coeffs, tol, k, depth):
+    """The decision on the dyadic interval `(k, depth)` of the walk, as int32 bits:
+    `_SIMPLE` (one certified sign change: a bracket), `_UNDECIDED` (split it, or a cluster
+    at the depth limit), `_END_LO` / `_END_HI` (no root inside, but a possible double root
+    at that end: a point cluster); 0 (no root) otherwise.
 
-
-def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int) -> Isolation:
-    """One interval of `isolate_roots` (a lane that is no longer running is unchanged).
-
-    `tol` is the absolute roundoff band (`rel_tol * max |coeffs|`).
-    """
-    dtype = coeffs.dtype
-    running = isolation_running(st, max_steps)
-    width = jnp.ldexp(jnp.ones((), dtype), -st.depth)
-    lo = st.k.astype(dtype) * width
-    hi = lo + width
+    `coeffs`: the n + 1 coefficients on [0, 1] (lane arrays); `tol` the absolute roundoff
+    band. Elementwise over the lanes, the interval's coefficients written out one by one
+    (`bern_restrict`)."""
+    dtype = coeffs[0].dtype
+    width = jnp.ldexp(jnp.ones((), dtype), -depth)
+    lo = k.astype(dtype) * width
     c = bern_restrict(coeffs, lo, width)
-    scale_zero = jnp.max(jnp.abs(coeffs)) == 0
-    v = bz.sign_variations(c)
-    cmin = jnp.min(c)
-    cmax = jnp.max(c)
+    scale_zero = functools.reduce(jnp.maximum, [jnp.abs(x) for x in coeffs]) == 0
+    v = _variations(c)
+    cmin = functools.reduce(jnp.minimum, c)
+    cmax = functools.reduce(jnp.maximum, c)
     identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
     certain_sign = (cmin > tol) | (cmax < -tol)
     # V = 0 inside the roundoff band: a root is possible only near a local extremum
-    # (a near-double root); a monotone piece without a sign change holds none.
-    monotone = bz.sign_variations(bz.bern_deriv(c)) == 0
+    # (a near-double root); a monotone piece without a sign change holds none. (The
+    # derivative's coefficients are n times these differences: the same signs.)
+    monotone = _variations([c[i + 1] - c[i] for i in range(len(c) - 1)]) == 0
     no_root = certain_sign | identically_zero | scale_zero | ((v == 0) & monotone)
     simple = (~no_root) & (v == 1)
     undecided = (~no_root) & (~simple)
-    can_split = undecided & (st.depth < max_depth)
-    cluster = undecided & (st.depth >= max_depth)
-
     # A monotone in-band piece can still end at a (near-)double root: one that sits on a
     # split point (e.g. t = 1/2 exactly) is an end of both neighbouring pieces and the
     # interior extremum of neither. The end value c_0 (or c_n) is the polynomial there and
@@ -294,32 +303,110 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     end_hi = dropped & (
         (c[-1] == 0) | ((jnp.abs(c[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
     )
+    bit = lambda b, v: jnp.where(b, jnp.int32(v), jnp.int32(0))
+    return bit(simple, _SIMPLE) | bit(undecided, _UNDECIDED) | bit(end_lo, _END_LO) | bit(end_hi, _END_HI)
+
+
+def isolation_start(coeffs, tol, max_roots: int, skip=False) -> Isolation:
+    """The walk's initial state (at the root, decided) for `coeffs` `(n + 1, *lanes)` and
+    the absolute roundoff band `tol` (the lanes' shape); `skip` marks a lane decided in
+    advance (no root: a culled pair), which then costs no step."""
+    dtype = coeffs.dtype
+    shape = coeffs.shape[1:]
+    z = jnp.zeros(shape, jnp.int32)
+    return Isolation(
+        k=z, depth=z, code=_decide([coeffs[i] for i in range(len(coeffs))], tol, z, z),
+        done=jnp.broadcast_to(jnp.asarray(skip, bool), shape), count=z, steps=z,
+        lo=jnp.zeros((max_roots,) + shape, dtype), hi=jnp.zeros((max_roots,) + shape, dtype),
+        kind=jnp.zeros((max_roots,) + shape, jnp.int32),
+        last_lo=jnp.zeros(shape, dtype), last_hi=jnp.zeros(shape, dtype), last_kind=z,
+    )
+
+
+def _rows_with_last(st: Isolation):
+    """The bracket rows with the latest bracket written into its slot (idempotent)."""
+    at = st.count - 1
+    put = lambda rows, v: [jnp.where(at == j, v, r) for j, r in enumerate(rows)]
+    return put(list(st.lo), st.last_lo), put(list(st.hi), st.last_hi), put(list(st.kind), st.last_kind)
+
+
+def isolation_brackets(st: Isolation):
+    """`(lo, hi, kind)`, each `(max_roots, *lanes)`: the walk's brackets (`isolate_roots`)."""
+    return tuple(jnp.stack(rows) for rows in _rows_with_last(st))
+
+
+def isolation_running(st: Isolation, max_steps: int):
+    max_roots = st.lo.shape[0]
+    return (~st.done) & (st.steps < max_steps) & (st.count < max_roots)
+
+
+def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int) -> Isolation:
+    """One interval of `isolate_roots` (a lane that is no longer running is unchanged): the
+    decision on the current node, made when the walk reached it (`st.code`), is applied
+    (a bracket recorded, the walk moved on), then the next node is decided.
+
+    `coeffs` `(n + 1, *lanes)` (or a sequence of the n + 1 lane arrays), `tol` the absolute
+    roundoff band (`rel_tol * max |coeffs|`) of the lanes' shape. Lane-generic: called on a
+    batch-minor batch directly (`Exact.batch_kernel`), every operation is elementwise over
+    the lanes.
+
+    Why the decision is carried from one step to the next: XLA CPU emits one loop fusion per
+    field of the state a step writes and copies the elementwise expression each field
+    depends on into its fusion, so a decision computed and applied in the same step (the
+    walk's first form) had its de Casteljau restriction evaluated once for each of the ~35
+    fields (30 bracket slots) that it decides. Carried, it is one int32 field, computed in
+    one fusion, and the fields that apply it read it from memory; likewise the latest
+    bracket (`last_*`) reaches its slot row a step later. Measured on 65536 "general"
+    float32 pairs (2-core CPU, every lane stepped 16 times, `_prepare` timed apart): the
+    vmapped first form 425 ns per lane-step (62 loop fusions per step); lane-generic
+    without vmap 414-452 ns (39 fusions, the restriction copied into most, ~2700
+    elementwise operations per step); with the decision carried 147 ns; with the latest
+    bracket carried too 26 ns (44 fusions, ~790 operations, 514 of them the decision).
+    `Exact`'s isolation stage 434 -> 92 ms on those pairs; `pj.intersect(..., "exact")`
+    1.09e5 -> 2.93e5 pairs/s float32, 1.48e5 -> 2.47e5 float64, CPA (`isolate_roots`
+    under vmap) 1.38x (interleaved in one process, load 0.6-1.6).
+    """
+    coeffs = [coeffs[i] for i in range(len(coeffs))]
+    dtype = coeffs[0].dtype
+    running = isolation_running(st, max_steps)
+    code = st.code
+    simple = (code & _SIMPLE) != 0
+    undecided = (code & _UNDECIDED) != 0
+    end_lo = (code & _END_LO) != 0
+    end_hi = (code & _END_HI) != 0
+    width = jnp.ldexp(jnp.ones((), dtype), -st.depth)
+    lo = st.k.astype(dtype) * width
+    hi = lo + width
+    can_split = undecided & (st.depth < max_depth)
+    cluster = undecided & (st.depth >= max_depth)
     point = end_lo | end_hi
     cl_lo = jnp.where(cluster | end_lo, lo, hi)
     cl_hi = jnp.where(cluster | end_hi, hi, lo)
     cluster = cluster | point
 
-    # record a simple bracket or a cluster (merging with a contiguous previous cluster)
+    # record a simple bracket or a cluster (merging with a contiguous previous cluster). The
+    # latest bracket is kept in `last_*` and reaches its row one step later (that row's
+    # write then reads only the state), so no row's fusion repeats the logic below.
+    rows_lo, rows_hi, rows_kind = _rows_with_last(st)
     count = st.count
-    prev = jnp.maximum(count - 1, 0)
-    prev_lo, prev_hi = _pick(st.lo, prev), _pick(st.hi, prev)
-    merge = cluster & (count > 0) & (_pick(st.kind, prev) == 2) & (prev_hi >= cl_lo)
+    merge = cluster & (count > 0) & (st.last_kind == 2) & (st.last_hi >= cl_lo)
     record = (simple | cluster) & ~merge & running
     merge = merge & running
-    slot = jnp.where(record, count, prev)
-    write = record | merge
-    new_lo = jnp.where(merge, prev_lo, jnp.where(simple, lo, cl_lo))
-    new_hi = jnp.where(simple, hi, jnp.maximum(cl_hi, jnp.where(merge, prev_hi, cl_hi)))
-    out_lo = _put(st.lo, slot, new_lo, write)
-    out_hi = _put(st.hi, slot, new_hi, write)
-    out_kind = _put(st.kind, slot, jnp.where(simple, 1, 2).astype(jnp.int32), write)
+    new_lo = jnp.where(simple, lo, cl_lo)
+    new_hi = jnp.where(simple, hi, cl_hi)
+    last_lo = jnp.where(record, new_lo, st.last_lo)
+    last_hi = jnp.where(record, new_hi, jnp.where(merge, jnp.maximum(cl_hi, st.last_hi), st.last_hi))
+    last_kind = jnp.where(record, jnp.where(simple, 1, 2).astype(jnp.int32), st.last_kind)
 
     k, depth, done = dfs_successor(st.k, st.depth, can_split)
     keep = lambda new, old: jnp.where(running, new, old)
+    k, depth = keep(k, st.k), keep(depth, st.depth)
     return Isolation(
-        k=keep(k, st.k), depth=keep(depth, st.depth), done=st.done | (running & done),
+        k=k, depth=depth, code=keep(_decide(coeffs, tol, k, depth), code),
+        done=st.done | (running & done),
         count=count + record.astype(jnp.int32), steps=st.steps + running.astype(jnp.int32),
-        lo=out_lo, hi=out_hi, kind=out_kind,
+        lo=jnp.stack(rows_lo), hi=jnp.stack(rows_hi), kind=jnp.stack(rows_kind),
+        last_lo=last_lo, last_hi=last_hi, last_kind=last_kind,
     )
 
 
@@ -350,11 +437,12 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     if not 0 <= max_depth <= 30:
         raise ValueError(f"isolate_roots: max_depth must be in [0, 30], got {max_depth}")
     tol = rel_tol * jnp.max(jnp.abs(coeffs))
-    st = isolation_start(coeffs, max_roots, skip)
+    st = isolation_start(coeffs, tol, max_roots, skip)
     st = lax.while_loop(
         lambda s: isolation_running(s, max_steps),
         lambda s: isolation_step(s, coeffs, tol, max_depth=max_depth, max_steps=max_steps),
         st,
     )
-    return st.lo, st.hi, st.kind, st.count, st.steps, st.done
+    lo, hi, kind = isolation_brackets(st)
+    return lo, hi, kind, st.count, st.steps, st.done
 
