@@ -87,7 +87,7 @@ from . import _geometry as geo
 from . import _roots
 from ._base import AbstractMethod, register
 from ._frame import box_misses, flat_cap, ray_frame
-from ._schedule import map_live, run_lanes
+from ._schedule import map_live, over_live_blocks, run_lanes
 from ._types import RESULTS, Hit
 
 _DEGREE = 10  # degree of G
@@ -446,48 +446,41 @@ class Exact(AbstractMethod):
         )
         lo, hi, kind = _roots.isolation_brackets(st)  # (K, B)
 
-        # 3. every bracket's polishing lanes (simple: one; cluster: front and back), flat,
-        #    in rounds of at most n lanes
+        # 3. every bracket's polishing lanes (simple: one; cluster: front and back), flat:
+        #    lane index = (branch * nk + slot) * n + pair; the live lanes gathered into
+        #    rounds of (about) n lanes (`_schedule.over_live_blocks`), each lane's slot, pair
+        #    and branch recomputed from its index (no per-lane index arrays of 2 nk n)
         nk = _DEGREE
-        nl = 2 * nk * n  # lane index = (branch * nk + slot) * n + pair
-        kind_of = jnp.tile(kind.reshape(-1), 2)
-        lo_of, hi_of = jnp.tile(lo.reshape(-1), 2), jnp.tile(hi.reshape(-1), 2)
-        branch_of = jnp.repeat(jnp.arange(2, dtype=jnp.int32), nk * n)
-        slot_of = jnp.tile(jnp.repeat(jnp.arange(nk, dtype=jnp.int32), n), 2)
-        pair_of = jnp.tile(jnp.arange(n, dtype=jnp.int32), 2 * nk)
-        todo0 = ((kind_of == 1) & (branch_of == 0)) | (kind_of == 2)
+        nl = 2 * nk * n
+        lo_f, hi_f, kind_f = lo.reshape(-1), hi.reshape(-1), kind.reshape(-1)  # slot * n + pair
+        live_lane = jnp.concatenate([kind_f > 0, kind_f == 2])
         inf = jnp.asarray(jnp.inf, dtype)
         take = lambda x, i: jnp.take(x, i, axis=-1, mode="clip")
 
-        def one_round(carry):
-            todo, s_slot, t_slot, psteps = carry
-            idx = jnp.nonzero(todo, size=n, fill_value=nl)[0]
+        def one_round(idx, carry):
+            s_front, s_back, t_lane, psteps = carry
             live = idx < nl
-            pi, si, bi = take(pair_of, idx), take(slot_of, idx), take(branch_of, idx)
+            flat = idx % (nk * n)
+            pi, bi = flat % n, idx // (nk * n)
             sub = jax.tree_util.tree_map(lambda x: take(x, pi), (pair, o_, d_, pts, rad, tmin_, tmax_))
-            kd = take(kind_of, idx)
-            t, s2, k = self._solve_lanes(sub[0], take(lo_of, idx), take(hi_of, idx), kd, bi, live, *sub[1:])
-            # a simple lane holds both branches of its slot, a cluster lane its own
-            simple = kd == 1
-            b0 = jnp.where(simple, 0, bi)
-            pi_w = jnp.where(live, pi, n)  # out of range: dropped
-            pi_1 = jnp.where(live & simple, pi, n)
-            s_slot = s_slot.at[b0, si, pi_w].set(s2[0], mode="drop")
-            t_slot = t_slot.at[b0, si, pi_w].set(t, mode="drop")
-            s_slot = s_slot.at[1, si, pi_1].set(s2[1], mode="drop")
-            t_slot = t_slot.at[1, si, pi_1].set(t, mode="drop")
-            psteps = psteps.at[pi_w].add(k, mode="drop")
-            todo = todo.at[jnp.where(live, idx, nl)].set(False, mode="drop")
-            return todo, s_slot, t_slot, psteps
+            kd = take(kind_f, flat)
+            t, s2, k = self._solve_lanes(sub[0], take(lo_f, flat), take(hi_f, flat), kd, bi, live, *sub[1:])
+            w = jnp.where(live, idx, nl)  # out of range: dropped
+            s_front = s_front.at[w].set(s2[0], mode="drop")
+            s_back = s_back.at[w].set(s2[1], mode="drop")  # (a simple lane's back branch)
+            t_lane = t_lane.at[w].set(t, mode="drop")
+            psteps = psteps.at[jnp.where(live, pi, n)].add(k, mode="drop")
+            return s_front, s_back, t_lane, psteps
 
-        carry0 = (
-            todo0,
-            jnp.full((2, nk, n), inf),
-            jnp.zeros((2, nk, n), dtype),
-            jnp.zeros((n,), jnp.int32),
-        )
-        carry = lax.while_loop(lambda c: jnp.any(c[0]), one_round, carry0)
-        _, s_slot, t_slot, psteps = carry
+        carry0 = (jnp.full((nl,), inf), jnp.full((nl,), inf), jnp.zeros((nl,), dtype),
+                  jnp.zeros((n,), jnp.int32))
+        s_front, s_back, t_lane, psteps = over_live_blocks(live_lane, n, carry0, one_round)
+        # per slot: a simple bracket's lane (branch 0) holds both branches; a cluster's
+        # branch-0 lane its front, its branch-1 lane its back
+        simple_f = kind_f == 1
+        s_slot = jnp.stack([s_front[: nk * n], jnp.where(simple_f, s_back[: nk * n], s_front[nk * n:])])
+        t_slot = jnp.stack([t_lane[: nk * n], jnp.where(simple_f, t_lane[: nk * n], t_lane[nk * n:])])
+        s_slot, t_slot = s_slot.reshape(2, nk, n), t_slot.reshape(2, nk, n)
         # the first minimal candidate in the per-pair order (slot, then front before back)
         key = jnp.transpose(s_slot, (1, 0, 2)).reshape(2 * nk, n)
         best_ord = jnp.argmin(key, axis=0)

@@ -64,8 +64,9 @@ def _blocks(live, block: int):
     return order, blk, (count + blk - 1) // blk
 
 
-def _over_live_blocks(live, block: int, carry, body):
-    """`carry = body(idx, carry)` for each block `idx` of live lane indices (index n = none)."""
+def over_live_blocks(live, block: int, carry, body):
+    """`carry = body(idx, carry)` for each block `idx` of live lane indices (index n = none,
+    n = `live.shape[-1]`): the live lanes in order, `block_size(block, n)` at a time."""
     order, blk, nblocks = _blocks(live, block)
 
     def one(b, carry):
@@ -94,7 +95,7 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int):
         def body(idx, state):
             return _put(state, idx, inner(_take(state, idx), _take(inputs, idx)))
 
-        return _over_live_blocks(running(state), block, state, body)
+        return over_live_blocks(running(state), block, state, body)
 
     if first_pass == 0:
         until_done = lambda s, x: lax.while_loop(
@@ -123,4 +124,4 @@ def map_live(f, live, args, fill, *, block: int = 4096):
     def body(idx, out):
         return _put(out, idx, f(*_take(args, idx)))
 
-    return _over_live_blocks(live, block, out, body)  # (its blocks are `blk` lanes)
+    return over_live_blocks(live, block, out, body)  # (its blocks are `blk` lanes)
