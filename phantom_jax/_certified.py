@@ -101,7 +101,11 @@ solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
-Cost (`python experiments/bench_certified.py --n 65536`, float32 "general" pairs, x64 off,
+Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
+pairs, 2026-12-21, load 1.6, after exact's isolation rewrite in `_roots.isolation_step`):
+phantom 1.21e6 pairs/s, certified 2.10e5 (5.8x phantom's cost; the goal of 3x is not
+reached); stages frame + certificate 36%, phantom on the live pieces 24%, refinement 20%,
+exact fallback + finish 20%. Before that (same command, float32 "general" pairs, x64 off,
 2-core CPU, quiet machine, load 0.4 -> 1.5): phantom 1.16e6 pairs/s, certified 1.44e5 (8.1x
 phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
 exact 5.1e4. Stages: frame + certificate 22%, phantom on the live pieces 16%, refinement 12%,

@@ -419,6 +419,12 @@ class Exact(AbstractMethod):
         phantom's pairs/s in the same runs), float32 2.1e4 -> 3.8e4; hit flags identical on
         the six families, s within 3 ulp.
 
+        Since then the isolation walk carries each decision to the next step
+        (`_roots.isolation_step`: the restriction computed once per step, not once per state
+        field) and the polishing lanes are gathered once (`_schedule.over_live_blocks`):
+        2^18 float32 "general" pairs 1.17e5 -> 3.05e5 pairs/s, 65536 float64 1.34e5 ->
+        2.00e5 (alternating in one process, 2-core CPU, load ~1.7).
+
         Before that (the kernel before the staged schedule: vmap of the per-pair path with a
         coefficient stack), same process, alternating, 2-core CPU at load ~13 (ratios only),
         16384 pairs of the "general" family: float64 996 -> 16 560 pairs/s (16.6x), float32
