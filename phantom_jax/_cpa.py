@@ -52,6 +52,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -60,9 +62,34 @@ from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._frame import ray_frame
-from ._roots import isolate_roots, newton_bisect
+from ._roots import (
+    isolate_roots, isolation_brackets, isolation_running, isolation_start, isolation_step,
+    newton_bisect,
+)
+from ._schedule import map_live, run_lanes
 
 _CONVERGE_ITERS = 40  # newton_bisect steps for refine="converge" (bisection alone: 2^-40)
+_MAX_ROOTS = 5  # roots of D' (a quintic)
+_ISO_FIRST_PASS = 8  # isolation steps per round of the batch's lane schedule (as `Exact`)
+_ISO_BLOCK = 8192  # pairs per block of a round (stepped as 8160: _schedule.block_size)
+
+
+def _rel_tol(dtype):
+    """The isolation's roundoff band, relative to max |D'|."""
+    return 16 * jnp.finfo(dtype).eps
+
+
+class _Prepared(eqx.Module):
+    """One pair before the isolation (`CPA._prepare`; batch axis last in `batch_kernel`)."""
+
+    p: jax.Array  # (4, 3) ray-frame control points
+    radii: jax.Array  # (4,) radius coefficients
+    dlen: jax.Array  # |d|
+    zlo: jax.Array  # the ray interval in ray-frame depth
+    zhi: jax.Array
+    culled: jax.Array  # the pair's bounds miss: no isolation
+    dd: jax.Array  # (6,) D' in Bernstein form
+    dd_iso: jax.Array  # D', or a root-free constant where culled
 
 
 def _radial_normal(x, c, axis, d):
@@ -164,14 +191,65 @@ class CPA(AbstractMethod):
         `radii` `(4,)`.
 
         **Returns:** a `Hit` (kind FIXED: no implicit derivative; the radial normal).
+
+        The three stages of `batch_kernel` on one pair: `_prepare`, the root isolation of
+        `_roots.isolate_roots` (the same walk, in its own loop), `_finish`.
         """
-        dtype = points.dtype
-        eps = jnp.finfo(dtype).eps
+        prep = self._prepare(o, d, tmin, tmax, points, radii)
+        lo, hi, kind, _, steps, _ = isolate_roots(
+            prep.dd_iso, max_roots=_MAX_ROOTS, max_depth=self.max_depth,
+            max_steps=self._max_steps, rel_tol=_rel_tol(points.dtype),
+        )
+        t_root, is_min = jax.vmap(lambda a, b, k: self._refine(prep.dd, a, b, k))(lo, hi, kind)
+        return self._finish(prep, t_root, is_min, kind, steps, o, d, tmin, tmax, points, radii)
+
+    def batch_kernel(self, o, d, tmin, tmax, points, radii):
+        """The batch (batch axis last): `_prepare` and `_finish` vmapped, and between them
+        the root isolation stepped in the lane schedule of `_schedule.run_lanes` on the
+        batch-minor arrays (`_roots.isolation_step` is lane-generic), so that it costs each
+        pair's own steps rather than the slowest pair's (a vmapped while loop runs until its
+        slowest lane: on "general" pairs 16.6 steps per pair on average, 70 at most). Same
+        walk, same brackets, same answers as `kernel`."""
+        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+        prep = vm(self._prepare)(o, d, tmin, tmax, points, radii)
+        coeffs = prep.dd_iso  # (6, B)
+        tol = _rel_tol(points.dtype) * functools.reduce(
+            jnp.maximum, [jnp.abs(coeffs[i]) for i in range(coeffs.shape[0])])
+        max_steps = self._max_steps
+        st = isolation_start(coeffs, tol, _MAX_ROOTS)
+        st = run_lanes(
+            lambda s_, x: isolation_step(s_, x[0], x[1], max_depth=self.max_depth, max_steps=max_steps),
+            lambda s_: isolation_running(s_, max_steps), st, (coeffs, tol),
+            first_pass=_ISO_FIRST_PASS, block=_ISO_BLOCK,
+        )
+        lo, hi, kind = isolation_brackets(st)  # (5, B)
+        # refine only the brackets found (1.3 of 5 slots per "general" pair), gathered into
+        # blocks (`_schedule.map_live`): lane = slot * B + pair
+        n = o.shape[-1]
+        flat = lambda x: x.reshape(-1)
+
+        def refine(lane, a, b, k):
+            dd = jnp.take(prep.dd, lane % n, axis=-1, mode="clip")  # (6, block)
+            return vm(self._refine)(dd, a, b, k)
+
+        lane = jnp.arange(_MAX_ROOTS * n, dtype=jnp.int32)
+        # an unused slot (kind 0, lo = hi = 0) refines to t = 0, no minimum, as in `kernel`
+        t_root, is_min = map_live(refine, flat(kind) > 0, (lane, flat(lo), flat(hi), flat(kind)),
+                                  (0.0, False), block=_ISO_BLOCK)
+        t_root, is_min = t_root.reshape(_MAX_ROOTS, n), is_min.reshape(_MAX_ROOTS, n)
+        return vm(self._finish)(prep, t_root, is_min, kind, st.steps, o, d, tmin, tmax, points, radii)
+
+    @property
+    def _max_steps(self) -> int:
+        return 12 * self.max_depth + 1
+
+    def _prepare(self, o, d, tmin, tmax, points, radii) -> "_Prepared":
+        """One pair in the ray frame, its cull and D' (the polynomial whose roots are
+        isolated), before the isolation."""
         # No derivative is attached to this method's surface (kind FIXED): the search runs on
         # constants, so jax.grad gives 0 rather than NaN from the square roots of misses.
         fr = ray_frame(o, d, tmin, tmax, points, radii)
-        o_c, d_c, tmin, tmax, points_c = jax.lax.stop_gradient((o, d, tmin, tmax, points))
-        p, radii_c, dlen, rmax = fr.points, fr.radii, fr.dlen, fr.rmax
+        p, radii_c, rmax = fr.points, fr.radii, fr.rmax
         zlo, zhi = fr.zmin, fr.zmax
 
         # -- early elimination (branch-free; a culled lane leaves the isolation at once) ----
@@ -181,34 +259,34 @@ class CPA(AbstractMethod):
         dist2 = bz.bern_mul(p[:, 0], p[:, 0]) + bz.bern_mul(p[:, 1], p[:, 1])  # degree 6
         gap = dist2 - bz.bern_mul(radii_c, radii_c)
         culled = outside_xy | outside_z | jnp.all(gap > 0)
-
-        # -- isolate the roots of D' --------------------------------------------------------
         dd = bz.bern_deriv(dist2)  # quintic
-        ddd = bz.bern_deriv(dd)
         dd_iso = jnp.where(culled, jnp.ones_like(dd), dd)  # a culled lane stops in 1 step
-        max_roots = 5
-        lo, hi, kind, _, steps, _ = isolate_roots(
-            dd_iso,
-            max_roots=max_roots,
-            max_depth=self.max_depth,
-            max_steps=12 * self.max_depth + 1,
-            rel_tol=16 * eps,
-        )
+        return _Prepared(p=p, radii=radii_c, dlen=fr.dlen, zlo=zlo, zhi=zhi, culled=culled,
+                         dd=dd, dd_iso=dd_iso)
+
+    def _refine(self, dd, lo, hi, kind):
+        """One isolated bracket of D' (`dd` its `(6,)` coefficients): the refined root `t`
+        and whether it is a minimum of the distance (a rise of D' through zero; a cluster
+        counts as one, at its midpoint)."""
         f = lambda t: bz.bern_eval(dd, t)
-        fd = lambda t: (bz.bern_eval(dd, t), bz.bern_eval(ddd, t))
+        is_min = (kind == 2) | ((kind == 1) & (f(lo) <= 0) & (f(hi) >= 0))
+        if self.refine == "ridders":
+            lo_n, hi_n = _narrow(f, lo, hi, self.bisections)
+            t = _ridders_step(f, lo_n, hi_n)
+        else:
+            ddd = bz.bern_deriv(dd)
+            fd = lambda t: (bz.bern_eval(dd, t), bz.bern_eval(ddd, t))
+            t, _, _ = newton_bisect(fd, lo, hi, max_iters=_CONVERGE_ITERS)
+        # a cluster (near-double root, no certified sign change): its midpoint
+        t = jnp.where(kind == 1, t, 0.5 * (lo + hi))
+        return t, is_min
 
-        def refine_one(lo, hi, kind):
-            is_min = (kind == 2) | ((kind == 1) & (f(lo) <= 0) & (f(hi) >= 0))
-            if self.refine == "ridders":
-                lo_n, hi_n = _narrow(f, lo, hi, self.bisections)
-                t = _ridders_step(f, lo_n, hi_n)
-            else:
-                t, _, _ = newton_bisect(fd, lo, hi, max_iters=_CONVERGE_ITERS)
-            # a cluster (near-double root, no certified sign change): its midpoint
-            t = jnp.where(kind == 1, t, 0.5 * (lo + hi))
-            return t, is_min
-
-        t_root, is_min = jax.vmap(refine_one)(lo, hi, kind)
+    def _finish(self, prep: "_Prepared", t_root, is_min, kind, steps, o, d, tmin, tmax, points, radii):
+        """The candidates (the refined minima `t_root`, `is_min`, and both endpoints) and the
+        Hit of one pair."""
+        dtype = points.dtype
+        o_c, d_c, tmin, tmax, points_c = jax.lax.stop_gradient((o, d, tmin, tmax, points))
+        p, radii_c, dlen, culled = prep.p, prep.radii, prep.dlen, prep.culled
         if self.refine == "ridders":
             refine_cost = 2 + self.bisections + 3
         else:

@@ -83,7 +83,7 @@ COMPILE_BUDGET = {
     "test_helpers.py": 130,  # 90-93 in the suite, 104 on its own (2026-12-21 00:15): + 25%
     "test_agreement.py": 50,
     "test_exact.py": 35,
-    "test_baselines.py": 55,  # 43 on its own at 509ae2c (E; the old tree too): + ~25%
+    "test_baselines.py": 75,  # 60 on its own (2026-12-21, -n 2 with other modules; 36 in the suite): + 25%
     "test_warp.py": 150,
     "test_scene.py": 125,  # 116 at 2026-12-20 20:30: +9 for test_traversal_compaction_same_answer
     "test_render.py": 95,
