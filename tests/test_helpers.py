@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -71,13 +72,77 @@ def test_isolate_roots_finds_close_and_double_roots():
         pw = np.polynomial.polynomial.polyfromroots(roots)
         n = len(pw) - 1
         b = np.array([sum(math.comb(k, i) / math.comb(n, i) * pw[i] for i in range(k + 1)) for k in range(n + 1)])
-        lo, hi, kind, count, steps, complete = _roots.isolate_roots(
-            jnp.asarray(b), max_roots=n + 4, max_depth=26, max_steps=400, rel_tol=1e-13
-        )
+        iso = jax.jit(lambda c: _roots.isolate_roots(  # jitted: one compile, not one per op
+            c, max_roots=n + 4, max_depth=26, max_steps=400, rel_tol=1e-13))
+        lo, hi, kind, count, steps, complete = iso(jnp.asarray(b))
         lo, hi, kind = np.asarray(lo), np.asarray(hi), np.asarray(kind)
         for r in set(roots):
             assert any((k > 0) and (l - 1e-7 <= r <= h + 1e-7) for l, h, k in zip(lo, hi, kind)), (roots, r)
         assert bool(complete)
+
+
+def _bernstein_from_roots(roots, scale=1.0):
+    pw = scale * np.polynomial.polynomial.polyfromroots(roots)
+    n = len(pw) - 1
+    return np.array([sum(math.comb(k, i) / math.comb(n, i) * pw[i] for i in range(k + 1)) for k in range(n + 1)])
+
+
+def test_isolation_walk_on_a_batch_equals_isolate_roots():
+    """The lane-generic walk stepped on a batch-minor batch in the lane schedule (as
+    `Exact.batch_kernel` and `CPA.batch_kernel` do: small blocks and rounds, so lanes finish
+    mid-round and are regathered) gives every lane the brackets, kinds, counts and steps of
+    `isolate_roots` on that lane alone; and the brackets are right: each simple root of a
+    polynomial with separated roots in its own kind-1 bracket, in increasing order, every
+    root in [0, 1] within a bracket, an interior double root inside a cluster."""
+    from phantom_jax import _schedule
+
+    sets = [
+        [0.1, 0.35, 0.6, 0.9, 1.5, -0.5, 2.0, 3.0],  # four simple roots in (0, 1)
+        [0.2, 0.2, 0.7, 1.4, -1.0, 2.5, 3.0, -2.0],  # a double root
+        [0.5, 0.5, 0.8, 1.3, -0.7, 2.0, 2.2, -1.5],  # a double root on the split point
+        [0.3, 0.3000001, 0.65, 1.1, 1.2, -0.2, 4.0, 5.0],  # two roots closer than the depth
+        [1.5, 2.0, -0.5, -1.0, 3.0, 2.5, -2.0, 4.0],  # none in [0, 1]
+    ]
+    polys = [_bernstein_from_roots(r, scale) for r in sets for scale in (1.0, -3.0)]
+    polys.append(np.zeros(9))  # identically zero: no bracket
+    coeffs = jnp.asarray(np.stack(polys, axis=-1))  # (9, B)
+    rel_tol, depth, steps, roots = 1e-12, 24, 300, 8
+
+    @jax.jit
+    def batch(coeffs):
+        tol = rel_tol * jnp.max(jnp.abs(coeffs), axis=0)
+        st = _roots.isolation_start(coeffs, tol, roots)
+        st = _schedule.run_lanes(
+            lambda s, x: _roots.isolation_step(s, x[0], x[1], max_depth=depth, max_steps=steps),
+            lambda s: _roots.isolation_running(s, steps), st, (coeffs, tol), first_pass=3, block=4,
+        )
+        return _roots.isolation_brackets(st), st.count, st.steps
+
+    (lo_b, hi_b, kind_b), count_b, steps_b = jax.device_get(batch(coeffs))
+    one = jax.jit(jax.vmap(lambda c: _roots.isolate_roots(c, max_roots=roots, max_depth=depth,
+                                                          max_steps=steps, rel_tol=rel_tol)))
+    lo, hi, kind, count, n_steps, complete = (np.asarray(x) for x in one(coeffs.T))
+    np.testing.assert_array_equal(lo_b, lo.T)
+    np.testing.assert_array_equal(hi_b, hi.T)
+    np.testing.assert_array_equal(kind_b, kind.T)
+    np.testing.assert_array_equal(count_b, count)
+    np.testing.assert_array_equal(steps_b, n_steps)
+    assert complete.all()
+    for i, rs in enumerate(r for r in sets for _ in (0, 1)):
+        inside = sorted(set(x for x in rs if 0 <= x <= 1))
+        used = kind[i] > 0
+        if i // 2 == 0:  # separated simple roots: one kind-1 bracket each, in order
+            assert count[i] == 4 and (kind[i][used] == 1).all()
+            assert all(lo[i][j] < x < hi[i][j] for j, x in enumerate(inside))
+        for x in inside:
+            assert any(lo[i][j] - 1e-7 <= x <= hi[i][j] + 1e-7 for j in np.nonzero(used)[0]), (rs, x)
+        if i // 2 == 1:  # an interior double root lies in a cluster (one on the split
+            # point 1/2 may instead end two brackets, each then polished onto it)
+            dbl = rs[0]
+            assert any(kind[i][j] == 2 and lo[i][j] - 1e-7 <= dbl <= hi[i][j] + 1e-7 for j in range(roots))
+        if i // 2 == 4:
+            assert count[i] == 0
+    assert count[-1] == 0 and (kind[-1] == 0).all()
 
 
 def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
