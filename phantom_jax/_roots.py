@@ -8,7 +8,8 @@ of roots there, and V = 0 or 1 is exact. Intervals with V >= 2 are halved.
 
 Static-shape design for jit / vmap: a stackless depth-first walk of the dyadic intervals in
 a bounded `lax.while_loop` (see "the bounded depth-first traversal" below); a batch steps
-`isolation_step` in the lane schedule of `_schedule.run_lanes` (`Exact.batch_kernel`). Roots
+`isolation_step` on its batch-minor arrays in the lane schedule of `_schedule.run_lanes`
+(`Exact.batch_kernel`, `CPA.batch_kernel`). Roots
 come out in increasing t. Intervals whose coefficients all lie within a roundoff band `tol` of zero without a certified sign change (a double root, or two
 roots closer than `min_width`) are subdivided down to `min_width` and then reported as
 *clusters* (kind 2), contiguous clusters merged, so that a grazing double root is never
@@ -348,7 +349,8 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     `coeffs` `(n + 1, *lanes)` (or a sequence of the n + 1 lane arrays), `tol` the absolute
     roundoff band (`rel_tol * max |coeffs|`) of the lanes' shape. Lane-generic: called on a
     batch-minor batch directly (`Exact.batch_kernel`), every operation is elementwise over
-    the lanes.
+    the lanes. A lane that is not running keeps its brackets, walk and decision (its latest
+    bracket may reach its row, which `isolation_brackets` would write anyway).
 
     Why the decision is carried from one step to the next: XLA CPU emits one loop fusion per
     field of the state a step writes and copies the elementwise expression each field
