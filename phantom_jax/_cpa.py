@@ -208,8 +208,17 @@ class CPA(AbstractMethod):
         the root isolation stepped in the lane schedule of `_schedule.run_lanes` on the
         batch-minor arrays (`_roots.isolation_step` is lane-generic), so that it costs each
         pair's own steps rather than the slowest pair's (a vmapped while loop runs until its
-        slowest lane: on "general" pairs 16.6 steps per pair on average, 70 at most). Same
-        walk, same brackets, same answers as `kernel`."""
+        slowest lane: on "general" pairs 16.6 steps per pair on average, 70 at most), and
+        `_refine` only on the brackets found (`_schedule.map_live`; under vmap every pair
+        refined all five slots, ~75% of CPA's time, for 1.3 live ones per "general" pair).
+
+        Same walk and brackets as `kernel`, so the same hits and iterations; s agrees to the
+        rounding of the compiled refinement, which its single Ridders step amplifies
+        (measured against vmap(kernel) on the six families, 16384 pairs each: |ds| / r at
+        most 5e-3 in float32, 8e-12 in float64, on ~10% of the hits; CPA's own distance
+        from exact is 0.26-2 r at the median). Alternating in one process, 2-core CPU:
+        2^18 float32 "general" pairs 2.09e5 -> 4.20e5 pairs/s, 65536 float64 1.41e5 ->
+        2.72e5."""
         vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         prep = vm(self._prepare)(o, d, tmin, tmax, points, radii)
         coeffs = prep.dd_iso  # (6, B)
