@@ -220,7 +220,20 @@ def sign_variations(a):
     associative "the right one unless it is 0", done by doubling in ceil(log2(n + 1))
     shifts; a change is counted at `i` where `sign(a[i]) * last[i - 1] < 0`. The count is
     an integer, so it equals the coefficient-by-coefficient loop's exactly.
+
+    `a` may also be a list (or tuple) of the n + 1 coefficients, each an array of the lanes'
+    shape (the structure-of-arrays layout of `_roots.isolation_step`): then the count is
+    that loop itself, one running "sign of the last nonzero" select per coefficient,
+    elementwise over the lanes (no coefficient axis to stack).
     """
+    if isinstance(a, (list, tuple)):
+        last = jnp.sign(a[0])
+        count = jnp.zeros(jnp.shape(a[0]), jnp.int32)
+        for x in a[1:]:
+            s = jnp.sign(x)
+            count = count + ((s * last) < 0).astype(jnp.int32)
+            last = jnp.where(s != 0, s, last)
+        return count
     s = jnp.sign(a)
     last = s
     shift = 1

@@ -52,8 +52,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -63,8 +61,8 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._frame import ray_frame
 from ._roots import (
-    isolate_roots, isolation_brackets, isolation_running, isolation_start, isolation_step,
-    newton_bisect,
+    isolate_roots, isolation_band, isolation_brackets, isolation_running, isolation_start,
+    isolation_step, newton_bisect,
 )
 from ._schedule import map_live, run_lanes
 
@@ -222,8 +220,7 @@ class CPA(AbstractMethod):
         vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         prep = vm(self._prepare)(o, d, tmin, tmax, points, radii)
         coeffs = prep.dd_iso  # (6, B)
-        tol = _rel_tol(points.dtype) * functools.reduce(
-            jnp.maximum, [jnp.abs(coeffs[i]) for i in range(coeffs.shape[0])])
+        tol = isolation_band(coeffs, _rel_tol(points.dtype))
         max_steps = self._max_steps
         st = isolation_start(coeffs, tol, _MAX_ROOTS)
         st = run_lanes(

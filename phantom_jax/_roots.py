@@ -231,17 +231,11 @@ def bern_restrict(c, lo, width):
     return left
 
 
-def _variations(c):
-    """Sign changes of the sequence `c` (a list of lane arrays), zeros skipped: the count of
-    `_bezier.sign_variations`, written as one running "sign of the last nonzero" select
-    per coefficient (elementwise over the lanes)."""
-    last = jnp.sign(c[0])
-    count = jnp.zeros(jnp.shape(c[0]), jnp.int32)
-    for x in c[1:]:
-        s = jnp.sign(x)
-        count = count + ((s * last) < 0).astype(jnp.int32)
-        last = jnp.where(s != 0, s, last)
-    return count
+def isolation_band(coeffs, rel_tol):
+    """The absolute roundoff band `rel_tol * max |coeffs|` of the walk (`isolate_roots`),
+    for `coeffs` `(n + 1, *lanes)`: the maximum over the coefficients written out, so that
+    a batch-minor batch stays elementwise (`CPA.batch_kernel`)."""
+    return rel_tol * functools.reduce(jnp.maximum, [jnp.abs(coeffs[i]) for i in range(len(coeffs))])
 
 
 class Isolation(eqx.Module):
@@ -280,7 +274,7 @@ def _decide(coeffs, tol, k, depth):
     lo = k.astype(dtype) * width
     c = bern_restrict(coeffs, lo, width)
     scale_zero = functools.reduce(jnp.maximum, [jnp.abs(x) for x in coeffs]) == 0
-    v = _variations(c)
+    v = bz.sign_variations(c)
     cmin = functools.reduce(jnp.minimum, c)
     cmax = functools.reduce(jnp.maximum, c)
     identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
@@ -288,7 +282,7 @@ def _decide(coeffs, tol, k, depth):
     # V = 0 inside the roundoff band: a root is possible only near a local extremum
     # (a near-double root); a monotone piece without a sign change holds none. (The
     # derivative's coefficients are n times these differences: the same signs.)
-    monotone = _variations([c[i + 1] - c[i] for i in range(len(c) - 1)]) == 0
+    monotone = bz.sign_variations([c[i + 1] - c[i] for i in range(len(c) - 1)]) == 0
     no_root = certain_sign | identically_zero | scale_zero | ((v == 0) & monotone)
     simple = (~no_root) & (v == 1)
     undecided = (~no_root) & (~simple)
@@ -347,9 +341,9 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     (a bracket recorded, the walk moved on), then the next node is decided.
 
     `coeffs` `(n + 1, *lanes)` (or a sequence of the n + 1 lane arrays), `tol` the absolute
-    roundoff band (`rel_tol * max |coeffs|`) of the lanes' shape. Lane-generic: called on a
-    batch-minor batch directly (`Exact.batch_kernel`), every operation is elementwise over
-    the lanes. A lane that is not running keeps its brackets, walk and decision (its latest
+    roundoff band (`isolation_band`) of the lanes' shape. Lane-generic: called on a
+    batch-minor batch directly (`Exact.batch_kernel`, `CPA.batch_kernel`), every operation
+    is elementwise over the lanes. A lane that is not running keeps its brackets, walk and decision (its latest
     bracket may reach its row, which `isolation_brackets` would write anyway).
 
     Why the decision is carried from one step to the next: XLA CPU emits one loop fusion per
@@ -365,7 +359,7 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     elementwise operations per step); with the decision carried 147 ns; with the latest
     bracket carried too 26 ns (44 fusions, ~790 operations, 514 of them the decision).
     `Exact`'s isolation stage 434 -> 92 ms on those pairs; `pj.intersect(..., "exact")`
-    1.09e5 -> 2.93e5 pairs/s float32, 1.48e5 -> 2.47e5 float64, CPA (`isolate_roots`
+    1.09e5 -> 2.93e5 pairs/s float32, 1.48e5 -> 2.47e5 float64, CPA (then `isolate_roots`
     under vmap) 1.38x (interleaved in one process, load 0.6-1.6).
     """
     coeffs = [coeffs[i] for i in range(len(coeffs))]
@@ -438,7 +432,7 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     """
     if not 0 <= max_depth <= 30:
         raise ValueError(f"isolate_roots: max_depth must be in [0, 30], got {max_depth}")
-    tol = rel_tol * jnp.max(jnp.abs(coeffs))
+    tol = isolation_band(coeffs, rel_tol)
     st = isolation_start(coeffs, tol, max_roots, skip)
     st = lax.while_loop(
         lambda s: isolation_running(s, max_steps),
