@@ -200,6 +200,15 @@ def piece_certificate(qp, rp, inv, tol):
     return ~_root_free(g, tol), bz.sign_variations(g), g
 
 
+def _piece_certificates(pair, qs, rr, inv, tol):
+    """`piece_certificate` on a block of pieces (batch-minor: `qs` 4 x 3 and `rr` 4 arrays of
+    the block's lanes), each with the scaling and band of its pair (`pair` indexes `inv`, `tol`)."""
+    at = lambda x: jnp.take(x, pair, mode="clip")
+    qp = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
+    vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
+    return vm(piece_certificate)(qp, jnp.stack(rr), at(inv), at(tol))
+
+
 def _root_free(gp, tol):
     """Per row of Bernstein coefficients: all beyond the band on one side of 0 (no root)."""
     cols = [gp[..., k] for k in range(gp.shape[-1])]  # written out: fast under vmap
@@ -389,25 +398,21 @@ class CertifiedPhantom(AbstractMethod):
         zhi = functools.reduce(jnp.maximum, zq) + rmax
         near = (~culled & (zhi > zmin) & (zlo < zmax) & ~_apart(xs, ys, pieces.rr, margin))
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
-        lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
-
         def cert(lane, qs, rr):
-            pair = lane % n_pairs
-            at = lambda x: jnp.take(x, pair, mode="clip")
-            qp = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
-            return vm(piece_certificate)(qp, jnp.stack(rr), at(inv), at(tol))
+            live, variations, _ = _piece_certificates(lane % n_pairs, qs, rr, inv, tol)
+            return live, variations
 
-        # G's coefficients coefficient-major, (11, 16 P): the refinement gathers pieces from
-        # them as lanes
-        live, variations, gp = map_live(
-            cert, flat(near), (lane, jax.tree_util.tree_map(flat, pieces.q),
-                               tuple(map(flat, pieces.rr))),
-            (False, 0, 0.0), block=min(n * n_pairs, max(self.block, 2 * n_pairs)),
+        # G's coefficients are not kept: the refinement forms them again on its few pieces
+        # (an (11, 16 P) array of them, filled and scattered, cost more than that: 46 MB of
+        # fresh pages per 65536 pairs, measured ~20-30 ms of the certificate's ~0.2 s)
+        live, variations = map_live(
+            cert, flat(near), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
+            (False, 0), block=min(n * n_pairs, max(self.block, 2 * n_pairs)), with_index=True,
         )
         live = near & live.reshape((n, n_pairs))
         return dict(pieces=pieces, culled=culled, frame=frame, live=live,
                     variations=variations.reshape((n, n_pairs)), zlo=zlo,
-                    g=gp.reshape((-1, n, n_pairs)), tol=tol, margin=margin)
+                    inv=inv, tol=tol, margin=margin)
 
     def iterate_stage(self, cert: dict) -> dict:
         """The phantom iteration on the live pieces (the certificate replaces the paper's
@@ -470,19 +475,18 @@ class CertifiedPhantom(AbstractMethod):
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
         vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
 
-        def refine(lane, g, qs, rr):
+        def refine(lane, qs, rr):
             pair = lane % n_pairs
+            _, _, g = _piece_certificates(pair, qs, rr, cert["inv"], tol)
             at = lambda x: jnp.take(x, pair, mode="clip")
             q = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
             return vm(one)(g, at(tol), q, jnp.stack(rr), at(margin))
 
-        lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
         keep, zlo = map_live(refine, flat(todo),
-                             (lane, flat(cert["g"]), jax.tree_util.tree_map(flat, pc.q),
-                              tuple(map(flat, pc.rr))),
-                             (False, jnp.inf), block=self.block // 4)
+                             (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),
+                             (False, jnp.inf), block=self.block // 4, with_index=True)
         keep, zlo = keep.reshape((n, n_pairs)), zlo.reshape((n, n_pairs))
         return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
 
@@ -525,9 +529,8 @@ class CertifiedPhantom(AbstractMethod):
             h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, jnp.stack(rw))
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
-        lane = jnp.arange(n * n_pairs, dtype=jnp.int32)
         hk, sk, tk, k, ok = map_live(
-            solve, pend, (lane,) + rflat, (False, jnp.inf, 0.0, 0, True), block=1024,
+            solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=1024, with_index=True,
         )
         shape = lambda x: x.reshape((n, n_pairs))
         pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))

@@ -48,19 +48,30 @@ def block_size(block: int, n: int) -> int:
     return blk - 32 if blk >= 512 and blk % 512 == 0 else blk
 
 
+def compact_indices(mask, size: int, fill: int):
+    """`jnp.nonzero(mask, size=size, fill_value=fill)[0]` and the count of True, both int32,
+    for a 1-D `mask`: the indices of the True entries in order, then `fill`.
+
+    Written as one int32 prefix sum, as a parallel scan, and one scatter. `jnp.nonzero` takes
+    two prefix sums and a bincount (int64 under jax_enable_x64), and XLA CPU runs
+    `jnp.cumsum` (a reduce-window) at ~10 ns an entry. Measured on this CPU: 2^20 entries
+    26 ms (`nonzero`) and 12 ms (`cumsum`) against 2.4 ms for the scan; 65536 entries 1.8,
+    0.8 and 0.3-0.5 ms.
+    """
+    n = mask.shape[-1]
+    flag = mask.astype(jnp.int32)
+    incl = lax.associative_scan(jnp.add, flag)
+    lane = jnp.arange(n, dtype=jnp.int32)
+    dest = jnp.where(mask, incl - flag, size + lane)  # out of range (dropped), and unique
+    idx = jnp.full((size,), fill, jnp.int32).at[dest].set(lane, mode="drop", unique_indices=True)
+    return idx, incl[-1] if n else jnp.zeros((), jnp.int32)
+
+
 def _blocks(live, block: int):
     """Indices of the live lanes first (padded with `n`), the block size and block count."""
     n = live.shape[-1]
     blk = block_size(block, n)
-    # `jnp.nonzero(live, size=n + blk, fill_value=n)` written as one int32 prefix sum and one
-    # scatter: nonzero takes two prefix sums and a bincount, in int64 under jax_enable_x64
-    # (measured: about a fifth of the phantom lane loop's time went to it)
-    flag = live.astype(jnp.int32)
-    dest = jnp.cumsum(flag, dtype=jnp.int32) - flag  # the slot of each live lane
-    lane = jnp.arange(n, dtype=jnp.int32)
-    dest = jnp.where(live, dest, n + blk + lane)  # out of range (dropped), and still unique
-    order = jnp.full((n + blk,), n, jnp.int32).at[dest].set(lane, mode="drop", unique_indices=True)
-    count = jnp.sum(flag, dtype=jnp.int32)  # (jnp.sum of int32 is int64 under x64)
+    order, count = compact_indices(live, n + blk, n)
     return order, blk, (count + blk - 1) // blk
 
 
@@ -106,22 +117,27 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int):
     return lax.while_loop(lambda s: jnp.any(running(s)), lambda s: one_round(s, fixed), state)
 
 
-def map_live(f, live, args, fill, *, block: int = 4096):
+def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False):
     """`f(*args)` on the live lanes only, gathered `block` at a time; `fill` elsewhere.
 
     **Arguments:** `f` maps batch-minor args to a batch-minor pytree; `live` `(L,)` bool;
-    `fill` a pytree of scalars (one per output leaf) for the lanes that are not live.
+    `fill` a pytree of scalars (one per output leaf) for the lanes that are not live;
+    `with_index`: call `f(lane, *args)` with the block's lane indices (int32; the block's
+    padding repeats lane L - 1, as a gather of `arange(L)` would), instead of passing an
+    `arange(L)` among the args (an L-long array of fresh pages per call).
 
     **Returns:** the outputs, `(..., L)` per leaf.
     """
     n = live.shape[-1]
     blk = block_size(block, n)
-    shapes = jax.eval_shape(f, *_take(args, jnp.zeros((blk,), jnp.int32)))
+    g = (lambda idx: (jnp.minimum(idx, n - 1),) + tuple(_take(args, idx))) if with_index else (
+        lambda idx: tuple(_take(args, idx)))
+    shapes = jax.eval_shape(f, *g(jnp.zeros((blk,), jnp.int32)))
     out = jax.tree_util.tree_map(
         lambda sd, v: jnp.full(sd.shape[:-1] + (n,), v, sd.dtype), shapes, fill
     )
 
     def body(idx, out):
-        return _put(out, idx, f(*_take(args, idx)))
+        return _put(out, idx, f(*g(idx)))
 
     return over_live_blocks(live, block, out, body)  # (its blocks are `blk` lanes)

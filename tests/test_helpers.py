@@ -158,8 +158,31 @@ def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
     assert _schedule.block_size(64, 64) == 64
     live = rng.uniform(size=3000) < 0.6  # about 1800 live lanes: two blocks of 992 lanes
     x = jnp.arange(3000.0)
-    out = _schedule.map_live(lambda v: 2 * v, jnp.asarray(live), (x,), -1.0, block=1024)
+    out = jax.jit(lambda m, x: _schedule.map_live(lambda v: 2 * v, m, (x,), -1.0,
+                                                  block=1024))(jnp.asarray(live), x)
     np.testing.assert_array_equal(np.asarray(out), np.where(live, 2 * np.arange(3000.0), -1.0))
+    # with_index: f sees each live lane's own index (the block's padding repeats the last)
+    out = jax.jit(lambda m, x: _schedule.map_live(lambda i, v: v - i, m, (x,), -1.0,
+                                                  block=1024, with_index=True))(jnp.asarray(live), x)
+    np.testing.assert_array_equal(np.asarray(out), np.where(live, 0.0, -1.0))
+
+
+def test_compact_indices_equals_nonzero():
+    """`_schedule.compact_indices` (the lane compaction of the schedules and the scene
+    traversal) is `jnp.nonzero(mask, size=, fill_value=)` with the count, for masks empty,
+    full and sparse and sizes below, at and above the mask's length."""
+    from phantom_jax import _schedule
+
+    f = jax.jit(_schedule.compact_indices, static_argnums=(1, 2))
+    for p in (0.0, 0.1, 0.7, 1.0):
+        mask = jnp.asarray(rng.uniform(size=5000) < p)
+        for size in (600, 5000, 5600):
+            idx, count = f(mask, size, 5000)
+            ref = np.full(size, 5000)
+            live = np.flatnonzero(np.asarray(mask))[:size]
+            ref[: len(live)] = live  # jnp.nonzero's result, in numpy
+            np.testing.assert_array_equal(np.asarray(idx), ref)
+            assert int(count) == int(np.sum(np.asarray(mask))) and idx.dtype == jnp.int32
 
 
 def test_time_call_reports_its_calls():
