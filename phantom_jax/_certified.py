@@ -399,17 +399,20 @@ class CertifiedPhantom(AbstractMethod):
         near = (~culled & (zhi > zmin) & (zlo < zmax) & ~_apart(xs, ys, pieces.rr, margin))
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
         def cert(lane, qs, rr):
+            # one output (live in bit 0, the sign variations above it): XLA emits a loop
+            # fusion per output and copies G's formation into each
             live, variations, _ = _piece_certificates(lane % n_pairs, qs, rr, inv, tol)
-            return live, variations
+            return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces
         # (an (11, 16 P) array of them, filled and scattered, cost more than that: 46 MB of
         # fresh pages per 65536 pairs, measured ~20-30 ms of the certificate's ~0.2 s)
-        live, variations = map_live(
+        code = map_live(
             cert, flat(near), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
-            (False, 0), block=min(n * n_pairs, max(self.block, 2 * n_pairs)), with_index=True,
+            0, block=min(n * n_pairs, max(self.block, 2 * n_pairs)), with_index=True,
         )
-        live = near & live.reshape((n, n_pairs))
+        live = near & ((code & 1) != 0).reshape((n, n_pairs))
+        variations = code >> 1
         return dict(pieces=pieces, culled=culled, frame=frame, live=live,
                     variations=variations.reshape((n, n_pairs)), zlo=zlo,
                     inv=inv, tol=tol, margin=margin)
@@ -482,12 +485,16 @@ class CertifiedPhantom(AbstractMethod):
             q = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
-            return vm(one)(g, at(tol), q, jnp.stack(rr), at(margin))
+            # only the depth bound: +inf exactly where no sub-piece may hold a root (the
+            # bounds of finite coordinates are finite), so it also says `live`; as two
+            # outputs, XLA copied the whole refinement into each one's loop fusion
+            # (measured: 2 x 18 ms on 65536 general float32 pairs)
+            return vm(one)(g, at(tol), q, jnp.stack(rr), at(margin))[1]
 
-        keep, zlo = map_live(refine, flat(todo),
-                             (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),
-                             (False, jnp.inf), block=self.block // 4, with_index=True)
-        keep, zlo = keep.reshape((n, n_pairs)), zlo.reshape((n, n_pairs))
+        zlo = map_live(refine, flat(todo),
+                       (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),
+                       jnp.inf, block=self.block // 4, with_index=True).reshape((n, n_pairs))
+        keep = ~(zlo == jnp.inf)
         return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
 
     def fallback_pending(self, cert: dict, state: dict):
