@@ -102,10 +102,14 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, 2026-12-21, load 1.6, after exact's isolation rewrite in `_roots.isolation_step`):
-phantom 1.21e6 pairs/s, certified 2.10e5 (5.8x phantom's cost; the goal of 3x is not
-reached); stages frame + certificate 36%, phantom on the live pieces 24%, refinement 20%,
-exact fallback + finish 20%. Before that (same command, float32 "general" pairs, x64 off,
+pairs, two host devices, 2026-12-21 06:01, load 1.3-1.8): phantom 1.46e6 pairs/s, certified
+1.92e5 (7.6x phantom's cost; the goal of 3x is not reached); stages frame + certificate
+34%, phantom on the live pieces 24%, refinement 18%, exact fallback + finish 24%. The same
+command at 04:51, before `_schedule.compact_indices` and the one-output lane functions
+(`certify_stage`'s code word, `refine_stage`'s depth bound): certified 1.42e5, 11.1x; at
+02:41, after exact's isolation rewrite, 2.10e5 against a phantom reading of 1.21e6, 5.8x.
+What is left in the certificate: the stacks of 16 scalar blossoms that build the pieces'
+control points (~16 x 4-7 ms per 65536 pairs in a profile). Before that (same command, float32 "general" pairs, x64 off,
 2-core CPU, quiet machine, load 0.4 -> 1.5): phantom 1.16e6 pairs/s, certified 1.44e5 (8.1x
 phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
 exact 5.1e4. Stages: frame + certificate 22%, phantom on the live pieces 16%, refinement 12%,

@@ -15,6 +15,8 @@ cost follow the work of its live lanes instead:
   costing anything at the next round.
 - `map_live(f, live, args, fill)`: a function applied only to the live entries of a batch,
   gathered into blocks; the others get `fill`.
+- `compact_indices(mask, size, fill)`: the gathering itself, `jnp.nonzero` with a fixed size
+  written for XLA CPU (also the scene traversal's compaction of rays and candidates).
 
 Every array is laid out batch-minor (the lane axis last), as `AbstractMethod.batch_kernel`
 receives it. A lane sees exactly the computation it would see alone, so the schedule never
@@ -48,19 +50,44 @@ def block_size(block: int, n: int) -> int:
     return blk - 32 if blk >= 512 and blk % 512 == 0 else blk
 
 
+_SCAN_ROW = 32  # the row length of `_prefix_sum`
+
+
+def _prefix_sum(x):
+    """Inclusive prefix sum of a 1-D int32 array, written for XLA CPU: rows of `_SCAN_ROW`
+    entries scanned by log2(row) shifted adds (one fusion), then the row totals the same
+    way (`jnp.cumsum` once they are few). `jnp.cumsum` is a reduce-window there, ~10 ns an
+    entry; `lax.associative_scan` runs fast but adds ~0.5-0.7 s to the compile of every
+    program that holds one. Measured (run / compile): 65536 entries 0.42 ms / 0.22 s
+    against 0.79 ms / 0.17 s (`cumsum`) and 0.34 ms / 0.72 s (`associative_scan`); 2^20
+    entries 5.8 ms / 0.39 s against 11.2 ms / 0.17 s and 1.7 ms / 0.86 s."""
+    n = x.shape[0]
+    if n <= 4096:
+        return jnp.cumsum(x, dtype=x.dtype)
+    w = _SCAN_ROW
+    m = -(-n // w) * w
+    rows = jnp.pad(x, (0, m - n)).reshape(-1, w)
+    k = 1
+    while k < w:  # Hillis-Steele within each row
+        rows = rows + lax.pad(rows, jnp.zeros((), x.dtype), [(0, 0, 0), (k, -k, 0)])
+        k *= 2
+    total = rows[:, -1]
+    before = _prefix_sum(total) - total
+    return (rows + before[:, None]).reshape(-1)[:n]
+
+
 def compact_indices(mask, size: int, fill: int):
     """`jnp.nonzero(mask, size=size, fill_value=fill)[0]` and the count of True, both int32,
     for a 1-D `mask`: the indices of the True entries in order, then `fill`.
 
-    Written as one int32 prefix sum, as a parallel scan, and one scatter. `jnp.nonzero` takes
-    two prefix sums and a bincount (int64 under jax_enable_x64), and XLA CPU runs
-    `jnp.cumsum` (a reduce-window) at ~10 ns an entry. Measured on this CPU: 2^20 entries
-    26 ms (`nonzero`) and 12 ms (`cumsum`) against 2.4 ms for the scan; 65536 entries 1.8,
-    0.8 and 0.3-0.5 ms.
+    Written as one int32 prefix sum (`_prefix_sum`) and one scatter. `jnp.nonzero` takes two
+    prefix sums and a bincount (int64 under jax_enable_x64). Measured on this CPU (with the
+    parallel scan of `lax.associative_scan`, which compiled slower): 2^20 entries 26-30 ms
+    with `nonzero` against 5.7-7.2 ms; 2^17 entries 3.2-5.5 against 0.7-1.6 ms.
     """
     n = mask.shape[-1]
     flag = mask.astype(jnp.int32)
-    incl = lax.associative_scan(jnp.add, flag)
+    incl = _prefix_sum(flag)
     lane = jnp.arange(n, dtype=jnp.int32)
     dest = jnp.where(mask, incl - flag, size + lane)  # out of range (dropped), and unique
     idx = jnp.full((size,), fill, jnp.int32).at[dest].set(lane, mode="drop", unique_indices=True)
