@@ -109,8 +109,8 @@ command at 04:51, before `_schedule.compact_indices` and the one-output lane fun
 (`certify_stage`'s code word, `refine_stage`'s depth bound): certified 1.42e5, 11.1x; at
 02:41, after exact's isolation rewrite, 2.10e5 against a phantom reading of 1.21e6, 5.8x.
 What is left in the certificate: the stacks of 16 scalar blossoms that build the pieces'
-control points (~16 x 4-7 ms per 65536 pairs in a profile). Before that (same command, float32 "general" pairs, x64 off,
-2-core CPU, quiet machine, load 0.4 -> 1.5): phantom 1.16e6 pairs/s, certified 1.44e5 (8.1x
+control points (~16 x 4-7 ms per 65536 pairs in a profile). Before that (same command,
+float32 "general" pairs, x64 off, 2-core CPU, quiet machine, load 0.4 -> 1.5): phantom 1.16e6 pairs/s, certified 1.44e5 (8.1x
 phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
 exact 5.1e4. Stages: frame + certificate 22%, phantom on the live pieces 16%, refinement 12%,
 exact fallback + finish 50%; 66168 live pieces (1.01 per pair, was 1.18), 8501 pending on
@@ -402,6 +402,7 @@ class CertifiedPhantom(AbstractMethod):
         zhi = functools.reduce(jnp.maximum, zq) + rmax
         near = (~culled & (zhi > zmin) & (zlo < zmax) & ~_apart(xs, ys, pieces.rr, margin))
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
+
         def cert(lane, qs, rr):
             # one output (live in bit 0, the sign variations above it): XLA emits a loop
             # fusion per output and copies G's formation into each
