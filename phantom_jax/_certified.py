@@ -110,8 +110,8 @@ command at 04:51, before `_schedule.compact_indices` and the one-output lane fun
 02:41, after exact's isolation rewrite, 2.10e5 against a phantom reading of 1.21e6, 5.8x.
 What is left in the certificate: the stacks of 16 scalar blossoms that build the pieces'
 control points (~16 x 4-7 ms per 65536 pairs in a profile). Before that (same command,
-float32 "general" pairs, x64 off, 2-core CPU, quiet machine, load 0.4 -> 1.5): phantom 1.16e6 pairs/s, certified 1.44e5 (8.1x
-phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
+float32 "general" pairs, x64 off, 2-core CPU, quiet machine, load 0.4 -> 1.5): phantom
+1.16e6 pairs/s, certified 1.44e5 (8.1x phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
 exact 5.1e4. Stages: frame + certificate 22%, phantom on the live pieces 16%, refinement 12%,
 exact fallback + finish 50%; 66168 live pieces (1.01 per pair, was 1.18), 8501 pending on
 7390 pairs (V = 0: 3803, V = 1: 4416, unchanged). Under load 5.2-5.4, one run with
@@ -204,13 +204,20 @@ def piece_certificate(qp, rp, inv, tol):
     return ~_root_free(g, tol), bz.sign_variations(g), g
 
 
-def _piece_certificates(pair, qs, rr, inv, tol):
-    """`piece_certificate` on a block of pieces (batch-minor: `qs` 4 x 3 and `rr` 4 arrays of
-    the block's lanes), each with the scaling and band of its pair (`pair` indexes `inv`, `tol`)."""
-    at = lambda x: jnp.take(x, pair, mode="clip")
-    qp = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
-    vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
-    return vm(piece_certificate)(qp, jnp.stack(rr), at(inv), at(tol))
+def _vm(f):
+    """`f` of one lane mapped over the last (lane) axis of batch-minor arrays."""
+    return jax.vmap(f, in_axes=-1, out_axes=-1)
+
+
+def _stacked(qs, rr):
+    """A block's pieces as arrays: `qs` (4 x 3 lane arrays) -> `(4, 3, block)`, `rr` (4) ->
+    `(4, block)`."""
+    return jnp.stack([jnp.stack(p) for p in qs]), jnp.stack(rr)
+
+
+def _take_at(pair):
+    """Gather per-pair values (`(P,)`) for a block's lanes from their pair indices."""
+    return lambda x: jnp.take(x, pair, mode="clip")
 
 
 def _root_free(gp, tol):
@@ -379,13 +386,12 @@ class CertifiedPhantom(AbstractMethod):
     def certify_stage(self, o, d, tmin, tmax, points, radii) -> dict:
         """Frame, bounds, the 16 pieces and the certificate of every pair not culled."""
         ph = self.phantom
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
-        pieces, culled, frame = vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
+        pieces, culled, frame = _vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
         q, dlen, zmin, zmax, tiny = frame
         radii_ = lax.stop_gradient(radii)
         n, n_pairs = _PIECES, o.shape[-1]
         q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
-        inv, tol = map_live(vm(lambda q, r: _pair_band(q, r, self.band)), ~culled,
+        inv, tol = map_live(_vm(lambda q, r: _pair_band(q, r, self.band)), ~culled,
                             (q_arr, radii_), (1.0, 0.0), block=self.block // 4)  # (P,) each
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
@@ -406,7 +412,8 @@ class CertifiedPhantom(AbstractMethod):
         def cert(lane, qs, rr):
             # one output (live in bit 0, the sign variations above it): XLA emits a loop
             # fusion per output and copies G's formation into each
-            live, variations, _ = _piece_certificates(lane % n_pairs, qs, rr, inv, tol)
+            at = _take_at(lane % n_pairs)
+            live, variations, _ = _vm(piece_certificate)(*_stacked(qs, rr), at(inv), at(tol))
             return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces
@@ -428,7 +435,6 @@ class CertifiedPhantom(AbstractMethod):
         ph = self.phantom
         n = _PIECES
         dtype = cert["zlo"].dtype
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         pieces, live = cert["pieces"], cert["live"]
         n_pairs = live.shape[-1]
         dlen = cert["frame"][1]
@@ -444,10 +450,10 @@ class CertifiedPhantom(AbstractMethod):
         cap = min(n * n_pairs, max(self.block, 2 * n_pairs))
 
         def iterate(lanes, skip):
-            it = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
-            it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
+            it = _vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
+            it = run_lanes(_vm(ph.piece_step), _vm(ph.piece_running), it, lanes,
                            first_pass=self.first_pass, block=self.block)
-            r = vm(ph.piece_result)(it, lanes)
+            r = _vm(ph.piece_result)(it, lanes)
             return r.found, r.t, r.depth, r.second, r.evaluations, r.phantoms
 
         out = map_live(iterate, flat_live, (lanes, skip), (False, 0.0, 0.0, False, 0, 0),
@@ -481,20 +487,18 @@ class CertifiedPhantom(AbstractMethod):
         # every (piece, pair) a lane, piece-major (as _to_lanes): the reshapes are free; the
         # per-pair band and margin are gathered by the lane's pair index inside the block
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
 
         def refine(lane, qs, rr):
-            pair = lane % n_pairs
-            _, _, g = _piece_certificates(pair, qs, rr, cert["inv"], tol)
-            at = lambda x: jnp.take(x, pair, mode="clip")
-            q = jnp.stack([jnp.stack(p) for p in qs])  # (4, 3, block)
+            at = _take_at(lane % n_pairs)
+            q, r = _stacked(qs, rr)
+            _, _, g = _vm(piece_certificate)(q, r, at(cert["inv"]), at(tol))
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
             # only the depth bound: +inf exactly where no sub-piece may hold a root (the
             # bounds of finite coordinates are finite), so it also says `live`; as two
             # outputs, XLA copied the whole refinement into each one's loop fusion
             # (measured: 2 x 18 ms on 65536 general float32 pairs)
-            return vm(one)(g, at(tol), q, jnp.stack(rr), at(margin))[1]
+            return _vm(one)(g, at(tol), q, r, at(margin))[1]
 
         zlo = map_live(refine, flat(todo),
                        (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),
@@ -512,7 +516,6 @@ class CertifiedPhantom(AbstractMethod):
         ph = self.phantom
         n = _PIECES
         dtype = points.dtype
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         n_pairs = o.shape[-1]
         pieces, culled, frame = cert["pieces"], cert["culled"], cert["frame"]
         q, dlen, zmin, zmax, tiny = frame
@@ -537,7 +540,7 @@ class CertifiedPhantom(AbstractMethod):
             o_, d_, tmin_, tmax_, p_ = map(at, ray)
             t0 = piece.astype(dtype) / n
             t1 = (piece + 1).astype(dtype) / n
-            pw = vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
+            pw = _vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
             h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, jnp.stack(rw))
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
@@ -581,5 +584,5 @@ class CertifiedPhantom(AbstractMethod):
                 piece=piece_best,
             )
 
-        return vm(finish)(found, s_best, t_best, piece_best, endpoint, steps, complete, evals,
+        return _vm(finish)(found, s_best, t_best, piece_best, endpoint, steps, complete, evals,
                           phantoms, culled, q, dlen, zmin, zmax, tiny, o, d, points, radii)

@@ -32,8 +32,8 @@
 # piece's control points are recomputed from the curve's by de Casteljau restriction to its
 # interval (`_roots.bern_restrict`, written on the coefficients one by one) instead of being
 # halved down a stack: a few dozen flops per lane and step against the (max_depth + 2) x 16
-# values, with 6 gathers and 6 scatters, that a stack made every step read and rewrite. The loop cap
-# 2**(max_depth + 1) (the whole tree) is never reached in practice. A batch runs through
+# values, with 6 gathers and 6 scatters, that a stack made every step read and rewrite. The
+# loop cap 2**(max_depth + 1) (the whole tree) is never reached in practice. A batch runs through
 # `_schedule.run_lanes` (`Linearized.batch_kernel`), so its cost follows each lane's own
 # number of boxes rather than the slowest lane's. The alternative, testing all 2**max_depth
 # = 1024 leaves with masking, is what `fixed_depth=10` computes.

@@ -235,7 +235,8 @@ def isolation_band(coeffs, rel_tol):
     """The absolute roundoff band `rel_tol * max |coeffs|` of the walk (`isolate_roots`),
     for `coeffs` `(n + 1, *lanes)`: the maximum over the coefficients written out, so that
     a batch-minor batch stays elementwise (`CPA.batch_kernel`)."""
-    return rel_tol * functools.reduce(jnp.maximum, [jnp.abs(coeffs[i]) for i in range(len(coeffs))])
+    size = functools.reduce(jnp.maximum, [jnp.abs(coeffs[i]) for i in range(len(coeffs))])
+    return rel_tol * size
 
 
 class Isolation(eqx.Module):
@@ -343,8 +344,9 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     `coeffs` `(n + 1, *lanes)` (or a sequence of the n + 1 lane arrays), `tol` the absolute
     roundoff band (`isolation_band`) of the lanes' shape. Lane-generic: called on a
     batch-minor batch directly (`Exact.batch_kernel`, `CPA.batch_kernel`), every operation
-    is elementwise over the lanes. A lane that is not running keeps its brackets, walk and decision (its latest
-    bracket may reach its row, which `isolation_brackets` would write anyway).
+    is elementwise over the lanes. A lane that is not running keeps its brackets, walk and
+    decision (its latest bracket may reach its row, which `isolation_brackets` would write
+    anyway).
 
     Why the decision is carried from one step to the next: XLA CPU emits one loop fusion per
     field of the state a step writes and copies the elementwise expression each field

@@ -157,8 +157,11 @@ def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False
     """
     n = live.shape[-1]
     blk = block_size(block, n)
-    g = (lambda idx: (jnp.minimum(idx, n - 1),) + tuple(_take(args, idx))) if with_index else (
-        lambda idx: tuple(_take(args, idx)))
+
+    def g(idx):  # the arguments of `f` for the lanes `idx`
+        block_args = tuple(_take(args, idx))
+        return ((jnp.minimum(idx, n - 1),) + block_args) if with_index else block_args
+
     shapes = jax.eval_shape(f, *g(jnp.zeros((blk,), jnp.int32)))
     out = jax.tree_util.tree_map(
         lambda sd, v: jnp.full(sd.shape[:-1] + (n,), v, sd.dtype), shapes, fill
