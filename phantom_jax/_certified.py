@@ -328,9 +328,9 @@ class CertifiedPhantom(AbstractMethod):
     wherever it may have missed one: never hides a root (see the module docstring).
 
     **Arguments (all static):** `max_iterations`, `tol`, `clamp`, `bisect_every`, `culling`,
-    `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`: as for `Phantom` (they set
-    the iteration on each piece); `band`: the certificate's roundoff band in units of eps
-    times the size of G's terms (default 64, as `Exact`).
+    `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`, `tail`: as for `Phantom`
+    (they set the iteration on each piece); `band`: the certificate's roundoff band in units
+    of eps times the size of G's terms (default 64, as `Exact`).
 
     **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts one certificate test per
     piece, the ray-cone evaluations of the live pieces and the isolation and polishing steps
@@ -348,13 +348,14 @@ class CertifiedPhantom(AbstractMethod):
     cull_backfaces: bool = eqx.field(default=True, static=True)
     first_pass: int = eqx.field(default=6, static=True)
     block: int = eqx.field(default=4096, static=True)
+    tail: int = eqx.field(default=1024, static=True)
     band: float = eqx.field(default=64.0, static=True)
 
     @classmethod
     def from_phantom(cls, p: Phantom) -> "CertifiedPhantom":
         """The certified method with a `Phantom`'s settings (`splits` does not apply)."""
         names = ("max_iterations", "tol", "clamp", "bisect_every", "culling", "endcaps",
-                 "normal", "cull_backfaces", "first_pass", "block")
+                 "normal", "cull_backfaces", "first_pass", "block", "tail")
         return cls(**{k: getattr(p, k) for k in names})
 
     @property
@@ -364,7 +365,7 @@ class CertifiedPhantom(AbstractMethod):
             splits=_PIECES, max_iterations=self.max_iterations, tol=self.tol,
             clamp=self.clamp, bisect_every=self.bisect_every, culling=self.culling,
             endcaps=self.endcaps, normal=self.normal, cull_backfaces=self.cull_backfaces,
-            first_pass=self.first_pass, block=self.block,
+            first_pass=self.first_pass, block=self.block, tail=self.tail,
         )
 
     def kernel(self, o, d, tmin, tmax, points, radii):
@@ -452,7 +453,8 @@ class CertifiedPhantom(AbstractMethod):
         def iterate(lanes, skip):
             it = _vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
             it = run_lanes(_vm(ph.piece_step), _vm(ph.piece_running), it, lanes,
-                           first_pass=self.first_pass, block=self.block)
+                           first_pass=self.first_pass, block=self.block,
+                           tail=self.tail or None)
             r = _vm(ph.piece_result)(it, lanes)
             return r.found, r.t, r.depth, r.second, r.evaluations, r.phantoms
 

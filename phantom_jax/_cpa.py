@@ -70,6 +70,7 @@ _CONVERGE_ITERS = 40  # newton_bisect steps for refine="converge" (bisection alo
 _MAX_ROOTS = 5  # roots of D' (a quintic)
 _ISO_FIRST_PASS = 8  # isolation steps per round of the batch's lane schedule (as `Exact`)
 _ISO_BLOCK = 8192  # pairs per block of a round (stepped as 8160: _schedule.block_size)
+_ISO_TAIL = 2048  # lanes per tail block of a round (`run_lanes`'s `tail`; 2016)
 
 
 def _rel_tol(dtype):
@@ -226,7 +227,7 @@ class CPA(AbstractMethod):
         st = run_lanes(
             lambda s_, x: isolation_step(s_, x[0], x[1], max_depth=self.max_depth, max_steps=max_steps),
             lambda s_: isolation_running(s_, max_steps), st, (coeffs, tol),
-            first_pass=_ISO_FIRST_PASS, block=_ISO_BLOCK,
+            first_pass=_ISO_FIRST_PASS, block=_ISO_BLOCK, tail=_ISO_TAIL or None,
         )
         lo, hi, kind = isolation_brackets(st)  # (5, B)
         # refine only the brackets found (1.3 of 5 slots per "general" pair), gathered into

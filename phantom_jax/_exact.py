@@ -94,8 +94,10 @@ _DEGREE = 10  # degree of G
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
 _ISO_FIRST_PASS = 8  # isolation steps per round of the lane schedule (`_schedule.run_lanes`)
 _ISO_BLOCK = 8192  # pairs per block of a round (stepped as 8160: _schedule.block_size)
+_ISO_TAIL = 2048  # lanes per tail block of a round (`run_lanes`'s `tail`; 2016)
 _POLISH_PASS = 4  # Newton-bisection steps per round of the polishing lanes
 _POLISH_BLOCK = 8192  # lanes per block of a round (8160 likewise)
+_POLISH_TAIL = 2048  # lanes per tail block of a round
 _SAMPLE_BLOCK = 1024  # lanes per block of the sampled cluster fallback (rare)
 
 
@@ -448,7 +450,7 @@ class Exact(AbstractMethod):
         running = lambda s_: _roots.isolation_running(s_, max_steps)
         st = run_lanes(
             step, running, st, (pair.g, pair.tol), first_pass=min(_ISO_FIRST_PASS, max_steps),
-            block=_ISO_BLOCK,
+            block=_ISO_BLOCK, tail=_ISO_TAIL or None,
         )
         lo, hi, kind = _roots.isolation_brackets(st)  # (K, B)
 
@@ -628,6 +630,7 @@ class Exact(AbstractMethod):
         state = run_lanes(
             vm(step), vm(lambda st: _roots.newton_running(st, polish_iters)), state,
             (pair.ps, pair.rs, ln.mode), first_pass=_POLISH_PASS, block=_POLISH_BLOCK,
+            tail=_POLISH_TAIL or None,
         )
         t_sol, steps = state[2], state[4]
         sample = live & (kind == 2) & ~solve

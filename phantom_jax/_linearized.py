@@ -84,6 +84,7 @@ from ._roots import bern_restrict, dfs_successor
 from ._schedule import run_lanes
 
 _EZ = (0.0, 0.0, 1.0)
+_TAIL = 4096  # lanes per tail block of a round of the DFS lanes (`run_lanes`'s `tail`)
 
 
 def _leaf_test(p0, p3, u0, width, rpad, radii, zlo, zhi, surface: bool, cull: bool):
@@ -319,7 +320,7 @@ class Linearized(AbstractMethod):
         cv = vm(self._curve)(fr)
         st = vm(self._start)(cv)
         st = run_lanes(vm(self._step), vm(self._running), st, cv,
-                       first_pass=self.first_pass, block=self.block)
+                       first_pass=self.first_pass, block=self.block, tail=_TAIL or None)
         leaf = vm(self._result)(st, cv)
         return vm(self._hit)(leaf, fr, o, d, points, radii)
 

@@ -297,6 +297,14 @@ class Phantom(AbstractMethod):
       splits=1, 1.08x with splits=4; 2048 no better). A multiple of 512 lanes is stepped as
       32 lanes fewer (4096 as 4064: `_schedule.block_size`; the fields of such a block
       alias in the L1 cache; 1.2-1.25x for this kernel, answers equal).
+    - `tail`: batch scheduling only: on a batch of two blocks or more, the running lanes
+      beyond the last full block of a round are stepped `tail` at a time (`run_lanes`'s
+      `tail`), so the last rounds, with a few hundred lanes left, step a block of ~1000
+      lanes instead of a block of ~4000 mostly padding. Default 1024 (stepped as 992);
+      0 (or a `tail` of `block` or more) steps whole blocks only. Answers equal (bit for
+      bit); the step then compiles for both sizes (batches of fewer than two blocks, such
+      as the scene traversal's 4096-pair kernel calls, have no tail). Measured (65536 float32
+      pairs, interleaved, 2026-12-21): 1.09-1.12x against 0.
     - `certified`: never hide a root: the `CertifiedPhantom` method (`_certified.py`) with
       these settings. Default False.
 
@@ -316,6 +324,7 @@ class Phantom(AbstractMethod):
     certified: bool = eqx.field(default=False, static=True)
     first_pass: int = eqx.field(default=10, static=True)
     block: int = eqx.field(default=4096, static=True)
+    tail: int = eqx.field(default=1024, static=True)
 
     def __check_init__(self):
         if not (isinstance(self.splits, int) and self.splits >= 1):
@@ -336,6 +345,8 @@ class Phantom(AbstractMethod):
             raise ValueError(f"first_pass must be an int >= 0, got {self.first_pass!r}")
         if not (isinstance(self.block, int) and self.block >= 1):
             raise ValueError(f"block must be an int >= 1, got {self.block!r}")
+        if not (isinstance(self.tail, int) and self.tail >= 0):
+            raise ValueError(f"tail must be an int >= 0, got {self.tail!r}")
 
     # -- one piece: the public per-piece interface (also used by CertifiedPhantom) ------------
 
@@ -673,7 +684,8 @@ class Phantom(AbstractMethod):
         culled_l = jnp.concatenate([culled] * n)  # (materialised: see pair_pieces)
         it = vm(self.piece_start)(lanes, culled_l)
         it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
-                       first_pass=self.first_pass, block=self.block)
+                       first_pass=self.first_pass, block=self.block,
+                       tail=self.tail or None)
         res = vm(self.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)

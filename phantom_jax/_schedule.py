@@ -12,7 +12,10 @@ cost follow the work of its live lanes instead:
   lanes at a time (a block's state stays in cache; `block_size` keeps a block off multiples
   of 512 lanes, where its fields alias in the cache); rounds repeat while any lane runs, so
   only as many blocks run as there are live lanes, and a lane that has finished stops
-  costing anything at the next round.
+  costing anything at the next round. With `tail`, the lanes beyond a round's last full
+  block run in small blocks, so the last rounds, with a few hundred lanes left, no longer
+  step a whole block of padding (2026-12-21, 65536 float32 "general" pairs, interleaved in
+  one process: phantom 1.09-1.12x, exact 1.22x, CPA 1.20x, linearized 1.24x).
 - `map_live(f, live, args, fill)`: a function applied only to the live entries of a batch,
   gathered into blocks; the others get `fill`.
 - `compact_indices(mask, size, fill)`: the gathering itself, `jnp.nonzero` with a fixed size
@@ -94,26 +97,32 @@ def compact_indices(mask, size: int, fill: int):
     return idx, incl[-1] if n else jnp.zeros((), jnp.int32)
 
 
-def _blocks(live, block: int):
-    """Indices of the live lanes first (padded with `n`), the block size and block count."""
+def over_live_blocks(live, block: int, carry, body, *, tail: int | None = None):
+    """`carry = body(idx, carry)` for each block `idx` of live lane indices (index n = none,
+    n = `live.shape[-1]`): the live lanes in order, `block_size(block, n)` at a time.
+
+    With `tail` (< `block`), only the full blocks are `block` lanes: the remaining live lanes
+    run in blocks of `block_size(tail, n)`, so a batch with few live lanes left steps a few
+    small blocks instead of one big block of mostly padding (`body` is then traced for both
+    sizes)."""
     n = live.shape[-1]
     blk = block_size(block, n)
+    small = block_size(tail, n) if tail is not None else blk
     order, count = compact_indices(live, n + blk, n)
-    return order, blk, (count + blk - 1) // blk
+
+    def at(start, size):
+        return lambda b, carry: body(lax.dynamic_slice(order, (start + b * size,), (size,)), carry)
+
+    if small >= blk:
+        return lax.fori_loop(0, (count + blk - 1) // blk, at(0, blk), carry)
+    full = count // blk
+    carry = lax.fori_loop(0, full, at(0, blk), carry)
+    rest = count - full * blk
+    return lax.fori_loop(0, (rest + small - 1) // small, at(full * blk, small), carry)
 
 
-def over_live_blocks(live, block: int, carry, body):
-    """`carry = body(idx, carry)` for each block `idx` of live lane indices (index n = none,
-    n = `live.shape[-1]`): the live lanes in order, `block_size(block, n)` at a time."""
-    order, blk, nblocks = _blocks(live, block)
-
-    def one(b, carry):
-        return body(lax.dynamic_slice(order, (b * blk,), (blk,)), carry)
-
-    return lax.fori_loop(0, nblocks, one, carry)
-
-
-def run_lanes(step, running, state, inputs, *, first_pass: int, block: int):
+def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
+              tail: int | None = None):
     """Step the lanes of `state` until none is running (see the module docstring).
 
     **Arguments:**
@@ -125,15 +134,22 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int):
       `block` lanes and steps each block `first_pass` times (a lane that finishes inside a
       round wastes at most `first_pass - 1` steps); rounds repeat while any lane runs.
       0 runs one round of blocks that each step until their own lanes are done.
+    - `tail`: on a batch of at least two blocks, the live lanes beyond the last full block
+      of a round run in blocks of `tail` lanes (`over_live_blocks`), so the last rounds,
+      with few lanes left, no longer step a whole block of padding; the step is compiled for
+      both block sizes. None: one block size.
 
     **Returns:** the final state.
     """
+    n = jax.tree_util.tree_leaves(state)[0].shape[-1]
+    if tail is not None and n < 2 * block:
+        tail = None
 
     def one_round(state, inner):
         def body(idx, state):
             return _put(state, idx, inner(_take(state, idx), _take(inputs, idx)))
 
-        return over_live_blocks(running(state), block, state, body)
+        return over_live_blocks(running(state), block, state, body, tail=tail)
 
     if first_pass == 0:
         until_done = lambda s, x: lax.while_loop(

@@ -167,6 +167,40 @@ def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
     np.testing.assert_array_equal(np.asarray(out), np.where(live, 0.0, -1.0))
 
 
+def test_tail_blocks_reach_every_live_lane_once_and_change_no_lane():
+    """`over_live_blocks` with `tail` visits each live lane exactly once (full blocks, then
+    small blocks for the rest) for live counts of none, under one small block, between the
+    sizes, one whole block and past it; `run_lanes` with `tail` ends every lane as without."""
+    from phantom_jax import _schedule
+
+    n, block, tail = 1000, 256, 64  # blocks of 256 lanes, tail blocks of 64
+
+    @jax.jit
+    def visits(live):
+        def body(idx, acc):
+            return acc.at[idx].add(1, mode="drop")
+
+        return _schedule.over_live_blocks(live, block, jnp.zeros(n, jnp.int32), body, tail=tail)
+
+    for count in (0, 5, 64, 100, 256, 257, 321, 600, 1000):
+        live = np.zeros(n, bool)
+        live[rng.permutation(n)[:count]] = True
+        np.testing.assert_array_equal(np.asarray(visits(jnp.asarray(live))), live.astype(np.int32))
+
+    k0 = jnp.asarray(rng.integers(0, 40, size=n), jnp.int32)  # steps each lane needs
+
+    def lanes(tail):
+        step = lambda s, _: (s[0] - (s[0] > 0), s[1] + (s[0] > 0))
+        return _schedule.run_lanes(step, lambda s: s[0] > 0, (k0, jnp.zeros(n, jnp.int32)), (),
+                                   first_pass=3, block=block, tail=tail)
+
+    with_tail, without = jax.jit(lambda: (lanes(tail), lanes(None)))()
+    np.testing.assert_array_equal(np.asarray(with_tail[1]), np.asarray(k0))
+    np.testing.assert_array_equal(np.asarray(with_tail[0]), 0)
+    for a, b in zip(with_tail, without):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_compact_indices_equals_nonzero():
     """`_schedule.compact_indices` (the lane compaction of the schedules and the scene
     traversal) is `jnp.nonzero(mask, size=, fill_value=)` with the count, for masks empty,
