@@ -5,8 +5,8 @@ and backed by an exact solve wherever the iteration fails, so no root is ever hi
 spelling `pj.Phantom(certified=True)` builds it from the Phantom's settings
 (`CertifiedPhantom.from_phantom`). It composes the two other kernels through their per-piece
 interfaces: `Phantom.piece_start / piece_step / piece_result` for the iteration on a piece,
-`Exact.batch_kernel` for the exact solve of a piece (one lane per piece). `splits` does not apply: the certificate's
-16 pieces are the pieces.
+`Exact.batch_kernel` for the exact solve of a piece (one lane per piece). `splits` does not
+apply: the certificate's 8 pieces are the pieces.
 
 Why plain phantom can hide a root
 ---------------------------------
@@ -21,14 +21,14 @@ The ray meets the swept circle exactly at the real roots of the degree-10 polyno
 
     G(t) = z'^2 (x^2 + y^2 - r^2) + (x x' + y y')^2        (ray-centric frame)
 
-(`_exact.py`, module docstring). Each pair is cut into `_PIECES` = 16 equal pieces (the
+(`_exact.py`, module docstring). Each pair is cut into `_PIECES` = 8 equal pieces (the
 de Casteljau control points of `Phantom.pair_pieces`). Cheap tests on those control points
 come first: a piece whose depth range (control depths padded by the largest radius) misses
 the ray interval, or that a separating line in the ray frame's xy plane keeps farther than a
 roundoff margin from the ray (`_apart`, the refinement's test below), holds no hit. Only on
-the other pieces (1.8 of 16 per pair on "general" pairs) are G's Bernstein coefficients
+the other pieces (1.3 of 8 per pair on "general" pairs) are G's Bernstein coefficients
 formed, from the piece's own control points (`piece_certificate`, `_exact._g_bernstein`,
-times 256 = 16^2, exact, to put the piece's parameter back into t). By the convex-hull
+times 64 = 8^2, exact, to put the piece's parameter back into t). By the convex-hull
 property of the Bernstein basis, a piece whose coefficients all lie strictly on one side of
 zero, outside the roundoff band of `_exact.Exact` (64 eps times the size of the terms of the
 whole curve's G, `_pair_band`), holds no root of G and hence no hit: it is skipped. Every
@@ -40,14 +40,14 @@ paper's own skip rule (dt(t1) < 0 and dt(t2) > 0) is *not* used: it is a heurist
 The iteration, the refinement and the fallback
 ----------------------------------------------
 1. Every live piece runs the phantom iteration of `Phantom.piece_start / piece_step` on
-   its own de Casteljau control points (pieces of width 1/16 are nearly straight: the
+   its own de Casteljau control points (pieces of width 1/8 are nearly straight: the
    iteration converges in a few steps there), with the pieces outside the ray interval
    (their z range padded by the radius misses (tmin, tmax)) skipped as well.
 2. A live piece that may still hold a hit - the iteration found nothing there, or it found
    one but the piece has three or more sign variations (room for a second front-facing
-   root) - is "in doubt". Each piece in doubt is halved `_REFINE` = 3 more times
-   (`refine_piece`: G's coefficients, the control points and the radii, on 8 sub-pieces of
-   width 1/128) and dropped when every sub-piece is root-free, either by the certificate's
+   root) - is "in doubt". Each piece in doubt is halved `_REFINE` = 2 more times
+   (`refine_piece`: G's coefficients, the control points and the radii, on 4 sub-pieces of
+   width 1/32) and dropped when every sub-piece is root-free, either by the certificate's
    own test (G's coefficients beyond the same band) or because the ray is farther than a
    roundoff margin from the sub-piece's tube: a separating line in the ray frame's xy
    plane, min over the control points of u . p_xy minus the largest radius > margin, u the
@@ -60,8 +60,8 @@ The iteration, the refinement and the fallback
    (|c'|^2 - |c''| r) |q| above an upper bound of r |r'| z'^2 makes the normal of
    `_geometry.swept_normal` face away there; every bound allows for the coordinates'
    roundoff margin). This drops many exit roots, the V = 1 pieces next to a hit that the
-   depth bound cannot separate from the entry: on 16384 "general" float32 pairs, 250
-   pairs lost exact solves (their iteration counts fell; hits, s, t and normals were bit
+   depth bound cannot separate from the entry: on 16384 "general" float32 pairs (16
+   pieces then, refined to 1/128), 250 pairs lost exact solves (their iteration counts fell; hits, s, t and normals were bit
    for bit the same; time within the noise of a load-7 run, min 0.39 -> 0.34 s). (Checked against the sign changes of G
    sampled at 2001 points and the swept normal there, on 4 x 40000 random tapered
    sub-pieces of widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on
@@ -69,8 +69,8 @@ The iteration, the refinement and the fallback
    The sub-pieces that may hold a root give the piece a sharper lower depth bound (min
    control depth minus max radius over them). Near misses (V = 2 from the hull's
    looseness, or coefficients inside the band) are the typical piece in doubt; on 16384
-   "general" float32 pairs the refinement cut the pieces the fallback solves from 6787 to
-   2392 (the rest are mostly V = 1 pieces next to a hit: its exit root).
+   "general" float32 pairs the refinement cuts the pieces the fallback solves from 3963 to
+   1168 (the rest are mostly V = 1 pieces next to a hit: its exit root).
 3. A piece still in doubt whose lower depth bound is below the best phantom hit is solved
    exactly: every such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by
    Descartes' rule, Newton-bisection polishing; Exact's own batch schedule) on the piece's
@@ -102,28 +102,27 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, two host devices, 2026-12-21 06:01, load 1.3-1.8): phantom 1.46e6 pairs/s, certified
-1.92e5 (7.6x phantom's cost; the goal of 3x is not reached); stages frame + certificate
-34%, phantom on the live pieces 24%, refinement 18%, exact fallback + finish 24%. The same
-command at 04:51, before `_schedule.compact_indices` and the one-output lane functions
-(`certify_stage`'s code word, `refine_stage`'s depth bound): certified 1.42e5, 11.1x; at
-02:41, after exact's isolation rewrite, 2.10e5 against a phantom reading of 1.21e6, 5.8x.
-What is left in the certificate: the stacks of 16 scalar blossoms that build the pieces'
-control points (~16 x 4-7 ms per 65536 pairs in a profile). Before that (same command,
-float32 "general" pairs, x64 off, 2-core CPU, quiet machine, load 0.4 -> 1.5): phantom
-1.16e6 pairs/s, certified 1.44e5 (8.1x phantom's cost; the goal of 3x is not reached; the last release's quiet run: 7.1e4, 12.7x),
-exact 5.1e4. Stages: frame + certificate 22%, phantom on the live pieces 16%, refinement 12%,
-exact fallback + finish 50%; 66168 live pieces (1.01 per pair, was 1.18), 8501 pending on
-7390 pairs (V = 0: 3803, V = 1: 4416, unchanged). Under load 5.2-5.4, one run with
-`--before b35c559` (that revision's module in this package): 9.8x -> 7.1x. Hits, s, t,
-normals, pieces and endpoints bit-identical to before (16384 and 65536 pairs; `iterations`
-and `phantom_steps` fall with the live pieces); 0 hit disagreements with exact (plain
-phantom: 562). Earlier: `_bezier.bern_mul` written out, the fallback's lanes built inside
-their blocks, `_faces_away` in the refinement. Left: the certificate stage (the per-pair
-frame and 16 pieces, `_pair_band`, G on the pieces that pass; stage timings at this load
-vary by 1.7x between runs), the exact solve of the V = 0 pieces inside the roundoff band
-and of the V = 1 pieces next to a hit (tried: blocks of P / 4 fallback lanes, padding culled
-by an empty ray interval: no gain measured at load 7).
+pairs, two host devices, 2026-12-21 09:36, load 1.6-1.7): phantom 1.71e6 pairs/s, certified
+3.01e5 (5.7x phantom's cost; the goal of 3x is not reached); stages frame + certificate
+45%, phantom on the live pieces 34%, refinement 10%, exact fallback + finish 11%; 60647 live
+pieces (0.93 per pair), 4685 pending on 4458 pairs (V = 0: 1469, V = 1: 1990, V = 2: 1118).
+The pieces were 16, refined 3 more times (to 1/128), until that day: 8 pieces, refined 2
+more times (to 1/32), give the same hit flags as 16 against exact on 16384 pairs of each
+family and the hidden-root loop, float32 and float64 (and |ds| within 1e-3 wherever both
+hit), and ran 1.24-1.35x faster in float32 ("general", "hits", "bent", "parallel",
+alternating in one process; 1.13x float64); the refinement to 1/32 compiles ~10 s faster
+than to 1/128 and ran 1.01-1.11x faster (the exact solve of the pending pieces costs
+little more). 4 pieces ran 1.06x faster again but let one "near_miss" pair's hit move by
+more than 1e-3 (phantom's tolerance at an open end): not taken. The same command with 16
+pieces: 7.0x at 08:43 (tail blocks), 7.2-7.6x at 06:01-07:01 (`_schedule.compact_indices`,
+the one-output lane functions), 11.1x at 04:51, 8.1x at the release before (load 0.4-1.5,
+phantom 1.16e6, certified 1.44e5), 12.7x the release before that. Earlier: `_bezier.bern_mul`
+written out, the fallback's lanes built inside their blocks, `_faces_away` in the
+refinement. Left: the certificate stage (the per-pair frame and the 8 pieces' control
+points, built as stacks of scalar blossoms; `_pair_band`; G on the pieces that pass) and
+the phantom iteration on the live pieces (tried: blocks of P live pieces with tail blocks
+instead of one block of 2 P: 0.97x "general", 0.83x "hits"; blocks of P / 4 fallback
+lanes, padding culled by an empty ray interval: no gain measured at load 7).
 """
 
 from __future__ import annotations
@@ -143,9 +142,9 @@ from ._phantom import Phantom, _to_lanes
 from ._schedule import map_live, run_lanes
 from ._types import RESULTS
 
-_LEVELS = 4
+_LEVELS = 3
 _PIECES = 2**_LEVELS  # static uniform split of [0, 1] for the certificate
-_REFINE = 3  # further halvings of a piece the phantom iteration leaves in doubt
+_REFINE = 2  # further halvings of a piece the phantom iteration leaves in doubt (to 1/32)
 
 
 def _halvings(c, levels: int):
@@ -197,9 +196,9 @@ def piece_certificate(qp, rp, inv, tol):
     `(11,)` G's Bernstein coefficients on the piece (in the curve's parameter t), `live`
     False exactly where they are all beyond the band on one side of 0."""
     g, _ = _g_bernstein(qp * inv, rp * inv)
-    # G in the piece's own parameter u = 16 t - k: its derivatives are 1/16 of those in t
-    # and G has two factors of them, so G_u = G_t / 256; times 256 (exact) it is G_t, in
-    # the units of the band
+    # G in the piece's own parameter u = n t - k (n = _PIECES): its derivatives are 1/n of
+    # those in t and G has two factors of them, so G_u = G_t / n^2; times n^2 (exact, a
+    # power of 2) it is G_t, in the units of the band
     g = g * float(_PIECES**2)
     return ~_root_free(g, tol), bz.sign_variations(g), g
 
@@ -312,7 +311,7 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0
 
 def certificate(o, d, points, radii, band: float = 64.0):
     """The method's certificate of a batch of pairs (leading batch axis, world coordinates,
-    ray interval (0, inf)): `(live, variations)`, both `(batch, 16)`. `live` is False
+    ray interval (0, inf)): `(live, variations)`, both `(batch, _PIECES)`. `live` is False
     exactly where the certificate shows the piece holds no root of G (module docstring);
     `variations` are the Descartes sign counts of the pieces whose G was formed (0 elsewhere)."""
     mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
@@ -335,7 +334,8 @@ class CertifiedPhantom(AbstractMethod):
     **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts one certificate test per
     piece, the ray-cone evaluations of the live pieces and the isolation and polishing steps
     of the exact fallbacks (0 for a pair culled by its bounds); `piece` is the index of the
-    piece (of 16) of the hit; `endpoint` 0 / 1 for a phantom start, 2 for a fallback hit.
+    piece (of `_PIECES` = 8) of the hit; `endpoint` 0 / 1 for a phantom start, 2 for a
+    fallback hit.
     """
 
     max_iterations: int = eqx.field(default=40, static=True)
@@ -385,7 +385,7 @@ class CertifiedPhantom(AbstractMethod):
     # -- the stages (separate methods so experiments/bench_certified.py can time each) -----
 
     def certify_stage(self, o, d, tmin, tmax, points, radii) -> dict:
-        """Frame, bounds, the 16 pieces and the certificate of every pair not culled."""
+        """Frame, bounds, the `_PIECES` pieces and the certificate of every pair not culled."""
         ph = self.phantom
         pieces, culled, frame = _vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
         q, dlen, zmin, zmax, tiny = frame
@@ -397,13 +397,13 @@ class CertifiedPhantom(AbstractMethod):
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
         size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q for c in p])
-        size = size + functools.reduce(jnp.maximum, pieces.rr)  # (16, P): max over pieces below
+        size = size + functools.reduce(jnp.maximum, pieces.rr)  # (n, P): max over pieces below
         size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
         margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
-        # cheap tests first, on the control points of the 16 pieces: the depth range against
+        # cheap tests first, on the control points of the n pieces: the depth range against
         # the ray interval and the separating line (`_apart`); G is formed only on the
-        # pieces that pass (1.8 of 16 per pair on "general" pairs)
-        xs, ys, zq = ([pieces.q[i][j] for i in range(4)] for j in range(3))  # each (16, P)
+        # pieces that pass (1.3 of 8 per pair on "general" pairs)
+        xs, ys, zq = ([pieces.q[i][j] for i in range(4)] for j in range(3))  # each (n, P)
         rmax = functools.reduce(jnp.maximum, pieces.rr)
         zlo = functools.reduce(jnp.minimum, zq) - rmax
         zhi = functools.reduce(jnp.maximum, zq) + rmax
@@ -418,7 +418,7 @@ class CertifiedPhantom(AbstractMethod):
             return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces
-        # (an (11, 16 P) array of them, filled and scattered, cost more than that: 46 MB of
+        # (an (11, n P) array of them, filled and scattered, cost more than that: 46 MB of
         # fresh pages per 65536 pairs, measured ~20-30 ms of the certificate's ~0.2 s)
         code = map_live(
             cert, flat(near), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
@@ -446,7 +446,7 @@ class CertifiedPhantom(AbstractMethod):
         # pair): run_lanes then compacts the running pieces of the whole batch before each
         # round. (Blocks of block // 4 pieces, each with its own rounds, stepped whole
         # blocks of mostly finished pieces.) The lanes that pad the block read the extra
-        # `True` of `skip` (map_live gathers index 16 P for them): decided at their start.
+        # `True` of `skip` (map_live gathers index n P for them): decided at their start.
         skip = jnp.concatenate([~flat_live, jnp.ones((1,), bool)])
         cap = min(n * n_pairs, max(self.block, 2 * n_pairs))
 
@@ -509,7 +509,7 @@ class CertifiedPhantom(AbstractMethod):
         return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
 
     def fallback_pending(self, cert: dict, state: dict):
-        """`(16, P)`: the pieces that the exact fallback would solve (for diagnostics)."""
+        """`(n, P)`: the pieces that the exact fallback would solve (for diagnostics)."""
         return state["todo"] & (state.get("zlo", cert["zlo"]) / cert["frame"][1] < state["s_best"])
 
     def fallback_stage(self, cert: dict, state: dict, o, d, tmin, tmax, points, radii):
@@ -530,7 +530,7 @@ class CertifiedPhantom(AbstractMethod):
 
         # every pending (pair, piece) is one lane of Exact's own batch schedule, gathered
         # into blocks (map_live): the cost follows the number of pending pieces. A lane's
-        # ray and world piece are built inside its block from the pair index (no 16-fold
+        # ray and world piece are built inside its block from the pair index (no n-fold
         # copies of the rays or world pieces of every pair)
         pend = (todo & (zlo_w < s_best)).reshape(-1)  # piece-major lanes, as _to_lanes
         ray = tuple(map(lax.stop_gradient, (o, d, tmin, tmax, points)))
