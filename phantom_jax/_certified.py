@@ -61,11 +61,12 @@ The iteration, the refinement and the fallback
    `_geometry.swept_normal` face away there; every bound allows for the coordinates'
    roundoff margin). This drops many exit roots, the V = 1 pieces next to a hit that the
    depth bound cannot separate from the entry: on 16384 "general" float32 pairs (16
-   pieces then, refined to 1/128), 250 pairs lost exact solves (their iteration counts fell; hits, s, t and normals were bit
-   for bit the same; time within the noise of a load-7 run, min 0.39 -> 0.34 s). (Checked against the sign changes of G
-   sampled at 2001 points and the swept normal there, on 4 x 40000 random tapered
-   sub-pieces of widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on
-   one with a front-facing root.)
+   pieces then, refined to 1/128), 250 pairs lost exact solves (their iteration counts
+   fell; hits, s, t and normals were bit for bit the same; time within the noise of a
+   load-7 run, min 0.39 -> 0.34 s). (Checked against the sign changes of G sampled at
+   2001 points and the swept normal there, on 4 x 40000 random tapered sub-pieces of
+   widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on one with a
+   front-facing root.)
    The sub-pieces that may hold a root give the piece a sharper lower depth bound (min
    control depth minus max radius over them). Near misses (V = 2 from the hull's
    looseness, or coefficients inside the band) are the typical piece in doubt; on 16384
@@ -109,8 +110,8 @@ pieces (0.93 per pair), 4685 pending on 4458 pairs (V = 0: 1469, V = 1: 1990, V 
 The pieces were 16, refined 3 more times (to 1/128), until that day: 8 pieces, refined 2
 more times (to 1/32), give the same counts of hit-flag disagreements with exact as 16 on
 16384 pairs of each family and the hidden-root loop, float32 and float64 (0 on "general";
-the loop's are rays where exact stops at `max_iterations`), |ds| within 1e-3 wherever both
-hit, and ran 1.24-1.35x faster in float32 ("general", "hits", "bent", "parallel",
+the loop's, in float64, are rays where exact stops at `max_iterations`), |ds| within 1e-3
+wherever both hit, and ran 1.24-1.35x faster in float32 ("general", "hits", "bent", "parallel",
 alternating in one process; 1.13x float64); the refinement to 1/32 compiles ~10 s faster
 than to 1/128 and ran 1.01-1.11x faster (the exact solve of the pending pieces costs
 little more). 4 pieces ran 1.06x faster again but let one "near_miss" pair's hit move by

@@ -458,6 +458,10 @@ def test_options_validation():
         pj.Linearized(block=0)
     with pytest.raises(ValueError):
         pj.Cylinders(n=0)
+    with pytest.raises(ValueError, match="tail"):
+        pj.Phantom(tail=-1)
+    with pytest.raises(ValueError, match="block"):
+        pj.Phantom(block=0)
     # a name plus keyword options builds the same method object
     from phantom_jax._base import resolve_method
 
