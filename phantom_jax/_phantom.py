@@ -304,7 +304,7 @@ class Phantom(AbstractMethod):
       0 (or a `tail` of `block` or more) steps whole blocks only. Answers equal (bit for
       bit); the step then compiles for both sizes (batches of fewer than two blocks, such
       as the scene traversal's 4096-pair kernel calls, have no tail). Measured (65536 float32
-      pairs, interleaved, 2026-12-21): 1.09-1.12x against 0.
+      pairs, interleaved, 2026-12-21): 0.97-1.12x against 0 (1.09x or more in five of six runs).
     - `certified`: never hide a root: the `CertifiedPhantom` method (`_certified.py`) with
       these settings. Default False.
 
