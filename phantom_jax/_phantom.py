@@ -303,8 +303,10 @@ class Phantom(AbstractMethod):
       lanes instead of a block of ~4000 mostly padding. Default 1024 (stepped as 992);
       0 (or a `tail` of `block` or more) steps whole blocks only. Answers equal (bit for
       bit); the step then compiles for both sizes (batches of fewer than two blocks, such
-      as the scene traversal's 4096-pair kernel calls, have no tail). Measured (65536 float32
-      pairs, interleaved, 2026-12-21): 0.97-1.12x against 0 (1.09x or more in five of six runs).
+      as the scene traversal's 4096-pair kernel calls, have no tail). Measured against 0,
+      interleaved, float32, 2026-12-21: `batch_kernel` on 65536 pairs, one device,
+      0.97-1.11x in four runs (three at 1.09x or more); `pj.intersect` on 2^18-2^20 pairs,
+      two host devices, 1.03-1.12x in four runs.
     - `certified`: never hide a root: the `CertifiedPhantom` method (`_certified.py`) with
       these settings. Default False.
 

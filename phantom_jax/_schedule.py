@@ -15,7 +15,7 @@ cost follow the work of its live lanes instead:
   costing anything at the next round. With `tail`, the lanes beyond a round's last full
   block run in small blocks, so the last rounds, with a few hundred lanes left, no longer
   step a whole block of padding (2026-12-21, 65536 float32 "general" pairs, interleaved in
-  one process: phantom 0.97-1.12x, exact 1.22x, CPA 1.20x, linearized 1.24x).
+  one process: phantom 0.97-1.11x, exact 1.22x, CPA 1.20x, linearized 1.24x).
 - `map_live(f, live, args, fill)`: a function applied only to the live entries of a batch,
   gathered into blocks; the others get `fill`.
 - `compact_indices(mask, size, fill)`: the gathering itself, `jnp.nonzero` with a fixed size
