@@ -54,6 +54,7 @@ from . import _geometry as geo
 from . import _memory
 from ._base import AbstractMethod, resolve_method
 from ._progress import reporter
+from ._schedule import batch_minor
 from ._types import Curves, Hit, Rays, mask_misses, miss_hit
 
 _MAX_PAIRS = 2**31 - 1  # pair indices are int32 inside the compiled gather
@@ -71,10 +72,10 @@ def _override_bad(h: Hit, code) -> Hit:
 def _guarded_batch(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> Hit:
     """Check, sanitise, intersect and override a batch laid out batch-minor (`o` `(3, B)`,
     `points` `(4, 3, B)`, ...; the Hit's fields carry the batch last)."""
-    code = _batch_minor(geo.check_pair)(o, d, tmin, tmax, points, radii)
+    code = batch_minor(geo.check_pair)(o, d, tmin, tmax, points, radii)
     args = geo.sanitize_pair(code != 0, o, d, tmin, tmax, points, radii)  # batch-minor as is
     h = method.batch_kernel(*args)
-    return _batch_minor(_override_bad)(h, code)
+    return batch_minor(_override_bad)(h, code)
 
 
 def _pair_spec(x):
@@ -109,13 +110,6 @@ def _sharded_batch(method: AbstractMethod, devs: tuple, *args) -> Hit:
     )
     h = f(*args)
     return jax.tree_util.tree_map(lambda x: x[..., :n], h) if pad else h
-
-
-def _batch_minor(f):
-    """vmap over a trailing batch axis. XLA on CPU vectorises elementwise work over the
-    minor dimension; with the batch there, each per-pair scalar is one contiguous vector
-    (about 3-9x faster than batch-major for these kernels, measured on 2 cores)."""
-    return jax.vmap(f, in_axes=-1, out_axes=-1)
 
 
 def _to_minor(x):

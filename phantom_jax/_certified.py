@@ -141,7 +141,7 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
 from ._phantom import Phantom, _to_lanes
-from ._schedule import map_live, run_lanes
+from ._schedule import batch_minor as vm, map_live, run_lanes
 from ._types import RESULTS
 
 _LEVELS = 3
@@ -203,11 +203,6 @@ def piece_certificate(qp, rp, inv, tol):
     # power of 2) it is G_t, in the units of the band
     g = g * float(_PIECES**2)
     return ~_root_free(g, tol), bz.sign_variations(g), g
-
-
-def _vm(f):
-    """`f` of one lane mapped over the last (lane) axis of batch-minor arrays."""
-    return jax.vmap(f, in_axes=-1, out_axes=-1)
 
 
 def _stacked(qs, rr):
@@ -389,12 +384,12 @@ class CertifiedPhantom(AbstractMethod):
     def certify_stage(self, o, d, tmin, tmax, points, radii) -> dict:
         """Frame, bounds, the `_PIECES` pieces and the certificate of every pair not culled."""
         ph = self.phantom
-        pieces, culled, frame = _vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
+        pieces, culled, frame = vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
         q, dlen, zmin, zmax, tiny = frame
         radii_ = lax.stop_gradient(radii)
         n, n_pairs = _PIECES, o.shape[-1]
         q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
-        inv, tol = map_live(_vm(lambda q, r: _pair_band(q, r, self.band)), ~culled,
+        inv, tol = map_live(vm(lambda q, r: _pair_band(q, r, self.band)), ~culled,
                             (q_arr, radii_), (1.0, 0.0), block=self.block // 4)  # (P,) each
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
@@ -416,7 +411,7 @@ class CertifiedPhantom(AbstractMethod):
             # one output (live in bit 0, the sign variations above it): XLA emits a loop
             # fusion per output and copies G's formation into each
             at = _take_at(lane % n_pairs)
-            live, variations, _ = _vm(piece_certificate)(*_stacked(qs, rr), at(inv), at(tol))
+            live, variations, _ = vm(piece_certificate)(*_stacked(qs, rr), at(inv), at(tol))
             return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces
@@ -453,11 +448,11 @@ class CertifiedPhantom(AbstractMethod):
         cap = min(n * n_pairs, max(self.block, 2 * n_pairs))
 
         def iterate(lanes, skip):
-            it = _vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
-            it = run_lanes(_vm(ph.piece_step), _vm(ph.piece_running), it, lanes,
+            it = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
+            it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
                            first_pass=self.first_pass, block=self.block,
-                           tail=self.tail or None)
-            r = _vm(ph.piece_result)(it, lanes)
+                           tail=self.tail)
+            r = vm(ph.piece_result)(it, lanes)
             return r.found, r.t, r.depth, r.second, r.evaluations, r.phantoms
 
         out = map_live(iterate, flat_live, (lanes, skip), (False, 0.0, 0.0, False, 0, 0),
@@ -495,14 +490,14 @@ class CertifiedPhantom(AbstractMethod):
         def refine(lane, qs, rr):
             at = _take_at(lane % n_pairs)
             q, r = _stacked(qs, rr)
-            _, _, g = _vm(piece_certificate)(q, r, at(cert["inv"]), at(tol))
+            _, _, g = vm(piece_certificate)(q, r, at(cert["inv"]), at(tol))
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
             # only the depth bound: +inf exactly where no sub-piece may hold a root (the
             # bounds of finite coordinates are finite), so it also says `live`; as two
             # outputs, XLA copied the whole refinement into each one's loop fusion
             # (measured: 2 x 18 ms on 65536 general float32 pairs)
-            return _vm(one)(g, at(tol), q, r, at(margin))[1]
+            return vm(one)(g, at(tol), q, r, at(margin))[1]
 
         zlo = map_live(refine, flat(todo),
                        (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),
@@ -544,7 +539,7 @@ class CertifiedPhantom(AbstractMethod):
             o_, d_, tmin_, tmax_, p_ = map(at, ray)
             t0 = piece.astype(dtype) / n
             t1 = (piece + 1).astype(dtype) / n
-            pw = _vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
+            pw = vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
             h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, jnp.stack(rw))
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
@@ -588,5 +583,5 @@ class CertifiedPhantom(AbstractMethod):
                 piece=piece_best,
             )
 
-        return _vm(finish)(found, s_best, t_best, piece_best, endpoint, steps, complete, evals,
+        return vm(finish)(found, s_best, t_best, piece_best, endpoint, steps, complete, evals,
                           phantoms, culled, q, dlen, zmin, zmax, tiny, o, d, points, radii)

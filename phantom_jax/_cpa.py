@@ -64,7 +64,7 @@ from ._roots import (
     isolate_roots, isolation_band, isolation_brackets, isolation_running, isolation_start,
     isolation_step, newton_bisect,
 )
-from ._schedule import map_live, run_lanes
+from ._schedule import batch_minor as vm, map_live, run_lanes
 
 _CONVERGE_ITERS = 40  # newton_bisect steps for refine="converge" (bisection alone: 2^-40)
 _MAX_ROOTS = 5  # roots of D' (a quintic)
@@ -218,7 +218,6 @@ class CPA(AbstractMethod):
         from exact is 0.26-2 r at the median). Alternating in one process, 2-core CPU:
         2^18 float32 "general" pairs 2.09e5 -> 4.20e5 pairs/s, 65536 float64 1.41e5 ->
         2.72e5."""
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         prep = vm(self._prepare)(o, d, tmin, tmax, points, radii)
         coeffs = prep.dd_iso  # (6, B)
         tol = isolation_band(coeffs, _rel_tol(points.dtype))
@@ -227,7 +226,7 @@ class CPA(AbstractMethod):
         st = run_lanes(
             lambda s_, x: isolation_step(s_, x[0], x[1], max_depth=self.max_depth, max_steps=max_steps),
             lambda s_: isolation_running(s_, max_steps), st, (coeffs, tol),
-            first_pass=_ISO_FIRST_PASS, block=_ISO_BLOCK, tail=_ISO_TAIL or None,
+            first_pass=_ISO_FIRST_PASS, block=_ISO_BLOCK, tail=_ISO_TAIL,
         )
         lo, hi, kind = isolation_brackets(st)  # (5, B)
         # refine only the brackets found (1.3 of 5 slots per "general" pair), gathered into

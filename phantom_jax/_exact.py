@@ -87,7 +87,7 @@ from . import _geometry as geo
 from . import _roots
 from ._base import AbstractMethod, register
 from ._frame import box_misses, flat_cap, ray_frame
-from ._schedule import map_live, over_live_blocks, run_lanes
+from ._schedule import batch_minor as vm, map_live, over_live_blocks, run_lanes
 from ._types import RESULTS, Hit
 
 _DEGREE = 10  # degree of G
@@ -435,7 +435,6 @@ class Exact(AbstractMethod):
         dtype = points.dtype
         n = o.shape[-1]
         depth, max_steps, polish_iters = self._settings(dtype)
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         o_, d_, pts, rad, tmin_, tmax_ = jax.lax.stop_gradient((o, d, points, radii, tmin, tmax))
 
         # 1. prepare
@@ -450,7 +449,7 @@ class Exact(AbstractMethod):
         running = lambda s_: _roots.isolation_running(s_, max_steps)
         st = run_lanes(
             step, running, st, (pair.g, pair.tol), first_pass=min(_ISO_FIRST_PASS, max_steps),
-            block=_ISO_BLOCK, tail=_ISO_TAIL or None,
+            block=_ISO_BLOCK, tail=_ISO_TAIL,
         )
         lo, hi, kind = _roots.isolation_brackets(st)  # (K, B)
 
@@ -610,7 +609,6 @@ class Exact(AbstractMethod):
         eps = jnp.asarray(jnp.finfo(dtype).eps, dtype)
         depth, _, polish_iters = self._settings(dtype)
         leaf = jnp.ldexp(jnp.ones((), dtype), -depth)
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         xtol = 2 * eps
 
         ln = vm(lambda ps, rs, a, b, kd, br: _lane_bracket(ps, rs, a, b, kd, br, leaf))(
@@ -630,7 +628,7 @@ class Exact(AbstractMethod):
         state = run_lanes(
             vm(step), vm(lambda st: _roots.newton_running(st, polish_iters)), state,
             (pair.ps, pair.rs, ln.mode), first_pass=_POLISH_PASS, block=_POLISH_BLOCK,
-            tail=_POLISH_TAIL or None,
+            tail=_POLISH_TAIL,
         )
         t_sol, steps = state[2], state[4]
         sample = live & (kind == 2) & ~solve

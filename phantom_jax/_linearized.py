@@ -81,7 +81,7 @@ from ._base import AbstractMethod, register
 from . import _lanes as lanes
 from ._frame import ray_frame
 from ._roots import bern_restrict, dfs_successor
-from ._schedule import run_lanes
+from ._schedule import batch_minor as vm, run_lanes
 
 _EZ = (0.0, 0.0, 1.0)
 _TAIL = 4096  # lanes per tail block of a round of the DFS lanes (`run_lanes`'s `tail`)
@@ -315,12 +315,11 @@ class Linearized(AbstractMethod):
         """
         if self.fixed_depth is not None:
             return super().batch_kernel(o, d, tmin, tmax, points, radii)
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         fr = vm(ray_frame)(o, d, tmin, tmax, points, radii)
         cv = vm(self._curve)(fr)
         st = vm(self._start)(cv)
         st = run_lanes(vm(self._step), vm(self._running), st, cv,
-                       first_pass=self.first_pass, block=self.block, tail=_TAIL or None)
+                       first_pass=self.first_pass, block=self.block, tail=_TAIL)
         leaf = vm(self._result)(st, cv)
         return vm(self._hit)(leaf, fr, o, d, points, radii)
 

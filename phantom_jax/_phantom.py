@@ -72,7 +72,7 @@ from . import _geometry as geo
 from . import _lanes as lanes
 from ._base import AbstractMethod, register
 from ._frame import box_misses_scalars as _box_misses, flat_cap, frame_scalars
-from ._schedule import run_lanes
+from ._schedule import batch_minor as vm, run_lanes
 from ._types import RESULTS
 
 _NORMALS = ("exact", "cone", "radial")
@@ -677,7 +677,6 @@ class Phantom(AbstractMethod):
         """
         if self.certified:
             return self._as_certified().batch_kernel(o, d, tmin, tmax, points, radii)
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         pieces, culled, frame = vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
         n_pairs = o.shape[-1]
         n = self.splits
@@ -687,7 +686,7 @@ class Phantom(AbstractMethod):
         it = vm(self.piece_start)(lanes, culled_l)
         it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block,
-                       tail=self.tail or None)
+                       tail=self.tail)
         res = vm(self.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)

@@ -33,6 +33,14 @@ import jax.numpy as jnp
 from jax import lax
 
 
+def batch_minor(f):
+    """`f` of one lane mapped over the last (lane) axis of batch-minor arrays. XLA on CPU
+    vectorises elementwise work over the minor dimension; with the batch there, each
+    per-pair scalar is one contiguous vector (about 3-9x faster than batch-major for these
+    kernels, measured on 2 cores)."""
+    return jax.vmap(f, in_axes=-1, out_axes=-1)
+
+
 def _take(tree, idx):
     return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=-1, mode="clip"), tree)
 
@@ -101,13 +109,14 @@ def over_live_blocks(live, block: int, carry, body, *, tail: int | None = None):
     """`carry = body(idx, carry)` for each block `idx` of live lane indices (index n = none,
     n = `live.shape[-1]`): the live lanes in order, `block_size(block, n)` at a time.
 
-    With `tail` (< `block`), only the full blocks are `block` lanes: the remaining live lanes
-    run in blocks of `block_size(tail, n)`, so a batch with few live lanes left steps a few
-    small blocks instead of one big block of mostly padding (`body` is then traced for both
-    sizes)."""
+    With `tail` (0 < `tail` < `block`) on a batch of at least two blocks (n >= 2 `block`),
+    only the full blocks are `block` lanes: the remaining live lanes run in blocks of
+    `block_size(tail, n)`, so a batch with few live lanes left steps a few small blocks
+    instead of one big block of mostly padding (`body` is then traced for both sizes).
+    Otherwise (None or 0 included) every block is `block` lanes."""
     n = live.shape[-1]
     blk = block_size(block, n)
-    small = block_size(tail, n) if tail is not None else blk
+    small = block_size(tail, n) if tail and n >= 2 * block else blk
     order, count = compact_indices(live, n + blk, n)
 
     def at(start, size):
@@ -137,13 +146,10 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
     - `tail`: on a batch of at least two blocks, the live lanes beyond the last full block
       of a round run in blocks of `tail` lanes (`over_live_blocks`), so the last rounds,
       with few lanes left, no longer step a whole block of padding; the step is compiled for
-      both block sizes. None: one block size.
+      both block sizes. None or 0: one block size.
 
     **Returns:** the final state.
     """
-    n = jax.tree_util.tree_leaves(state)[0].shape[-1]
-    if tail is not None and n < 2 * block:
-        tail = None
 
     def one_round(state, inner):
         def body(idx, state):

@@ -124,6 +124,7 @@ import numpy as np
 from . import _bvh
 from . import _geometry as geo
 from ._phantom import Phantom, _PieceResult, _to_lanes
+from ._schedule import batch_minor as vm
 from ._types import RESULTS
 
 _STACK = 128  # the Warp trace's per-ray node stack (`_bvh.sah_binary` keeps the depth below it)
@@ -484,7 +485,6 @@ class WarpPhantom(Phantom):
         return jax.tree_util.tree_map(lambda x: x[..., 0], h)
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
-        vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
         pieces, culled, frame = vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
         n_pairs = o.shape[-1]
         n = self.splits
