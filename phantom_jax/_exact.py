@@ -101,6 +101,25 @@ _POLISH_TAIL = 2048  # lanes per tail block of a round
 _SAMPLE_BLOCK = 1024  # lanes per block of the sampled cluster fallback (rare)
 
 
+def _absorb(dtype) -> int:
+    """The isolation's `absorb` span (`_roots.isolation_step`), in intervals of the depth limit.
+
+    A ray in (or nearly in) a normal plane of the curve makes every root of G a near-double
+    one, which roundoff splits into a cluster, two simple brackets and another cluster: four
+    of the ten slots per root, so the walk ran out of slots (measured on 16384 rays straight
+    down onto the planar loop of tests/test_certified.py: `max_iterations` on 3661 in float64,
+    3874 in float32). Merging touching brackets into one cluster up to 64 intervals of the
+    depth limit (2**-18 of t) in float64 leaves 41 (every ray hits; 14 more than before,
+    each at the float64 answer's s to 3e-14), and no hit, s, t or normal of the six
+    families (16384 pairs each) moves. Float32's intervals are 2**-14 and its clusters there
+    are hundreds of intervals wide, so merging cannot help it much; 64 intervals (4e-3 of t)
+    moved one "bent" pair's hit by 0.11 and cost "near_miss" two hits, so float32 merges up
+    to 4 (3636 `max_iterations` on the loop; on the families the same hits, s moved by at
+    most 1e-6 on 16 pairs).
+    """
+    return 64 if _is_double(dtype) else 4
+
+
 def _is_double(dtype) -> bool:
     return jnp.finfo(dtype).eps < 1e-10
 
@@ -389,7 +408,7 @@ class Exact(AbstractMethod):
         depth, max_steps, _ = self._settings(pair.g.dtype)
         return _roots.isolate_roots(
             pair.g, max_roots=_DEGREE, max_depth=depth, max_steps=max_steps,
-            rel_tol=pair.rel_tol, skip=pair.culled,
+            rel_tol=pair.rel_tol, skip=pair.culled, absorb=_absorb(pair.g.dtype),
         )
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii) -> Hit:
@@ -444,7 +463,7 @@ class Exact(AbstractMethod):
         # (the walk is lane-generic: stepped on the batch-minor arrays directly, no vmap)
         st = _roots.isolation_start(pair.g, pair.tol, _DEGREE, pair.culled)
         step = lambda s_, ctx: _roots.isolation_step(
-            s_, ctx[0], ctx[1], max_depth=depth, max_steps=max_steps
+            s_, ctx[0], ctx[1], max_depth=depth, max_steps=max_steps, absorb=_absorb(pair.g.dtype)
         )
         running = lambda s_: _roots.isolation_running(s_, max_steps)
         st = run_lanes(

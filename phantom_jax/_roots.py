@@ -336,7 +336,9 @@ def isolation_running(st: Isolation, max_steps: int):
     return (~st.done) & (st.steps < max_steps) & (st.count < max_roots)
 
 
-def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int) -> Isolation:
+def isolation_step(
+    st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int, absorb: int = 0
+) -> Isolation:
     """One interval of `isolate_roots` (a lane that is no longer running is unchanged): the
     decision on the current node, made when the walk reached it (`st.code`), is applied
     (a bracket recorded, the walk moved on), then the next node is decided.
@@ -387,14 +389,26 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     # write then reads only the state), so no row's fusion repeats the logic below.
     rows_lo, rows_hi, rows_kind = _rows_with_last(st)
     count = st.count
-    merge = cluster & (count > 0) & (st.last_kind == 2) & (st.last_hi >= cl_lo)
-    record = (simple | cluster) & ~merge & running
-    merge = merge & running
     new_lo = jnp.where(simple, lo, cl_lo)
     new_hi = jnp.where(simple, hi, cl_hi)
+    touches = (count > 0) & (st.last_hi >= new_lo)
+    merge = cluster & touches & (st.last_kind == 2)
+    if absorb:
+        # brackets that touch merge into one cluster when either is a cluster and the merged
+        # bracket spans at most `absorb` intervals of the depth limit: the sign
+        # changes that roundoff splits off a near-double root then cost no slots of their
+        # own, while a simple bracket next to a wide cluster (one whose coarse interval has
+        # both ends in the band) keeps its certified root.
+        span = jnp.maximum(new_hi, st.last_hi) - st.last_lo
+        narrow = span <= jnp.ldexp(jnp.asarray(absorb, dtype), -max_depth)
+        merge = merge | (touches & (cluster | (st.last_kind == 2)) & narrow)
+    record = (simple | cluster) & ~merge & running
+    merge = merge & running
     last_lo = jnp.where(record, new_lo, st.last_lo)
-    last_hi = jnp.where(record, new_hi, jnp.where(merge, jnp.maximum(cl_hi, st.last_hi), st.last_hi))
-    last_kind = jnp.where(record, jnp.where(simple, 1, 2).astype(jnp.int32), st.last_kind)
+    last_hi = jnp.where(record, new_hi, jnp.where(merge, jnp.maximum(new_hi, st.last_hi), st.last_hi))
+    last_kind = jnp.where(
+        record, jnp.where(simple, 1, 2), jnp.where(merge, 2, st.last_kind)
+    ).astype(jnp.int32)
 
     k, depth, done = dfs_successor(st.k, st.depth, can_split)
     keep = lambda new, old: jnp.where(running, new, old)
@@ -408,7 +422,9 @@ def isolation_step(st: Isolation, coeffs, tol, *, max_depth: int, max_steps: int
     )
 
 
-def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol, skip=False):
+def isolate_roots(
+    coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel_tol, skip=False, absorb=0
+):
     """Isolate the real roots in [0, 1] of a polynomial given by Bernstein coefficients.
 
     The stackless depth-first walk above, left half first, in a bounded `lax.while_loop`
@@ -425,6 +441,10 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     - `rel_tol`: roundoff band relative to `max |coeffs|`; coefficients within it count as
       possibly zero when deciding that an interval holds no root.
     - `skip`: the lane is known to hold no root (examines nothing).
+    - `absorb`: static int; touching brackets, one of them a cluster, merge into one cluster
+      while the merged bracket spans at most `absorb` intervals of width `2**-max_depth`,
+      so that the sign changes roundoff splits off a near-double root do not fill the
+      slots. 0 (default): only touching clusters merge.
 
     **Returns:** `(lo, hi, kind, count, steps, complete)`: brackets `(max_roots,)` in
     increasing order, `kind` 1 = one certified simple root (sign change), 2 = a cluster
@@ -438,7 +458,9 @@ def isolate_roots(coeffs, *, max_roots: int, max_depth: int, max_steps: int, rel
     st = isolation_start(coeffs, tol, max_roots, skip)
     st = lax.while_loop(
         lambda s: isolation_running(s, max_steps),
-        lambda s: isolation_step(s, coeffs, tol, max_depth=max_depth, max_steps=max_steps),
+        lambda s: isolation_step(
+            s, coeffs, tol, max_depth=max_depth, max_steps=max_steps, absorb=absorb
+        ),
         st,
     )
     lo, hi, kind = isolation_brackets(st)
