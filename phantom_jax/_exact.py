@@ -90,7 +90,15 @@ from ._frame import box_misses, flat_cap, ray_frame
 from ._schedule import batch_minor as vm, map_live, over_live_blocks, run_lanes
 from ._types import RESULTS, Hit
 
-_DEGREE = 10  # degree of G
+# Bracket slots of the isolation: G's degree (10) bounds its simple roots, but roundoff splits a
+# near-double root into a cluster, simple brackets and another cluster (see `_absorb`), so
+# the slots are more than the degree. Rays perpendicular to a planar loop (16384 rays,
+# tests/test_certified.py's `hidden_root_batch`): with `_absorb`, 10 slots left 41 float64
+# and 3636 float32 rays at `max_iterations`, 16 slots 0 and 206 (every ray hits, in both
+# dtypes). No answer of the six families moves (16384 pairs each); speed unchanged
+# (65536 "general" pairs, alternating in one process: 1.01-1.05x); the compile of a
+# 64-pair program is ~1.3 s longer (6.5 -> 7.8 s, float64).
+_SLOTS = 16
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
 _ISO_FIRST_PASS = 8  # isolation steps per round of the lane schedule (`_schedule.run_lanes`)
 _ISO_BLOCK = 8192  # pairs per block of a round (stepped as 8160: _schedule.block_size)
@@ -106,16 +114,17 @@ def _absorb(dtype) -> int:
 
     A ray in (or nearly in) a normal plane of the curve makes every root of G a near-double
     one, which roundoff splits into a cluster, two simple brackets and another cluster: four
-    of the ten slots per root, so the walk ran out of slots (measured on 16384 rays straight
-    down onto the planar loop of tests/test_certified.py: `max_iterations` on 3661 in float64,
-    3874 in float32). Merging touching brackets into one cluster up to 64 intervals of the
-    depth limit (2**-18 of t) in float64 leaves 41 (every ray hits; 14 more than before,
-    each at the float64 answer's s to 3e-14), and no hit, s, t or normal of the six
-    families (16384 pairs each) moves. Float32's intervals are 2**-14 and its clusters there
-    are hundreds of intervals wide, so merging cannot help it much; 64 intervals (4e-3 of t)
-    moved one "bent" pair's hit by 0.11 and cost "near_miss" two hits, so float32 merges up
-    to 4 (3636 `max_iterations` on the loop; on the families the same hits, s moved by at
-    most 1e-6 on 16 pairs).
+    slots per root, so the walk ran out of its (then ten) slots (measured on 16384 rays
+    straight down onto the planar loop of tests/test_certified.py: `max_iterations` on 3661
+    in float64, 3874 in float32). Merging touching brackets into one cluster up to 64
+    intervals of the depth limit (2**-18 of t) in float64 left 41 (every ray hits; 14 more
+    than before, each at the float64 answer's s to 3e-14; 585 with 16 slots and no merging,
+    0 with both), and no hit, s, t or normal of the six families (16384 pairs each) moves.
+    Float32's intervals are 2**-14 and its clusters there are hundreds of intervals wide, so
+    merging helps it little; 64 intervals (4e-3 of t) moved one "bent" pair's hit by 0.11
+    and cost "near_miss" two hits, so float32 merges up to 4 (with ten slots 3636 rays of
+    the loop at `max_iterations`; on the families the same hits, s moved by at most 1e-6 on
+    16 pairs). `_SLOTS` does the rest.
     """
     return 64 if _is_double(dtype) else 4
 
@@ -407,7 +416,7 @@ class Exact(AbstractMethod):
     def _isolate(self, pair: _Pair):
         depth, max_steps, _ = self._settings(pair.g.dtype)
         return _roots.isolate_roots(
-            pair.g, max_roots=_DEGREE, max_depth=depth, max_steps=max_steps,
+            pair.g, max_roots=_SLOTS, max_depth=depth, max_steps=max_steps,
             rel_tol=pair.rel_tol, skip=pair.culled, absorb=_absorb(pair.g.dtype),
         )
 
@@ -461,7 +470,7 @@ class Exact(AbstractMethod):
 
         # 2. isolate
         # (the walk is lane-generic: stepped on the batch-minor arrays directly, no vmap)
-        st = _roots.isolation_start(pair.g, pair.tol, _DEGREE, pair.culled)
+        st = _roots.isolation_start(pair.g, pair.tol, _SLOTS, pair.culled)
         step = lambda s_, ctx: _roots.isolation_step(
             s_, ctx[0], ctx[1], max_depth=depth, max_steps=max_steps, absorb=_absorb(pair.g.dtype)
         )
@@ -476,7 +485,7 @@ class Exact(AbstractMethod):
         #    lane index = (branch * nk + slot) * n + pair; the live lanes gathered into
         #    rounds of (about) n lanes (`_schedule.over_live_blocks`), each lane's slot, pair
         #    and branch recomputed from its index (no per-lane index arrays of 2 nk n)
-        nk = _DEGREE
+        nk = lo.shape[0]
         nl = 2 * nk * n
         lo_f, hi_f, kind_f = lo.reshape(-1), hi.reshape(-1), kind.reshape(-1)  # slot * n + pair
         live_lane = jnp.concatenate([kind_f > 0, kind_f == 2])

@@ -434,7 +434,8 @@ def isolate_roots(
     **Arguments:**
 
     - `coeffs`: `(n + 1,)` Bernstein coefficients on [0, 1].
-    - `max_roots`: static capacity of the output (n is a safe choice).
+    - `max_roots`: static capacity of the output (n holds every simple root; clusters,
+      which roundoff can split around a near-double root, may need more).
     - `max_depth`: static maximum bisection depth (at most 30); intervals narrower than
       `2**-max_depth` that are still undecided are reported as clusters.
     - `max_steps`: static cap on the number of intervals examined.

@@ -115,24 +115,27 @@ def test_straight_tube_perpendicular(dtype):
     np.testing.assert_allclose(h.normal[axis_rays], -dn[axis_rays], atol=100 * TOL[dtype])
 
 
-def test_rays_in_normal_planes_of_a_planar_loop_do_not_fill_the_slots():
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_rays_in_normal_planes_of_a_planar_loop_do_not_fill_the_slots(dtype):
     """Rays perpendicular to the plane of a planar loop lie in a normal plane wherever they
     meet it, so each root of G is a near-double one, which roundoff split into up to four
-    brackets (cluster, simple, simple, cluster): 15 of these 64 float64 rays ran out of the
+    brackets (cluster, simple, simple, cluster): 22 of these 64 float32 rays ran out of the
     ten bracket slots (`max_iterations`) before touching brackets merged into one cluster
-    (`_exact._absorb`). Every ray hits at the analytic depth, nearer than the loop's plane by
-    the radius."""
+    (`_exact._absorb`) and the slots became 16; now 3 (under the suite's XLA flags; 0 under
+    XLA's defaults), and 0 in float64 (3661 of 16384 such rays before, 0 now). Every ray
+    hits at the analytic depth, nearer than the loop's plane by sqrt(r^2 - rho^2)."""
     p = np.array([[0, 0, 0], [1, 2, 0], [1, -2, 0], [0, 0.3, 0.0]])
     mid = cub(p, 0.5)
     r = np.linspace(0.02, 0.2, N)
     o = mid + np.array([0, 0, 5.0]) + np.linspace(-0.5, 0.5, N)[:, None] * [0, 1.0, 0] * r[:, None]
-    h = run(o, [0, 0, -1.0], p, np.repeat(r[:, None], 4, 1), F64)
-    assert (h.result == 0).all(), np.nonzero(h.result)[0]
+    h = run(o, [0, 0, -1.0], p, np.repeat(r[:, None], 4, 1), dtype)
+    flagged = np.nonzero(h.result)[0]
+    assert len(flagged) <= (0 if dtype == F64 else 8), flagged
     assert h.hit.all()
     # the hit circle at t lies in the plane z = 0 around c(t), with the ray through the
     # circle's interior: depth 5 - sqrt(r^2 - rho^2) >= 5 - r
     rho2 = ((o[:, None, :2] - cub(p, h.t[:, None])[..., :2]) ** 2).sum(-1)[:, 0]
-    np.testing.assert_allclose(h.s, 5 - np.sqrt(r * r - rho2), atol=1e-9)
+    np.testing.assert_allclose(h.s, 5 - np.sqrt(r * r - rho2), atol=1e-9 if dtype == F64 else 2e-5)
     np.testing.assert_allclose(h.t, 0.5, atol=0.05)
 
 
