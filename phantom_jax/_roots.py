@@ -134,8 +134,13 @@ def newton_start(lo, hi, flo, fhi, *, oriented: bool = True, done=False):
     if oriented:
         same = (flo > 0) == (fhi > 0)
         # a: the side with f <= 0; without a sign change all steps move one end, so put the
-        # end nearer zero where the iterates converge (a if f > 0 throughout, b otherwise)
-        swap = jnp.where(same, jnp.where(flo > 0, fhi < flo, fhi > flo), flo > 0)
+        # end nearer zero where the iterates converge: a if f > 0 throughout (every step
+        # moves b), b otherwise (every step moves a). Either way hi is that end exactly when
+        # fhi < flo for f > 0 and when fhi > flo for f <= 0, i.e. swap (a = hi, b = lo) when
+        # fhi < flo in both cases. (Until 2026-12-21 the f <= 0 case had it the wrong way
+        # round and converged to the end farther from zero: exact missed a float32 hit whose
+        # root lay 3 ulps inside its bracket, where f's roundoff hid the sign change.)
+        swap = jnp.where(same, fhi < flo, flo > 0)
     else:
         swap = flo > 0
     a = jnp.where(swap, hi, lo)

@@ -87,6 +87,27 @@ def _bernstein_from_roots(roots, scale=1.0):
     return np.array([sum(math.comb(k, i) / math.comb(n, i) * pw[i] for i in range(k + 1)) for k in range(n + 1)])
 
 
+def test_newton_bisection_without_sign_change_goes_to_the_end_nearer_zero():
+    """A bracket whose ends show no sign change (a root within roundoff of an end) converges
+    to the end where |f| is smaller, for f of either sign: exact's polishing relies on it
+    when roundoff in f hides a root a few ulps inside a bracket. (Negative throughout, it
+    went to the other end before 2026-12-21: exact then missed a float32 hit.) With a sign
+    change, the root; with an exact zero at an end, that end (to the tolerance)."""
+    def run(f, lo, hi):
+        fd = lambda t: jax.jvp(f, (t,), (jnp.ones_like(t),))
+        t, _, _ = _roots.newton_bisect(fd, jnp.float64(lo), jnp.float64(hi), max_iters=60,
+                                       xtol=jnp.float64(1e-12))
+        return float(t)
+
+    for shift in (1.5, -0.5):  # root beyond hi, beyond lo
+        for sign in (1.0, -1.0):
+            f = lambda t, s=shift, g=sign: g * (t - s)
+            nearer = 1.0 if shift > 1 else 0.0
+            assert abs(run(f, 0.0, 1.0) - nearer) < 1e-9, (shift, sign)
+    assert abs(run(lambda t: t * t - 0.5, 0.0, 1.0) - math.sqrt(0.5)) < 1e-12
+    assert abs(run(lambda t: (t - 1.0) * (t + 3.0), 0.0, 1.0) - 1.0) < 1e-9
+
+
 def test_isolation_walk_on_a_batch_equals_isolate_roots():
     """The lane-generic walk stepped on a batch-minor batch in the lane schedule (as
     `Exact.batch_kernel` and `CPA.batch_kernel` do: small blocks and rounds, so lanes finish
