@@ -112,8 +112,9 @@ more times (to 1/32), give the same counts of hit-flag disagreements with exact 
 16384 pairs of each family and the hidden-root loop, float32 and float64 (0 on "general";
 the loop's, 15 float32 and 14 float64, were misses of exact, whose isolation ran out of
 bracket slots there: since exact's 16 slots and merged clusters, 0 on the loop in both
-dtypes, |ds| <= 1e-6 float32, 2e-12 float64), |ds| within 1e-3 wherever both hit, and ran 1.24-1.35x faster in float32 ("general", "hits", "bent", "parallel",
-alternating in one process; 1.13x float64); the refinement to 1/32 compiles ~10 s faster
+dtypes, |ds| <= 1e-6 float32, 2e-12 float64), |ds| within 1e-3 wherever both hit, and
+ran 1.24-1.35x faster in float32 ("general", "hits", "bent", "parallel", alternating in one
+process; 1.13x float64); the refinement to 1/32 compiles ~10 s faster
 than to 1/128 and ran 1.01-1.11x faster (the exact solve of the pending pieces costs
 little more). 4 pieces ran 1.06x faster again but let one "near_miss" pair's hit move by
 more than 1e-3 (phantom's tolerance at an open end): not taken. The same command with 16

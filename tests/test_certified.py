@@ -17,6 +17,7 @@ import pytest
 
 import phantom_jax as pj
 from phantom_jax import _certified, _geometry
+from _reference import hidden_root_batch
 
 N = 64
 CERT = pj.Phantom(certified=True)
@@ -38,18 +39,6 @@ def certified(rays, curves):
 def cert(rays, curves):
     """The certified Hit of a batch (numpy), through `certified`."""
     return jax.device_get(certified(rays, curves)[0])
-
-
-def hidden_root_batch(n=N):
-    """A loop that wraps around (ends near each other, middle far out): rays straight down
-    onto c(1/2). From either end the phantom steps leave [0, 1] before reaching the root."""
-    p = np.array([[0, 0, 0], [1, 2, 0], [1, -2, 0], [0, 0.3, 0.0]])
-    mid = (p[0] + 3 * p[1] + 3 * p[2] + p[3]) / 8
-    r = np.linspace(0.02, 0.2, n)
-    x = np.linspace(-0.5, 0.5, n)[:, None] * np.array([[0.0, 1.0, 0.0]]) * r[:, None]
-    o = mid + np.array([0, 0, 5.0]) + x
-    d = np.tile([0, 0, -1.0], (n, 1))
-    return pj.Rays(o, d), pj.Curves(np.tile(p, (n, 1, 1)), np.repeat(r[:, None], 4, 1))
 
 
 def agree(rays, curves):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import phantom_jax as pj
-from _reference import N
+from _reference import N, hidden_root_batch
 
 _KERNEL = jax.jit(pj.Exact().kernel)  # one compile of the per-pair kernel for the module
 F32, F64 = np.float32, np.float64
@@ -119,16 +119,14 @@ def test_straight_tube_perpendicular(dtype):
 def test_rays_in_normal_planes_of_a_planar_loop_do_not_fill_the_slots(dtype):
     """Rays perpendicular to the plane of a planar loop lie in a normal plane wherever they
     meet it, so each root of G is a near-double one, which roundoff split into up to four
-    brackets (cluster, simple, simple, cluster): 22 of these 64 float32 rays ran out of the
+    brackets (cluster, simple, simple, cluster): 22 of 64 such float32 rays ran out of the
     ten bracket slots (`max_iterations`) before touching brackets merged into one cluster
     (`_exact._absorb`) and the slots became 16; now 3 (under the suite's XLA flags; 0 under
     XLA's defaults), and 0 in float64 (3661 of 16384 such rays before, 0 now). Every ray
     hits at the analytic depth, nearer than the loop's plane by sqrt(r^2 - rho^2)."""
-    p = np.array([[0, 0, 0], [1, 2, 0], [1, -2, 0], [0, 0.3, 0.0]])
-    mid = cub(p, 0.5)
-    r = np.linspace(0.02, 0.2, N)
-    o = mid + np.array([0, 0, 5.0]) + np.linspace(-0.5, 0.5, N)[:, None] * [0, 1.0, 0] * r[:, None]
-    h = run(o, [0, 0, -1.0], p, np.repeat(r[:, None], 4, 1), dtype)
+    rays, curves = (jax.device_get(x) for x in hidden_root_batch(N))
+    o, p, r = rays.origins, curves.points[0], curves.radii[:, 0]
+    h = run(o, rays.directions, curves.points, curves.radii, dtype)
     flagged = np.nonzero(h.result)[0]
     assert len(flagged) <= (0 if dtype == F64 else 8), flagged
     assert h.hit.all()
