@@ -103,9 +103,10 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, two host devices, 2026-12-21 09:36, load 1.6-1.7): phantom 1.71e6 pairs/s, certified
-3.01e5 (5.7x phantom's cost; the goal of 3x is not reached); stages frame + certificate
-45%, phantom on the live pieces 34%, refinement 10%, exact fallback + finish 11%; 60647 live
+pairs, two host devices): on a quiet machine (2026-12-21 14:05) phantom 1.71e6 pairs/s,
+certified 2.5e5, 6.86x phantom's cost (5.7x at 09:36, load 1.6-1.7, certified 3.01e5; the
+goal of 3x is not reached); stages frame + certificate 43%, phantom on the live pieces 31%,
+refinement 15%, exact fallback + finish 11% (09:36: 45 / 34 / 10 / 11%); 60647 live
 pieces (0.93 per pair), 4685 pending on 4458 pairs (V = 0: 1469, V = 1: 1990, V = 2: 1118).
 The pieces were 16, refined 3 more times (to 1/128), until that day: 8 pieces, refined 2
 more times (to 1/32), give the same counts of hit-flag disagreements with exact as 16 on
