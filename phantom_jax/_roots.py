@@ -212,7 +212,9 @@ def dfs_successor(k, depth, split):
 def bern_restrict(c, lo, width):
     """Bernstein coefficients of `c` (on [0, 1]) restricted to `[lo, lo + width]`: the right
     piece of a de Casteljau split at `lo`, then the left piece of that at
-    `width / (1 - lo)`. Exact (no rounding of the parameter) when `lo = 0`.
+    `width / (1 - lo)`. Exact (no rounding of the parameter) when `lo = 0`. The split at
+    `lo` takes its steps as `_lerp` (a + x (b - a)), the operations of `bern_at`, so its first
+    coefficient, the value at `lo`, has the bits of `bern_at(c, lo)`.
 
     `c` is a sequence of the n + 1 coefficients, each an array of the lanes' shape (or an
     `(n + 1, ...)` array, read row by row); the result is a list of the same length. Written
@@ -221,10 +223,9 @@ def bern_restrict(c, lo, width):
     adaptive linearization's cubic boxes and the exact method's isolation both use it)."""
     c = [c[i] for i in range(len(c))]
     n = len(c) - 1
-    u = 1 - lo
     b, right = c, [c[n]]
     for _ in range(n):  # the triangle of the split at lo; its right edge is the right piece
-        b = [u * b[i] + lo * b[i + 1] for i in range(len(b) - 1)]
+        b = [_lerp(b[i], b[i + 1], lo) for i in range(len(b) - 1)]
         right.append(b[-1])
     right = right[::-1]
     tau = width / jnp.where(lo < 1, 1 - lo, 1)
@@ -234,6 +235,26 @@ def bern_restrict(c, lo, width):
         b = [u * b[i] + tau * b[i + 1] for i in range(len(b) - 1)]
         left.append(b[0])
     return left
+
+
+def _lerp(a, b, x):
+    """(1 - x) a + x b as a + x (b - a): one product, so that XLA, which contracts a product
+    and a sum into a fused multiply-add where its fusions allow, has one way to round it.
+    With u a + x b (two products, either of which may be contracted) the value of a
+    polynomial at a split point came out with different bits from `bern_at` and from the
+    restriction's split, in the fusions of the isolation walk (`_decide`: 1-7 of 65536
+    random polynomials with a root there lost it); with this form none did (0 of 65536
+    in eight seeded settings, both XLA CPU emitters). Measured, not guaranteed by XLA."""
+    return a + x * (b - a)
+
+
+def bern_at(c, x):
+    """The value at `x` of the Bernstein polynomial `c` (on [0, 1]) by de Casteljau, with
+    the operations of `bern_restrict`'s split at `lo = x` (its first coefficient)."""
+    b = [c[i] for i in range(len(c))]
+    while len(b) > 1:
+        b = [_lerp(b[i], b[i + 1], x) for i in range(len(b) - 1)]
+    return b[0]
 
 
 def isolation_band(coeffs, rel_tol):
@@ -279,10 +300,19 @@ def _decide(coeffs, tol, k, depth):
     width = jnp.ldexp(jnp.ones((), dtype), -depth)
     lo = k.astype(dtype) * width
     c = bern_restrict(coeffs, lo, width)
+    # The sign tests read the value at the right end as `bern_at` gives it: the same bits
+    # as the c_0 of the next interval, which shares the end. The restriction's own c_n is
+    # that value along another path (the split at tau), and with a simple root within
+    # roundoff of the split point the two could round to opposite signs, so that neither
+    # interval held the sign change (exact float32 missed "hits" pair 23433 of 32768, seed
+    # 0, root at t = 0.7499998; 20 of 16384 random polynomials with such a root in
+    # tests/test_helpers.py, 0 now). The shape tests (monotone, the end slopes) read the
+    # restriction's coefficients, which are consistent with each other.
+    ends = c[:-1] + [bern_at(coeffs, lo + width)]
     scale_zero = functools.reduce(jnp.maximum, [jnp.abs(x) for x in coeffs]) == 0
-    v = bz.sign_variations(c)
-    cmin = functools.reduce(jnp.minimum, c)
-    cmax = functools.reduce(jnp.maximum, c)
+    v = bz.sign_variations(ends)
+    cmin = functools.reduce(jnp.minimum, ends)
+    cmax = functools.reduce(jnp.maximum, ends)
     identically_zero = cmax - cmin == 0  # constant (incl. zero) polynomial: no crossing
     certain_sign = (cmin > tol) | (cmax < -tol)
     # V = 0 inside the roundoff band: a root is possible only near a local extremum
@@ -302,7 +332,7 @@ def _decide(coeffs, tol, k, depth):
     dropped = (v == 0) & monotone & ~certain_sign & ~identically_zero & ~scale_zero
     end_lo = dropped & ((c[0] == 0) | ((jnp.abs(c[0]) <= tol) & (jnp.abs(c[1] - c[0]) <= tol)))
     end_hi = dropped & (
-        (c[-1] == 0) | ((jnp.abs(c[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
+        (ends[-1] == 0) | ((jnp.abs(ends[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
     )
     bit = lambda b, v: jnp.where(b, jnp.int32(v), jnp.int32(0))
     return bit(simple, _SIMPLE) | bit(undecided, _UNDECIDED) | bit(end_lo, _END_LO) | bit(end_hi, _END_HI)

@@ -108,6 +108,35 @@ def test_newton_bisection_without_sign_change_goes_to_the_end_nearer_zero():
     assert abs(run(lambda t: (t - 1.0) * (t + 3.0), 0.0, 1.0) - 1.0) < 1e-9
 
 
+def test_isolation_finds_a_simple_root_on_a_split_point_in_float32():
+    """A simple root within an ulp of a dyadic point (a split point of the walk) is kept in
+    float32. The two intervals that share the point each need the polynomial's value there;
+    when one took it from its own restriction (another path than the neighbour's), the two
+    could round to opposite signs and neither held the sign change: 74-100 of 65536 such
+    polynomials lost their root (measured 2026-12-21; exact float32 missed a "hits" pair so).
+    Now both ends are de Casteljau evaluations with one formula (`_roots.bern_at`): 0 of
+    65536 in eight seeded settings. Here 16384 random degree-10 polynomials (t - r) q(t),
+    q > 0 on [0, 1] with coefficients spread over e^(+-8), r = k/4 moved by -1, 0 or 1 ulp,
+    under exact's float32 settings (the code before missed 20 of them)."""
+    rng = np.random.default_rng(9)
+    n, deg = 16384, 10
+    r = rng.integers(1, 4, n) / 4.0
+    r = r + rng.integers(-1, 2, n) * np.spacing(np.float32(r)).astype(np.float64)
+    qb = np.exp(rng.uniform(-8.0, 8.0, (n, deg)))  # Bernstein coefficients of q (degree 9)
+    g = np.zeros((n, deg + 1))  # Bernstein coefficients of (t - r) q, degree elevated
+    for i in range(deg):
+        g[:, i + 1] += (1 - r) * (i + 1) / deg * qb[:, i]
+        g[:, i] -= r * (deg - i) / deg * qb[:, i]
+    iso = jax.jit(jax.vmap(lambda c: _roots.isolate_roots(
+        c, max_roots=16, max_depth=14, max_steps=16 * 14 + 64,
+        rel_tol=64 * np.finfo(np.float32).eps, absorb=4), in_axes=1))
+    lo, hi, kind, count, steps, complete = (np.asarray(x) for x in iso(jnp.asarray(g.T, jnp.float32)))
+    near = (kind > 0) & (lo <= r[:, None] + 1e-5) & (hi >= r[:, None] - 1e-5)
+    assert complete.all()
+    missed = np.nonzero(~near.any(axis=1))[0]
+    assert missed.size == 0, (missed[:10], r[missed[:10]])
+
+
 def test_isolation_walk_on_a_batch_equals_isolate_roots():
     """The lane-generic walk stepped on a batch-minor batch in the lane schedule (as
     `Exact.batch_kernel` and `CPA.batch_kernel` do: small blocks and rounds, so lanes finish
