@@ -97,7 +97,11 @@ from ._types import RESULTS, Hit
 # and 3636 float32 rays at `max_iterations`, 16 slots 0 and 206 (every ray hits, in both
 # dtypes). No answer of the six families moves (16384 pairs each); speed unchanged
 # (65536 "general" pairs, alternating in one process: 1.01-1.05x); the compile of a
-# 64-pair program is ~1.3 s longer (6.5 -> 7.8 s, float64).
+# 64-pair program is ~1.3 s longer (6.5 -> 7.8 s, float64). Since the walk reads one value
+# at each split point (`_roots._decide`), float32 counts the in-band sign changes there
+# alike on both sides, and the loop leaves 484 float32 rays at `max_iterations` (all hit
+# at the analytic depth); 20 slots left 51, 24 slots 1, but cost 10-40% of float32 exact's
+# pairs/s on "general" pairs (one run each, load ~1.7): not taken.
 _SLOTS = 16
 _SAMPLES = 17  # points sampled in a cluster whose branch functions show no sign change
 _ISO_FIRST_PASS = 8  # isolation steps per round of the lane schedule (`_schedule.run_lanes`)
