@@ -213,21 +213,15 @@ def bern_restrict(c, lo, width):
     """Bernstein coefficients of `c` (on [0, 1]) restricted to `[lo, lo + width]`: the right
     piece of a de Casteljau split at `lo`, then the left piece of that at
     `width / (1 - lo)`. Exact (no rounding of the parameter) when `lo = 0`. The split at
-    `lo` takes its steps as `_lerp` (a + x (b - a)), the operations of `bern_at`, so its first
-    coefficient, the value at `lo`, has the bits of `bern_at(c, lo)`.
+    `lo` is `_right_piece`, so the first coefficient, the value at `lo`, is `bern_at(c, lo)`.
 
     `c` is a sequence of the n + 1 coefficients, each an array of the lanes' shape (or an
     `(n + 1, ...)` array, read row by row); the result is a list of the same length. Written
     on the coefficients one by one, so that a batch of lanes stays elementwise (a
     structure of arrays: no small coefficient axis for XLA to lay out and transpose; the
     adaptive linearization's cubic boxes and the exact method's isolation both use it)."""
-    c = [c[i] for i in range(len(c))]
-    n = len(c) - 1
-    b, right = c, [c[n]]
-    for _ in range(n):  # the triangle of the split at lo; its right edge is the right piece
-        b = [_lerp(b[i], b[i + 1], lo) for i in range(len(b) - 1)]
-        right.append(b[-1])
-    right = right[::-1]
+    right = _right_piece(c, lo)
+    n = len(right) - 1
     tau = width / jnp.where(lo < 1, 1 - lo, 1)
     u = 1 - tau
     b, left = right, [right[0]]
@@ -248,13 +242,22 @@ def _lerp(a, b, x):
     return a + x * (b - a)
 
 
-def bern_at(c, x):
-    """The value at `x` of the Bernstein polynomial `c` (on [0, 1]) by de Casteljau, with
-    the operations of `bern_restrict`'s split at `lo = x` (its first coefficient)."""
+def _right_piece(c, x):
+    """The coefficients of `c` (a sequence of n + 1 lane arrays) on [x, 1]: the right edge
+    of the de Casteljau triangle at `x`, its steps `_lerp`s."""
     b = [c[i] for i in range(len(c))]
+    right = [b[-1]]
     while len(b) > 1:
         b = [_lerp(b[i], b[i + 1], x) for i in range(len(b) - 1)]
-    return b[0]
+        right.append(b[-1])
+    return right[::-1]
+
+
+def bern_at(c, x):
+    """The value at `x` of the Bernstein polynomial `c` (on [0, 1]): the apex of the de
+    Casteljau triangle of `bern_restrict`'s split at `lo = x`, computed by the same function
+    (`_right_piece`), so that both give it the same operations."""
+    return _right_piece(c, x)[0]
 
 
 def isolation_band(coeffs, rel_tol):
@@ -330,7 +333,7 @@ def _decide(coeffs, tol, k, depth):
     # (Descartes counts the open interval only). Such an end becomes a point cluster,
     # merged with the neighbour's.
     dropped = (v == 0) & monotone & ~certain_sign & ~identically_zero & ~scale_zero
-    end_lo = dropped & ((c[0] == 0) | ((jnp.abs(c[0]) <= tol) & (jnp.abs(c[1] - c[0]) <= tol)))
+    end_lo = dropped & ((ends[0] == 0) | ((jnp.abs(ends[0]) <= tol) & (jnp.abs(c[1] - c[0]) <= tol)))
     end_hi = dropped & (
         (ends[-1] == 0) | ((jnp.abs(ends[-1]) <= tol) & (jnp.abs(c[-1] - c[-2]) <= tol))
     )

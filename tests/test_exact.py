@@ -121,8 +121,9 @@ def test_rays_in_normal_planes_of_a_planar_loop_do_not_fill_the_slots(dtype):
     meet it, so each root of G is a near-double one, which roundoff split into up to four
     brackets (cluster, simple, simple, cluster): 22 of 64 such float32 rays ran out of the
     ten bracket slots (`max_iterations`) before touching brackets merged into one cluster
-    (`_exact._absorb`) and the slots became 16; now 3 (under the suite's XLA flags; 0 under
-    XLA's defaults), and 0 in float64 (3661 of 16384 such rays before, 0 now). Every ray
+    (`_exact._absorb`) and the slots became 16; then 3 (under the suite's XLA flags; 0 under
+    XLA's defaults), 4 under either since the split-point fix of `_roots._decide`, and 0 in
+    float64 (3661 of 16384 such rays before, 0 now). Every ray
     hits at the analytic depth, nearer than the loop's plane by sqrt(r^2 - rho^2)."""
     rays, curves = (jax.device_get(x) for x in hidden_root_batch(N))
     o, p, r = rays.origins, curves.points[0], curves.radii[:, 0]

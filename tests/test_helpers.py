@@ -115,9 +115,10 @@ def test_isolation_finds_a_simple_root_on_a_split_point_in_float32():
     could round to opposite signs and neither held the sign change: up to 100 of 65536 such
     polynomials lost their root (measured 2026-12-21; exact float32 missed a "hits" pair so).
     Now both ends are de Casteljau evaluations with one formula (`_roots.bern_at`, steps of
-    one product each, `_roots._lerp`): 0 of 65536 in eight seeded settings. Here 16384 random degree-10 polynomials (t - r) q(t),
-    q > 0 on [0, 1] with coefficients spread over e^(+-8), r = k/4 moved by -1, 0 or 1 ulp,
-    under exact's float32 settings (the code before missed 20 of them)."""
+    one product each, `_roots._lerp`): 0 of 65536 in eight seeded settings. Here 16384
+    random degree-10 polynomials (t - r) q(t), q > 0 on [0, 1] with coefficients spread over
+    e^(+-8), r = k/4 moved by -1, 0 or 1 ulp, under exact's float32 settings (the code
+    before missed 20 of them)."""
     rng = np.random.default_rng(9)
     n, deg = 16384, 10
     r = rng.integers(1, 4, n) / 4.0
