@@ -183,9 +183,40 @@ def _over_budget():
 
 
 # --- pytest-xdist: the suite runs in worker processes (pyproject addopts `-n`) -----------------
-# Each worker counts the compiles of the modules it ran (`--dist loadfile` keeps a module in one
+# Each worker counts the compiles of the modules it ran (`--dist loadgroup` keeps a module in one
 # worker) and hands its tables to the controller, which merges them for the summary and the
 # budget check.
+#
+# Which worker runs what. Jit caches live in one process, so a program that two modules compile
+# is compiled once only if both run in the same worker. The modules below all call the default
+# 64-pair kernel programs of every method in both dtypes (`_reference.N`: test_api's
+# dtype-preservation tests, test_reliability's hostile batches, the golden tubes, ...), which
+# `--dist loadfile` compiled in both workers (2026-12-21, `jax_log_compiles`: 7 of the 64-pair
+# `_sharded_batch` programs in each, ~5-12 s each); they run as one xdist group, in one worker.
+# The other modules run in the other worker, longest first (module wall seconds of a cold run,
+# 2026-12-21: gradients 160, scene 128, render 86, warp 75, triangles 29, memory 23, helpers 17,
+# io 8, models 2), and the worker that finishes first takes the next, so the two end close
+# together (the shared group ran ~475 s of the ~1000 s of module time before it shared).
+SHARED_KERNEL_MODULES = ("test_api.py", "test_reliability.py", "test_phantom.py",
+                         "test_exact.py", "test_baselines.py", "test_agreement.py",
+                         "test_certified.py")
+LONGEST_FIRST = ("test_gradients.py", "test_scene.py", "test_render.py", "test_warp.py",
+                 "test_triangles.py", "test_memory.py", "test_helpers.py", "test_io.py",
+                 "test_models.py")
+
+
+def _schedule_key(item):
+    name = item.path.name
+    if name in SHARED_KERNEL_MODULES:
+        return (0, 0)
+    return (1, LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST))
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        group = "shared_kernels" if item.path.name in SHARED_KERNEL_MODULES else item.path.name
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=_schedule_key)  # stable: a module's tests keep their order
 
 
 def _tables():
