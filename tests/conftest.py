@@ -191,12 +191,14 @@ def _over_budget():
 # is compiled once only if both run in the same worker. The modules below all call the default
 # 64-pair kernel programs of every method in both dtypes (`_reference.N`: test_api's
 # dtype-preservation tests, test_reliability's hostile batches, the golden tubes, ...), which
-# `--dist loadfile` compiled in both workers (2026-12-21, `jax_log_compiles`: 7 of the 64-pair
-# `_sharded_batch` programs in each, ~5-12 s each); they run as one xdist group, in one worker.
+# `--dist loadfile` compiled in both workers (2026-12-21, `jax_log_compiles`: about 7 of the
+# 64-pair `_sharded_batch` programs in each, ~5-12 s each); they run as one xdist group, in one
+# worker.
 # The other modules run in the other worker, longest first (module wall seconds of a cold run,
 # 2026-12-21: gradients 160, scene 128, render 86, warp 75, triangles 29, memory 23, helpers 17,
 # io 8, models 2), and the worker that finishes first takes the next, so the two end close
-# together (the shared group ran ~475 s of the ~1000 s of module time before it shared).
+# together (the shared group ran ~475 s of the ~1000 s of module time before it shared). A
+# module listed in neither tuple is its own group and runs after these.
 SHARED_KERNEL_MODULES = ("test_api.py", "test_reliability.py", "test_phantom.py",
                          "test_exact.py", "test_baselines.py", "test_agreement.py",
                          "test_certified.py")
