@@ -256,7 +256,9 @@ def _right_piece(c, x):
 def bern_at(c, x):
     """The value at `x` of the Bernstein polynomial `c` (on [0, 1]): the apex of the de
     Casteljau triangle of `bern_restrict`'s split at `lo = x`, computed by the same function
-    (`_right_piece`), so that both give it the same operations."""
+    (`_right_piece`), so that both give it the same operations. (`_bezier.bern_eval` is the
+    same evaluation on a stacked array with two products a step, u a + x b: it may round
+    differently from the split, so the walk does not use it.)"""
     return _right_piece(c, x)[0]
 
 
