@@ -14,7 +14,7 @@ module gets `DEFAULT_BUDGET`; when a module legitimately needs more, raise its e
 and say why in the commit. `PHANTOM_JAX_COMPILE_BUDGET=off` disables the check (the table
 is still printed); `=<factor>` scales every budget (e.g. 2 while iterating locally).
 `PHANTOM_JAX_COMPILE_LOG=<path>` appends one line per compile request (test id, function
-name, seconds) to find what compiles.
+name, seconds, process id, wall-clock time at its end) to find what compiles, and when.
 """
 
 import collections
@@ -112,7 +112,8 @@ def _on_duration(event, duration, **kwargs):
         _seconds[_current[0]] += duration
         if _log:
             with open(_log, "a") as f:
-                f.write(f"{_current[1]}\t{kwargs.get('fun_name', '?')}\t{duration:.2f}\n")
+                f.write(f"{_current[1]}\t{kwargs.get('fun_name', '?')}\t{duration:.2f}"
+                        f"\t{os.getpid()}\t{time.time():.1f}\n")
 
 
 monitoring.register_event_duration_secs_listener(_on_duration)
@@ -194,30 +195,37 @@ def _over_budget():
 # `--dist loadfile` compiled in both workers (2026-12-21, `jax_log_compiles`: about 7 of the
 # 64-pair `_sharded_batch` programs in each, ~5-12 s each); they run as one xdist group, in one
 # worker.
-# The other modules run in the other worker, longest first (module wall seconds of a cold run,
-# 2026-12-21: gradients 160, scene 128, render 86, warp 75, triangles 29, memory 23, helpers 17,
-# io 8, models 2), and the worker that finishes first takes the next, so the two end close
-# together (the shared group ran ~475 s of the ~1000 s of module time before it shared). A
-# module listed in neither tuple is its own group and runs after these.
+# The modules that compare with the 64-pair float64 exact program (test_gradients' finite
+# differences, test_scene's brute force, test_render's depth-loss reference, test_triangles'
+# swept-surface check; ~11-14 s of compile each in the suite) are a second group, so that
+# program is compiled once there too. The other modules run after these, longest first (module
+# wall seconds of a cold run, 2026-12-21 19:59: warp 89, memory 23, helpers 18, io 7,
+# models 2), each taken by the worker that finishes first, so the two end close together (the
+# two groups ran 405 s and ~450 s of the ~1000 s of module time). A module listed nowhere is
+# its own group and runs last.
 SHARED_KERNEL_MODULES = ("test_api.py", "test_reliability.py", "test_phantom.py",
                          "test_exact.py", "test_baselines.py", "test_agreement.py",
                          "test_certified.py")
-LONGEST_FIRST = ("test_gradients.py", "test_scene.py", "test_render.py", "test_warp.py",
-                 "test_triangles.py", "test_memory.py", "test_helpers.py", "test_io.py",
+EXACT_REFERENCE_MODULES = ("test_gradients.py", "test_scene.py", "test_render.py",
+                           "test_triangles.py")
+LONGEST_FIRST = ("test_warp.py", "test_memory.py", "test_helpers.py", "test_io.py",
                  "test_models.py")
+_GROUPS = {**{m: "shared_kernels" for m in SHARED_KERNEL_MODULES},
+           **{m: "exact_reference" for m in EXACT_REFERENCE_MODULES}}
 
 
 def _schedule_key(item):
     name = item.path.name
     if name in SHARED_KERNEL_MODULES:
         return (0, 0)
-    return (1, LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST))
+    if name in EXACT_REFERENCE_MODULES:
+        return (1, 0)
+    return (2, LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST))
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        group = "shared_kernels" if item.path.name in SHARED_KERNEL_MODULES else item.path.name
-        item.add_marker(pytest.mark.xdist_group(group))
+        item.add_marker(pytest.mark.xdist_group(_GROUPS.get(item.path.name, item.path.name)))
     items.sort(key=_schedule_key)  # stable: a module's tests keep their order
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import phantom_jax as pj
+from _reference import N as REF_N
 
 M = 24
 W = H = 32
@@ -137,8 +138,22 @@ def bent_scene_curves():
 # "phantom" only: the render's gradient path is method-generic (every method's hit gets its
 # derivatives from the one custom_jvp `_geometry.make_hit` at its root), and the exact
 # method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
-# ~25 s grad-of-render compile for no code path of its own. The reference below is still
-# the exact method's (its render forward program is compiled for this reference alone).
+# ~25 s grad-of-render compile for no code path of its own.
+def exact_depth_loss(points, radii):
+    """The depth loss of the exact method by brute force, without the renderer: the closest
+    exact hit of each pixel's primary ray (`CAM.rays`, unit directions: depth is s) over the
+    two curves in view, summed over the pixels hit. The pairs run in chunks of
+    `_reference.N`, the 64-pair exact program that test_gradients, test_scene and
+    test_triangles compile too; the exact render's own programs (its traversal and its
+    1024-pair re-intersection, ~33 s of compile in the suite) were compiled for this
+    reference alone until 2026-12-21. That the render's trace is this brute-force minimum
+    is test_scene's `test_trace_equals_brute_force`."""
+    rays = CAM.rays(np.float64, flat=True)
+    h = pj.intersect_pairwise(rays, pj.Curves(points[:2], radii[:2]), "exact", chunk_size=REF_N)
+    s = np.min(np.where(h.hit, h.s, np.inf), axis=1)
+    return np.sum(np.where(np.isfinite(s), s, 0.0))
+
+
 @pytest.mark.parametrize("method", ["phantom"])
 def test_depth_loss_gradient_matches_finite_differences(scenes, method):
     curves = bent_scene_curves()
@@ -162,10 +177,12 @@ def test_depth_loss_gradient_matches_finite_differences(scenes, method):
         vr = np.zeros_like(gr)
         vp[:2] = rng.normal(size=(2, 4, 3))
         vr[:2] = rng.normal(size=(2, 4)) * 0.3
-        fd = (loss(curves.points + h * vp, curves.radii + h * vr, "exact")
-              - loss(curves.points - h * vp, curves.radii - h * vr, "exact")) / (2 * h)
+        p0, r0 = np.asarray(curves.points), np.asarray(curves.radii)
+        fd = (exact_depth_loss(p0 + h * vp, r0 + h * vr)
+              - exact_depth_loss(p0 - h * vp, r0 - h * vr)) / (2 * h)
         ad = np.sum(gp * vp) + np.sum(gr * vr)
         # measured 2026-12-18: |ad - fd| / (1 + |fd|) = 1.5e-9 and 7.1e-10 (phantom's own
         # differences would be 1.2e-5 and 2.0e-5: its depth is the surface's to its
         # tolerance, not to roundoff, which is why the reference is exact's); ~6x headroom
+        print(f"|ad - fd| / (1 + |fd|) = {abs(ad - float(fd)) / (1 + abs(float(fd))):.2e}")
         assert abs(ad - float(fd)) <= 1e-8 * (1 + abs(float(fd))), (ad, float(fd))

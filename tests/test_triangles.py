@@ -13,6 +13,7 @@ import pytest
 
 import phantom_jax as pj
 from phantom_jax import _triangles as tri
+from _reference import N as REF_N
 
 N = 256
 _brute = jax.jit(tri.intersect_triangles, static_argnames="cull_backfaces")
@@ -167,7 +168,9 @@ def test_bvh_trace_equals_brute_force():
     np.testing.assert_array_equal(hv.s, hb.s)
     assert np.all(np.asarray(st["pair_tests"]) < mesh.n_triangles)  # the BVH prunes
     # the tube mesh approximates the swept surface: inscribed 8-gon and 6 chords per curve
-    he = jax.device_get(pj.intersect(rays, curves, "exact"))
+    # in chunks of `_reference.N`: the 64-pair exact program the other modules compile
+    # (test_gradients, test_scene, test_render), not one of its own for N pairs (~11-14 s)
+    he = jax.device_get(pj.intersect(rays, curves, "exact", chunk_size=REF_N))
     both = he.hit & hv.hit
     assert both.sum() > 0.9 * he.hit.sum()
     assert np.max(np.abs(hv.s[both] - he.s[both])) < 0.5 * 0.12
