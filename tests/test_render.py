@@ -135,10 +135,6 @@ def bent_scene_curves():
     return pj.Curves(p, r)
 
 
-# "phantom" only: the render's gradient path is method-generic (every method's hit gets its
-# derivatives from the one custom_jvp `_geometry.make_hit` at its root), and the exact
-# method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
-# ~25 s grad-of-render compile for no code path of its own.
 def exact_depth_loss(points, radii):
     """The depth loss of the exact method by brute force, without the renderer: the closest
     exact hit of each pixel's primary ray (`CAM.rays`, unit directions: depth is s) over the
@@ -154,6 +150,10 @@ def exact_depth_loss(points, radii):
     return np.sum(np.where(np.isfinite(s), s, 0.0))
 
 
+# "phantom" only: the render's gradient path is method-generic (every method's hit gets its
+# derivatives from the one custom_jvp `_geometry.make_hit` at its root), and the exact
+# method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
+# ~25 s grad-of-render compile for no code path of its own.
 @pytest.mark.parametrize("method", ["phantom"])
 def test_depth_loss_gradient_matches_finite_differences(scenes, method):
     curves = bent_scene_curves()
@@ -181,8 +181,10 @@ def test_depth_loss_gradient_matches_finite_differences(scenes, method):
         fd = (exact_depth_loss(p0 + h * vp, r0 + h * vr)
               - exact_depth_loss(p0 - h * vp, r0 - h * vr)) / (2 * h)
         ad = np.sum(gp * vp) + np.sum(gr * vr)
-        # measured 2026-12-18: |ad - fd| / (1 + |fd|) = 1.5e-9 and 7.1e-10 (phantom's own
-        # differences would be 1.2e-5 and 2.0e-5: its depth is the surface's to its
-        # tolerance, not to roundoff, which is why the reference is exact's); ~6x headroom
+        # measured 2026-12-21 against this brute-force reference: |ad - fd| / (1 + |fd|) =
+        # 3.2e-10 and 7.1e-10 (1.5e-9 and 7.1e-10 against the exact render, 2026-12-18;
+        # phantom's own differences would be 1.2e-5 and 2.0e-5: its depth is the surface's
+        # to its tolerance, not to roundoff, which is why the reference is exact's); the
+        # bound leaves ~6x headroom over the larger of those readings
         print(f"|ad - fd| / (1 + |fd|) = {abs(ad - float(fd)) / (1 + abs(float(fd))):.2e}")
         assert abs(ad - float(fd)) <= 1e-8 * (1 + abs(float(fd))), (ad, float(fd))
