@@ -24,6 +24,16 @@ Called eagerly, the chunks run in a host loop (one compiled call per chunk, opti
 run in a `lax.fori_loop` (or once, when one chunk holds the batch), so the call stays
 traceable.
 
+**Derivatives.** The kernel runs on the inputs with their tangents stopped
+(`lax.stop_gradient`), so under `jax.grad`, `jax.jvp` or `jax.linearize` it is the very
+program a forward call compiles (called eagerly: the same compiled program, no new compile),
+and the derivative is attached to the finished Hit outside it (`_attach`, a `custom_jvp`
+identity whose rule is `_geometry.hit_tangents` on each pair: the implicit derivative that
+`make_hit` gives inside a kernel, computed from the Hit's `hit`, `kind`, `t` and `s`). With
+the derivative inside the kernel, a gradient program of 64 pairs compiled ~3-4x as long as
+the forward one (the linearized kernel and the polished root duplicated into every output
+fusion).
+
 **Devices.** With several devices (`devices=`, default all of `jax.devices()`; on a CPU,
 `jax.config.update("jax_num_cpu_devices", os.cpu_count())` before JAX starts makes one host
 device per core), each chunk's pairs are split evenly over them by `jax.shard_map`
@@ -55,7 +65,7 @@ from . import _memory
 from ._base import AbstractMethod, resolve_method
 from ._progress import reporter
 from ._schedule import batch_minor
-from ._types import Curves, Hit, Rays, mask_misses, miss_hit
+from ._types import Curves, Hit, Rays, mask_misses, miss_hit, without_kind
 
 _MAX_PAIRS = 2**31 - 1  # pair indices are int32 inside the compiled gather
 
@@ -191,10 +201,14 @@ _kernel = eqx.filter_jit(_sharded_batch)
 _write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
 _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
 _cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), static_argnums=1)
-_alloc = jax.jit(miss_hit, static_argnums=(0, 1))
+_alloc = jax.jit(lambda shape, dtype, kind: miss_hit(shape, dtype) if kind
+                 else without_kind(miss_hit(shape, dtype)), static_argnums=(0, 1, 2))
 
 
-def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs: tuple) -> Hit:
+def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs: tuple,
+               kind: bool) -> Hit:
+    # the kernel's Hit carries `kind`; the output keeps it only when a derivative will be
+    # attached (`kind`), the kernel program is the same either way
     # several devices: a chunk is a multiple of ndev pairs (the gather clips the indices of
     # the few pairs past n; their answers are dropped), gathered where the caller's arrays
     # are and split over the devices (only a chunk is ever copied: replicating the sources
@@ -209,20 +223,21 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
         split = lambda a: jax.device_put(a, NamedSharding(mesh, _pair_spec(a)))
         gather = lambda *a, **k: tuple(map(split, _gather(*a, **k)))
         home = lambda h: jax.device_put(h, home_dev)
+    keep = (lambda h: h) if kind else without_kind
     if chunk >= n:
-        h = home(_kernel(method, devs, *gather(src, np.int32(0), chunk=chunk)))
+        h = keep(home(_kernel(method, devs, *gather(src, np.int32(0), chunk=chunk))))
         out = _finish(h if chunk == n else _cut(h, n))
         if progress:
             with reporter(progress, n, "pj.intersect") as report:
                 jax.block_until_ready(out)
                 report(n)
         return out
-    out = _alloc((n,), jnp.dtype(dtype))
+    out = _alloc((n,), jnp.dtype(dtype), kind)
     k = -(-n // chunk)
     with reporter(progress, n, "pj.intersect") as report:
         for j in range(k):
             start = np.int32(min(j * chunk, n - chunk))  # the last chunk ends at n
-            h = _kernel(method, devs, *gather(src, start, chunk=chunk))
+            h = keep(_kernel(method, devs, *gather(src, start, chunk=chunk)))
             out = _write(out, home(h), start)
             # one chunk in flight at a time: bounded memory, and honest progress
             jax.block_until_ready(out.s)
@@ -248,6 +263,40 @@ def _run_traced(method, src: _Sources, n: int, chunk: int, dtype, devs: tuple) -
 def _is_traced(*trees) -> bool:
     leaves = jax.tree_util.tree_leaves(trees)
     return any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+# --- derivatives: attached to the finished Hit --------------------------------------------
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _attach(spec, fields, hit, kind, origins, directions, points, radii):
+    """The identity on a Hit's `fields = (s, t, point, normal)` (batch-major, `n` pairs),
+    whose derivative along the caller's arrays is `make_hit`'s (module docstring,
+    "Derivatives"). `spec = (batch, ray_shape, curve_shape, normal_mode)` (static)."""
+    return fields
+
+
+@_attach.defjvp
+def _attach_jvp(spec, primals, tangents):
+    fields, hit, kind, origins, directions, points, radii = primals
+    _, _, _, do, dd, dp, dr = tangents
+    batch, ray_shape, curve_shape, normal_mode = spec
+    i = jnp.arange(math.prod(batch), dtype=jnp.int32)
+    r, c = _source_index(i, batch, ray_shape), _source_index(i, batch, curve_shape)
+    take = lambda x, k: jnp.take(x, k, axis=0, mode="clip")
+    per_pair = (take(origins, r), take(directions, r), take(points, c), take(radii, c),
+                take(do, r), take(dd, r), take(dp, c), take(dr, c))
+    s, t = fields[0], fields[1]
+    out = jax.vmap(partial(geo.hit_tangents, normal_mode=normal_mode))(hit, kind, t, s, *per_pair)
+    return fields, out
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _with_derivatives(spec, h: Hit, src: "_Sources") -> Hit:
+    """`h` (flat, batch-major) with `_attach`'s derivative on its differentiable fields."""
+    s, t, point, normal = _attach(spec, (h.s, h.t, h.point, h.normal), h.hit, h.kind,
+                                  src.origins, src.directions, src.points, src.radii)
+    return dataclasses.replace(h, s=s, t=t, point=point, normal=normal)
 
 
 # --- the public entry points ---------------------------------------------------------------------
@@ -318,10 +367,11 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     n = math.prod(batch)
     dtype = rays.dtype
     if n == 0:
-        return miss_hit(batch, dtype)
+        return without_kind(miss_hit(batch, dtype))
     # the devices: under a trace all of jax.devices(), eagerly this process's own (one host:
-    # the same), as pj.trace
-    traced = _is_traced(rays, curves)
+    # the same), as pj.trace. The kernel never sees a tangent (module docstring,
+    # "Derivatives"): under jax.grad of an eager call it runs eagerly, as a forward call
+    traced = _is_traced(jax.lax.stop_gradient((rays, curves)))
     pool = jax.devices() if traced else jax.local_devices()
     ndev = len(pool) if devices is None else devices
     if (isinstance(ndev, bool) or not isinstance(ndev, (int, np.integer))
@@ -339,12 +389,18 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
             "split the batch on the host"
         )
     src = _Sources.build(rays, curves, batch)
+    core = jax.lax.stop_gradient(src)
     if traced:
-        h = _run_traced(m, src, n, plan.chunk, jnp.dtype(dtype), devs)
-        return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
-    h = _run_eager(m, src, n, plan.chunk, dtype, progress, devs)
+        h = _run_traced(m, core, n, plan.chunk, jnp.dtype(dtype), devs)
+    else:
+        h = _run_eager(m, core, n, plan.chunk, dtype, progress, devs, kind=_is_traced(src))
+    if _is_traced(src):
+        h = _with_derivatives((batch, src.ray_shape, src.curve_shape, m.normal_mode), h, src)
+    h = without_kind(h)  # internal: the Hit's fields are those of CONTRACT.md
     if len(batch) == 1:
         return h
+    if _is_traced(h):
+        return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
     # eagerly a reshape is a new buffer: donated, the output is reshaped in place instead of
     # held twice (measured: 10^8 pairs peaked at twice the output without it)
     return _reshape_out(h, batch)

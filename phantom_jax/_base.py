@@ -63,6 +63,12 @@ class AbstractMethod(eqx.Module):
         """
         return jax.vmap(self.kernel, in_axes=-1, out_axes=-1)(o, d, tmin, tmax, points, radii)
 
+    @property
+    def normal_mode(self) -> str:
+        """The swept-circle normal this method's `make_hit` calls use (its `normal` field,
+        else "exact"): `pj.intersect` attaches the normal's derivative with the same mode."""
+        return getattr(self, "normal", "exact")
+
 
 def resolve_method(method, options: dict) -> AbstractMethod:
     """A method object from a name plus keyword options, or an object plus overrides."""

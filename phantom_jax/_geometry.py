@@ -17,7 +17,7 @@ import numpy as np
 from . import _bezier as bz
 from . import _lanes as lanes
 from . import _frame
-from ._types import RESULTS, Hit, mask_misses
+from ._types import RESULTS, Hit, _where_vector, mask_misses
 
 # kinds of root, for the residual used by implicit differentiation
 SIDE = 0  # on the swept circle
@@ -298,23 +298,37 @@ def _polish(t, s, kind, theta, eps, steps: int = 2):
     return pick(y0, t), pick(y1, s), tuple(map(pick, jac, jac_in))
 
 
-@implicit_root.defjvp
-def _implicit_root_jvp(primals, tangents):
-    ts, kind, active, o, d, points, radii = primals
-    _, _, _, do, dd, dp, dr = tangents
-    theta = (o, d, points, radii)
+def _root_tangents(ts, kind, active, theta, dtheta):
+    """The implicit-function tangent `(dt, ds)` of one pair's root `ts = (t*, s*)` along
+    `dtheta = (do, dd, dp, dr)` (zero where not `active`, for FIXED, or at a singular J)."""
     eps = jnp.finfo(ts.dtype).eps
     # lanes that miss (or have no derivative) are replaced before any arithmetic
     live = active & (kind != FIXED)
     t, s, jac = _polish(ts[0], ts[1], kind, theta, eps)
     t, s = jnp.where(live, t, ts[0]), jnp.where(live, s, ts[1])
-    _, df = jax.jvp(lambda *th: _residual(jnp.stack([t, s]), kind, *th), theta, (do, dd, dp, dr))
+    _, df = jax.jvp(lambda *th: _residual(jnp.stack([t, s]), kind, *th), theta, tuple(dtheta))
     ok = live & _regular(jac, eps)
     dt, ds = _solve2(jac, df, ok)
-    return ts, -jnp.stack([dt, ds])
+    return -dt, -ds
+
+
+@implicit_root.defjvp
+def _implicit_root_jvp(primals, tangents):
+    ts, kind, active, o, d, points, radii = primals
+    dt, ds = _root_tangents(ts, kind, active, (o, d, points, radii), tangents[3:])
+    return ts, jnp.stack([dt, ds])
 
 
 # --- assembling a Hit -----------------------------------------------------------------------
+
+
+def _hit_normal(points, radii, t, x, kind, normal_mode: str):
+    """The outward normal `(3,)` at a root: the cap normal on a cap, else the swept-circle
+    normal of `normal_mode` at curve parameter `t` and point `x` (a coordinate list)."""
+    n_side = _swept_normal3(points, radii, t, x, normal_mode)
+    cap0, cap1 = _cap_normal3(points, False), _cap_normal3(points, True)
+    return jnp.stack([jnp.where(kind == CAP0, a, jnp.where(kind == CAP1, b, c))
+                      for a, b, c in zip(cap0, cap1, n_side)])
 
 
 def make_hit(
@@ -343,8 +357,13 @@ def make_hit(
     - `t`, `s`: the root (curve parameter on the whole segment, ray parameter in units of
       `|d|`); any finite values on a miss.
     - `kind`: SIDE, CAP0, CAP1 (implicit derivative attached), or FIXED (none).
-    - `normal`: optional precomputed normal (methods with their own surface); otherwise the
-      swept-circle normal of `normal_mode`, or the cap normal.
+    - `normal`: optional precomputed normal (methods with their own surface, kind FIXED: it
+      carries no derivative); otherwise the swept-circle normal of `normal_mode` (the
+      method's `normal` field, "exact" for a method without one: `AbstractMethod.normal_mode`),
+      or the cap normal.
+
+    The derivatives of `s`, `t`, `point` and `normal` are those of the implicit function at
+    the root (`implicit_root`); `hit_tangents` gives the same from the finished Hit.
     """
     dtype = points.dtype
     zero = jnp.zeros((), dtype)
@@ -354,18 +373,43 @@ def make_hit(
     ts = implicit_root(ts, kind, hit, o, d, points, radii)
     t_h, s_h = ts[0], ts[1]
     x = [ok + s_h * dk for ok, dk in zip(_coords(o), _coords(d))]
-    if normal is None:
-        n_side = _swept_normal3(points, radii, t_h, x, normal_mode)
-        cap0, cap1 = _cap_normal3(points, False), _cap_normal3(points, True)
-        n = jnp.stack([jnp.where(kind == CAP0, a, jnp.where(kind == CAP1, b, c))
-                       for a, b, c in zip(cap0, cap1, n_side)])
-    else:
-        n = normal
+    n = _hit_normal(points, radii, t_h, x, kind, normal_mode) if normal is None else normal
     x = jnp.stack(x)
     i32 = lambda v, default: jnp.asarray(default if v is None else v, jnp.int32)
     h = Hit(
         hit=hit, s=s_h, t=jnp.clip(t_h, 0, 1), point=x, normal=n,
         iterations=i32(iterations, 0), result=i32(result, 0),
         phantom_steps=i32(phantom_steps, 0), endpoint=i32(endpoint, -1), piece=i32(piece, -1),
+        kind=kind,
     )
     return mask_misses(hit, h)
+
+
+def hit_tangents(hit, kind, t, s, o, d, points, radii, do, dd, dp, dr,
+                 normal_mode: str = "exact"):
+    """The tangents `(ds, dt, dpoint, dnormal)` of one pair's Hit along `(do, dd, dp, dr)`:
+    the derivative `make_hit` attaches, computed from the finished Hit's `hit`, `kind`, `t`
+    and `s` (`pj.intersect` runs the kernel on inputs without tangents and attaches this
+    outside it: `_api`, "Derivatives").
+
+    The same arithmetic as `make_hit`'s linearization: the implicit derivative of the
+    polished root (`_root_tangents`), `point = o + s d`, the normal of `_hit_normal` (a
+    method's own normal, kind FIXED, has none); zero on a miss, whose inputs (a bad pair's
+    may be NaN) are replaced by `sanitize_pair`'s stand-in before any arithmetic.
+    """
+    dtype = points.dtype
+    zero = jnp.zeros((), dtype)
+    o, d, _, _, points, radii = sanitize_pair(~hit, o, d, zero, zero, points, radii)
+    kind = jnp.where(hit, kind, FIXED)
+    ts = jnp.stack([jnp.where(hit, t, zero), jnp.where(hit, s, zero)])
+    dt, ds = _root_tangents(ts, kind, hit, (o, d, points, radii), (do, dd, dp, dr))
+    t_h, s_h = ts[0], ts[1]
+    x = [ok + s_h * dk for ok, dk in zip(_coords(o), _coords(d))]
+    dx = [a + ds * b + s_h * c for a, b, c in zip(_coords(do), _coords(d), _coords(dd))]
+    _, dn = jax.jvp(lambda p, r, tt, xx: _hit_normal(p, r, tt, xx, kind, normal_mode),
+                    (points, radii, t_h, x), (dp, dr, dt, dx))
+    _, dt = jax.jvp(lambda tt: jnp.clip(tt, 0, 1), (t_h,), (dt,))
+    own = kind == FIXED
+    keep = lambda v: _where_vector(hit, v, zero)
+    return (jnp.where(hit, ds, zero), jnp.where(hit, dt, zero), keep(jnp.stack(dx)),
+            keep(jnp.where(own, zero, dn)))

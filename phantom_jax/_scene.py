@@ -77,7 +77,7 @@ from ._api import _guarded_batch, _reshape_out
 from ._base import resolve_method
 from ._bvh import Bvh, closest_hits
 from ._progress import reporter
-from ._types import Curves, Hit, Rays
+from ._types import Curves, Hit, Rays, without_kind
 
 
 def _blossom(u) -> np.ndarray:
@@ -184,7 +184,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
         h = _guarded_batch(
             method, po, pd, pt0, pt1, jnp.moveaxis(points[prim], 0, -1), jnp.moveaxis(radii[prim], 0, -1)
         )
-        return h.hit, h.s, h
+        return h.hit, h.s, without_kind(h)  # the traversal carries the fields trace returns
 
     r = closest_hits(
         scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,

@@ -280,6 +280,11 @@ class Hit(eqx.Module):
       of the piece, 1 = the restart from the other end, -1 = no hit. -1 for other methods.
     - `piece`: int32, index of the pre-split piece (or linear segment) that gave the hit,
       -1 on a miss.
+    - `kind`: int32, inside the library only (`make_hit` sets it, `pj.intersect` and
+      `pj.trace` return `None`): the surface of the hit, 0 the swept circle's side, 1 the
+      flat cap at t = 0, 2 the cap at t = 1, 3 a method's own surface (cylinders,
+      linearized: no implicit derivative), -1 on a miss. `pj.intersect` attaches the
+      derivative of a hit from it (`_geometry.hit_tangents`, `_api` "Derivatives").
     - `curve`: int32, set by `pj.trace` only: the index of the curve hit in the scene's
       curves, -1 on a miss. `None` (not a pytree leaf) everywhere else.
     """
@@ -294,6 +299,7 @@ class Hit(eqx.Module):
     phantom_steps: Int[Array, "*batch"]
     endpoint: Int[Array, "*batch"]
     piece: Int[Array, "*batch"]
+    kind: Int[Array, "*batch"] | None = None
     # `pj.trace` only: int32 index of the curve hit in the scene's curves, -1 on a miss.
     # None (no pytree leaf) for `pj.intersect`, so existing constructions keep working.
     curve: Int[Array, "*batch"] | None = None
@@ -303,19 +309,24 @@ class Hit(eqx.Module):
         return tuple(self.hit.shape)
 
 
+def without_kind(h: Hit) -> Hit:
+    """`h` without its `kind` (the Hits `pj.intersect` and `pj.trace` return have none)."""
+    return dataclasses.replace(h, kind=None)
+
+
 # --- miss placeholders (the one definition: `intersect`, `make_hit` and `trace` use them) ---
 
 
 def miss_hit(shape, dtype) -> Hit:
     """A `Hit` of batch shape `shape` in which every pair is a miss: `hit=False`, `s=+inf`,
-    `t`, `point`, `normal` zero, `endpoint = piece = -1`, statistics zero."""
+    `t`, `point`, `normal` zero, `endpoint = piece = kind = -1`, statistics zero."""
     shape = tuple(shape)
     z = lambda *tail: jnp.zeros(shape + tail, dtype)
     i = lambda v: jnp.full(shape, v, jnp.int32)
     return Hit(
         hit=jnp.zeros(shape, bool), s=jnp.full(shape, jnp.inf, dtype), t=z(), point=z(3),
         normal=z(3), iterations=i(0), result=i(0), phantom_steps=i(0), endpoint=i(-1),
-        piece=i(-1),
+        piece=i(-1), kind=i(-1),
     )
 
 
@@ -330,7 +341,7 @@ def _where_vector(keep, v, zero):
 def mask_misses(keep, h: Hit) -> Hit:
     """`h` where `keep`, the miss placeholders of `miss_hit` elsewhere, for ONE pair (`keep` a
     scalar; vmap it for a batch). The answer fields (`hit`, `s`, `t`, `point`, `normal`,
-    `endpoint`, `piece`, and `curve` when present) are replaced; the statistics
+    `endpoint`, `piece`, and `kind` and `curve` when present) are replaced; the statistics
     (`iterations`, `result`, `phantom_steps`) are kept."""
     dtype = h.s.dtype
     zero = jnp.zeros((), dtype)
@@ -344,6 +355,7 @@ def mask_misses(keep, h: Hit) -> Hit:
         endpoint=i32(h.endpoint, -1),
         piece=i32(h.piece, -1),
     )
-    if getattr(h, "curve", None) is not None:
-        fields["curve"] = i32(h.curve, -1)
+    for name in ("kind", "curve"):
+        if getattr(h, name, None) is not None:
+            fields[name] = i32(getattr(h, name), -1)
     return dataclasses.replace(h, **fields)

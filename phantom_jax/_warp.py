@@ -901,7 +901,7 @@ def _finish(rays, m: Phantom, curves, code, fout, iout):
        jnp.where(hit, iout[:, 2], 0), jnp.where(hit, iout[:, 3], 0),
        ((flags >> 1) & 1).astype(jnp.int32))
     h = dataclasses.replace(
-        h, result=jnp.where(hit, h.result, code).astype(jnp.int32), curve=curve,
+        h, result=jnp.where(hit, h.result, code).astype(jnp.int32), curve=curve, kind=None,
         endpoint=jnp.where(hit, h.endpoint, -1), piece=jnp.where(hit, h.piece, -1))
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
 

@@ -4,10 +4,10 @@ that plain phantom misses; the certificate itself; the cost accounting.
 
 All intersections are float64 batches of `N` pairs through `pj.intersect` (its internal jit
 is cached per method and shape, so each method compiles once for the module). Every
-certified call goes through `certified`: the hit and its gradient from one program. The
-certified method's gradient program holds its forward program, and each costs ~20-40 s of
-compile (most of this module's time), so the forward is not compiled a second time on its
-own; the values are the forward's (what `pj.intersect` returns under `jax.value_and_grad`).
+certified call goes through `certified`: the hit and its gradient, eagerly. Under
+`jax.value_and_grad` the kernel runs as the forward program (compiled once, ~20-30 s: most
+of this module's time) and the derivative is attached outside it (`_api`, "Derivatives"), so
+the gradient costs a small program of its own, not a second copy of the kernel.
 """
 
 import jax
@@ -23,10 +23,9 @@ N = 64
 CERT = pj.Phantom(certified=True)
 
 
-@jax.jit
 def certified(rays, curves):
     """`pj.intersect(rays, curves, CERT)` and the gradient of the sum of its hits' `s`
-    (misses count 0) with respect to the radii, `(Hit, (N, 4))`, from one program."""
+    (misses count 0) with respect to the radii, `(Hit, (N, 4))`."""
 
     def total_s(radii):
         h = pj.intersect(rays, pj.Curves(curves.points, radii), CERT)

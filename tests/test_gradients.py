@@ -15,13 +15,20 @@ Layers (STYLE.md item 10):
 - float32 gradients agree with float64 ones;
 - the gradient of a batch loss == (phantom) vmap of per-pair grads == a Python loop of
   per-pair grads;
-- the snippet in docs/gradients.md runs and prints what it says.
+- the snippet in docs/gradients.md runs and prints what it says;
+- the derivative `pj.intersect` attaches outside the kernel (`_api`, "Derivatives") is
+  `make_hit`'s on every kind of hit, eager gradients run the forward program (no second
+  compile of the kernel, primal values bit for bit the forward's), and a broadcast call's
+  gradient sums its pairs'.
 
-Compile time: each jit or grad of the exact method's program costs 20-50 s, so the module
-shares few: per method, one batch program of `N` = 64 pairs per dtype (`_program`: forward
-mode, reverse mode and the primal from one linearization), the eager single-pair gradient in
-float64, and for "phantom" vmap(grad); the finite
-differences run through the 64-pair exact program of `_reference.run`.
+Compile time: the gradients run eagerly, so the kernel of each call is the forward
+program (the 64-pair exact float64 one is `_reference.run`'s, shared with the finite
+differences) and only the small derivative programs are new: per method and dtype one
+batch linearization of `N` = 64 pairs (`_program`: forward mode, reverse mode and the
+primal from one linearization), the eager single-pair gradient in float64, and for
+"phantom" jit(vmap(grad)). Under `jax.jit` the same gradient programs held the kernel a
+second time and compiled 2-4x as long as the forward one (exact float32: 28 s of compile in
+a suite run, now 11 s for its forward program plus 2 x 3 s for the derivative programs).
 """
 
 from __future__ import annotations
@@ -59,8 +66,8 @@ def _pad(x):
 
 @functools.cache
 def _program(method, tangents: bool = True):
-    """The one batch program per (method, dtype) that the tests share (jit compiles it once
-    per dtype; every call is `N` pairs): from ONE linearization of the batch call,
+    """The one batch computation per (method, dtype) that the tests share (every call is `N`
+    pairs), run eagerly: from ONE linearization of the batch call,
 
     - the primal (hit, s with misses masked to 0, t, point);
     - the gradients of two batch losses (the transposed linearization, vmapped over two
@@ -69,19 +76,19 @@ def _program(method, tangents: bool = True):
     - with `tangents`, the directional derivatives of (s masked, t, point) along each of
       `vs`'s tangents (the forward-mode half: the float64 finite-difference check uses it).
 
-    It replaces three programs per dtype (a jvp of the batch, a vjp of the batch, vmap(grad)
-    of 8 pairs), each 40-50 s of compile for "exact" at load ~5; this one costs about 1.5x one
-    of them (2026-12-15, loaded 2-core machine). The float32 tests run it without `tangents`
-    (`_run`): the directional derivatives are the same linear map as the gradients (JAX
-    transposes the one linearization). Measured 2026-12-20: the float32 program's compile
-    13.1 -> 10.9 s (exact) and 8.8 -> 8.4 s (phantom) in one process, and this module alone
-    (`-n 0`, two alternating runs each) 81.7 s, 84.4 s -> 65.2 s, 69.5 s."""
+    Eagerly, the kernel is the forward program of the same 64 pairs (compiled once per
+    method and dtype, shared with every other 64-pair call of the worker) and the
+    linearization, its transpose and the vmaps compile only the attached derivative
+    (`_api._with_derivatives`, 1-3 s per program). The same function under `jax.jit`
+    compiled the kernel again inside it: 2026-12-21, the suite's exact float32 program 28 s,
+    exact float64 27 s, phantom float32 23 s (module alone, `-n 0`: 98.8 s -> 58.9 s of
+    wall). The float32 tests run it without `tangents` (`_run`): the directional
+    derivatives are the same linear map as the gradients."""
 
     def fields(o, d, p, r):
         h = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), method)
         return (h.s, h.t, h.point, h.normal), h.hit
 
-    @jax.jit
     def f(theta, vs):
         (s, t, x, n), lin, hit = jax.linearize(fields, *theta, has_aux=True)
         pull = jax.linear_transpose(lin, *theta)
@@ -191,9 +198,9 @@ def _grad_fn(method, kind):
 
     vg = jax.value_and_grad(s_one, argnums=(0, 1, 2, 3), has_aux=True)
     if kind == "one":
-        # not jitted: eager grad compiles only the differentiated `pj.intersect` (its jitted
-        # core) of one pair, about half the compile of jax.jit(vg) (measured at load ~7:
-        # exact 43 s vs 76 s, phantom 24 s vs ~35 s)
+        # not jitted: the eager grad runs the forward program of one pair and compiles only
+        # the attached derivative (`_api`, "Derivatives"); jax.jit(vg) would compile the
+        # kernel again inside the gradient program
         return vg
     if kind == "vmap":
         return jax.jit(jax.vmap(vg))
@@ -354,3 +361,104 @@ def test_docs_snippet_runs(capsys):
     np.testing.assert_allclose(value("s"), 2.75, atol=1e-6)
     np.testing.assert_allclose(value("ds/dr"), -1.0, atol=1e-6)
     np.testing.assert_allclose(value("ds/dz"), -1.0, atol=1e-6)
+
+
+def _backend_compiles():
+    """A list that collects the name of every function XLA compiles from now on."""
+    names = []
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            names.append(kwargs.get("fun_name", "?"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    return names
+
+
+def test_eager_gradient_runs_the_forward_program():
+    """Eagerly, `jax.value_and_grad` of `pj.intersect` runs the kernel program the forward
+    call compiled (`_api`, "Derivatives"): no program holding the kernel is compiled again,
+    and the primal values are the forward call's, bit for bit."""
+    o, d, p, r = (jnp.asarray(x) for x in _batch(N, seed=12))
+    rays, curves = pj.Rays(o, d), pj.Curves(p, r)
+    forward = jax.device_get(pj.intersect(rays, curves, "phantom"))
+    names = _backend_compiles()
+
+    def loss(radii):
+        h = pj.intersect(rays, pj.Curves(p, radii), "phantom")
+        return jnp.sum(jnp.where(h.hit, h.s, 0.0)) + jnp.sum(h.normal), h
+
+    (_, h), g = jax.value_and_grad(loss, has_aux=True)(r)
+    h, g = jax.device_get((h, g))
+    # names as XLA reports them, e.g. "jit(_sharded_batch)"
+    kernels = [n for n in names if any(k in n for k in ("_sharded_batch", "_run_traced", "_guarded_batch"))]
+    assert not kernels, names
+    assert any("_with_derivatives" in n for n in names), names  # the attached derivative
+    for field in ("hit", "s", "t", "point", "normal", "iterations", "result"):
+        np.testing.assert_array_equal(getattr(h, field), getattr(forward, field), err_msg=field)
+    assert np.all(np.isfinite(g)) and np.all(g[~forward.hit] == 0) and forward.hit.sum() >= 50
+
+
+def test_attached_derivative_is_make_hits():
+    """`_geometry.hit_tangents` (the derivative `pj.intersect` attaches to a finished Hit)
+    equals the linearization of `make_hit` (the derivative inside a kernel) on the same roots,
+    for every kind: side hits, both caps, a method's own surface (FIXED: no derivative of s,
+    t or of its own normal) and misses. Roots: the exact method's on "hits" pairs; float64
+    (the float32 arithmetic is the same code)."""
+    from phantom_jax import _geometry as geo
+
+    o, d, p, r = (jnp.asarray(x) for x in _batch(N, seed=13))
+    he = pj.intersect(pj.Rays(o, d), pj.Curves(p, r), "exact")
+    kinds = jnp.asarray(np.arange(N) % 4, jnp.int32)  # SIDE, CAP0, CAP1, FIXED
+    # a cap hit lies at t = 0 or 1 (its residual is t - t_c); misses: every 7th pair
+    t = jnp.where(kinds == geo.CAP0, 0.0, jnp.where(kinds == geo.CAP1, 1.0, he.t))
+    hit = he.hit & (jnp.arange(N) % 7 != 3)
+    s = jnp.where(he.hit, he.s, 0.0)
+
+    def inside(o, d, p, r):
+        one = lambda hit, t, s, kind, o, d, p, r: geo.make_hit(
+            hit=hit, t=t, s=s, kind=kind, o=o, d=d, points=p, radii=r, iterations=0, result=0)
+        h = jax.vmap(one)(hit, t, s, kinds, o, d, p, r)
+        return h.s, h.t, h.point, h.normal
+
+    rng = np.random.default_rng(4)
+    vs = tuple(jnp.asarray(rng.normal(size=x.shape)) for x in (o, d, p, r))
+    _, want = jax.jit(lambda *a: jax.jvp(inside, (o, d, p, r), a))(*vs)
+    got = jax.jit(jax.vmap(geo.hit_tangents))(hit, kinds, t, s, o, d, p, r, *vs)
+    hit, fixed = np.asarray(hit), np.asarray(kinds == geo.FIXED)
+    for name, a, b in zip(("s", "t", "point", "normal"), got, want):
+        a, b = np.asarray(a), np.asarray(b)
+        if name == "normal":  # a FIXED method passes its own normal, which has no derivative
+            assert np.all(a[fixed] == 0)
+            a, b = a[~fixed], b[~fixed]
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
+    assert np.all(np.asarray(got[0])[~hit] == 0) and np.all(np.asarray(got[2])[~hit] == 0)
+    assert np.all(np.asarray(got[0])[fixed] == 0) and np.all(np.asarray(got[1])[fixed] == 0)
+    assert int(hit.sum()) >= 40 and np.abs(np.asarray(got[0])[hit & ~fixed]).min() > 0
+
+
+def test_broadcast_gradient_sums_over_pairs():
+    """A broadcast call, 8 rays `(8, 1)` against 8 curves `(8,)` (the 64 pairs are never
+    materialised; the derivative gathers each pair's inputs), has the gradient of the same
+    64 pairs laid out flat, summed over the axis each input was broadcast along."""
+    o, d, p, r = (x[:1] for x in _batch(1, seed=14))
+    rng = np.random.default_rng(15)  # 8 rays near the first pair's, 8 curves near its curve
+    o, d = o + 0.02 * rng.normal(size=(8, 3)), np.repeat(d, 8, axis=0)
+    p, r = p + 0.02 * rng.normal(size=(8, 4, 3)), np.repeat(r, 8, axis=0)
+    pairs = lambda a, axis: np.broadcast_to(np.expand_dims(a, axis), (8, 8) + a.shape[1:])
+
+    def loss(o, p, rays_shape, flat):
+        h = pj.intersect(pj.Rays(o, jnp.asarray(d).reshape(rays_shape + (3,)) if not flat
+                                 else jnp.asarray(pairs(d, 1)).reshape(64, 3)),
+                         pj.Curves(p, r if not flat else pairs(r, 0).reshape(64, 4)), "phantom")
+        return jnp.sum(jnp.where(h.hit, h.s, 0.0)) + jnp.sum(h.point) + jnp.sum(h.normal), h.hit
+
+    (_, hit_b), (go_b, gp_b) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(
+        jnp.asarray(o)[:, None], jnp.asarray(p), (8, 1), False)
+    (_, hit_f), (go_f, gp_f) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(
+        jnp.asarray(pairs(o, 1)).reshape(64, 3), jnp.asarray(pairs(p, 0)).reshape(64, 4, 3),
+        None, True)
+    np.testing.assert_array_equal(np.asarray(hit_b).reshape(-1), hit_f)
+    assert int(hit_f.sum()) >= 32
+    np.testing.assert_allclose(go_b[:, 0], np.asarray(go_f).reshape(8, 8, 3).sum(1), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(gp_b, np.asarray(gp_f).reshape(8, 8, 4, 3).sum(0), rtol=1e-12, atol=1e-12)
