@@ -288,11 +288,16 @@ def _polish(t, s, kind, theta, eps, steps: int = 2):
     row1 = jnp.abs(j10) + jnp.abs(j11)
     row0, row1 = jnp.where(row0 > 0, row0, 1), jnp.where(row1 > 0, row1, 1)
     size = lambda f: jnp.maximum(jnp.abs(f[0]) / row0, jnp.abs(f[1]) / row1)
-    y0, y1, f, jac = t, s, f_in, jac_in
-    for _ in range(steps):
+    def newton(_, y):
+        y0, y1, f, jac = y
         dx0, dx1 = _solve2(jac, f, _regular(jac, eps))
         y0, y1 = y0 - dx0, y1 - dx1
-        f, jac = _residual_parts(y0, y1, kind, *theta)
+        return (y0, y1, *_residual_parts(y0, y1, kind, *theta))
+
+    # a loop, not unrolled: XLA copies an unrolled polish into every fusion that reads the
+    # polished root (each output of the derivative, and each of its transposes): 34712
+    # optimized-HLO lines for the linearized make_hit of 64 pairs unrolled, 17583 as a loop
+    y0, y1, f, jac = jax.lax.fori_loop(0, steps, newton, (t, s, f_in, jac_in))
     better = jnp.isfinite(y0) & jnp.isfinite(y1) & (size(f) <= size(f_in))
     pick = lambda a, b: jnp.where(better, a, b)
     return pick(y0, t), pick(y1, s), tuple(map(pick, jac, jac_in))
