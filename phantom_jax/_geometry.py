@@ -296,7 +296,7 @@ def _polish(t, s, kind, theta, eps, steps: int = 2):
 
     # a loop, not unrolled: XLA copies an unrolled polish into every fusion that reads the
     # polished root (each output of the derivative, and each of its transposes): 34712
-    # optimized-HLO lines for the linearized make_hit of 64 pairs unrolled, 17583 as a loop
+    # optimized-HLO lines for the linearized make_hit of 64 pairs unrolled, 18536 as a loop
     y0, y1, f, jac = jax.lax.fori_loop(0, steps, newton, (t, s, f_in, jac_in))
     better = jnp.isfinite(y0) & jnp.isfinite(y1) & (size(f) <= size(f_in))
     pick = lambda a, b: jnp.where(better, a, b)
