@@ -33,6 +33,7 @@ a suite run, now 11 s for its forward program plus 2 x 3 s for the derivative pr
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import pathlib
 import re
@@ -363,8 +364,9 @@ def test_docs_snippet_runs(capsys):
     np.testing.assert_allclose(value("ds/dz"), -1.0, atol=1e-6)
 
 
+@contextlib.contextmanager
 def _backend_compiles():
-    """A list that collects the name of every function XLA compiles from now on."""
+    """Collects the name of every function XLA compiles inside the `with` block."""
     names = []
 
     def listen(event, duration, **kwargs):
@@ -372,7 +374,10 @@ def _backend_compiles():
             names.append(kwargs.get("fun_name", "?"))
 
     jax.monitoring.register_event_duration_secs_listener(listen)
-    return names
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
 
 
 def test_eager_gradient_runs_the_forward_program():
@@ -382,21 +387,21 @@ def test_eager_gradient_runs_the_forward_program():
     o, d, p, r = (jnp.asarray(x) for x in _batch(N, seed=12))
     rays, curves = pj.Rays(o, d), pj.Curves(p, r)
     forward = jax.device_get(pj.intersect(rays, curves, "phantom"))
-    names = _backend_compiles()
 
     def loss(radii):
         h = pj.intersect(rays, pj.Curves(p, radii), "phantom")
         return jnp.sum(jnp.where(h.hit, h.s, 0.0)) + jnp.sum(h.normal), h
 
-    (_, h), g = jax.value_and_grad(loss, has_aux=True)(r)
+    with _backend_compiles() as names:
+        (_, h), g = jax.value_and_grad(loss, has_aux=True)(r)
     h, g = jax.device_get((h, g))
     # names as XLA reports them, e.g. "jit(_sharded_batch)"
     kernels = [n for n in names if any(k in n for k in ("_sharded_batch", "_run_traced", "_guarded_batch"))]
     assert not kernels, names
-    assert any("_with_derivatives" in n for n in names), names  # the attached derivative
     for field in ("hit", "s", "t", "point", "normal", "iterations", "result"):
         np.testing.assert_array_equal(getattr(h, field), getattr(forward, field), err_msg=field)
     assert np.all(np.isfinite(g)) and np.all(g[~forward.hit] == 0) and forward.hit.sum() >= 50
+    assert np.all(np.abs(g[forward.hit]).sum(-1) > 0)  # the derivative is attached to each hit
 
 
 def test_attached_derivative_is_make_hits():
