@@ -79,7 +79,8 @@ if _cache:
 COMPILE_BUDGET = {
     "test_api.py": 190,
     "test_reliability.py": 380,
-    "test_gradients.py": 240,  # 190 in the suite (2026-12-21 23:40: eager gradients, many small programs): + 25%
+    "test_gradients.py": 240,  # 190 in the suite (2026-12-21 23:40; eager gradients compile
+    # more, smaller programs): + 25%
     "test_helpers.py": 130,  # 90-93 in the suite, 104 on its own (2026-12-21 00:15): + 25%
     "test_agreement.py": 50,
     "test_exact.py": 35,

@@ -396,7 +396,8 @@ def test_eager_gradient_runs_the_forward_program():
         (_, h), g = jax.value_and_grad(loss, has_aux=True)(r)
     h, g = jax.device_get((h, g))
     # names as XLA reports them, e.g. "jit(_sharded_batch)"
-    kernels = [n for n in names if any(k in n for k in ("_sharded_batch", "_run_traced", "_guarded_batch"))]
+    holds_kernel = ("_sharded_batch", "_run_traced", "_guarded_batch")
+    kernels = [n for n in names if any(k in n for k in holds_kernel)]
     assert not kernels, names
     for field in ("hit", "s", "t", "point", "normal", "iterations", "result"):
         np.testing.assert_array_equal(getattr(h, field), getattr(forward, field), err_msg=field)
@@ -450,20 +451,23 @@ def test_broadcast_gradient_sums_over_pairs():
     rng = np.random.default_rng(15)  # 8 rays near the first pair's, 8 curves near its curve
     o, d = o + 0.02 * rng.normal(size=(8, 3)), np.repeat(d, 8, axis=0)
     p, r = p + 0.02 * rng.normal(size=(8, 4, 3)), np.repeat(r, 8, axis=0)
+    # pair (i, j) = ray i, curve j, flat index 8 i + j
     pairs = lambda a, axis: np.broadcast_to(np.expand_dims(a, axis), (8, 8) + a.shape[1:])
+    flat = lambda a, axis: jnp.asarray(pairs(a, axis).reshape((64,) + a.shape[1:]))
 
-    def loss(o, p, rays_shape, flat):
-        h = pj.intersect(pj.Rays(o, jnp.asarray(d).reshape(rays_shape + (3,)) if not flat
-                                 else jnp.asarray(pairs(d, 1)).reshape(64, 3)),
-                         pj.Curves(p, r if not flat else pairs(r, 0).reshape(64, 4)), "phantom")
+    def loss(rays, curves):
+        h = pj.intersect(rays, curves, "phantom")
         return jnp.sum(jnp.where(h.hit, h.s, 0.0)) + jnp.sum(h.point) + jnp.sum(h.normal), h.hit
 
-    (_, hit_b), (go_b, gp_b) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(
-        jnp.asarray(o)[:, None], jnp.asarray(p), (8, 1), False)
-    (_, hit_f), (go_f, gp_f) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(
-        jnp.asarray(pairs(o, 1)).reshape(64, 3), jnp.asarray(pairs(p, 0)).reshape(64, 4, 3),
-        None, True)
+    grad = lambda f, *x: jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(*x)
+    (_, hit_b), (go_b, gp_b) = grad(
+        lambda o, p: loss(pj.Rays(o, jnp.asarray(d)[:, None]), pj.Curves(p, r)),
+        jnp.asarray(o)[:, None], jnp.asarray(p))
+    (_, hit_f), (go_f, gp_f) = grad(
+        lambda o, p: loss(pj.Rays(o, flat(d, 1)), pj.Curves(p, flat(r, 0))),
+        flat(o, 1), flat(p, 0))
     np.testing.assert_array_equal(np.asarray(hit_b).reshape(-1), hit_f)
     assert int(hit_f.sum()) >= 32
-    np.testing.assert_allclose(go_b[:, 0], np.asarray(go_f).reshape(8, 8, 3).sum(1), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(gp_b, np.asarray(gp_f).reshape(8, 8, 4, 3).sum(0), rtol=1e-12, atol=1e-12)
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-12)
+    close(go_b[:, 0], np.asarray(go_f).reshape(8, 8, 3).sum(1))  # summed over the curves
+    close(gp_b, np.asarray(gp_f).reshape(8, 8, 4, 3).sum(0))  # summed over the rays

@@ -151,7 +151,8 @@ def exact_depth_loss(points, radii):
 
 
 # "phantom" only: the render's gradient path is method-generic (every method's hit gets its
-# derivatives from the one custom_jvp `_geometry.make_hit` at its root), and the exact
+# derivatives from `pj.intersect`'s one attached derivative, `_geometry.hit_tangents`, at
+# its root: the re-intersection of each pixel's curve), and the exact
 # method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
 # ~25 s grad-of-render compile for no code path of its own.
 @pytest.mark.parametrize("method", ["phantom"])

@@ -102,7 +102,7 @@ def test_bad_input_float64():
 
 
 def test_gradients_finite_differences_float64():
-    """Implicit gradients (from `make_hit` at the root, as pj.Phantom's) against central
+    """Implicit gradients (attached by `pj.intersect` at the root, as pj.Phantom's) against central
     differences of the Warp engine's own s, per pair (the pairs are independent, so one
     perturbed batch gives every pair's difference quotient); no second compile of pj.Phantom."""
     rays, curves = families.make_family("hits", N, seed=7, dtype=np.float64)
