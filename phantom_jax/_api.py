@@ -30,9 +30,10 @@ program a forward call compiles (called eagerly: the same compiled program, no n
 and the derivative is attached to the finished Hit outside it (`_attach`, a `custom_jvp`
 identity whose rule is `_geometry.hit_tangents` on each pair: the implicit derivative that
 `make_hit` gives inside a kernel, computed from the Hit's `hit`, `kind`, `t` and `s`). With
-the derivative inside the kernel, a gradient program of 64 pairs compiled 2-4x as long as
-the forward one (the linearized kernel and the polished root duplicated into every output
-fusion).
+the derivative inside the kernel, the test suite's batch gradient program of 64 pairs
+(forward and reverse mode, vmapped) compiled 2-4x as long as the forward one (the
+linearized kernel and the polished root duplicated into every output fusion), and an eager
+gradient compiled the kernel again (docs/gradients.md has the measurements).
 
 **Devices.** With several devices (`devices=`, default all of `jax.devices()`; on a CPU,
 `jax.config.update("jax_num_cpu_devices", os.cpu_count())` before JAX starts makes one host
