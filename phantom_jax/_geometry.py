@@ -411,10 +411,15 @@ def hit_tangents(hit, kind, t, s, o, d, points, radii, do, dd, dp, dr,
     t_h, s_h = ts[0], ts[1]
     x = [ok + s_h * dk for ok, dk in zip(_coords(o), _coords(d))]
     dx = [a + ds * b + s_h * c for a, b, c in zip(_coords(do), _coords(d), _coords(dd))]
+    # the normal's derivative where it has one; elsewhere (a miss, a method's own normal,
+    # which make_hit never evaluates as a swept normal) at the stand-in's point t = 0,
+    # x = its origin, so its coefficients are finite and a reverse pass through the
+    # masked lane gives 0, never NaN
+    normal_live = hit & (kind != FIXED)
+    _, _, _, _, pn, rn = sanitize_pair(~normal_live, o, d, zero, zero, points, radii)
+    xn = [jnp.where(normal_live, xk, zero) for xk in x]
     _, dn = jax.jvp(lambda p, r, tt, xx: _hit_normal(p, r, tt, xx, kind, normal_mode),
-                    (points, radii, t_h, x), (dp, dr, dt, dx))
+                    (pn, rn, jnp.where(normal_live, t_h, zero), xn), (dp, dr, dt, dx))
     _, dt = jax.jvp(lambda tt: jnp.clip(tt, 0, 1), (t_h,), (dt,))
-    own = kind == FIXED
-    keep = lambda v: _where_vector(hit, v, zero)
-    return (jnp.where(hit, ds, zero), jnp.where(hit, dt, zero), keep(jnp.stack(dx)),
-            keep(jnp.where(own, zero, dn)))
+    return (jnp.where(hit, ds, zero), jnp.where(hit, dt, zero),
+            _where_vector(hit, jnp.stack(dx), zero), _where_vector(normal_live, dn, zero))
