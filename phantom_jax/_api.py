@@ -177,11 +177,16 @@ def _source_index(i, batch: tuple, shape: tuple):
     return idx
 
 
+def _pair_rows(start, chunk: int, batch: tuple, ray_shape: tuple, curve_shape: tuple):
+    """The rows of the caller's (un-broadcast) rays and curves that pairs `start .. start +
+    chunk - 1` of the broadcast batch read: `(r, c)`, int32 `(chunk,)` each."""
+    i = jnp.asarray(start, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
+    return _source_index(i, batch, ray_shape), _source_index(i, batch, curve_shape)
+
+
 def _gather_impl(src: _Sources, start, chunk: int):
     """The batch-minor kernel arguments of pairs `start .. start + chunk - 1`."""
-    i = jnp.asarray(start, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
-    r = _source_index(i, src.batch, src.ray_shape)
-    c = _source_index(i, src.batch, src.curve_shape)
+    r, c = _pair_rows(start, chunk, src.batch, src.ray_shape, src.curve_shape)
     take = lambda x, k: _to_minor(jnp.take(x, k, axis=0, mode="clip"))
     return (take(src.origins, r), take(src.directions, r), take(src.tmin, r),
             take(src.tmax, r), take(src.points, c), take(src.radii, c))
@@ -282,8 +287,7 @@ def _attach_jvp(spec, primals, tangents):
     fields, hit, kind, origins, directions, points, radii = primals
     _, _, _, do, dd, dp, dr = tangents
     batch, ray_shape, curve_shape, normal_mode = spec
-    i = jnp.arange(math.prod(batch), dtype=jnp.int32)
-    r, c = _source_index(i, batch, ray_shape), _source_index(i, batch, curve_shape)
+    r, c = _pair_rows(0, math.prod(batch), batch, ray_shape, curve_shape)
     take = lambda x, k: jnp.take(x, k, axis=0, mode="clip")
     per_pair = (take(origins, r), take(directions, r), take(points, c), take(radii, c),
                 take(do, r), take(dd, r), take(dp, c), take(dr, c))
@@ -391,16 +395,17 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
         )
     src = _Sources.build(rays, curves, batch)
     core = jax.lax.stop_gradient(src)
+    tangents = _is_traced(src)  # a tracer the kernel does not see: attach the derivative
     if traced:
         h = _run_traced(m, core, n, plan.chunk, jnp.dtype(dtype), devs)
     else:
-        h = _run_eager(m, core, n, plan.chunk, dtype, progress, devs, kind=_is_traced(src))
-    if _is_traced(src):
+        h = _run_eager(m, core, n, plan.chunk, dtype, progress, devs, kind=tangents)
+    if tangents:
         h = _with_derivatives((batch, src.ray_shape, src.curve_shape, m.normal_mode), h, src)
     h = without_kind(h)  # internal: the Hit's fields are those of CONTRACT.md
     if len(batch) == 1:
         return h
-    if _is_traced(h):
+    if traced or tangents:
         return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), h)
     # eagerly a reshape is a new buffer: donated, the output is reshaped in place instead of
     # held twice (measured: 10^8 pairs peaked at twice the output without it)
