@@ -132,6 +132,11 @@ def surface_distance(points, radii, t, x) -> np.ndarray:
 # --- polynomials in Bernstein form on [0, 1] -----------------------------------------------
 
 
+def _rows(a):
+    """The coefficients of `a` `(n + 1, ...)` as a list of n + 1 arrays, each read once."""
+    return [a[i] for i in range(a.shape[0])]
+
+
 def bern_mul(a, b):
     """Product of two scalar polynomials in Bernstein form: degrees add.
 
@@ -144,16 +149,17 @@ def bern_mul(a, b):
     """
     m, n = a.shape[0] - 1, b.shape[0] - 1
     dtype = jnp.result_type(a, b)
+    # each coefficient read once: an index into a traced array is an operation to trace
+    # (under vmap, ~0.1 ms), and the product below reads every a_i and b_j many times
+    a_, b_ = _rows(a), _rows(b)
     out = []
     for k in range(m + n + 1):
-        terms = []
+        total = None
         for i in range(max(0, k - n), min(m, k) + 1):
             w = math.comb(m, i) * math.comb(n, k - i) / math.comb(m + n, k)
-            prod = a[i] * b[k - i]
-            terms.append(prod if w == 1 else prod * jnp.asarray(w, dtype))
-        total = terms[0]
-        for term in terms[1:]:
-            total = total + term
+            prod = a_[i] * b_[k - i]
+            prod = prod if w == 1 else prod * jnp.asarray(w, dtype)
+            total = prod if total is None else total + prod
         out.append(total)
     return jnp.stack(out).astype(dtype)
 

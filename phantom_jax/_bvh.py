@@ -654,6 +654,7 @@ def closest_hits(bvh: Bvh, o, d, tmin, tmax, pair_fn, *, buffer: int = 32,
     big = jnp.iinfo(jnp.int32).max
     ok = jnp.all(jnp.isfinite(o) & jnp.isfinite(d), axis=1) & (tmin <= tmax)
 
+    pair_fn = jax.jit(pair_fn)  # traced once, for its output shapes and for the loop below
     shp = jax.eval_shape(
         pair_fn,
         jax.ShapeDtypeStruct((3, cap), dtype),

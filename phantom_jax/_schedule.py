@@ -179,6 +179,11 @@ def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False
     """
     n = live.shape[-1]
     blk = block_size(block, n)
+    # `f` is traced once: the shapes of its outputs (for `fill`) and the loop's body read the
+    # same trace (a jitted `f` keeps it; XLA inlines the call). Traced twice, once by
+    # `jax.eval_shape` and again for the body, it cost the certified program ~2 s of its
+    # ~6 s trace (the exact fallback and the piece certificate are `f`s here).
+    f = jax.jit(f)
 
     def g(idx):  # the arguments of `f` for the lanes `idx`
         block_args = tuple(_take(args, idx))
