@@ -111,7 +111,7 @@ def main(argv=None):
             jax.block_until_ready(scene.bvh.node_lo)
             build = time.perf_counter() - t
             print(f"\n== curly_hair {len(pts)} segments, split={split}, builder={builder}: build {build:.3f} s "
-                  f"({scene.bvh.node_lo.shape[0]} nodes, depth {scene.bvh.depth})"
+                  f"({scene.bvh.nodes_used} nodes in {scene.bvh.node_lo.shape[0]} rows, depth {scene.bvh.depth})"
                   + (f"; embree build {emb.build_s:.3f} s" if emb is not None else ""))
             for kind, (o, d) in kinds.items():
                 rays = pj.Rays(o, d)

@@ -36,7 +36,9 @@ hit (`pj.intersect` gives it `hit=False`), so the closest hit is unchanged.
 
 A node stores its `width` children's boxes (`node_lo`, `node_hi`: `(nodes, width, 3)`) and
 their ids (`node_child`: `>= 0` an inner node, `< 0` leaf `-(id + 1)`, `EMPTY` an unused
-slot). `leaf_prim` `(leaves, leaf_size)` holds primitive ids, `-1` padding.
+slot). `leaf_prim` `(leaves, leaf_size)` holds primitive ids, `-1` padding. The arrays are padded
+with unused rows (all slots `EMPTY`; leaves of -1) to a size that depends only on the number
+of boxes (`SHARED_ROWS`), so scenes of as many segments share compiled programs.
 
 **Traversal (how XLA executes it).** The iterative pair kernels must not run inside a
 per-ray loop over the tree (a vmapped while loop runs every lane until the slowest finishes,
@@ -130,6 +132,55 @@ def _round_out(lo: np.ndarray, hi: np.ndarray, dtype):
     return lo_c, hi_c
 
 
+SHARED_ROWS = 2**12
+"""Node and leaf rows up to which a BVH's arrays are padded to a bound that depends only on
+the number of boxes (`_rows`), so that any two scenes of as many segments (and the same
+options) have arrays of the same shapes and share the compiled traversal programs (unless
+their trees' depths differ: the stack size is static). The SAH tree's node count depends
+on the geometry (two 24-curve scenes of tests/test_render.py have 11 and 13 nodes, which
+compiled the render's traversal twice, ~7 s each), so a researcher who moves, regrows or
+perturbs the curves of a scene would recompile each time. Above it, the rows are rounded up
+to a multiple of 1/64 to 1/128 of the bound's power of two (at most ~1.6% more rows): the
+bound (R - 1 nodes for the SAH tree) is about twice the ~R / 2 nodes that curly hair's SAH
+tree uses, and the traversal reads the whole node array once per chunk (`closest_hits`),
+so a large scene keeps arrays near their real size. Scenes of similar size then often,
+not always, share programs."""
+
+
+def _rows(used: int, bound: int) -> int:
+    """The rows to allocate for `used` rows of an array that can need up to `bound`."""
+    if bound <= SHARED_ROWS:
+        return max(used, bound)
+    q = 1 << (bound.bit_length() - 7)
+    return max(used, min(bound, -(-used // q) * q))
+
+
+def _linear_nodes(leaves: int, width: int) -> int:
+    """Nodes of the linear build's complete tree over `leaves` leaves (levels of
+    `ceil(n / width)` nodes up to the root)."""
+    total, n = 0, leaves
+    while True:
+        n = -(-n // width)
+        total += n
+        if n == 1:
+            return total
+
+
+def _padded_arrays(n_lo, n_hi, n_id, leaf_prim, node_bound: int, leaf_bound: int):
+    """The node and leaf arrays padded with unused rows (`_rows`): nodes whose slots are all
+    `EMPTY` (boxes +inf / -inf, never reached from the root) and leaves of -1."""
+    extra = _rows(len(n_id), node_bound) - len(n_id)
+    if extra:
+        n_lo = np.concatenate([n_lo, np.full((extra,) + n_lo.shape[1:], np.inf, n_lo.dtype)])
+        n_hi = np.concatenate([n_hi, np.full((extra,) + n_hi.shape[1:], -np.inf, n_hi.dtype)])
+        n_id = np.concatenate([n_id, np.full((extra,) + n_id.shape[1:], EMPTY, n_id.dtype)])
+    extra = _rows(len(leaf_prim), leaf_bound) - len(leaf_prim)
+    if extra:
+        leaf_prim = np.concatenate(
+            [leaf_prim, np.full((extra,) + leaf_prim.shape[1:], -1, leaf_prim.dtype)])
+    return n_lo, n_hi, n_id, leaf_prim
+
+
 class Bvh(eqx.Module):
     """A `width`-wide BVH over `R` boxes (see the module docstring for the layout)."""
 
@@ -144,6 +195,11 @@ class Bvh(eqx.Module):
     @property
     def stack_size(self) -> int:
         return self.depth * (self.width - 1) + 1
+
+    @property
+    def nodes_used(self) -> int:
+        """Nodes of the tree; the node arrays may hold unused rows after them (`SHARED_ROWS`)."""
+        return int(np.sum(np.any(np.asarray(self.node_child) != EMPTY, axis=1)))
 
     @classmethod
     def build(cls, lo, hi, prim=None, *, width: int = 4, leaf_size: int = 4, dtype=None,
@@ -207,12 +263,16 @@ class Bvh(eqx.Module):
                 c_id[inner] += offs[k + 1]
             n_lo.append(c_lo), n_hi.append(c_hi), n_id.append(c_id)
         n_lo, n_hi = _round_out(np.concatenate(n_lo), np.concatenate(n_hi), dtype)
-        empty = np.concatenate(n_id) == EMPTY
+        n_id = np.concatenate(n_id).astype(np.int32)
+        empty = n_id == EMPTY
         n_lo[empty], n_hi[empty] = np.inf, -np.inf
+        leaf_bound = max(1, -(-len(keep) // leaf_size))  # every box finite
+        n_lo, n_hi, n_id, leaf_prim = _padded_arrays(
+            n_lo, n_hi, n_id, leaf_prim, _linear_nodes(leaf_bound, width), leaf_bound)
         return cls(
             node_lo=jnp.asarray(n_lo),
             node_hi=jnp.asarray(n_hi),
-            node_child=jnp.asarray(np.concatenate(n_id).astype(np.int32)),
+            node_child=jnp.asarray(n_id),
             leaf_prim=jnp.asarray(leaf_prim),
             depth=len(levels),
             width=width,
@@ -264,10 +324,14 @@ class Bvh(eqx.Module):
         n_lo, n_hi = _round_out(n_lo, n_hi, dtype)
         empty = node_child == EMPTY
         n_lo[empty], n_hi[empty] = np.inf, -np.inf
+        # a wide node is a distinct inner node of the binary tree: at most R - 1 of them
+        r = len(lo)
+        n_lo, n_hi, node_child, leaf_prim = _padded_arrays(
+            n_lo, n_hi, node_child.astype(np.int32), leaf_prim, max(1, r - 1), max(1, r))
         return cls(
             node_lo=jnp.asarray(n_lo),
             node_hi=jnp.asarray(n_hi),
-            node_child=jnp.asarray(node_child.astype(np.int32)),
+            node_child=jnp.asarray(node_child),
             leaf_prim=jnp.asarray(leaf_prim),
             depth=depth,
             width=4,

@@ -181,7 +181,21 @@ def test_bvh_invariants(builder, leaf_size):
                 else:  # a parent's slot box contains the child's boxes
                     assert np.all(nlo[nd, j] <= nlo[c][child[c] != EMPTY])
                     assert np.all(nhi[nd, j] >= nhi[c][child[c] != EMPTY])
-        assert sorted(leaf_box) == list(range(len(leaf)))
+        # the leaves in use are rows 0.. of leaf_prim; the rows after them, and the node rows
+        # after the last reachable node, are padding (`_bvh.SHARED_ROWS`): -1 and EMPTY
+        assert sorted(leaf_box) == list(range(len(leaf_box)))
+        assert np.all(leaf[len(leaf_box):] == -1)
+        reach = np.zeros(len(child), bool)
+        todo = [0]
+        while todo:
+            nd = todo.pop()
+            reach[nd] = True
+            todo += [int(c) for c in child[nd] if c != EMPTY and c >= 0]
+        assert np.all(child[~reach] == EMPTY) and np.all(nlo[~reach] > nhi[~reach])
+        # the array shapes depend on the number of boxes alone
+        assert len(leaf) >= len(leaf_box) and len(child) >= reach.sum()
+        if builder == "sah":
+            assert len(child) == len(lo) - 1 and len(leaf) == len(lo)
         refs = leaf[leaf >= 0]
         counts = np.bincount(refs, minlength=len(pts))
         assert np.all(counts[finite.reshape(len(pts), split).all(1)] == split)
@@ -195,6 +209,17 @@ def test_bvh_invariants(builder, leaf_size):
                 assert inside.any()
     with pytest.raises(ValueError):
         Bvh.build(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+def test_scene_arrays_depend_on_the_segment_count_alone():
+    """Two scenes of as many segments, of different geometry, have arrays of the same shapes
+    (so they share compiled traversals when their depths agree): padded node and leaf rows."""
+    shapes = lambda sc: [x.shape for x in jax.tree_util.tree_leaves(sc) if hasattr(x, "shape")]
+    a = pj.Scene(pj.Curves(*_scene_arrays(seed=0)[:2]))
+    b = pj.Scene(pj.Curves(*_scene_arrays(seed=1)[:2]))
+    assert a.bvh.nodes_used != b.bvh.nodes_used  # the trees differ
+    assert shapes(a) == shapes(b)
+    assert a.bvh.node_child.shape[0] == M - 1 >= a.bvh.nodes_used
 
 
 def _box_problem(seed=4, m=3000, n=512):
