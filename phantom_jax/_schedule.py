@@ -181,8 +181,8 @@ def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False
     blk = block_size(block, n)
     # `f` is traced once: the shapes of its outputs (for `fill`) and the loop's body read the
     # same trace (a jitted `f` keeps it; XLA inlines the call). Traced twice, once by
-    # `jax.eval_shape` and again for the body, it cost the certified program ~2 s of its
-    # ~6 s trace (the exact fallback and the piece certificate are `f`s here).
+    # `jax.eval_shape` and again for the body, the certified program's exact fallback and
+    # piece certificate (its `f`s here) made its trace 6.0-6.2 s instead of 3.5 s.
     f = jax.jit(f)
 
     def g(idx):  # the arguments of `f` for the lanes `idx`
