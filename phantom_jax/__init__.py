@@ -16,7 +16,7 @@ from ._warp import WarpPhantom  # the optional Warp engine: warp-lang is importe
 from ._api import intersect, intersect_pairwise
 from ._compare import Comparison, MethodStats, compare
 from ._spawn import offset_origin, spawn_rays
-from ._scene import Scene, trace
+from ._scene import Scene, trace, trace_brute_force
 from ._render import Camera, Layers, render, render_depth, render_layers, save_png
 from . import families
 from . import io
@@ -54,6 +54,7 @@ __all__ = [
     "spawn_rays",
     "Scene",
     "trace",
+    "trace_brute_force",
 ]
 
 __version__ = "0.1.0"

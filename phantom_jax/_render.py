@@ -71,10 +71,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._api import intersect, intersect_pairwise
+from ._api import intersect
 from ._base import resolve_method
 from ._progress import reporter
-from ._scene import trace
+from ._scene import trace, trace_brute_force
 from ._spawn import offset_origin
 from ._types import Curves, Rays
 from . import _bezier as bz
@@ -149,8 +149,9 @@ class Layers(eqx.Module):
     """What `render_layers` returns, each `(height, width, ...)`: `image` (3), `ao` (AO
     factor, 1 on misses), `depth` (distance along the unit primary ray, `+inf` on a miss),
     `hit` (bool), `normal` (3, zeros on a miss), `curve` (int32, -1 on a miss), `t`
-    (curve parameter), `iterations` (the primary ray's root-finding iterations, summed over
-    the pairs it was tested against)."""
+    (curve parameter), `iterations` (the root-finding iterations of the pair the primary ray
+    hit, 0 on a miss, as `pj.trace` reports them; with a `pj.Curves` scene they were summed
+    over every curve until 2026-12-22)."""
 
     image: jax.Array
     ao: jax.Array
@@ -169,21 +170,10 @@ def _scene_curves(scene) -> Curves:
     return scene if isinstance(scene, Curves) else scene.curves
 
 
-def _brute_trace(curves: Curves, rays: Rays, method):
-    """Closest hit of rays `(N,)` over all curves `(M,)` (no BVH): `(hit, s, t, normal,
-    curve, iterations)`."""
-    h = intersect_pairwise(rays, curves, method)
-    k = jnp.argmin(h.s, axis=1)
-    g = lambda x: jnp.take_along_axis(x, k.reshape((-1,) + (1,) * (x.ndim - 1)), 1)[:, 0]
-    hit = g(h.hit)
-    return hit, g(h.s), g(h.t), g(h.normal), jnp.where(hit, k, -1).astype(jnp.int32), \
-        jnp.sum(h.iterations, axis=1)
-
-
 def _trace(scene, rays: Rays, method, wscene=None):
     if isinstance(scene, Curves):
-        return _brute_trace(scene, rays, method)
-    if wscene is not None:  # the Warp trace (`_warp_scene`); the scene may be traced here
+        h = trace_brute_force(scene, rays, method)
+    elif wscene is not None:  # the Warp trace (`_warp_scene`); the scene may be traced here
         from . import _warp
 
         if _warp_eager(rays, wscene):  # concrete rays, between the jitted stages

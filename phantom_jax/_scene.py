@@ -73,7 +73,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from . import _geometry as geo
 from . import _memory
-from ._api import _guarded_batch, _reshape_out
+from ._api import _guarded_batch, _reshape_out, intersect_pairwise
 from ._base import resolve_method
 from ._bvh import Bvh, closest_hits
 from ._progress import reporter
@@ -191,13 +191,19 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
         shrink_tmax=shrink_tmax,
     )
     h = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), r.payload)
-    hit = r.hit
+    out = _closest_hit(r.hit, r.s, h, r.prim, _ray_code(o, d, tmin, tmax))
+    return out, (r.pair_tests, r.node_visits)
+
+
+def _closest_hit(hit, s, h: Hit, curve, code) -> Hit:
+    """`pj.trace`'s Hit of flat rays `(N,)` from the winning pair's fields `h` (batch
+    first), its `curve` and the rays' own result codes `code`: on a miss t, point, normal,
+    iterations and phantom_steps are 0, endpoint and piece -1, result the ray's code."""
     z = lambda x: jnp.where(hit.reshape(hit.shape + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
     m1 = lambda x: jnp.where(hit, x, -1)
-    code = _ray_code(o, d, tmin, tmax)
-    out = Hit(
+    return Hit(
         hit=hit,
-        s=r.s,
+        s=s,
         t=z(h.t),
         point=z(h.point),
         normal=z(h.normal),
@@ -206,9 +212,49 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
         phantom_steps=z(h.phantom_steps),
         endpoint=m1(h.endpoint),
         piece=m1(h.piece),
-        curve=r.prim,
+        curve=jnp.where(hit, curve, -1).astype(jnp.int32),
     )
-    return out, (r.pair_tests, r.node_visits)
+
+
+def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -> Hit:
+    """The closest hit of each ray over every curve, without a BVH: the minimum over
+    `pj.intersect_pairwise(rays, curves, ...)`. It is the reference that `pj.trace` equals
+    (tests/test_scene.py) and what `pj.render` traces when given curves instead of a scene.
+
+    **Arguments:** `curves` `(M,)`, M >= 1; `rays` of any batch shape, the same dtype;
+    `method`, `**options` as for `pj.intersect_pairwise` (`chunk_size`, `memory_limit`,
+    `progress` and the method's options).
+
+    **Returns:** a `pj.Hit` of `rays.shape`, as `pj.trace` gives it: `curve` the index of
+    the curve hit (the lowest among equal `s`, as `pj.trace` breaks ties), -1 on a miss, and
+    the other fields those of the winning pair (on a miss those of `pj.trace`'s miss).
+    Every one of the `rays.size * M` pairs is intersected and their Hit is held at once:
+    for small scenes and references. Works under `jax.jit`.
+    """
+    if not isinstance(curves, Curves) or len(curves.shape) != 1 or curves.shape[0] < 1:
+        raise ValueError("curves must be a pj.Curves of shape (M,) with M >= 1, got "
+                         f"{getattr(curves, 'shape', type(curves).__name__)}")
+    if not isinstance(rays, Rays):
+        raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
+    shape = rays.shape
+    n = math.prod(shape)
+    flat = lambda x, tail: jnp.reshape(x, (n,) + tail)
+    o, d, tmin, tmax = (flat(rays.origins, (3,)), flat(rays.directions, (3,)),
+                        flat(rays.tmin, ()), flat(rays.tmax, ()))
+    every = intersect_pairwise(Rays(o, d, tmin, tmax), curves, method, **options)  # (n, M)
+    out = _closest_of_pairs(every, o, d, tmin, tmax)
+    return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), out)
+
+
+@jax.jit  # one program, not an eager op per field
+def _closest_of_pairs(every: Hit, o, d, tmin, tmax) -> Hit:
+    n = o.shape[0]
+    c = jnp.argmin(jnp.where(every.hit, every.s, jnp.inf), axis=1)  # the first of equal minima
+    pick = lambda x: jnp.take_along_axis(x, c.reshape((n, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
+    best = jax.tree_util.tree_map(pick, every)
+    hit = jnp.any(every.hit, axis=1)
+    s = jnp.where(hit, best.s, jnp.inf)
+    return _closest_hit(hit, s, best, c, _ray_code(o, d, tmin, tmax))
 
 
 DEFAULT_CHUNK = _memory.PREFERRED_TRACE_CHUNK  # rays per device, when memory allows

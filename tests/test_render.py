@@ -145,9 +145,8 @@ def exact_depth_loss(points, radii):
     reference alone until 2026-12-21. That the render's trace is this brute-force minimum
     is test_scene's `test_trace_equals_brute_force`."""
     rays = CAM.rays(np.float64, flat=True)
-    h = pj.intersect_pairwise(rays, pj.Curves(points[:2], radii[:2]), "exact", chunk_size=REF_N)
-    s = np.min(np.where(h.hit, h.s, np.inf), axis=1)
-    return np.sum(np.where(np.isfinite(s), s, 0.0))
+    h = pj.trace_brute_force(pj.Curves(points[:2], radii[:2]), rays, "exact", chunk_size=REF_N)
+    return np.sum(np.where(h.hit, h.s, 0.0))
 
 
 # "phantom" only: the render's gradient path is method-generic (every method's hit gets its

@@ -1,5 +1,5 @@
 """pj.Scene / pj.trace: the closest hit over a scene equals the brute-force minimum over
-`pj.intersect_pairwise` for every method, the BVH bounds what it should, and a run split
+`pj.intersect_pairwise` (`pj.trace_brute_force`) for every method, the BVH bounds what it should, and a run split
 over two (host) devices equals the one-device run.
 
 Lean by design: one scene (300 curves, a few bad ones), one batch of 256 rays (from outside
@@ -58,16 +58,17 @@ def _case(dtype):
 
 
 def _brute(rays, curves, method):
-    """The closest hit of each ray over all curves (pj.intersect_pairwise), and every pair's
-    s (+inf on misses). The pairs run eagerly in chunks of `_reference.N`: the kernel program
-    is then the 64-pair one that `_reference.run` compiles for the other modules (one
-    compile of the brute force's own 76800-pair shape per method and dtype saved; the
-    exact method's costs ~20 s)."""
+    """`pj.trace_brute_force`: the closest hit of each ray over all curves. The pairs run
+    eagerly in chunks of `_reference.N`: the kernel program is then the 64-pair one that
+    `_reference.run` compiles for the other modules (one compile of the brute force's own
+    76800-pair shape per method and dtype saved; the exact method's costs ~20 s)."""
+    return pj.trace_brute_force(curves, rays, method, chunk_size=REF_N)
+
+
+def _every_s(rays, curves, method):
+    """Every pair's s (+inf on misses), `(rays, curves)`: for near-ties."""
     b = pj.intersect_pairwise(rays, curves, method, chunk_size=REF_N)
-    s = jnp.where(b.hit, b.s, jnp.inf)
-    c = jnp.argmin(s, axis=1)  # first (lowest) index among equal minima
-    take = lambda x: jnp.take_along_axis(x, c.reshape((-1, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
-    return jax.tree_util.tree_map(take, b), jnp.any(b.hit, axis=1), c, np.asarray(s)
+    return np.asarray(jnp.where(b.hit, b.s, jnp.inf))
 
 
 # Every method in float64; float32 once, with "phantom". The traversal is method-generic (one
@@ -82,9 +83,10 @@ CASES = [(m, np.float64) for m in pj.available_methods()] + [("phantom", np.floa
 def test_trace_equals_brute_force(method, dtype):
     curves, scene, rays = _case(dtype)
     h = pj.trace(scene, rays, method)
-    ref, any_hit, c, s_all = _brute(rays, curves, method)
+    ref = _brute(rays, curves, method)
+    c = np.asarray(ref.curve)
     assert h.hit.shape == (N,) and h.curve.dtype == jnp.int32
-    np.testing.assert_array_equal(h.hit, any_hit)
+    np.testing.assert_array_equal(h.hit, ref.hit)
     assert 40 < int(h.hit.sum()) < N - 40  # the case exercises both hits and misses
     hit = np.asarray(h.hit)
     # The kernel is the same, but XLA may round a lane differently in another batch
@@ -95,9 +97,12 @@ def test_trace_equals_brute_force(method, dtype):
     same = np.asarray(h.curve)[hit] == np.asarray(c)[hit]
     assert same.mean() > 0.97
     if not same.all():  # only a near-tie may pick the other curve
+        s_all = _every_s(rays, curves, method)
         ix = np.nonzero(hit)[0][~same]
         np.testing.assert_allclose(s_all[ix, np.asarray(h.curve)[ix]], s_all[ix].min(1), **tol)
     np.testing.assert_array_equal(np.asarray(h.curve)[~hit], -1)
+    for f in ("curve", "result", "s", "t", "iterations", "endpoint", "piece"):  # the misses
+        np.testing.assert_array_equal(np.asarray(getattr(h, f))[~hit], np.asarray(getattr(ref, f))[~hit], err_msg=f)
     np.testing.assert_allclose(np.asarray(h.s)[hit][same], np.asarray(ref.s)[hit][same], **tol)
     # t, point and normal amplify those ulps by the root's conditioning (measured up to
     # ~1e4 for "cpa" normals): compared to sqrt(eps)
@@ -114,6 +119,24 @@ def test_trace_equals_brute_force(method, dtype):
     assert not h.hit[13] and int(h.result[13]) == pj.RESULTS.invalid_interval
     # bad curves are never the answer
     assert not np.any(np.isin(np.asarray(h.curve), [5, 9]))
+
+
+def test_trace_brute_force_batch_shape_and_bad_input():
+    curves, _, rays = _case(np.float64)
+    flat = pj.trace_brute_force(curves, rays, "cylinders", chunk_size=REF_N)
+    sq = lambda x: jnp.reshape(x, (16, 16) + x.shape[1:])
+    square = pj.trace_brute_force(
+        curves, pj.Rays(sq(rays.origins), sq(rays.directions), sq(rays.tmin), sq(rays.tmax)),
+        "cylinders", chunk_size=REF_N)
+    assert square.curve.shape == (16, 16) and square.point.shape == (16, 16, 3)
+    for f in ("hit", "s", "t", "point", "normal", "curve", "result", "iterations"):
+        np.testing.assert_array_equal(np.reshape(getattr(square, f), getattr(flat, f).shape),
+                                      getattr(flat, f), err_msg=f)
+    two_d = pj.Curves(jnp.reshape(curves.points, (2, M // 2, 4, 3)), jnp.reshape(curves.radii, (2, M // 2, 4)))
+    with pytest.raises(ValueError, match="curves"):
+        pj.trace_brute_force(two_d, rays)
+    with pytest.raises(ValueError, match="rays"):
+        pj.trace_brute_force(curves, (rays.origins, rays.directions))
 
 
 # "cylinders" where any method would do: the cheapest to compile

@@ -165,16 +165,6 @@ def test_bad_settings_are_refused():
             WarpPhantom(threads=bad)
 
 
-def _brute_force(rays, curves, m):
-    """The closest hit over all curves from `pj.intersect_pairwise` (ties to the lower index)."""
-    h = jax.device_get(pj.intersect_pairwise(rays, curves, m))
-    s = np.where(h.hit, h.s, np.inf)
-    c = np.argmin(s, axis=1)
-    rows = np.arange(s.shape[0])
-    hit = h.hit[rows, c]
-    return hit, np.where(hit, c, -1), s[rows, c], h.t[rows, c], h.result
-
-
 def test_warp_trace_equals_brute_force_float32():
     """`_warp.trace` (Warp traversal + phantom per ray) against the minimum over every pair
     of the same engine, on a small curly-hair scene: secondary rays from inside the model's
@@ -202,12 +192,14 @@ def test_warp_trace_equals_brute_force_float32():
     h2 = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, threads=3))(rays))
     for a, b in zip(jax.tree_util.tree_leaves(h), jax.tree_util.tree_leaves(h2)):
         np.testing.assert_array_equal(a, b)
-    hit, curve, s, t, result = _brute_force(rays, curves, WarpPhantom())
+    ref = jax.device_get(pj.trace_brute_force(curves, rays, WarpPhantom()))
+    hit = ref.hit
     assert hit.sum() >= N // 2
     np.testing.assert_array_equal(h.hit, hit)
-    np.testing.assert_array_equal(h.curve, curve)
-    np.testing.assert_allclose(h.s[hit], s[hit], rtol=1e-5)
-    np.testing.assert_allclose(h.t[hit], t[hit], atol=1e-4)
+    np.testing.assert_array_equal(h.curve, ref.curve)
+    np.testing.assert_allclose(h.s[hit], ref.s[hit], rtol=1e-5)
+    np.testing.assert_allclose(h.t[hit], ref.t[hit], atol=1e-4)
+    np.testing.assert_array_equal(h.result[~hit], ref.result[~hit])  # the rays' own codes
     assert (h.result[[3, 5, 7]] == [pj.RESULTS.nonfinite_input, pj.RESULTS.zero_direction,
                                     pj.RESULTS.invalid_interval]).all()
     assert (h.result[~np.isin(np.arange(n), [3, 5, 7])] == 0).all()
