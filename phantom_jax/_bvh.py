@@ -134,7 +134,7 @@ def _round_out(lo: np.ndarray, hi: np.ndarray, dtype):
 
 SHARED_ROWS = 2**12
 """Node and leaf rows up to which a BVH's arrays are padded to a bound that depends only on
-the number of boxes (`_rows`), so that any two scenes of as many segments (and the same
+the number of boxes (`_row_count`), so that any two scenes of as many segments (and the same
 options) have arrays of the same shapes and share the compiled traversal programs (unless
 their trees' depths differ: the stack size is static). The SAH tree's node count depends
 on the geometry (two 24-curve scenes of tests/test_render.py have 11 and 13 nodes, which
@@ -147,7 +147,7 @@ so a large scene keeps arrays near their real size. Scenes of similar size then 
 not always, share programs."""
 
 
-def _rows(used: int, bound: int) -> int:
+def _row_count(used: int, bound: int) -> int:
     """The rows to allocate for `used` rows of an array that can need up to `bound`."""
     if bound <= SHARED_ROWS:
         return max(used, bound)
@@ -167,14 +167,14 @@ def _linear_nodes(leaves: int, width: int) -> int:
 
 
 def _padded_arrays(n_lo, n_hi, n_id, leaf_prim, node_bound: int, leaf_bound: int):
-    """The node and leaf arrays padded with unused rows (`_rows`): nodes whose slots are all
+    """The node and leaf arrays padded with unused rows (`_row_count`): nodes whose slots are all
     `EMPTY` (boxes +inf / -inf, never reached from the root) and leaves of -1."""
-    extra = _rows(len(n_id), node_bound) - len(n_id)
+    extra = _row_count(len(n_id), node_bound) - len(n_id)
     if extra:
         n_lo = np.concatenate([n_lo, np.full((extra,) + n_lo.shape[1:], np.inf, n_lo.dtype)])
         n_hi = np.concatenate([n_hi, np.full((extra,) + n_hi.shape[1:], -np.inf, n_hi.dtype)])
         n_id = np.concatenate([n_id, np.full((extra,) + n_id.shape[1:], EMPTY, n_id.dtype)])
-    extra = _rows(len(leaf_prim), leaf_bound) - len(leaf_prim)
+    extra = _row_count(len(leaf_prim), leaf_bound) - len(leaf_prim)
     if extra:
         leaf_prim = np.concatenate(
             [leaf_prim, np.full((extra,) + leaf_prim.shape[1:], -1, leaf_prim.dtype)])
