@@ -16,6 +16,8 @@ from functools import lru_cache
 import jax.numpy as jnp
 import numpy as np
 
+from ._lanes import rows
+
 
 # --- cubic Bezier curves ------------------------------------------------------------------
 
@@ -132,11 +134,6 @@ def surface_distance(points, radii, t, x) -> np.ndarray:
 # --- polynomials in Bernstein form on [0, 1] -----------------------------------------------
 
 
-def _rows(a):
-    """The coefficients of `a` `(n + 1, ...)` as a list of n + 1 arrays, each read once."""
-    return [a[i] for i in range(a.shape[0])]
-
-
 def bern_mul(a, b):
     """Product of two scalar polynomials in Bernstein form: degrees add.
 
@@ -149,9 +146,7 @@ def bern_mul(a, b):
     """
     m, n = a.shape[0] - 1, b.shape[0] - 1
     dtype = jnp.result_type(a, b)
-    # each coefficient read once: an index into a traced array is an operation to trace
-    # (under vmap, ~0.1 ms), and the product below reads every a_i and b_j many times
-    a_, b_ = _rows(a), _rows(b)
+    a_, b_ = rows(a), rows(b)  # each coefficient indexed once; the products read each often
     out = []
     for k in range(m + n + 1):
         total = None

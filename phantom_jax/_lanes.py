@@ -84,14 +84,20 @@ def any_(x):
     return functools.reduce(jnp.logical_or, _elements(x))
 
 
+def rows(x):
+    """The entries of `x` along its first axis, as a list of `x.shape[0]` arrays (each
+    indexed once: under vmap an index is an operation to trace, ~0.1 ms)."""
+    return [x[i] for i in range(x.shape[0])]
+
+
 def column_max(x):
     """`(k, m) -> (m,)`: the largest entry of each column (e.g. the box of control points)."""
-    return functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
+    return functools.reduce(jnp.maximum, rows(x))
 
 
 def column_min(x):
     """`(k, m) -> (m,)`: the smallest entry of each column."""
-    return functools.reduce(jnp.minimum, [x[i] for i in range(x.shape[0])])
+    return functools.reduce(jnp.minimum, rows(x))
 
 
 def transform(points, offset, rotation):
