@@ -251,10 +251,9 @@ def _closest_of_pairs(every: Hit, o, d, tmin, tmax) -> Hit:
     n = o.shape[0]
     c = jnp.argmin(jnp.where(every.hit, every.s, jnp.inf), axis=1)  # the first of equal minima
     pick = lambda x: jnp.take_along_axis(x, c.reshape((n, 1) + (1,) * (x.ndim - 2)), 1)[:, 0]
-    best = jax.tree_util.tree_map(pick, every)
-    hit = jnp.any(every.hit, axis=1)
-    s = jnp.where(hit, best.s, jnp.inf)
-    return _closest_hit(hit, s, best, c, _ray_code(o, d, tmin, tmax))
+    best = jax.tree_util.tree_map(pick, every)  # a hit wherever any pair hit (its s is finite)
+    s = jnp.where(best.hit, best.s, jnp.inf)
+    return _closest_hit(best.hit, s, best, c, _ray_code(o, d, tmin, tmax))
 
 
 DEFAULT_CHUNK = _memory.PREFERRED_TRACE_CHUNK  # rays per device, when memory allows
