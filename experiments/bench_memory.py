@@ -108,7 +108,7 @@ h, meas = measure(lambda: pj.trace(scene, rays, method, chunk_size=chunk, memory
 m = resolve_method(method, {})
 c = min(chunk, n)
 args = tuple(x[:c] for x in (rays.origins, rays.directions, rays.tmin, rays.tmax))
-settings = (32, None, False, "scatter", None)
+settings = (32, None, False)  # buffer, kernel_batch, shrink_tmax
 compiled = _scene._trace_all.lower(m, scene, *args, c, *settings, 1).compile()  # cached
 ma = getattr(compiled, "compiled", compiled).memory_analysis()
 emit(dict(meas, method=method, dtype=dtype, n=n, chunk=c, hwm0=hwm0, segments=len(scene),

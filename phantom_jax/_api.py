@@ -27,9 +27,10 @@ traceable.
 **Derivatives.** The kernel runs on the inputs with their tangents stopped
 (`lax.stop_gradient`), so under `jax.grad`, `jax.jvp` or `jax.linearize` it is the very
 program a forward call compiles (called eagerly: the same compiled program, no new compile),
-and the derivative is attached to the finished Hit outside it (`_attach`, a `custom_jvp`
-identity whose rule is `_geometry.hit_tangents` on each pair: the implicit derivative that
-`make_hit` gives inside a kernel, computed from the Hit's `hit`, `kind`, `t` and `s`). With
+and the derivative is attached to the finished Hit outside it (`attach_derivatives`, a
+`custom_jvp` identity whose rule is `_geometry.hit_tangents` on each pair: the implicit
+derivative that `make_hit` gives inside a kernel, computed from the Hit's `hit`, `kind`, `t`
+and `s`; `pj.trace` and `pj.render` attach theirs the same way, at each ray's curve). With
 the derivative inside the kernel, the test suite's batch gradient program of 64 pairs
 (forward and reverse mode, vmapped) compiled 2-4x as long as the forward one (the
 linearized kernel and the polished root duplicated into every output fusion), and an eager
@@ -275,19 +276,18 @@ def _is_traced(*trees) -> bool:
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _attach(spec, fields, hit, kind, origins, directions, points, radii):
-    """The identity on a Hit's `fields = (s, t, point, normal)` (batch-major, `n` pairs),
+def _attach(normal_mode, fields, hit, kind, rows, origins, directions, points, radii):
+    """The identity on a Hit's `fields = (s, t, point, normal)` (batch-major, `n` results),
     whose derivative along the caller's arrays is `make_hit`'s (module docstring,
-    "Derivatives"). `spec = (batch, ray_shape, curve_shape, normal_mode)` (static)."""
+    "Derivatives"). Result `i` is the pair of ray `rows[0][i]` of `origins, directions` and
+    curve `rows[1][i]` of `points, radii` (int32 `(n,)` each)."""
     return fields
 
 
 @_attach.defjvp
-def _attach_jvp(spec, primals, tangents):
-    fields, hit, kind, origins, directions, points, radii = primals
-    _, _, _, do, dd, dp, dr = tangents
-    batch, ray_shape, curve_shape, normal_mode = spec
-    r, c = _pair_rows(0, math.prod(batch), batch, ray_shape, curve_shape)
+def _attach_jvp(normal_mode, primals, tangents):
+    fields, hit, kind, (r, c), origins, directions, points, radii = primals
+    _, _, _, _, do, dd, dp, dr = tangents
     take = lambda x, k: jnp.take(x, k, axis=0, mode="clip")
     per_pair = (take(origins, r), take(directions, r), take(points, c), take(radii, c),
                 take(do, r), take(dd, r), take(dp, c), take(dr, c))
@@ -297,11 +297,26 @@ def _attach_jvp(spec, primals, tangents):
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
-def _with_derivatives(spec, h: Hit, src: "_Sources") -> Hit:
-    """`h` (flat, batch-major) with `_attach`'s derivative on its differentiable fields."""
-    s, t, point, normal = _attach(spec, (h.s, h.t, h.point, h.normal), h.hit, h.kind,
-                                  src.origins, src.directions, src.points, src.radii)
+def attach_derivatives(normal_mode: str, h: Hit, rows, origins, directions, points,
+                       radii) -> Hit:
+    """`h` (flat, batch-major, with `kind`) whose `s, t, point, normal` carry the derivative
+    of each result's pair along the caller's `origins (Nr, 3), directions (Nr, 3), points
+    (Nc, 4, 3), radii (Nc, 4)`: result `i` is ray `rows[0][i]` against curve `rows[1][i]`.
+    The identity on values; the one way a derivative reaches a Hit from outside a kernel
+    (`pj.intersect`, `pj.trace`, `pj.render`). A miss has zero derivative."""
+    s, t, point, normal = _attach(normal_mode, (h.s, h.t, h.point, h.normal), h.hit, h.kind,
+                                  rows, origins, directions, points, radii)
     return dataclasses.replace(h, s=s, t=t, point=point, normal=normal)
+
+
+@functools.partial(jax.jit, static_argnums=(0,))  # the rows with it: one program
+def _with_derivatives(spec, h: Hit, src: "_Sources") -> Hit:
+    """`h` (flat, batch-major) with the derivative of pair `i` of the broadcast batch
+    attached (`attach_derivatives`). `spec = (batch, ray_shape, curve_shape, normal_mode)`."""
+    batch, ray_shape, curve_shape, normal_mode = spec
+    rows = _pair_rows(0, math.prod(batch), batch, ray_shape, curve_shape)
+    return attach_derivatives(normal_mode, h, rows, src.origins, src.directions, src.points,
+                              src.radii)
 
 
 # --- the public entry points ---------------------------------------------------------------------
@@ -350,6 +365,15 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     Works under `jax.jit` and `jax.vmap`. Wrong shapes or mixed dtypes raise `ValueError`;
     non-finite or degenerate pairs give `hit=False` and a non-zero `result`.
     """
+    return _intersect(rays, curves, method, chunk_size=chunk_size, memory_limit=memory_limit,
+                      progress=progress, devices=devices, **options)
+
+
+def _intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
+               memory_limit=None, progress=None, devices: int | None = None,
+               keep_kind: bool = False, **options) -> Hit:
+    """`intersect`; with `keep_kind` the Hit keeps `kind` and no derivative is attached
+    (for callers that reduce the pairs first and attach at the winners: `pj.trace_brute_force`)."""
     _check_types(rays, curves)
     m = resolve_method(method, options)
     if rays.dtype != curves.dtype:
@@ -372,7 +396,7 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     n = math.prod(batch)
     dtype = rays.dtype
     if n == 0:
-        return without_kind(miss_hit(batch, dtype))
+        return miss_hit(batch, dtype) if keep_kind else without_kind(miss_hit(batch, dtype))
     # the devices: under a trace all of jax.devices(), eagerly this process's own (one host:
     # the same), as pj.trace. The kernel never sees a tangent (module docstring,
     # "Derivatives"): under jax.grad of an eager call it runs eagerly, as a forward call
@@ -395,14 +419,17 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
         )
     src = _Sources.build(rays, curves, batch)
     core = jax.lax.stop_gradient(src)
-    tangents = _is_traced(src)  # a tracer the kernel does not see: attach the derivative
+    # a tracer the kernel does not see: attach the derivative (unless the caller will)
+    tangents = _is_traced(src) and not keep_kind
     if traced:
         h = _run_traced(m, core, n, plan.chunk, jnp.dtype(dtype), devs)
     else:
-        h = _run_eager(m, core, n, plan.chunk, dtype, progress, devs, kind=tangents)
+        h = _run_eager(m, core, n, plan.chunk, dtype, progress, devs,
+                       kind=tangents or keep_kind)
     if tangents:
         h = _with_derivatives((batch, src.ray_shape, src.curve_shape, m.normal_mode), h, src)
-    h = without_kind(h)  # internal: the Hit's fields are those of CONTRACT.md
+    if not keep_kind:
+        h = without_kind(h)  # internal: the Hit's fields are those of CONTRACT.md
     if len(batch) == 1:
         return h
     if traced or tangents:
@@ -424,12 +451,13 @@ def intersect_pairwise(rays: Rays, curves: Curves, method="phantom", **options) 
     `progress` and the method's options); the all-pairs inputs are never materialised.
     """
     _check_types(rays, curves)
+    return intersect(pairwise_rays(rays, curves), curves, method, **options)
+
+
+def pairwise_rays(rays: Rays, curves: Curves) -> Rays:
+    """`rays` reshaped to `rays.shape + (1,) * curves.ndim`: with `curves` they broadcast
+    to every pair (nothing is copied)."""
     k = len(curves.shape)
     expand = lambda x, tail: x.reshape(rays.shape + (1,) * k + tail)
-    r = Rays(
-        expand(rays.origins, (3,)),
-        expand(rays.directions, (3,)),
-        expand(rays.tmin, ()),
-        expand(rays.tmax, ()),
-    )
-    return intersect(r, curves, method, **options)
+    return Rays(expand(rays.origins, (3,)), expand(rays.directions, (3,)),
+                expand(rays.tmin, ()), expand(rays.tmax, ()))

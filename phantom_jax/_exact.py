@@ -80,7 +80,6 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from . import _bezier as bz
 from . import _geometry as geo

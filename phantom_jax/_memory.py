@@ -340,9 +340,10 @@ measured with, docs/scenes.md)."""
 
 
 def trace_out_bytes_per_ray(dtype, stats: bool = False) -> int:
-    """Bytes of one ray's answer: its `Hit`, the `curve` index, and the two int32 counts of
+    """Bytes of one ray's answer: its `Hit`, the `curve` index, the hit's int32 `kind` (held
+    for the derivative until `pj.trace` returns), and the two int32 counts of
     `return_stats=True`."""
-    return hit_bytes_per_pair(dtype) + 4 + (8 if stats else 0)
+    return hit_bytes_per_pair(dtype) + 8 + (8 if stats else 0)
 
 
 def trace_constants(method, dtype, kernel_batch: int = 4096, ndev: int = 1) -> tuple[int, int]:

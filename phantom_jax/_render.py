@@ -43,13 +43,17 @@ With `method=pj.WarpPhantom()` (optional `warp-lang`) and a scene the Warp trace
 trace (its BVH built once per scene before the jitted stages): eagerly, between the jitted
 stages, where the rays are concrete (`_warp.trace_chunked`, chunks from several threads;
 inside `jax.jit` XLA runs the Warp FFI calls one at a time), else `_warp.trace`; the
-differentiable re-intersection of each pixel's winning curve is the JAX kernel as always.
+derivative at each pixel's hit is attached as for every method (below).
 
 How: the closest-hit search runs on `stop_gradient` of the scene (a BVH traversal is a
-while loop, which reverse mode cannot transpose); each pixel's winning curve is then
-intersected once more by `pj.intersect` (same kernel, same answer), which carries the
-implicit derivative. A Scene's BVH is built on the host, so differentiate with respect to
-the curves of a fixed scene (the boxes stay those of the build; fine for small steps):
+while loop, which reverse mode cannot transpose), so under `jax.grad` of an eager render its
+jitted stages are the forward programs; the implicit derivative of each pixel's hit at its
+curve is then attached to `s`, `t` and the normal (`_api.attach_derivatives`, as `pj.trace`
+and `pj.intersect` attach theirs; the identity on values, so a forward render pays nothing
+for it). Until 2026-12-24 each pixel's winning curve was intersected once more by
+`pj.intersect` for its derivative: one more kernel program to compile and a pair test per
+pixel. A Scene's BVH is built on the host, so differentiate with respect to the curves of a
+fixed scene (the boxes stay those of the build; fine for small steps):
 
 ```python
 def loss(points, radii):
@@ -64,6 +68,7 @@ A scene is a `pj.Scene` (BVH, `pj.trace`) or, for tiny scenes, a `pj.Curves` of 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -71,10 +76,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._api import intersect
+from ._api import _attach
 from ._base import resolve_method
 from ._progress import reporter
-from ._scene import trace, trace_brute_force
+from ._scene import _trace_hits, brute_force_hits, side_kind
 from ._spawn import offset_origin
 from ._types import Curves, Rays
 from . import _bezier as bz
@@ -171,8 +176,10 @@ def _scene_curves(scene) -> Curves:
 
 
 def _trace(scene, rays: Rays, method, wscene=None):
+    """The closest hit of flat `rays` (no tangents): `(hit, s, t, normal, curve, iterations,
+    kind)`, `kind` for the derivative `_chunk` attaches."""
     if isinstance(scene, Curves):
-        h = trace_brute_force(scene, rays, method)
+        h = brute_force_hits(scene, rays, method, keep_kind=True)
     elif wscene is not None:  # the Warp trace (`_warp_scene`); the scene may be traced here
         from . import _warp
 
@@ -180,9 +187,10 @@ def _trace(scene, rays: Rays, method, wscene=None):
             h = _warp.trace_chunked(wscene, rays, method)
         else:
             h = _warp.trace(wscene, rays, method, threads=method.threads, curves=scene.curves)
+        h = side_kind(h)
     else:
-        h = trace(scene, rays, method)
-    return h.hit, h.s, h.t, h.normal, h.curve, h.iterations
+        h = _trace_hits(method, scene, rays, keep_kind=True)[0]
+    return h.hit, h.s, h.t, h.normal, h.curve, h.iterations, h.kind
 
 
 def _warp_scene(scene, method):
@@ -285,23 +293,20 @@ def _shade(d, hit, s, n, ao, albedo, ambient, background):
 
 def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambient, background,
            differentiable, wscene):
-    # The closest-hit search (BVH traversal, while loops) carries no derivative; the winning
-    # pair is then intersected once more with the differentiable kernel (`pj.intersect`,
-    # implicit gradients), which gives the same hit and attaches d(hit)/d(curve). Three
-    # separate jitted stages, so a gradient recompiles only the re-intersection.
+    # The closest-hit search (BVH traversal, while loops) runs on the scene without tangents;
+    # the derivative of each pixel's hit at its curve is then attached to it (the implicit
+    # derivative, `_api.attach_derivatives`, as pj.trace and pj.intersect attach theirs).
+    # Separate jitted stages: under jax.grad of an eager render they are the forward programs.
     fixed = jax.lax.stop_gradient(scene)
     eager = _warp_eager(Rays(o, d), wscene)
     if eager:
-        hit, s, t, n, curve, iters = _trace(fixed, Rays(o, d), method, wscene)
+        hit, s, t, n, curve, iters, kind = _trace(fixed, Rays(o, d), method, wscene)
     else:
-        hit, s, t, n, curve, iters = _primary(fixed, method, o, d, wscene)
+        hit, s, t, n, curve, iters, kind = _primary(fixed, method, o, d, wscene)
     if differentiable:
         curves = _scene_curves(scene)
-        again = intersect(Rays(o, d), curves[jnp.maximum(curve, 0)], method)
-        ok = hit & again.hit
-        s = jnp.where(ok, again.s, s)
-        t = jnp.where(ok, again.t, t)
-        n = jnp.where(ok[:, None], again.normal, n)
+        s, t, n = _attach_pixels(method.normal_mode, hit, kind, s, t, n, curve, o, d,
+                                 curves.points, curves.radii)
     if ao_samples > 0:
         sg = jax.lax.stop_gradient  # AO visibility is piecewise constant: no gradient
         if eager:
@@ -316,6 +321,16 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         ao = jnp.ones(hit.shape, o.dtype)
     rgb, depth = _shade(d, hit, s, n, ao, albedo, ambient, background)
     return rgb, ao, depth, hit, n, curve, t, iters
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _attach_pixels(normal_mode, hit, kind, s, t, n, curve, o, d, points, radii):
+    """`s, t, n` of the primary hits with their derivative along the scene's `points, radii`
+    (and `o, d`) attached: the identity on values."""
+    rows = (jnp.arange(hit.shape[0], dtype=jnp.int32), jnp.maximum(curve, 0))
+    point = o + s[:, None] * d  # a field _attach carries; not used here
+    s, t, _, n = _attach(normal_mode, (s, t, point, n), hit, kind, rows, o, d, points, radii)
+    return s, t, n
 
 
 # Pixels per call of the jitted stages (with 4 AO rays a chunk traces up to 5x as many rays).
@@ -337,9 +352,9 @@ def render_layers(scene, camera: Camera, method="phantom", ao_samples: int = 4, 
 
     **Arguments:** as `render`, plus `albedo`, `ambient` (see the module docstring),
     `chunk_size` (pixels per call of the jitted stages; default 16384, 2^18 with the eager
-    Warp trace) and `differentiable` (default True: re-intersect
-    each pixel's winning curve with the differentiable kernel, one extra pair test per pixel;
-    `False` skips it where no gradient is wanted, e.g. in benchmarks).
+    Warp trace) and `differentiable` (default True: the derivative of each pixel's hit is
+    attached to `depth`, `normal`, `t` and the image; `False` leaves them without one, the
+    same values: the derivative costs nothing in a forward render either way).
 
     **Returns:** `Layers`, each field `(camera.height, camera.width, ...)`.
     """

@@ -49,6 +49,15 @@ This module adds the curve bounds and the chunking / sharding of rays:
   launching the kernel itself (`_warp.trace_chunked`; XLA runs the Warp launches of one
   program on one OS thread). Every other case traces with the
   JAX traversal below, `WarpPhantom` as its pair kernel.
+- **Derivatives.** As `pj.intersect`'s (`_api`, "Derivatives"): the traversal and its
+  kernel run on the scene and rays with their tangents stopped (the traversal is a while
+  loop, which reverse mode cannot transpose), and the implicit derivative of each ray's hit
+  at its curve (`_api.attach_derivatives`, from the Hit's `hit`, `kind`, `t`, `s`) is
+  attached to the finished Hit. So `jax.grad`, `jax.jvp` and `jax.jacfwd` work with respect
+  to the rays and to the curves of a fixed scene (`eqx.tree_at(lambda s: s.curves, scene,
+  new_curves)`: the BVH stays that of the build), for "phantom" and "exact" as for
+  `pj.intersect`; eagerly they run the forward programs already compiled. The traversal
+  carries each hit's `kind` for this, forward calls too, so both run one program.
 - **Devices.** Called eagerly, rays are dealt over the devices a chunk at a time (chunk `p`
   to device `p % ndev`, each device holding a copy of the scene), and each device runs the
   one-device program on its chunk, so the answer is bit-identical to the one-device answer
@@ -62,6 +71,8 @@ This module adds the curve bounds and the chunking / sharding of rays:
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 import math
 
@@ -73,7 +84,8 @@ from jax.sharding import Mesh, PartitionSpec
 
 from . import _geometry as geo
 from . import _memory
-from ._api import _guarded_batch, _reshape_out, intersect_pairwise
+from ._api import (_guarded_batch, _intersect, _reshape_out, attach_derivatives,
+                   pairwise_rays)
 from ._base import resolve_method
 from ._bvh import Bvh, closest_hits
 from ._progress import reporter
@@ -176,7 +188,8 @@ def _ray_code(o, d, tmin, tmax):
 
 
 def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tmax):
-    """Closest hits of flat rays (N, 3): one chunk, one device."""
+    """Closest hits of flat rays (N, 3): one chunk, one device. The Hit keeps `kind` (for
+    `_api.attach_derivatives`), so a forward and a differentiated call run one program."""
     points = scene.curves.points
     radii = scene.curves.radii
 
@@ -184,7 +197,7 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
         h = _guarded_batch(
             method, po, pd, pt0, pt1, jnp.moveaxis(points[prim], 0, -1), jnp.moveaxis(radii[prim], 0, -1)
         )
-        return h.hit, h.s, without_kind(h)  # the traversal carries the fields trace returns
+        return h.hit, h.s, h  # the traversal carries the fields trace returns, and kind
 
     r = closest_hits(
         scene.bvh, o, d, tmin, tmax, pair_fn, buffer=buffer, kernel_batch=kernel_batch,
@@ -198,7 +211,8 @@ def _trace_flat(method, scene, o, d, tmin, tmax, buffer, kernel_batch, shrink_tm
 def _closest_hit(hit, s, h: Hit, curve, code) -> Hit:
     """`pj.trace`'s Hit of flat rays `(N,)` from the winning pair's fields `h` (batch
     first), its `curve` and the rays' own result codes `code`: on a miss t, point, normal,
-    iterations and phantom_steps are 0, endpoint and piece -1, result the ray's code."""
+    iterations and phantom_steps are 0, endpoint, piece (and kind, where `h` has one) -1,
+    result the ray's code."""
     z = lambda x: jnp.where(hit.reshape(hit.shape + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
     m1 = lambda x: jnp.where(hit, x, -1)
     return Hit(
@@ -213,6 +227,7 @@ def _closest_hit(hit, s, h: Hit, curve, code) -> Hit:
         endpoint=m1(h.endpoint),
         piece=m1(h.piece),
         curve=jnp.where(hit, curve, -1).astype(jnp.int32),
+        kind=None if h.kind is None else m1(h.kind),
     )
 
 
@@ -229,21 +244,39 @@ def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -
     the curve hit (the lowest among equal `s`, as `pj.trace` breaks ties), -1 on a miss, and
     the other fields those of the winning pair (on a miss those of `pj.trace`'s miss).
     Every one of the `rays.size * M` pairs is intersected and their Hit is held at once:
-    for small scenes and references. Works under `jax.jit`.
+    for small scenes and references. Works under `jax.jit`; differentiable as `pj.trace`
+    (the pairs run without tangents, the derivative is attached at each ray's winner).
     """
     if not isinstance(curves, Curves) or len(curves.shape) != 1 or curves.shape[0] < 1:
         raise ValueError("curves must be a pj.Curves of shape (M,) with M >= 1, got "
                          f"{getattr(curves, 'shape', type(curves).__name__)}")
     if not isinstance(rays, Rays):
         raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
+    call = {k: options.pop(k) for k in _CALL_OPTIONS if k in options}  # the rest: method's
+    m = resolve_method(method, options)
+    tangents = _is_traced((curves, rays))  # attached at each ray's winner, as pj.trace does
     shape = rays.shape
-    n = math.prod(shape)
-    flat = lambda x, tail: jnp.reshape(x, (n,) + tail)
-    o, d, tmin, tmax = (flat(rays.origins, (3,)), flat(rays.directions, (3,)),
-                        flat(rays.tmin, ()), flat(rays.tmax, ()))
-    every = intersect_pairwise(Rays(o, d, tmin, tmax), curves, method, **options)  # (n, M)
-    out = _closest_of_pairs(every, o, d, tmin, tmax)
+    fixed_curves, fixed_rays = jax.lax.stop_gradient((curves, rays))
+    out = brute_force_hits(fixed_curves, fixed_rays, m, keep_kind=tangents, **call)
+    if tangents:
+        out = _with_derivatives(m.normal_mode, out, rays, curves)
+    out = without_kind(out)
     return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), out)
+
+
+_CALL_OPTIONS = ("chunk_size", "memory_limit", "progress", "devices")  # pj.intersect's own
+
+
+def brute_force_hits(curves: Curves, rays: Rays, m, keep_kind=False, **options) -> Hit:
+    """`trace_brute_force`'s flat `(n,)` Hit (with `kind` when `keep_kind`) of rays without
+    tangents; `m` a method object (`pj.render` calls this inside its jitted stages)."""
+    n = math.prod(rays.shape)
+    flat = lambda x, tail: jnp.reshape(x, (n,) + tail)
+    r = Rays(flat(rays.origins, (3,)), flat(rays.directions, (3,)), flat(rays.tmin, ()),
+             flat(rays.tmax, ()))
+    every = _intersect(pairwise_rays(r, curves), curves, m, keep_kind=True, **options)
+    out = _closest_of_pairs(every, r.origins, r.directions, r.tmin, r.tmax)
+    return out if keep_kind else without_kind(out)
 
 
 @jax.jit  # one program, not an eager op per field
@@ -383,6 +416,8 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     - `return_stats`: also return `{"pair_tests": (...,), "node_visits": (...,)}` per ray.
 
     **Returns:** a `pj.Hit` of `rays.shape` with `curve` set (see the module docstring).
+    Differentiable with respect to the rays and the scene's curves (module docstring,
+    "Derivatives"): each hit's derivative is `pj.intersect`'s for its ray and curve.
     Works under `jax.jit` (there the chunks run in a `lax.map` inside the caller's program).
     Called eagerly, the chunks run in a host loop, one compiled call per chunk, written in
     place into the output, so the call adds the output plus one chunk's working set.
@@ -402,12 +437,72 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     ):
         raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
     m = resolve_method(method, options)
+    # Derivatives (as pj.intersect's, `_api` "Derivatives"): the traversal and its kernel run
+    # on the inputs with their tangents stopped (a while loop, which reverse mode cannot
+    # transpose), so under jax.grad of an eager call they run the forward programs; the
+    # derivative of each ray's hit at its curve is then attached to the finished Hit.
+    tangents = _is_traced((scene.curves, rays))
+    curves_in, rays_in = scene.curves, rays
+    scene, rays = jax.lax.stop_gradient((scene, rays))
+    shape = rays.shape
+    n = math.prod(shape)
     if _warp_traces(m, scene, return_stats, devices):
         from . import _warp
 
-        return _warp.trace_chunked(_warp.scene_for(scene), rays, m, chunk_size, progress)
-    shape = rays.shape
-    n = math.prod(shape)
+        out = _warp.trace_chunked(_warp.scene_for(scene), rays, m, chunk_size, progress)
+        if not tangents:
+            return out
+        out = side_kind(jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[len(shape):]),
+                                               out))
+        stats = None
+    else:
+        out, stats = _trace_hits(m, scene, rays, chunk_size=chunk_size, memory_limit=memory_limit,
+                                 progress=progress, buffer=buffer, kernel_batch=kernel_batch,
+                                 shrink_tmax=shrink_tmax, devices=devices,
+                                 return_stats=return_stats, keep_kind=tangents)
+    if tangents:
+        out = _with_derivatives(m.normal_mode, out, rays_in, curves_in)
+    out = without_kind(out)
+    if len(shape) != 1:
+        out, stats = _reshape_flat((out, stats), shape)
+    if return_stats:
+        tests, visits = stats
+        return out, {"pair_tests": tests, "node_visits": visits}
+    return out
+
+
+@jax.jit  # one program, not eager ops
+def side_kind(h: Hit) -> Hit:
+    """A Warp trace's Hit with the `kind` its hits have (the swept circle: the Warp trace
+    has no end caps), for `_api.attach_derivatives`."""
+    return dataclasses.replace(h, kind=jnp.where(h.hit, geo.SIDE, -1).astype(jnp.int32))
+
+
+def _reshape_flat(tree, shape):
+    """Flat `(n, ...)` results to the rays' batch `shape` (in place where they are concrete:
+    donated, not held twice)."""
+    if _is_traced(tree):
+        return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), tree)
+    return _reshape_out(tree, shape)
+
+
+@functools.partial(jax.jit, static_argnums=0)  # one program with the rows, not eager ops
+def _with_derivatives(normal_mode, h: Hit, rays: Rays, curves: Curves) -> Hit:
+    """Flat `h` (with `kind`) with the derivative of ray `i` against its curve `h.curve[i]`
+    attached (`_api.attach_derivatives`; a miss, curve -1, has none)."""
+    n = h.hit.shape[0]
+    flat = lambda x, tail: x.reshape((n,) + tail)
+    rows = (jnp.arange(n, dtype=jnp.int32), jnp.maximum(h.curve, 0))
+    return attach_derivatives(normal_mode, h, rows, flat(rays.origins, (3,)),
+                              flat(rays.directions, (3,)), curves.points, curves.radii)
+
+
+def _trace_hits(m, scene, rays, *, chunk_size=None, memory_limit=None, progress=None,
+                buffer=32, kernel_batch=None, shrink_tmax=False, devices=None,
+                return_stats=False, keep_kind=False):
+    """`trace`'s JAX traversal (its arguments; the method resolved, no tangents on the
+    inputs): the flat `(n,)` Hit, with `kind` when `keep_kind`, and the flat stats or None."""
+    n = math.prod(rays.shape)
     # default: every device (eagerly this process's, which on one host are all of them)
     ndev = devices or len(jax.devices() if _is_traced(scene, rays) else jax.local_devices())
     if ndev < 1 or ndev > len(jax.devices()):
@@ -427,17 +522,12 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
         ).chunk
     settings = (buffer, kernel_batch, shrink_tmax)
     if n == 0 or _is_traced(scene, rays):
-        out, stats = _trace_all(m, scene, *args, chunk, *settings, ndev)
-        back = lambda x: x[:n].reshape(shape + x.shape[1:])
-        out, stats = jax.tree_util.tree_map(back, (out, stats))
+        out = _trace_all(m, scene, *args, chunk, *settings, ndev)
+        out = jax.tree_util.tree_map(lambda x: x[:n], out)
     else:
-        out, stats = _trace_eager(m, scene, args, n, chunk, ndev, settings, return_stats, progress)
-        if len(shape) != 1:  # donated: reshaped in place, not held twice
-            out, stats = _reshape_out((out, stats), shape)
-    if return_stats:
-        tests, visits = stats
-        return out, {"pair_tests": tests, "node_visits": visits}
-    return out
+        out = _trace_eager(m, scene, args, n, chunk, ndev, settings, return_stats, progress)
+    out, stats = out if return_stats else (out[0], None)
+    return (out if keep_kind else without_kind(out)), stats
 
 
 def _warp_traces(m, scene, return_stats=False, devices=None) -> bool:

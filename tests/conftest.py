@@ -86,8 +86,11 @@ COMPILE_BUDGET = {
     "test_exact.py": 35,
     "test_baselines.py": 75,  # 60 on its own (2026-12-21, -n 2 with other modules; 36 in the suite): + 25%
     "test_warp.py": 150,
-    "test_scene.py": 125,  # 116 at 2026-12-20 20:30: +9 for test_traversal_compaction_same_answer
-    "test_render.py": 95,
+    # 116 at 2026-12-20 20:30: +9 for test_traversal_compaction_same_answer; 2026-12-24: 94 ->
+    # 129 in a suite run with the three trace-gradient tests (eager gradients: the attached
+    # derivative, the losses' programs and their transposes)
+    "test_scene.py": 160,
+    "test_render.py": 60,  # 2026-12-24: 75 -> 48 (no re-intersection program for gradients)
     "test_phantom.py": 80,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -119,6 +120,81 @@ def test_trace_equals_brute_force(method, dtype):
     assert not h.hit[13] and int(h.result[13]) == pj.RESULTS.invalid_interval
     # bad curves are never the answer
     assert not np.any(np.isin(np.asarray(h.curve), [5, 9]))
+
+
+@jax.jit  # one program (eager ops under jax.grad compile one by one)
+def _hit_loss(h, w, mask=True):
+    """A weighted sum of the hits' s, t and point (misses, and where `mask` is False,
+    masked): every field a derivative reaches."""
+    hit = h.hit & mask
+    m = lambda x: jnp.where(hit.reshape(hit.shape + (1,) * (x.ndim - 1)), x, 0)
+    return jnp.sum(w[0] * m(h.s)) + jnp.sum(w[1] * m(h.t)) + jnp.sum(w[2] * m(h.point))
+
+
+_winners = jax.jit(lambda p, r, c: pj.Curves(p[c], r[c]))
+
+
+# The derivative of each ray's hit is attached at its curve outside the traversal (a while
+# loop, which reverse mode cannot transpose). It must be the derivative pj.intersect gives
+# that pair (test_gradients checks those against finite differences), for every input.
+@pytest.mark.parametrize("method", ["phantom", "exact"])
+def test_trace_gradients_are_the_winning_pairs(method):
+    curves, scene, rays = _case(np.float64)
+    rng = np.random.default_rng(3)
+    w = (jnp.asarray(rng.normal(size=N)), jnp.asarray(rng.normal(size=N)),
+         jnp.asarray(rng.normal(size=(N, 3))))
+    args = (curves.points, curves.radii, rays.origins, rays.directions)
+
+    def through_trace(p, r, o, d):
+        sc = eqx.tree_at(lambda x: x.curves, scene, pj.Curves(p, r))  # the same BVH
+        return _hit_loss(pj.trace(sc, pj.Rays(o, d, rays.tmin, rays.tmax), method), w)
+
+    h = pj.trace(scene, rays, method)
+    c = jnp.maximum(h.curve, 0)
+
+    def through_pairs(p, r, o, d):  # each ray against its winning curve, by pj.intersect
+        pair = pj.intersect(pj.Rays(o, d, rays.tmin, rays.tmax), _winners(p, r, c), method,
+                            chunk_size=REF_N)
+        return _hit_loss(pair, w, h.hit)
+
+    def through_brute_force(p, r, o, d):
+        return _hit_loss(pj.trace_brute_force(pj.Curves(p, r), pj.Rays(o, d, rays.tmin, rays.tmax),
+                                              method, chunk_size=REF_N), w)
+
+    g = jax.grad(through_trace, argnums=(0, 1, 2, 3))(*args)
+    ref = jax.grad(through_pairs, argnums=(0, 1, 2, 3))(*args)
+    brute = jax.grad(through_brute_force, argnums=(0, 1, 2, 3))(*args)
+    hit = np.asarray(h.hit)
+    for name, a, b, bf in zip(("points", "radii", "origins", "directions"), g, ref, brute):
+        a, b, bf = np.asarray(a), np.asarray(b), np.asarray(bf)
+        assert np.all(np.isfinite(a)), name  # bad rays and curves included
+        assert np.any(a != 0), name
+        scale = np.max(np.abs(b))
+        # measured: equal to the bit (2026-12-24); 1e-9 leaves room for a lane rounded
+        # differently in another batch position
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * scale, err_msg=name)
+        np.testing.assert_allclose(a, bf, rtol=0, atol=1e-9 * scale, err_msg=name)
+        if name in ("origins", "directions"):  # a missing ray has no derivative
+            np.testing.assert_array_equal(a[~hit], 0, err_msg=name)
+    # forward mode and the trace's values are untouched
+    v, dv = jax.jvp(through_trace, args, tuple(jnp.ones_like(x) for x in args))
+    np.testing.assert_allclose(dv, sum(jnp.sum(x) for x in g), rtol=1e-12)
+    assert v == _hit_loss(h, w)
+
+
+def test_trace_gradient_under_jit_float32():
+    curves, scene, rays = _case(np.float32)
+    def loss(p, o):
+        sc = eqx.tree_at(lambda x: x.curves, scene, pj.Curves(p, curves.radii))
+        return _hit_loss(pj.trace(sc, pj.Rays(o, rays.directions, rays.tmin, rays.tmax)),
+                         (1.0, 1.0, 1.0))
+
+    eager = jax.grad(loss, argnums=(0, 1))(curves.points, rays.origins)
+    jitted = jax.jit(jax.grad(loss, argnums=(0, 1)))(curves.points, rays.origins)
+    for a, b in zip(eager, jitted):
+        assert np.any(np.asarray(a) != 0) and np.all(np.isfinite(np.asarray(b)))
+        # measured 8.8e-8 of the largest entry: float32 rounding between the two programs
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * np.max(np.abs(a)))
 
 
 def test_trace_brute_force_batch_shape_and_bad_input():
