@@ -160,11 +160,6 @@ def newton_step(f, state, xtol, *, stall_stop: bool = False):
     return _newton_bisect_body(f, xtol, stall_stop)(state)
 
 
-def newton_bisect_tol(f, lo, hi, *, max_iters: int, xtol):
-    """`newton_bisect` until converged (kept as the name callers use)."""
-    return newton_bisect(f, lo, hi, max_iters=max_iters, xtol=xtol)
-
-
 # --- the bounded depth-first traversal of dyadic intervals -------------------------------
 #
 # One discipline for every subdivision search in the package (root isolation here, the
