@@ -135,8 +135,9 @@ def _round_out(lo: np.ndarray, hi: np.ndarray, dtype):
 SHARED_ROWS = 2**12
 """Node and leaf rows up to which a BVH's arrays are padded to a bound that depends only on
 the number of boxes (`_row_count`), so that any two scenes of as many segments (and the same
-options) have arrays of the same shapes and share the compiled traversal programs (unless
-their trees' depths differ: the stack size is static). The SAH tree's node count depends
+options) have arrays of the same shapes and share the compiled traversal programs (the
+stack size is static too: the SAH tree's depth is floored by `_sah_depth`, the linear
+tree's depends on the count alone). The SAH tree's node count depends
 on the geometry (two 24-curve scenes of tests/test_render.py have 11 and 13 nodes, which
 compiled the render's traversal twice, ~7 s each), so a researcher who moves, regrows or
 perturbs the curves of a scene would recompile each time. Above it, the rows are rounded up
@@ -153,6 +154,19 @@ def _row_count(used: int, bound: int) -> int:
         return max(used, bound)
     q = 1 << (bound.bit_length() - 7)
     return max(used, min(bound, -(-used // q) * q))
+
+
+def _sah_depth(depth: int, boxes: int) -> int:
+    """The depth a 4-wide SAH tree of `boxes` boxes declares: at least `ceil(log4 boxes) + 3`
+    up to `SHARED_ROWS` boxes, so that trees of as many boxes have one stack size (static in
+    the traversal) as they have one array shape. Measured 2026-12-24 (6 seeds each of curly,
+    straight, fur, yarn and random curves): the depth of 100, 500, 2000 and 4000 boxes ran
+    4-5, 6, 7-8 and 8-9 (300 random curves: 5 in 1 of 12, 6 in the rest), at most
+    `ceil(log4 R) + 3`. A deeper tree keeps its own depth; the stack of a shallower one
+    gains up to ~10 unused entries per ray (a lane's row is ~60-70 entries)."""
+    if boxes > SHARED_ROWS:
+        return depth
+    return max(depth, -(-(max(boxes, 2) - 1).bit_length() // 2) + 3)
 
 
 def _linear_nodes(leaves: int, width: int) -> int:
@@ -188,7 +202,7 @@ class Bvh(eqx.Module):
     node_hi: jax.Array
     node_child: jax.Array  # (nodes, W) int32
     leaf_prim: jax.Array  # (leaves, L) int32, -1 padding
-    depth: int = eqx.field(static=True)  # inner levels (root = 1)
+    depth: int = eqx.field(static=True)  # inner levels (root = 1), or a bound (`_sah_depth`)
     width: int = eqx.field(static=True)
     leaf_size: int = eqx.field(static=True)
 
@@ -333,7 +347,7 @@ class Bvh(eqx.Module):
             node_hi=jnp.asarray(n_hi),
             node_child=jnp.asarray(node_child),
             leaf_prim=jnp.asarray(leaf_prim),
-            depth=depth,
+            depth=_sah_depth(depth, r),
             width=4,
             leaf_size=leaf_size,
         )

@@ -312,13 +312,19 @@ def test_bvh_invariants(builder, leaf_size):
 
 def test_scene_arrays_depend_on_the_segment_count_alone():
     """Two scenes of as many segments, of different geometry, have arrays of the same shapes
-    (so they share compiled traversals when their depths agree): padded node and leaf rows."""
+    and the same declared depth (the traversal's static stack size), so they share compiled
+    traversals: padded node and leaf rows, the depth floored by `_bvh._sah_depth`."""
+    from phantom_jax._bvh import _sah_depth
+
     shapes = lambda sc: [x.shape for x in jax.tree_util.tree_leaves(sc) if hasattr(x, "shape")]
     a = pj.Scene(pj.Curves(*_scene_arrays(seed=0)[:2]))
     b = pj.Scene(pj.Curves(*_scene_arrays(seed=1)[:2]))
     assert a.bvh.nodes_used != b.bvh.nodes_used  # the trees differ
     assert shapes(a) == shapes(b)
     assert a.bvh.node_child.shape[0] == M - 1 >= a.bvh.nodes_used
+    assert a.bvh.depth == b.bvh.depth == _sah_depth(0, M)
+    assert _sah_depth(12, M) == 12  # a deeper tree keeps its own depth (no stack overflow)
+    assert _sah_depth(3, 10**5) == 3  # above SHARED_ROWS the real depth
 
 
 def _box_problem(seed=4, m=3000, n=512):
