@@ -252,6 +252,25 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     np.testing.assert_array_equal(h.curve, ref.curve)
     np.testing.assert_allclose(h.s[h.hit], ref.s[h.hit], rtol=1e-5)
 
+    # the derivative is attached at each ray's curve (_scene, "Derivatives"): under an eager
+    # jax.grad the trace is the Warp trace, and its gradient that of the JAX traversal
+    def grad_s(**kw):
+        def loss(o):
+            out = pj.trace(scene, pj.Rays(o, rays.directions), method=m, **kw)
+            hh = out[0] if kw else out
+            return jnp.sum(jnp.where(hh.hit, hh.s, 0))
+        return np.asarray(jax.grad(loss)(rays.origins))  # row i: d s_i / d o_i
+
+    gw, gj = grad_s(), grad_s(return_stats=True)
+    norm = np.linalg.norm(gj, axis=1)
+    np.testing.assert_array_equal(gw[~h.hit], 0)
+    # Grazing hits amplify the two kernels' float32 differences in t (each stops within its
+    # tolerance) by their conditioning: measured 2 of 124 hits with |ds/do| of 196 and 422,
+    # the other 122 below 4 and equal to 8.4e-5 of their size
+    calm = h.hit & (norm < 20)
+    assert calm.sum() >= 0.9 * h.hit.sum()
+    np.testing.assert_array_less(np.abs(gw - gj).max(1)[calm], 1e-3 * norm[calm])
+
 
 def test_render_with_warp_method_uses_the_warp_trace_float32():
     """`pj.render_layers(scene, camera, method=WarpPhantom())` hands its primary and AO traces
