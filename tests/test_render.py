@@ -150,8 +150,8 @@ def exact_depth_loss(points, radii):
 
 
 # "phantom" only: the render's gradient path is method-generic (every method's hit gets its
-# derivatives from `pj.intersect`'s one attached derivative, `_geometry.hit_tangents`, at
-# its root: the re-intersection of each pixel's curve), and the exact
+# derivative from the one attached derivative, `_api.attach_derivatives` /
+# `_geometry.hit_tangents`, at each pixel's hit and curve), and the exact
 # method's implicit gradients are test_gradients'; "exact" here (until 2026-12-15) cost a
 # ~25 s grad-of-render compile for no code path of its own.
 @pytest.mark.parametrize("method", ["phantom"])
@@ -167,6 +167,13 @@ def test_depth_loss_gradient_matches_finite_differences(scenes, method):
     gp, gr = jax.grad(loss, argnums=(0, 1))(curves.points, curves.radii, method)
     gp, gr = np.asarray(gp), np.asarray(gr)
     assert np.isfinite(gp).all() and np.isfinite(gr).all()
+    # the same render of the curves themselves (the brute force in the jitted stage, its
+    # own derivative path): the same gradient (measured 2026-12-24: equal to the bit)
+    brute = jax.grad(lambda p, r: jnp.sum(jnp.where(
+        (L := pj.render_depth(pj.Curves(p, r), CAM, method)).hit, L.depth, 0.0)),
+        argnums=(0, 1))(curves.points, curves.radii)
+    np.testing.assert_allclose(brute[0], gp, rtol=0, atol=1e-9 * np.abs(gp).max())
+    np.testing.assert_allclose(brute[1], gr, rtol=0, atol=1e-9 * np.abs(gr).max())
     assert np.all(gp[2:] == 0) and np.all(gr[2:] == 0)  # curves out of view: zero
     assert np.abs(gr[:2]).sum() > 1  # the radii move the depth of every hit pixel
     # reference: central differences of the exact method (the true surface), float64
