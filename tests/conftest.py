@@ -90,7 +90,8 @@ COMPILE_BUDGET = {
     # 129 in a suite run with the three trace-gradient tests (eager gradients: the attached
     # derivative, the losses' programs and their transposes)
     "test_scene.py": 160,
-    "test_render.py": 60,  # 2026-12-24: 75 -> 48 (no re-intersection program for gradients)
+    "test_render.py": 68,  # 2026-12-24: 75 -> 48 in the suite (no re-intersection program for
+    # gradients), 53 alone with the Curves render gradient
     "test_phantom.py": 80,
 }
 DEFAULT_BUDGET = 400  # a module not listed above: generous until its owner measures it
