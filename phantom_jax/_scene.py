@@ -256,7 +256,7 @@ def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -
     m = resolve_method(method, options)
     tangents = _is_traced((curves, rays))  # attached at each ray's winner, as pj.trace does
     shape = rays.shape
-    fixed_curves, fixed_rays = jax.lax.stop_gradient((curves, rays))
+    fixed_curves, fixed_rays = jax.lax.stop_gradient((curves, rays)) if tangents else (curves, rays)
     out = brute_force_hits(fixed_curves, fixed_rays, m, keep_kind=tangents, **call)
     if tangents:
         out = _with_derivatives(m.normal_mode, out, rays, curves)
@@ -443,7 +443,8 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     # derivative of each ray's hit at its curve is then attached to the finished Hit.
     tangents = _is_traced((scene.curves, rays))
     curves_in, rays_in = scene.curves, rays
-    scene, rays = jax.lax.stop_gradient((scene, rays))
+    if tangents:  # only then: eagerly it would copy the scene, a new Scene for the Warp cache
+        scene, rays = jax.lax.stop_gradient((scene, rays))
     shape = rays.shape
     n = math.prod(shape)
     if _warp_traces(m, scene, return_stats, devices):

@@ -226,6 +226,13 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     m = WarpPhantom()
     h = jax.device_get(pj.trace(scene, rays, method=m))
     assert _warp.scene_for(scene) is _warp.scene_for(scene)  # built once per scene
+    builds, real = [], _warp.WarpScene  # and pj.trace finds it (2026-12-24: a copied Scene
+    _warp.WarpScene = lambda sc: builds.append(sc) or real(sc)  # rebuilt it on every call)
+    try:
+        pj.trace(scene, rays, method=m)
+    finally:
+        _warp.WarpScene = real
+    assert not builds
     direct = jax.device_get(jax.jit(lambda r: _warp.trace(_warp.scene_for(scene), r, m))(rays))
     seen = []
     chunked = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48,
