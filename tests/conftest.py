@@ -85,7 +85,7 @@ COMPILE_BUDGET = {
     "test_agreement.py": 50,
     "test_exact.py": 35,
     "test_baselines.py": 75,  # 60 on its own (2026-12-21, -n 2 with other modules; 36 in the suite): + 25%
-    "test_warp.py": 150,
+    "test_warp.py": 190,  # 2026-12-24: 151 in a worker of its own (+~12: the trace-gradient check)
     # 116 at 2026-12-20 20:30: +9 for test_traversal_compaction_same_answer; 2026-12-24: 94 ->
     # 129 in a suite run with the three trace-gradient tests (eager gradients: the attached
     # derivative, the losses' programs and their transposes)
