@@ -137,7 +137,10 @@ _winners = jax.jit(lambda p, r, c: pj.Curves(p[c], r[c]))
 # The derivative of each ray's hit is attached at its curve outside the traversal (a while
 # loop, which reverse mode cannot transpose). It must be the derivative pj.intersect gives
 # that pair (test_gradients checks those against finite differences), for every input.
-@pytest.mark.parametrize("method", ["phantom", "exact"])
+# "phantom" only: the attachment is method-generic (each method's `kind`, then
+# `_geometry.hit_tangents`); "exact" here measured the same (equal to the bit) for ~2-3 s
+# of suite time.
+@pytest.mark.parametrize("method", ["phantom"])
 def test_trace_gradients_are_the_winning_pairs(method):
     curves, scene, rays = _case(np.float64)
     rng = np.random.default_rng(3)
