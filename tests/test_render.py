@@ -164,14 +164,15 @@ def test_depth_loss_gradient_matches_finite_differences(scenes, method):
         L = pj.render_depth(s, CAM, method)
         return jnp.sum(jnp.where(L.hit, L.depth, 0.0))
 
-    gp, gr = jax.grad(loss, argnums=(0, 1))(curves.points, curves.radii, method)
+    value, (gp, gr) = jax.value_and_grad(loss, argnums=(0, 1))(curves.points, curves.radii, method)
     gp, gr = np.asarray(gp), np.asarray(gr)
     assert np.isfinite(gp).all() and np.isfinite(gr).all()
     # the same render of the curves themselves (the brute force in the jitted stage, its
-    # own derivative path): the same gradient (measured 2026-12-24: equal to the bit)
-    brute = jax.grad(lambda p, r: jnp.sum(jnp.where(
+    # own derivative path): the same loss and gradient (measured 2026-12-24: equal to the bit)
+    brute_value, brute = jax.value_and_grad(lambda p, r: jnp.sum(jnp.where(
         (L := pj.render_depth(pj.Curves(p, r), CAM, method)).hit, L.depth, 0.0)),
         argnums=(0, 1))(curves.points, curves.radii)
+    np.testing.assert_allclose(brute_value, value, rtol=1e-12)
     np.testing.assert_allclose(brute[0], gp, rtol=0, atol=1e-9 * np.abs(gp).max())
     np.testing.assert_allclose(brute[1], gr, rtol=0, atol=1e-9 * np.abs(gr).max())
     assert np.all(gp[2:] == 0) and np.all(gr[2:] == 0)  # curves out of view: zero
