@@ -455,7 +455,7 @@ def intersect_pairwise(rays: Rays, curves: Curves, method="phantom", **options) 
 
 
 def pairwise_rays(rays: Rays, curves: Curves) -> Rays:
-    """`rays` reshaped to `rays.shape + (1,) * curves.ndim`: with `curves` they broadcast
+    """`rays` reshaped to `rays.shape + (1,) * len(curves.shape)`: with `curves` they broadcast
     to every pair (nothing is copied)."""
     k = len(curves.shape)
     expand = lambda x, tail: x.reshape(rays.shape + (1,) * k + tail)

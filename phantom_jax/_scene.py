@@ -259,7 +259,7 @@ def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -
     fixed_curves, fixed_rays = jax.lax.stop_gradient((curves, rays)) if tangents else (curves, rays)
     out = brute_force_hits(fixed_curves, fixed_rays, m, keep_kind=tangents, **call)
     if tangents:
-        out = _with_derivatives(m.normal_mode, out, rays, curves)
+        out = _with_ray_derivatives(m.normal_mode, out, rays, curves)
     out = without_kind(out)
     return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
@@ -462,7 +462,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
                                  shrink_tmax=shrink_tmax, devices=devices,
                                  return_stats=return_stats, keep_kind=tangents)
     if tangents:
-        out = _with_derivatives(m.normal_mode, out, rays_in, curves_in)
+        out = _with_ray_derivatives(m.normal_mode, out, rays_in, curves_in)
     out = without_kind(out)
     if len(shape) != 1:
         out, stats = _reshape_flat((out, stats), shape)
@@ -488,7 +488,7 @@ def _reshape_flat(tree, shape):
 
 
 @functools.partial(jax.jit, static_argnums=0)  # one program with the rows, not eager ops
-def _with_derivatives(normal_mode, h: Hit, rays: Rays, curves: Curves) -> Hit:
+def _with_ray_derivatives(normal_mode, h: Hit, rays: Rays, curves: Curves) -> Hit:
     """Flat `h` (with `kind`) with the derivative of ray `i` against its curve `h.curve[i]`
     attached (`_api.attach_derivatives`; a miss, curve -1, has none)."""
     n = h.hit.shape[0]
