@@ -345,8 +345,16 @@ _write_rows = jax.jit(
 )
 
 
-def _alloc_rows(shapes, n, put):
-    return jax.tree_util.tree_map(lambda x: put(jnp.zeros((n,) + x.shape[1:], x.dtype)), shapes)
+@functools.partial(jax.jit, static_argnums=(0, 1))  # one call, not an eager op per field
+def _zeros_rows(spec, n: int):
+    treedef, rows = spec
+    return jax.tree_util.tree_unflatten(treedef, [jnp.zeros((n,) + s, dt) for s, dt in rows])
+
+
+def _alloc_rows(like, n, put):
+    """Zeros of `n` rows shaped as the rows of the pytree of arrays `like`, through `put`."""
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    return put(_zeros_rows((treedef, tuple((x.shape[1:], x.dtype) for x in leaves)), n))
 
 
 def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
@@ -368,8 +376,7 @@ def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
     scenes = [put(scene, d) for d in devs]
     run = lambda i, a: keep(_trace_all(m, scenes[i], *a, chunk, *settings, 1))
     piece = lambda p: np.int32(min(p * chunk, n - chunk))
-    shapes = jax.eval_shape(lambda a: run(0, a), _slice_rays(args, np.int32(0), size=chunk))
-    out = _alloc_rows(shapes, n, lambda x: put(x, devs[0]))
+    out = None  # allocated like the first piece's answer (no separate trace for its shapes)
     k = -(-n // chunk)
     with reporter(progress, n, "pj.trace") as report:
         for j in range(0, k, ndev):  # one round: a piece on each device, in flight together
@@ -378,6 +385,8 @@ def _trace_eager(m, scene, args, n, chunk, ndev, settings, stats, progress):
             for i, p in enumerate(ps):
                 a = _slice_rays(args, piece(p), size=chunk)
                 parts.append(run(i, put(a, devs[i])))
+            if out is None:
+                out = _alloc_rows(parts[0], n, lambda x: put(x, devs[0]))
             for i, p in enumerate(ps):
                 part = parts[i] if i == 0 else put(parts[i], devs[0])
                 out = _write_rows(out, part, piece(p))
