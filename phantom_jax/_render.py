@@ -179,7 +179,7 @@ def _trace(scene, rays: Rays, method, wscene=None):
     """The closest hit of flat `rays` (no tangents): `(hit, s, t, normal, curve, iterations,
     kind)`, `kind` for the derivative `_chunk` attaches."""
     if isinstance(scene, Curves):
-        h = brute_force_hits(scene, rays, method, keep_kind=True)
+        h = brute_force_hits(scene, rays, method)
     elif wscene is not None:  # the Warp trace (`_warp_scene`); the scene may be traced here
         from . import _warp
 
@@ -189,7 +189,7 @@ def _trace(scene, rays: Rays, method, wscene=None):
             h = _warp.trace(wscene, rays, method, threads=method.threads, curves=scene.curves)
         h = side_kind(h)
     else:
-        h = _trace_hits(method, scene, rays, keep_kind=True)[0]
+        h = _trace_hits(method, scene, rays)[0]
     return h.hit, h.s, h.t, h.normal, h.curve, h.iterations, h.kind
 
 

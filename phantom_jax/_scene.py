@@ -257,7 +257,7 @@ def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -
     tangents = _is_traced((curves, rays))  # attached at each ray's winner, as pj.trace does
     shape = rays.shape
     fixed_curves, fixed_rays = jax.lax.stop_gradient((curves, rays)) if tangents else (curves, rays)
-    out = brute_force_hits(fixed_curves, fixed_rays, m, keep_kind=tangents, **call)
+    out = brute_force_hits(fixed_curves, fixed_rays, m, **call)
     if tangents:
         out = _with_ray_derivatives(m.normal_mode, out, rays, curves)
     out = without_kind(out)
@@ -267,16 +267,15 @@ def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -
 _CALL_OPTIONS = ("chunk_size", "memory_limit", "progress", "devices")  # pj.intersect's own
 
 
-def brute_force_hits(curves: Curves, rays: Rays, m, keep_kind=False, **options) -> Hit:
-    """`trace_brute_force`'s flat `(n,)` Hit (with `kind` when `keep_kind`) of rays without
-    tangents; `m` a method object (`pj.render` calls this inside its jitted stages)."""
+def brute_force_hits(curves: Curves, rays: Rays, m, **options) -> Hit:
+    """`trace_brute_force`'s flat `(n,)` Hit, with `kind`, of rays without tangents; `m` a
+    method object (`pj.render` calls this inside its jitted stages)."""
     n = math.prod(rays.shape)
     flat = lambda x, tail: jnp.reshape(x, (n,) + tail)
     r = Rays(flat(rays.origins, (3,)), flat(rays.directions, (3,)), flat(rays.tmin, ()),
              flat(rays.tmax, ()))
     every = _intersect(pairwise_rays(r, curves), curves, m, keep_kind=True, **options)
-    out = _closest_of_pairs(every, r.origins, r.directions, r.tmin, r.tmax)
-    return out if keep_kind else without_kind(out)
+    return _closest_of_pairs(every, r.origins, r.directions, r.tmin, r.tmax)
 
 
 @jax.jit  # one program, not an eager op per field
@@ -469,7 +468,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
         out, stats = _trace_hits(m, scene, rays, chunk_size=chunk_size, memory_limit=memory_limit,
                                  progress=progress, buffer=buffer, kernel_batch=kernel_batch,
                                  shrink_tmax=shrink_tmax, devices=devices,
-                                 return_stats=return_stats, keep_kind=tangents)
+                                 return_stats=return_stats)
     if tangents:
         out = _with_ray_derivatives(m.normal_mode, out, rays_in, curves_in)
     out = without_kind(out)
@@ -509,9 +508,9 @@ def _with_ray_derivatives(normal_mode, h: Hit, rays: Rays, curves: Curves) -> Hi
 
 def _trace_hits(m, scene, rays, *, chunk_size=None, memory_limit=None, progress=None,
                 buffer=32, kernel_batch=None, shrink_tmax=False, devices=None,
-                return_stats=False, keep_kind=False):
+                return_stats=False):
     """`trace`'s JAX traversal (its arguments; the method resolved, no tangents on the
-    inputs): the flat `(n,)` Hit, with `kind` when `keep_kind`, and the flat stats or None."""
+    inputs): the flat `(n,)` Hit, with `kind`, and the flat stats or None."""
     n = math.prod(rays.shape)
     # default: every device (eagerly this process's, which on one host are all of them)
     ndev = devices or len(jax.devices() if _is_traced(scene, rays) else jax.local_devices())
@@ -536,8 +535,7 @@ def _trace_hits(m, scene, rays, *, chunk_size=None, memory_limit=None, progress=
         out = jax.tree_util.tree_map(lambda x: x[:n], out)
     else:
         out = _trace_eager(m, scene, args, n, chunk, ndev, settings, return_stats, progress)
-    out, stats = out if return_stats else (out[0], None)
-    return (out if keep_kind else without_kind(out)), stats
+    return out if return_stats else (out[0], None)
 
 
 def _warp_traces(m, scene, return_stats=False, devices=None) -> bool:
