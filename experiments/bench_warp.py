@@ -144,7 +144,7 @@ def main(argv=None):
 
     @jax.jit
     def prep(*a):
-        pieces, culled, _ = vm(m.pair_pieces)(*a)
+        pieces, culled, _ = m.batch_pieces(*a)
         lanes = jax.tree_util.tree_map(_warp._to_lanes, pieces)
         return lanes, jnp.broadcast_to(culled, (m.splits, n)).reshape(-1)
 

@@ -98,7 +98,7 @@ def profile(name, rays, curves, method, chunk, repeats):
 
     @jax.jit
     def pre(*a):
-        pieces, culled, frame = vm(m.pair_pieces)(*a)
+        pieces, culled, frame = m.batch_pieces(*a)
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.concatenate([culled] * n)  # as Phantom.batch_kernel
         it = vm(m.piece_start)(lanes, culled_l)

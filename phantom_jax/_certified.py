@@ -387,7 +387,7 @@ class CertifiedPhantom(AbstractMethod):
     def certify_stage(self, o, d, tmin, tmax, points, radii) -> dict:
         """Frame, bounds, the `_PIECES` pieces and the certificate of every pair not culled."""
         ph = self.phantom
-        pieces, culled, frame = vm(ph.pair_pieces)(o, d, tmin, tmax, points, radii)
+        pieces, culled, frame = ph.batch_pieces(o, d, tmin, tmax, points, radii)
         q, dlen, zmin, zmax, tiny = frame
         radii_ = lax.stop_gradient(radii)
         n, n_pairs = _PIECES, o.shape[-1]

@@ -536,8 +536,9 @@ class Phantom(AbstractMethod):
 
     # -- one pair: frame, pieces, and the reduction over pieces -------------------------------
 
-    def pair_pieces(self, o, d, tmin, tmax, points, radii):
-        """Per pair: the ray frame, the culling tests and the `splits` pieces.
+    def pair_pieces(self, o, d, tmin, tmax, points, radii, *, split: bool = True):
+        """Per pair: the ray frame, the culling tests and the `splits` pieces (with `split`
+        False, the fields of the whole curve that `_split_pieces` cuts).
 
         **Returns:** `(pieces, culled, frame)` with `pieces` a `_Piece` whose leaves have a
         leading axis of length `splits`, and `frame = (q, dlen, zmin, zmax, tiny)` for the finish.
@@ -548,36 +549,43 @@ class Phantom(AbstractMethod):
         _, dlen, q = frame_scalars(o, d, points)
         rr = tuple(radii[i] for i in range(4))
         rmax = _fold(jnp.maximum, rr)
+        # with splits > 1 the frame's coordinates and `tiny` are read by the splits x 16
+        # coefficients of the pieces (and the per-pair fields copied to each piece): held in
+        # memory (`_held`), so those fusions do not each compute the frame again (measured,
+        # 65536 general float32 pairs, certified, 2 host devices, interleaved: 76 -> 66 ms;
+        # with the pieces cut by `batch_pieces` as well, 61 ms)
+        held = functools.partial(_held, one=jnp.where(dlen >= 0, 1, 2).astype(dtype))
+        if self.splits > 1:
+            q = jax.tree_util.tree_map(held, q)
         size = _fold(jnp.maximum, [jnp.abs(c) for p in q for c in p]) + rmax
         tiny = jnp.square(jnp.finfo(dtype).eps * size) + jnp.finfo(dtype).tiny
+        if self.splits > 1:
+            tiny = held(tiny)
         zmin, zmax = tmin * dlen, tmax * dlen
         culled = jnp.zeros((), bool)
         if self.culling:
             culled = _enclosing_cylinder_misses(q, rmax) | _box_misses(q, rmax, zmin, zmax)
-        n = self.splits
-        if n == 1:
-            qs, rs = jax.tree_util.tree_map(lambda x: x[None], (q, rr))
-        else:
-            knots = np.linspace(0.0, 1.0, n + 1)
+        fields = (q, rr, zmin, zmax, tiny)
+        if not split:
+            return fields, culled, (q, dlen, zmin, zmax, tiny)
+        return _split_pieces(*fields, self.splits), culled, (q, dlen, zmin, zmax, tiny)
 
-            def split(p):  # 4 scalars -> 4 arrays of the n pieces' coefficients
-                blossoms = [
-                    [bz.cubic_blossom(p, *u) for u in ((a, a, a), (a, a, b), (a, b, b), (b, b, b))]
-                    for a, b in zip(knots[:-1].tolist(), knots[1:].tolist())
-                ]
-                return tuple(jnp.stack([piece[k] for piece in blossoms]) for k in range(4))
+    def batch_pieces(self, o, d, tmin, tmax, points, radii):
+        """`vm(pair_pieces)` (batch-minor arrays, leaves `(splits, ..., pairs)`), the pieces
+        cut on the whole batch's arrays rather than inside the vmap.
 
-            cols = [split([q[i][j] for i in range(4)]) for j in range(3)]
-            qs = tuple(tuple(cols[j][i] for j in range(3)) for i in range(4))
-            rs = split(list(rr))
-        # the per-pair fields of every piece as copies (a stack), not a broadcast: XLA fuses a
-        # broadcast into each consumer, and at splits=8 each of the ~20 fusions of piece_start
-        # then recomputed the pair's frame and `tiny` on every lane (measured, 65536 general
-        # float32 pairs, splits=8, load ~7: pair_pieces + piece_start in one jit 0.24 -> 0.12
-        # CPU-s); a stack is materialised once, like the pieces' control points
-        bc = lambda x: jnp.stack([x] * n)
-        pieces = _Piece(q=qs, rr=rs, zmin=bc(zmin), zmax=bc(zmax), tiny=bc(tiny))
-        return pieces, culled, (q, dlen, zmin, zmax, tiny)
+        Cut inside the vmap, a pair's `splits` values of a coefficient are stacked: under vmap
+        a concatenate of `splits` vectors, whose loop fusion picks the operand element by
+        element (measured, 65536 general float32 pairs, certified, one device: 32 such
+        fusions of 524288 entries, ~0.75 ms each). Cut here, each coefficient is one
+        elementwise expression over `(splits, pairs)` arrays, the knots a constant column,
+        with the same arithmetic, held in memory (`_held`).
+        """
+        if self.splits == 1:
+            return vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
+        one = functools.partial(self.pair_pieces, split=False)
+        fields, culled, frame = vm(one)(o, d, tmin, tmax, points, radii)
+        return _split_pieces(*fields, self.splits, held=True), culled, frame
 
     def pair_finish(self, res: _PieceResult, culled, frame, o, d, points, radii):
         """Reduce a pair's `splits` piece results to its Hit."""
@@ -677,7 +685,7 @@ class Phantom(AbstractMethod):
         """
         if self.certified:
             return self._as_certified().batch_kernel(o, d, tmin, tmax, points, radii)
-        pieces, culled, frame = vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
+        pieces, culled, frame = self.batch_pieces(o, d, tmin, tmax, points, radii)
         n_pairs = o.shape[-1]
         n = self.splits
         # lanes: piece-major within the flattened (splits, pairs) axis
@@ -690,6 +698,45 @@ class Phantom(AbstractMethod):
         res = vm(self.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
+
+
+def _split_pieces(q, rr, zmin, zmax, tiny, n: int, held: bool = False) -> _Piece:
+    """The `n` equal pieces in t of a curve's fields (`pair_pieces`): leaves `(n, *shape)`
+    for fields of shape `shape` (the scalars of one pair, or a batch's `(pairs,)` arrays).
+
+    A piece's control points are the blossoms b(a, a, a), b(a, a, b), b(a, b, b), b(b, b, b)
+    at its knots a < b, here with the knots a constant column: one elementwise expression
+    per coefficient. The per-pair fields (ray interval, `tiny`) go to every piece as a
+    broadcast. With `held`, every leaf is held in memory (`_held`): its consumers (piece
+    tests, gathers into lane blocks) read it instead of computing it again.
+    """
+    if n == 1:
+        return _Piece(*jax.tree_util.tree_map(lambda x: x[None], (q, rr, zmin, zmax, tiny)))
+    shape = (n,) + (1,) * jnp.ndim(tiny)
+    dtype = tiny.dtype
+    knots = np.linspace(0.0, 1.0, n + 1)
+    lo, hi = (np.asarray(k, dtype).reshape(shape) for k in (knots[:-1], knots[1:]))
+    at = ((lo, lo, lo), (lo, lo, hi), (lo, hi, hi), (hi, hi, hi))
+    split = lambda p: tuple(bz.cubic_blossom(p, *u) for u in at)
+    cols = [split([q[i][j] for i in range(4)]) for j in range(3)]
+    qs = tuple(tuple(cols[j][i] for j in range(3)) for i in range(4))
+    bc = lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x))
+    piece = _Piece(q=qs, rr=split(list(rr)), zmin=bc(zmin), zmax=bc(zmax), tiny=bc(tiny))
+    if held:
+        one = bc(jnp.where(tiny > 0, 1, 2).astype(dtype))
+        piece = jax.tree_util.tree_map(lambda x: _held(x, one), piece)
+    return piece
+
+
+def _held(x, one):
+    """`x / one` for `one` == 1 (exact), `one` from data XLA cannot fold: `x`, computed once
+    into memory. XLA on CPU fuses a cheap elementwise producer into each of its consumers and
+    computes it again in each; a division counts as expensive there, so it is not copied
+    into its consumers (`lax.optimization_barrier` is removed before the fusion passes on
+    CPU: the compiled program holds none). The rounding of `x` is then the same for every
+    consumer (fused, its products and sums were contracted differently per fusion: answers
+    move by an ulp or so against the fused program, measured below 2e-6 in s and 3e-5 in t)."""
+    return x / one
 
 
 def _to_lanes(x):

@@ -485,7 +485,7 @@ class WarpPhantom(Phantom):
         return jax.tree_util.tree_map(lambda x: x[..., 0], h)
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
-        pieces, culled, frame = vm(self.pair_pieces)(o, d, tmin, tmax, points, radii)
+        pieces, culled, frame = self.batch_pieces(o, d, tmin, tmax, points, radii)
         n_pairs = o.shape[-1]
         n = self.splits
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
