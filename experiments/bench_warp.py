@@ -136,7 +136,6 @@ def main(argv=None):
 
     # the Warp iteration alone, on lanes prepared beforehand
     m = methods["WarpPhantom (pj.intersect)"]
-    vm = lambda f: jax.vmap(f, in_axes=-1, out_axes=-1)
     bo = jnp.broadcast_to(jnp.asarray(cp), (n, 4, 3))
     br = jnp.broadcast_to(jnp.asarray(cr), (n, 4))
     args6 = (jnp.asarray(o).T, jnp.asarray(d).T, jnp.zeros(n, jnp.float32),

@@ -103,7 +103,10 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, two host devices): on a quiet machine (2026-12-21 14:05) phantom 1.71e6 pairs/s,
+pairs, two host devices): 3.86x plain phantom's cost on 2026-12-24 (phantom 4.45e6 pairs/s,
+certified 1.15e6; 6.38x that morning, before the pieces were cut outside the vmap,
+`Phantom.batch_pieces`, and the certificate ran in blocks of 2 `block` lanes; stages 33 / 36
+/ 12 / 19%, docs/speed.md). Before: on a quiet machine (2026-12-21 14:05) phantom 1.71e6 pairs/s,
 certified 2.5e5, 6.86x phantom's cost (5.7x at 09:36, load 1.6-1.7, certified 3.01e5; the
 goal of 3x is not reached); stages frame + certificate 43%, phantom on the live pieces 31%,
 refinement 15%, exact fallback + finish 11% (09:36: 45 / 34 / 10 / 11%); 60647 live
@@ -124,10 +127,12 @@ the one-output lane functions), 11.1x at 04:51, 8.1x at the release before (load
 phantom 1.16e6, certified 1.44e5), 12.7x the release before that. Earlier: `_bezier.bern_mul`
 written out, the fallback's lanes built inside their blocks, `_faces_away` in the
 refinement. Left: the certificate stage (the per-pair frame and the 8 pieces' control
-points, built as stacks of scalar blossoms; `_pair_band`; G on the pieces that pass) and
-the phantom iteration on the live pieces (tried: blocks of P live pieces with tail blocks
-instead of one block of 2 P: 0.97x "general", 0.83x "hits"; blocks of P / 4 fallback
-lanes, padding culled by an empty ray interval: no gain measured at load 7).
+points; `_pair_band`; G on the pieces that pass) and the phantom iteration on the live
+pieces, whose one block of 2 P lanes is half padding that pays the endpoint cones of
+`piece_start` and the cone of `piece_result` (tried: blocks of P live pieces with tail
+blocks instead of one block of 2 P: 0.97x "general", 0.83x "hits"; again on 2026-12-24,
+one block of P: within 2%; blocks of P / 4 fallback lanes, padding culled by an empty ray
+interval: no gain measured at load 7).
 """
 
 from __future__ import annotations

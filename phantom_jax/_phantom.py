@@ -554,8 +554,8 @@ class Phantom(AbstractMethod):
         # memory (`_held`), so those fusions do not each compute the frame again (measured,
         # 65536 general float32 pairs, certified, 2 host devices, interleaved: 76 -> 66 ms;
         # with the pieces cut by `batch_pieces` as well, 61 ms)
-        held = functools.partial(_held, one=jnp.where(dlen >= 0, 1, 2).astype(dtype))
         if self.splits > 1:
+            held = functools.partial(_held, one=jnp.where(dlen >= 0, 1, 2).astype(dtype))
             q = jax.tree_util.tree_map(held, q)
         size = _fold(jnp.maximum, [jnp.abs(c) for p in q for c in p]) + rmax
         tiny = jnp.square(jnp.finfo(dtype).eps * size) + jnp.finfo(dtype).tiny
@@ -710,8 +710,10 @@ def _split_pieces(q, rr, zmin, zmax, tiny, n: int, held: bool = False) -> _Piece
     broadcast. With `held`, every leaf is held in memory (`_held`): its consumers (piece
     tests, gathers into lane blocks) read it instead of computing it again.
     """
-    if n == 1:
-        return _Piece(*jax.tree_util.tree_map(lambda x: x[None], (q, rr, zmin, zmax, tiny)))
+    if n == 1:  # (the per-pair fields as a stack: the program of plain phantom as it was)
+        qs, rs = jax.tree_util.tree_map(lambda x: x[None], (q, rr))
+        zmin, zmax, tiny = (jnp.stack([x]) for x in (zmin, zmax, tiny))
+        return _Piece(q=qs, rr=rs, zmin=zmin, zmax=zmax, tiny=tiny)
     shape = (n,) + (1,) * jnp.ndim(tiny)
     dtype = tiny.dtype
     knots = np.linspace(0.0, 1.0, n + 1)
