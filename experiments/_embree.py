@@ -464,7 +464,6 @@ def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
 
 def print_single_curve(res: dict) -> None:
     """Print `bench_single_curve`'s result as a small markdown table and the ratios."""
-    import jax
 
     from phantom_jax._compare import device_string
 

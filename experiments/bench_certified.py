@@ -7,7 +7,7 @@ calls after one warm-up call, each ended by `block_until_ready`: `_compare.time_
 ratio, and certified's three stages (`CertifiedPhantom.certify_stage`, `iterate_stage`,
 `fallback_stage`, each jitted alone on the batch-minor arrays that `pj.intersect` hands to
 `batch_kernel`, so without the input guard). It also counts the work that reaches each stage:
-pairs culled by their bounds, live pieces (of 16 per pair), pieces and pairs that reach the
+pairs culled by their bounds, live pieces (of 8 per pair), pieces and pairs that reach the
 exact fallback, and those pieces' Descartes sign counts.
 
 x64 stays off for a float32 run (JAX's default): with x64 on, XLA CPU compiles the float32

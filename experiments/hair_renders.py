@@ -116,7 +116,6 @@ def render_model(name, curves, size, methods, ao_samples=4, repeats=1):
 
 @style.float32_only
 def main(quick: bool = False):
-    import jax
     import matplotlib.pyplot as plt
 
     style.apply()

@@ -28,7 +28,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _style as style  # noqa: E402
 import dt_curves  # noqa: E402
 
-import phantom_jax as pj  # noqa: E402
 from phantom_jax import _bezier as bz  # noqa: E402
 
 CASES = {

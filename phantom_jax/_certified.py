@@ -86,7 +86,7 @@ its piece: the answer agrees with `Exact` up to the phantom tolerance (5e-5 in t
 `iterations` counts ray-cone evaluations of the live pieces, plus one per piece for the
 certificate, plus the `iterations` of the exact fallbacks (isolation and polishing).
 `phantom_steps` counts the phantom (det <= 0) steps; `piece` is the index of the piece (of
-16) of the hit; `endpoint` is 0 / 1 for a phantom start and 2 for a fallback hit.
+8, `_PIECES`) of the hit; `endpoint` is 0 / 1 for a phantom start and 2 for a fallback hit.
 
 The batch schedule
 ------------------
