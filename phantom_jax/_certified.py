@@ -103,10 +103,11 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, two host devices): 3.86x plain phantom's cost on 2026-12-24 (phantom 4.45e6 pairs/s,
-certified 1.15e6; 6.38x that morning, before the pieces were cut outside the vmap,
-`Phantom.batch_pieces`, and the certificate ran in blocks of 2 `block` lanes; stages 33 / 36
-/ 12 / 19%, docs/speed.md). Before: on a quiet machine (2026-12-21 14:05) phantom 1.71e6 pairs/s,
+pairs, two host devices): 3.86-4.28x plain phantom's cost on 2026-12-24 (phantom 4.45e6
+pairs/s, certified 1.15e6, in the first of two runs; 6.38x that morning, before the pieces
+were cut outside the vmap, `Phantom.batch_pieces`, and the certificate ran in blocks of
+2 `block` lanes; stages 33 / 36 / 12 / 19%, docs/speed.md). Before: on a quiet machine
+(2026-12-21 14:05) phantom 1.71e6 pairs/s,
 certified 2.5e5, 6.86x phantom's cost (5.7x at 09:36, load 1.6-1.7, certified 3.01e5; the
 goal of 3x is not reached); stages frame + certificate 43%, phantom on the live pieces 31%,
 refinement 15%, exact fallback + finish 11% (09:36: 45 / 34 / 10 / 11%); 60647 live
