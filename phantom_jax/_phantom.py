@@ -736,8 +736,10 @@ def _held(x, one):
     computes it again in each; a division counts as expensive there, so it is not copied
     into its consumers (`lax.optimization_barrier` is removed before the fusion passes on
     CPU: the compiled program holds none). The rounding of `x` is then the same for every
-    consumer (fused, its products and sums were contracted differently per fusion: answers
-    move by an ulp or so against the fused program, measured below 2e-6 in s and 3e-5 in t)."""
+    consumer (fused, its products and sums were contracted into FMAs differently per fusion:
+    against the fused program, certified's and splits = 4's answers move by an ulp or so,
+    measured on 16384 pairs of five families: |ds| <= 1.5e-5 and |dt| <= 5.5e-5 in float32,
+    1e-13 in float64, one hit flag of 163840 flipped)."""
     return x / one
 
 
