@@ -739,7 +739,7 @@ def _held(x, one):
     consumer (fused, its products and sums were contracted into FMAs differently per fusion:
     against the fused program, certified's and splits = 4's answers move by an ulp or so,
     measured on 16384 pairs of five families: |ds| <= 1.5e-5 and |dt| <= 5.5e-5 in float32,
-    1e-13 in float64, one hit flag of 163840 flipped)."""
+    1e-13 in float64; hit flags: certified none flipped, splits = 4 one of 163840)."""
     return x / one
 
 
