@@ -343,7 +343,9 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
       object such as `pj.Phantom(splits=8)`.
     - `chunk_size`: optional int, pairs intersected at a time. Default: chosen from the
       memory budget (the largest power of two that fits, at most
-      `_memory.PREFERRED_CHUNK` = 65536 per device; the whole batch when it is smaller).
+      `_memory.preferred_chunk` per device: 65536, or 8192-16384 for certified, cylinders
+      and float32 exact, whose temporaries would otherwise be mapped afresh on every call;
+      the whole batch when it is smaller).
     - `memory_limit`: optional bytes (a number, or a string such as `"4GiB"`) the call may
       add. Default: `$PHANTOM_JAX_MEMORY_LIMIT`, else 70% of the available memory
       (`MemAvailable`). `MemoryError` (with the numbers, before anything is allocated) only
@@ -409,9 +411,10 @@ def _intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
                          f"here), got {devices!r}")
     devs = tuple(pool[: int(ndev)])
     # the preferred chunk per device (measured, 2 host devices on 2 cores, phantom float32:
-    # chunks of 65536 pairs split in two ran 1.4-1.8x one device, of 131072 1.9-2.4x)
+    # chunks of 65536 pairs split in two ran 1.4-1.8x one device, of 131072 1.9-2.4x;
+    # smaller for the methods with large temporaries, _memory._PREFERRED_SMALLER)
     plan = _memory.plan_chunk(m, dtype, n, chunk_size=chunk_size, memory_limit=memory_limit,
-                              preferred=_memory.PREFERRED_CHUNK * ndev)
+                              preferred=_memory.preferred_chunk(m, dtype) * ndev)
     if n > _MAX_PAIRS:
         raise ValueError(
             f"{n} pairs in one call is more than {_MAX_PAIRS} (pair indices are int32); "

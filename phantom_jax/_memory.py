@@ -19,10 +19,11 @@ budget is taken from already excludes them, and they are never broadcast to all 
 The budget is `memory_limit=` (bytes) when given, else `$PHANTOM_JAX_MEMORY_LIMIT`, else
 `_AVAILABLE_FRACTION` of the available memory (`available_bytes`: `MemAvailable` from
 `/proc/meminfo`, capped by a cgroup limit; `sysconf` free pages on other platforms). The
-chunk is the largest that fits, capped at `PREFERRED_CHUNK` (a larger chunk is not faster;
-`pj.intersect` on several devices asks for `PREFERRED_CHUNK` per device, each chunk being
-split over them) and rounded down to a power of two (so that few chunk shapes are ever
-compiled).
+chunk is the largest that fits, capped at `preferred_chunk` (`PREFERRED_CHUNK`, or smaller
+for the methods whose temporaries would otherwise be mapped afresh on every call; a larger
+chunk is not faster; `pj.intersect` on several devices asks for that many pairs per device,
+each chunk being split over them) and rounded down to a power of two (so that few chunk
+shapes are ever compiled).
 `MemoryError` is raised, before anything is allocated, only when the output plus one chunk of
 one pair cannot fit. See docs/memory.md for the measurements behind the constants.
 """
@@ -68,9 +69,42 @@ _MODEL: dict[tuple[str, str], tuple[int, int]] = {
 }
 
 PREFERRED_CHUNK = 1 << 16
-"""The chunk used when memory allows (pairs): large enough that per-chunk overhead is
-negligible (one dispatch per chunk, ~0.1 ms against ~0.3 s of work), small enough that the
-working set stays in the low hundreds of MiB for every method."""
+"""The chunk used when memory allows (pairs per device; `_PREFERRED_SMALLER` lowers it for
+some methods): large enough that per-chunk overhead is negligible (one dispatch per chunk,
+~0.1 ms against ~0.3 s of work), small enough that the working set stays in the low hundreds
+of MiB for every method."""
+
+# (method, dtype) -> pairs per device, for the methods whose XLA temporaries at
+# `PREFERRED_CHUNK` pairs are large (compiled memory analysis, bytes per pair of the batch
+# kernel: certified 1530 float32 / 2660 float64, exact 1690 / 2350, cylinders 920 / 1850;
+# phantom 150 / 330, CPA 370 / 575, linearized 260 / 480). XLA allocates a call's
+# temporaries afresh and frees them after it; glibc's malloc maps a block above its mmap
+# threshold (adaptive, at most 32 MiB) from the system and unmaps it on free, so each call
+# wrote to fresh pages, one page fault per 4 KiB (~0.7 us each here). Measured, per device:
+# 26.4 MiB of temporaries were reused from call to call, 28.9 MiB faulted in every call
+# (the call's other buffers come on top); tests/test_memory.py checks the table against it.
+# Measured (65536 general pairs, 2 host devices, `pj.intersect(..., chunk_size=...)`, median
+# of 7-9 interleaved calls, minor faults per call): certified float32 57.9 ms (25800 faults)
+# -> 47.1 ms (0) at 16384 per device; float64 106 ms (45200) -> 74 ms (0) at 8192 (95 ms and
+# still faulting at 16384); cylinders float32 58.4 -> 47.8 ms at 16384, float64 85.5 -> 63.4
+# ms at 8192; exact float32 86.6 -> 79.7 ms at 16384 (8192: 165 ms), float64 slower at any
+# smaller chunk (123 ms at 32768 per device, 144 at 16384, 167 at 8192: kept); phantom
+# float32 14.5 -> 18.6 ms at 16384 (kept). Answers do not depend on the chunk.
+_PREFERRED_SMALLER: dict[tuple[str, str], int] = {
+    ("certified", "float32"): 1 << 14,
+    ("certified", "float64"): 1 << 13,
+    ("cylinders", "float32"): 1 << 14,
+    ("cylinders", "float64"): 1 << 13,
+    ("exact", "float32"): 1 << 14,
+}
+
+
+def preferred_chunk(method, dtype) -> int:
+    """Pairs per device that `pj.intersect` works on at a time when memory allows:
+    `PREFERRED_CHUNK`, or the smaller chunk of `_PREFERRED_SMALLER` for the method (its
+    registry name; a method with other settings counts as its default)."""
+    name = method if isinstance(method, str) else method_key(method)
+    return _PREFERRED_SMALLER.get((name.rstrip("*"), np.dtype(dtype).name), PREFERRED_CHUNK)
 
 _AVAILABLE_FRACTION = 0.7
 """Share of the available memory one call may use by default: the rest is left for what the

@@ -92,6 +92,34 @@ def test_plan_picks_the_largest_power_of_two_that_fits():
         max(f for f, _ in _memory._MODEL.values()), max(w for _, w in _memory._MODEL.values()))
 
 
+def test_preferred_chunk_keeps_temporaries_below_glibc_mmap_threshold():
+    """`_memory.preferred_chunk`: per device, a chunk whose XLA temporaries stay below the
+    size glibc's malloc still reuses after a free (measured: 26.4 MiB reused, 28.9 MiB mapped
+    and faulted in afresh on every call; its mmap threshold adapts up to 32 MiB), while the
+    next chunk up would not; the methods with small temporaries keep `PREFERRED_CHUNK`.
+    Checked on the compiled batch kernels (XLA's memory analysis)."""
+    from phantom_jax import families
+    from phantom_jax._base import resolve_method
+
+    assert _memory.preferred_chunk("phantom", DT) == _memory.PREFERRED_CHUNK
+    assert _memory.preferred_chunk("certified", DT) < _memory.PREFERRED_CHUNK
+    assert _memory.preferred_chunk("exact", np.float64) == _memory.PREFERRED_CHUNK  # measured slower smaller
+    # other settings of a method count as its default; `Phantom(certified=True)` is certified
+    assert _memory.preferred_chunk(pj.CertifiedPhantom(first_pass=8), DT) == _memory.preferred_chunk("certified", DT)
+    assert _memory.preferred_chunk(pj.Phantom(certified=True), DT) == _memory.preferred_chunk("certified", DT)
+    mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
+    for name in ("certified", "cylinders", "phantom"):
+        c = _memory.preferred_chunk(name, DT)
+        rays, curves = families.make_family("general", c, seed=0, dtype=DT)
+        args = (mv(rays.origins), mv(rays.directions), jnp.zeros(c, DT), jnp.full(c, jnp.inf, DT),
+                mv(curves.points), mv(curves.radii))
+        temp = jax.jit(resolve_method(name, {}).batch_kernel).lower(*args).compile().memory_analysis()
+        reused = 26.5 * 2**20
+        assert temp.temp_size_in_bytes < reused, (name, c, temp.temp_size_in_bytes)
+        if c < _memory.PREFERRED_CHUNK:  # and the next chunk up would not (why it is smaller)
+            assert temp.temp_size_in_bytes * 2 > reused, (name, c, temp.temp_size_in_bytes)
+
+
 def test_memory_error_only_when_nothing_fits():
     rays = pj.Rays(np.zeros((10**4, 1, 3), DT), np.ones((10**4, 1, 3), DT))
     p = np.asarray([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], DT)
