@@ -103,10 +103,12 @@ do not depend on the batch. The four stages are methods (`certify_stage`, `itera
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, two host devices): 3.86-4.28x plain phantom's cost on 2026-12-24 (phantom 4.45e6
-pairs/s, certified 1.15e6, in the first of two runs; 6.38x that morning, before the pieces
-were cut outside the vmap, `Phantom.batch_pieces`, and the certificate ran in blocks of
-2 `block` lanes; stages 33 / 36 / 12 / 19%, docs/speed.md). Before: on a quiet machine
+pairs, two host devices): 3.28-3.64x plain phantom's cost on 2026-12-24 at 06:00 (phantom
+4.93e6 pairs/s, certified 1.5e6; float64 2.84x), after `pj.intersect` ran certified in
+chunks of 16384 pairs per device (`_memory.preferred_chunk`: its temporaries are then reused
+by malloc, not faulted in afresh on every call); 3.86-4.28x before that, and 6.38x that
+morning, before the pieces were cut outside the vmap (`Phantom.batch_pieces`) and the
+certificate ran in blocks of 2 `block` lanes (docs/speed.md). Before: on a quiet machine
 (2026-12-21 14:05) phantom 1.71e6 pairs/s,
 certified 2.5e5, 6.86x phantom's cost (5.7x at 09:36, load 1.6-1.7, certified 3.01e5; the
 goal of 3x is not reached); stages frame + certificate 43%, phantom on the live pieces 31%,
