@@ -38,26 +38,17 @@ import jax
 _X64 = "float64" in " ".join(sys.argv[1:])
 jax.config.update("jax_enable_x64", _X64)
 
-import jax.numpy as jnp
 import numpy as np
 
 import phantom_jax as pj
 from phantom_jax import families
 from phantom_jax._certified import CertifiedPhantom
-from phantom_jax._compare import add_cpu_devices_arg, device_string, time_call, use_cpu_devices
+from phantom_jax._compare import (add_cpu_devices_arg, batch_minor_args, device_string,
+                                  time_call, use_cpu_devices)
 
 
 def _load():
     return tuple(round(x, 2) for x in os.getloadavg())
-
-
-def minor_args(rays, curves):
-    """The batch-minor arrays `pj.intersect` passes to `batch_kernel` (1-D batch)."""
-    mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
-    n = rays.origins.shape[0]
-    bc = lambda x: jnp.broadcast_to(jnp.asarray(x), (n,))
-    return (mv(rays.origins), mv(rays.directions), bc(rays.tmin), bc(rays.tmax),
-            mv(curves.points), mv(curves.radii))
 
 
 def method_at(rev: str):
@@ -124,7 +115,7 @@ def main(argv=None):
               f"phantom vs exact: {int(np.sum(he.hit != hits['phantom'].hit))}")
 
     # --- stages -------------------------------------------------------------------------
-    args = minor_args(rays, curves)
+    args = batch_minor_args(rays, curves)
     f1 = jax.jit(cert.certify_stage)
     f2 = jax.jit(cert.iterate_stage)
     fr = jax.jit(cert.refine_stage)

@@ -36,15 +36,7 @@ import numpy as np
 
 from phantom_jax import families
 from phantom_jax._base import resolve_method
-
-
-def minor_args(rays, curves):
-    """The batch-minor arrays `pj.intersect` passes to `batch_kernel` (1-D batch)."""
-    mv = lambda x: jax.numpy.moveaxis(jax.numpy.asarray(x), 0, -1)
-    n = rays.origins.shape[0]
-    bc = lambda x: jax.numpy.broadcast_to(jax.numpy.asarray(x), (n,))
-    return (mv(rays.origins), mv(rays.directions), bc(rays.tmin), bc(rays.tmax),
-            mv(curves.points), mv(curves.radii))
+from phantom_jax._compare import batch_minor_args
 
 
 def op_names(hlo_text: str) -> dict:
@@ -95,7 +87,7 @@ def main(argv=None):
     dtype = np.dtype(a.dtype).type
     rays, curves = families.make_family(a.family, a.n, seed=0, dtype=dtype)
     method = resolve_method(a.method, {})
-    args = minor_args(rays, curves)
+    args = batch_minor_args(rays, curves)
     fn = jax.jit(method.batch_kernel)
     names = op_names(fn.lower(*args).compile().as_text())
     thunks = profile(fn, args, a.calls)

@@ -16,6 +16,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._api import intersect
@@ -166,6 +167,17 @@ def device_string(dtype=None) -> str:
     if len(devs) > 1:
         s = f"{s} x {len(devs)} devices"
     return s if dtype is None else f"{s}, {np.dtype(dtype).name}"
+
+
+def batch_minor_args(rays: Rays, curves: Curves) -> tuple:
+    """`(o, d, tmin, tmax, points, radii)` of `n` paired rays and curves (1-D batch `(n,)`),
+    batch-minor as `pj.intersect` hands them to a method's `batch_kernel`: for benchmarks and
+    profiles that time or compile a kernel without the input guard."""
+    mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
+    n = rays.origins.shape[0]
+    bc = lambda x: jnp.broadcast_to(jnp.asarray(x), (n,))
+    return (mv(rays.origins), mv(rays.directions), bc(rays.tmin), bc(rays.tmax),
+            mv(curves.points), mv(curves.radii))
 
 
 def timed_intersect(rays: Rays, curves: Curves, method, repeats: int = 3) -> tuple[Hit, float]:

@@ -100,6 +100,7 @@ def test_preferred_chunk_keeps_temporaries_below_glibc_mmap_threshold():
     Checked on the compiled batch kernels (XLA's memory analysis)."""
     from phantom_jax import families
     from phantom_jax._base import resolve_method
+    from phantom_jax._compare import batch_minor_args
 
     assert _memory.preferred_chunk("phantom", DT) == _memory.PREFERRED_CHUNK
     assert _memory.preferred_chunk("certified", DT) < _memory.PREFERRED_CHUNK
@@ -107,12 +108,9 @@ def test_preferred_chunk_keeps_temporaries_below_glibc_mmap_threshold():
     # other settings of a method count as its default; `Phantom(certified=True)` is certified
     assert _memory.preferred_chunk(pj.CertifiedPhantom(first_pass=8), DT) == _memory.preferred_chunk("certified", DT)
     assert _memory.preferred_chunk(pj.Phantom(certified=True), DT) == _memory.preferred_chunk("certified", DT)
-    mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
     for name in ("certified", "cylinders", "phantom"):
         c = _memory.preferred_chunk(name, DT)
-        rays, curves = families.make_family("general", c, seed=0, dtype=DT)
-        args = (mv(rays.origins), mv(rays.directions), jnp.zeros(c, DT), jnp.full(c, jnp.inf, DT),
-                mv(curves.points), mv(curves.radii))
+        args = batch_minor_args(*families.make_family("general", c, seed=0, dtype=DT))
         temp = jax.jit(resolve_method(name, {}).batch_kernel).lower(*args).compile().memory_analysis()
         reused = 26.5 * 2**20
         assert temp.temp_size_in_bytes < reused, (name, c, temp.temp_size_in_bytes)
