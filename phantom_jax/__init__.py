@@ -14,6 +14,7 @@ from ._linearized import Linearized
 from ._cylinders import Cylinders
 from ._warp import WarpPhantom  # the optional Warp engine: warp-lang is imported on first use
 from ._api import intersect, intersect_pairwise
+from ._xla import compiler_options
 from ._compare import Comparison, MethodStats, compare
 from ._spawn import offset_origin, spawn_rays
 from ._scene import Scene, trace, trace_brute_force
@@ -44,6 +45,7 @@ __all__ = [
     "WarpPhantom",
     "intersect",
     "intersect_pairwise",
+    "compiler_options",
     "compare",
     "Comparison",
     "MethodStats",

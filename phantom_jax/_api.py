@@ -64,6 +64,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _geometry as geo
 from . import _memory
+from . import _xla
 from ._base import AbstractMethod, resolve_method
 from ._progress import reporter
 from ._schedule import batch_minor
@@ -204,7 +205,7 @@ def _write_impl(out: Hit, h: Hit, start) -> Hit:
 # the method, dtype and chunk) apart from the gather and the write (cheap; they depend on the
 # call's shapes), so a new batch shape costs no kernel compile once the chunk shape is known.
 _gather = jax.jit(_gather_impl, static_argnames="chunk")
-_kernel = eqx.filter_jit(_sharded_batch)
+_kernel = _xla.jit(_sharded_batch, filter=True, method_arg=0)  # eager only: with the CPU options (_xla)
 _write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
 _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
 _cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), static_argnums=1)

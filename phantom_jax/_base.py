@@ -47,7 +47,17 @@ def register(name: str, *, variant_of: str | None = None):
 
 
 class AbstractMethod(eqx.Module):
-    """Base class of the intersectors. Subclasses set their settings as static fields."""
+    """Base class of the intersectors. Subclasses set their settings as static fields.
+
+    `wide_vectors` (a class attribute, not a setting): the eager `pj.intersect` and
+    `pj.trace` may compile this method's kernel with `pj.compiler_options()` (512-bit
+    vectors on CPU, `_xla`), because its answers are bit for bit the same with them
+    (tests/test_api.py checks it). False (the default) for a method whose outputs move
+    by an ulp there (CPA in float32, cylinders in float64): its eager answer then stays
+    bit-identical to its answer under the caller's `jax.jit`.
+    """
+
+    wide_vectors = False
 
     @abc.abstractmethod
     def kernel(self, o, d, tmin, tmax, points, radii) -> Hit:

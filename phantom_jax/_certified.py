@@ -346,6 +346,8 @@ class CertifiedPhantom(AbstractMethod):
     fallback hit.
     """
 
+    wide_vectors = True  # answers bit-identical with pj.compiler_options() (AbstractMethod)
+
     max_iterations: int = eqx.field(default=40, static=True)
     tol: float = eqx.field(default=5e-5, static=True)
     clamp: float = eqx.field(default=0.5, static=True)

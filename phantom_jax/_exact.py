@@ -349,6 +349,8 @@ class Exact(AbstractMethod):
     ```
     """
 
+    wide_vectors = True  # answers bit-identical with pj.compiler_options() (AbstractMethod)
+
     endcaps: bool = eqx.field(default=False, static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
     max_depth: int | None = eqx.field(default=None, static=True)

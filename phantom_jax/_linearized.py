@@ -255,6 +255,8 @@ class Linearized(AbstractMethod):
     ```
     """
 
+    wide_vectors = True  # answers bit-identical with pj.compiler_options() (AbstractMethod)
+
     eps_scale: float = eqx.field(static=True, default=0.1)
     max_depth: int = eqx.field(static=True, default=10)
     fixed_depth: int | None = eqx.field(static=True, default=None)

@@ -314,6 +314,8 @@ class Phantom(AbstractMethod):
     `phantom_steps` those with det <= 0, `endpoint` which start succeeded.
     """
 
+    wide_vectors = True  # answers bit-identical with pj.compiler_options() (AbstractMethod)
+
     splits: int = eqx.field(default=1, static=True)
     max_iterations: int = eqx.field(default=40, static=True)
     tol: float = eqx.field(default=5e-5, static=True)

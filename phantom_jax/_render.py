@@ -76,6 +76,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _xla
 from ._api import _attach
 from ._base import resolve_method
 from ._progress import reporter
@@ -234,7 +235,7 @@ def cosine_directions(normal, u):
         b[..., None, :] + z[..., None] * normal[..., None, :]
 
 
-@eqx.filter_jit
+@_xla.jit(filter=True, method_arg=1)  # the render's stages: at the top level with the CPU options (_xla)
 def _primary(scene, method, o, d, wscene):
     """The closest hit of the primary rays (no derivative: the scene is stop_gradient-ed)."""
     return _trace(scene, Rays(o, d), method, wscene)
@@ -257,7 +258,7 @@ def _ao_rays(scene, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance
                 jnp.repeat(tmax, ao_samples))
 
 
-@eqx.filter_jit
+@_xla.jit(filter=True, method_arg=1)
 def _occlusion(scene, method, o, d, hit, s, t, n, curve, pix, key, ao_samples, ao_distance,
                wscene):
     """The AO factor per pixel: `1 - (occluded AO rays) / ao_samples` (1 on a miss)."""

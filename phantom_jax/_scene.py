@@ -84,6 +84,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from . import _geometry as geo
 from . import _memory
+from . import _xla
 from ._api import (_guarded_batch, _intersect, _reshape_out, attach_derivatives,
                    pairwise_rays)
 from ._base import resolve_method
@@ -291,7 +292,7 @@ def _closest_of_pairs(every: Hit, o, d, tmin, tmax) -> Hit:
 DEFAULT_CHUNK = _memory.PREFERRED_TRACE_CHUNK  # rays per device, when memory allows
 
 
-@eqx.filter_jit
+@_xla.jit(filter=True, method_arg=0)  # at the top level with the CPU compile options (_xla)
 def _trace_all(method, scene, o, d, tmin, tmax, chunk, buffer, kernel_batch, shrink_tmax, ndev):
     n = o.shape[0]
     per = chunk * ndev

@@ -470,6 +470,8 @@ class WarpPhantom(Phantom):
     running its own iterations). `certified=True` is not supported.
     """
 
+    wide_vectors = False  # its Warp kernel is compiled by Warp: nothing for the XLA options to speed up
+
     threads: int = eqx.field(default=1, static=True)
 
     def __check_init__(self):

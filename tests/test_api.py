@@ -295,6 +295,56 @@ def test_two_devices_equal_one_device(tmp_path):
             pj.intersect(rays[:2], curves[:2], devices=bad)
 
 
+# --- compile options ---------------------------------------------------------------------------
+
+
+def test_compiler_options_per_backend_and_only_at_top_level():
+    """`pj.compiler_options` names the CPU option (and none elsewhere); a function wrapped by
+    `_xla.jit` runs eagerly with it and, called inside another trace (where JAX refuses
+    options on a nested jit), without it, with the same answer."""
+    from phantom_jax import _xla
+
+    assert pj.compiler_options("cpu") == {"xla_cpu_prefer_vector_width": 512}
+    assert pj.compiler_options("gpu") == {}
+    f = _xla.jit(lambda x, k: jnp.sin(x) * k, static_argnums=1)
+    x = jnp.linspace(0.0, 1.0, 33)
+    eager = f(x, 3)
+    nested = jax.jit(lambda x: f(x, 3))(x)  # a ValueError if the options reached this jit
+    np.testing.assert_array_equal(np.asarray(eager), np.asarray(nested))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda x: f(x, 3))(x)), np.asarray(eager))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_tuned_kernel_is_bit_identical_to_the_plain_one(dtype):
+    """Every method with `wide_vectors`: the eager kernel, compiled with
+    `pj.compiler_options()`, gives its answers bit for bit as the same kernel compiled
+    without them (so the eager answer stays the one under the caller's jit); the others
+    run the plain kernel eagerly."""
+    from phantom_jax import _api
+    from phantom_jax._compare import batch_minor_args
+
+    rays, curves = pj.families.make_family("general", N, seed=8, dtype=dtype)
+    with jax.enable_x64(dtype == np.float64):
+        args = batch_minor_args(rays, curves)
+        devs = (jax.devices()[0],)
+        wide = [m for m in METHODS + ["certified"] if _resolve(m).wide_vectors]
+        assert {"phantom", "certified", "exact", "linearized"} <= set(wide)
+        assert not {"cpa", "cylinders"} & set(wide)
+        for name in wide:
+            m = _resolve(name)
+            tuned = _api._kernel(m, devs, *args)
+            plain = _api._kernel.plain(m, devs, *args)
+            assert 5 < int(tuned.hit.sum()) < N - 5, name
+            for a, b in zip(jax.tree_util.tree_leaves(tuned), jax.tree_util.tree_leaves(plain)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+
+
+def _resolve(name):
+    from phantom_jax._base import resolve_method
+
+    return resolve_method(name, {})
+
+
 # --- curve constructors ------------------------------------------------------------------------
 
 
