@@ -696,7 +696,7 @@ class Phantom(AbstractMethod):
         it = vm(self.piece_start)(lanes, culled_l)
         it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block,
-                       tail=self.tail)
+                       tail=self.tail, dense_first=n == 1)
         res = vm(self.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)

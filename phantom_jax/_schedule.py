@@ -130,8 +130,27 @@ def over_live_blocks(live, block: int, carry, body, *, tail: int | None = None):
     return lax.fori_loop(0, (rest + small - 1) // small, at(full * blk, small), carry)
 
 
+def _dense_round(state, inputs, inner, block: int):
+    """One round over every lane in order, `block_size(block, n)` lanes at a time, by slices
+    instead of gathers (the last block ends at lane n and may overlap the one before it: its
+    lanes are stepped again, which changes nothing a finished lane holds and only moves a
+    running one further along)."""
+    n = jax.tree_util.tree_leaves(state)[0].shape[-1]
+    blk = block_size(block, n)
+    cut = lambda tree, start: jax.tree_util.tree_map(
+        lambda x: lax.dynamic_slice_in_dim(x, start, blk, axis=-1), tree)
+
+    def body(b, state):
+        start = jnp.minimum(b * blk, n - blk)
+        sub = inner(cut(state, start), cut(inputs, start))
+        return jax.tree_util.tree_map(
+            lambda x, y: lax.dynamic_update_slice_in_dim(x, y, start, axis=-1), state, sub)
+
+    return lax.fori_loop(0, -(-n // blk), body, state)
+
+
 def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
-              tail: int | None = None):
+              tail: int | None = None, dense_first: bool = False):
     """Step the lanes of `state` until none is running (see the module docstring).
 
     **Arguments:**
@@ -147,6 +166,12 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
       of a round run in blocks of `tail` lanes (`over_live_blocks`), so the last rounds,
       with few lanes left, no longer step a whole block of padding; the step is compiled for
       both block sizes. None or 0: one block size.
+    - `dense_first`: the first round steps every lane, in order, by slices of the state and
+      inputs (`_dense_round`) instead of gathering the running ones: for batches where
+      nearly every lane runs at the start (plain phantom with `splits` = 1: only the culled
+      pairs do not), whose first round then costs no gather and no scatter. Measured
+      (2026-12-24, `pj.intersect` phantom float32, 2 host devices, interleaved, same bits):
+      1.03-1.05x on 2^20 rays at the bent curve, 1.01x on 2^18 "general" pairs.
 
     **Returns:** the final state.
     """
@@ -163,6 +188,8 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
         )
         return one_round(state, until_done)
     fixed = lambda s, x: lax.fori_loop(0, first_pass, lambda i, s: step(s, x), s)
+    if dense_first:
+        state = _dense_round(state, inputs, fixed, block)
     return lax.while_loop(lambda s: jnp.any(running(s)), lambda s: one_round(s, fixed), state)
 
 
