@@ -186,12 +186,36 @@ def _pair_rows(start, chunk: int, batch: tuple, ray_shape: tuple, curve_shape: t
     return _source_index(i, batch, ray_shape), _source_index(i, batch, curve_shape)
 
 
+def _rows_of(xs, shape: tuple, batch: tuple, start, chunk: int):
+    """The rows of the arrays `xs` (one side's sources, batch shape `shape` broadcast to
+    `batch`) that pairs `start .. start + chunk - 1` read, batch-minor. Two layouts are
+    read without an index gather (XLA's gather costs ~0.7 ns an entry here; measured,
+    2^20 rays at one curve in chunks of 131072: the chunks' gathers 17 ms of a 150 ms
+    call): a side as large as the batch (its rows `start ..`, a slice: `start` <= n - chunk
+    whenever chunk <= n, as the callers make it) and a side of one row (broadcast)."""
+    n_rows = xs[0].shape[0]
+    if shape == batch and chunk <= n_rows:
+        return tuple(_to_minor(jax.lax.dynamic_slice_in_dim(x, start, chunk, axis=0)) for x in xs)
+    if n_rows == 1:
+        return tuple(jnp.broadcast_to(_to_minor(x), x.shape[1:] + (chunk,)) for x in xs)
+    i = jnp.asarray(start, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
+    k = _source_index(i, batch, shape)
+    return tuple(_to_minor(jnp.take(x, k, axis=0, mode="clip")) for x in xs)
+
+
+def _side_impl(src: _Sources, start, chunk: int, side: str) -> tuple:
+    """The batch-minor kernel arguments of one side ("rays": `o, d, tmin, tmax`; "curves":
+    `points, radii`) of pairs `start .. start + chunk - 1`."""
+    start = jnp.asarray(start, jnp.int32)
+    if side == "rays":
+        return _rows_of((src.origins, src.directions, src.tmin, src.tmax),
+                        src.ray_shape, src.batch, start, chunk)
+    return _rows_of((src.points, src.radii), src.curve_shape, src.batch, start, chunk)
+
+
 def _gather_impl(src: _Sources, start, chunk: int):
     """The batch-minor kernel arguments of pairs `start .. start + chunk - 1`."""
-    r, c = _pair_rows(start, chunk, src.batch, src.ray_shape, src.curve_shape)
-    take = lambda x, k: _to_minor(jnp.take(x, k, axis=0, mode="clip"))
-    return (take(src.origins, r), take(src.directions, r), take(src.tmin, r),
-            take(src.tmax, r), take(src.points, c), take(src.radii, c))
+    return _side_impl(src, start, chunk, "rays") + _side_impl(src, start, chunk, "curves")
 
 
 def _write_impl(out: Hit, h: Hit, start) -> Hit:
@@ -205,6 +229,7 @@ def _write_impl(out: Hit, h: Hit, start) -> Hit:
 # the method, dtype and chunk) apart from the gather and the write (cheap; they depend on the
 # call's shapes), so a new batch shape costs no kernel compile once the chunk shape is known.
 _gather = jax.jit(_gather_impl, static_argnames="chunk")
+_side = jax.jit(_side_impl, static_argnames=("chunk", "side"))
 _kernel = _xla.jit(_sharded_batch, filter=True, method_arg=0)  # eager only: with the CPU options (_xla)
 _write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
 _finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
@@ -213,24 +238,119 @@ _alloc = jax.jit(lambda shape, dtype, kind: miss_hit(shape, dtype) if kind
                  else without_kind(miss_hit(shape, dtype)), static_argnums=(0, 1, 2))
 
 
+def _side_rows(src: _Sources, side: str) -> int:
+    return (src.origins if side == "rays" else src.points).shape[0]
+
+
+def _broadcast_side(src: _Sources, chunk: int, side: str, devs: tuple) -> tuple:
+    """The kernel arguments of a one-row side for a whole chunk, split over `devs` like
+    the gathered ones: each device broadcasts its own part (XLA's partitioner: no copy of
+    the broadcast between devices)."""
+    args = _side(src, np.int32(0), chunk=1, side=side)  # batch-minor, one column
+    if len(devs) == 1:
+        return _broadcast_to(args, chunk)
+    mesh = _mesh(devs)
+    rows = jax.device_put(args, NamedSharding(mesh, PartitionSpec()))  # one row per device
+    shardings = tuple(NamedSharding(mesh, _pair_spec(a)) for a in args)
+    return _broadcaster(shardings)(rows, chunk)
+
+
+def _broadcast_to(args, chunk: int):
+    return tuple(jnp.broadcast_to(a, a.shape[:-1] + (chunk,)) for a in args)
+
+
+@functools.lru_cache(maxsize=None)
+def _broadcaster(shardings: tuple):
+    return jax.jit(_broadcast_to, static_argnums=1, out_shardings=shardings)
+
+
+def _on(x, dev):
+    """`x` (a committed array on one device) on device `dev`. Between two CPU devices through
+    a numpy view of its buffer: JAX's CPU client shares aligned host memory both ways, so
+    nothing is copied (measured: 4 MB in 0.03 ms; `jax.device_put` between host devices
+    copies at ~2.5 GB/s here, 1.45 ms). Elsewhere `jax.device_put`."""
+    if not isinstance(x, jax.Array) or len(x.devices()) != 1:
+        return jax.device_put(x, dev)
+    (src,) = x.devices()
+    if src == dev:
+        return x
+    if src.platform == "cpu" and dev.platform == "cpu":
+        return jax.device_put(np.asarray(x), dev)
+    return jax.device_put(x, dev)
+
+
+def _on_tree(tree, dev):
+    """`_on` for every array of a pytree."""
+    return jax.tree_util.tree_map(lambda x: _on(x, dev), tree)
+
+
+def _split_side(src: _Sources, start, chunk: int, side: str, devs: tuple) -> tuple:
+    """One side's kernel arguments of pairs `start .. start + chunk - 1` as arrays split
+    over `devs` (`_pair_spec`): each device's part gathered where the caller's arrays are
+    and moved by `_on`. Needs start + chunk <= n (the slices of `_rows_of`)."""
+    ndev = len(devs)
+    per = chunk // ndev
+    parts = [_side(src, start + np.int32(k * per), chunk=per, side=side) for k in range(ndev)]
+    mesh = _mesh(devs)
+    out = []
+    for i in range(len(parts[0])):
+        arrs = [_on(parts[k][i], devs[k]) for k in range(ndev)]
+        shape = arrs[0].shape[:-1] + (chunk,)
+        out.append(jax.make_array_from_single_device_arrays(
+            shape, NamedSharding(mesh, _pair_spec(arrs[0])), arrs))
+    return tuple(out)
+
+
+def _write_home(out: Hit, h: Hit, start, home) -> Hit:
+    """`_write` of a chunk's answer `h` (split over devices) into `out` (on `home`), one
+    device's part at a time, each moved by `_on`."""
+    leaves, treedef = jax.tree_util.tree_flatten(h)
+    by_device = [{sh.device: sh for sh in leaf.addressable_shards} for leaf in leaves]
+    for dev in by_device[0]:
+        shards = [b[dev] for b in by_device]
+        offset = shards[0].index[-1].start or 0
+        part = jax.tree_util.tree_unflatten(treedef, [_on(sh.data, home) for sh in shards])
+        out = _write(out, part, start + np.int32(offset))
+    return out
+
+
 def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs: tuple,
                kind: bool) -> Hit:
     # the kernel's Hit carries `kind`; the output keeps it only when a derivative will be
     # attached (`kind`), the kernel program is the same either way
     # several devices: a chunk is a multiple of ndev pairs (the gather clips the indices of
-    # the few pairs past n; their answers are dropped), gathered where the caller's arrays
-    # are and split over the devices (only a chunk is ever copied: replicating the sources
-    # on every device was a few ms per chunk faster but would hold the caller's arrays
-    # ndev times), and its answer comes back to the first device, where the output lives
+    # the few pairs past n; their answers are dropped), each device's part gathered where
+    # the caller's arrays are and handed to it (only a chunk is ever gathered: replicating
+    # the sources on every device was a few ms per chunk faster but would hold the caller's
+    # arrays ndev times), and its answer comes back to the first device, where the output
+    # lives; between host devices nothing is copied (`_on`)
     ndev = len(devs)
     chunk = -(-min(chunk, n) // ndev) * ndev
     if ndev == 1:
-        gather, home = _gather, (lambda h: h)
+        split, home = (lambda a: a), (lambda h: h)
     else:
         mesh, home_dev = _mesh(devs), devs[0]
         split = lambda a: jax.device_put(a, NamedSharding(mesh, _pair_spec(a)))
-        gather = lambda *a, **k: tuple(map(split, _gather(*a, **k)))
         home = lambda h: jax.device_put(h, home_dev)
+    # a side of one row (one curve for all rays, say) is the same in every chunk: broadcast
+    # once per call, on each device (`_broadcast_side`), instead of being gathered and split
+    # with every chunk
+    fixed = {side: _broadcast_side(src, chunk, side, devs) for side in ("rays", "curves")
+             if _side_rows(src, side) == 1}
+
+    def gather(src, start, chunk):
+        if chunk > n:  # (one chunk, padded: gathered whole, the indices past n clipped)
+            sides = [fixed.get(side) or tuple(map(split, _side(src, start, chunk=chunk,
+                                                                   side=side)))
+                     for side in ("rays", "curves")]
+        elif ndev == 1:
+            sides = [fixed.get(side) or _side(src, start, chunk=chunk, side=side)
+                     for side in ("rays", "curves")]
+        else:
+            sides = [fixed.get(side) or _split_side(src, start, chunk, side, devs)
+                     for side in ("rays", "curves")]
+        return sides[0] + sides[1]
+
     keep = (lambda h: h) if kind else without_kind
     if chunk >= n:
         h = keep(home(_kernel(method, devs, *gather(src, np.int32(0), chunk=chunk))))
@@ -246,7 +366,7 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
         for j in range(k):
             start = np.int32(min(j * chunk, n - chunk))  # the last chunk ends at n
             h = keep(_kernel(method, devs, *gather(src, start, chunk=chunk)))
-            out = _write(out, home(h), start)
+            out = _write(out, h, start) if ndev == 1 else _write_home(out, h, start, home_dev)
             # one chunk in flight at a time: bounded memory, and honest progress
             jax.block_until_ready(out.s)
             report(min((j + 1) * chunk, n))

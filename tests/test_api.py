@@ -251,6 +251,17 @@ _TWO_DEVICES = textwrap.dedent(
         np.testing.assert_array_equal(ref[f][:63], getattr(two, f), err_msg=f)
     for f in ("s", "t", "point", "normal"):  # the partitioned program: floats to rounding
         np.testing.assert_allclose(ref[f][:63], getattr(two, f), rtol=1e-12, atol=1e-12, err_msg=f)
+    # the chunk loop (4 chunks of 16 pairs, each gathered per device and its answer moved
+    # back without a copy), paired and with one curve broadcast to every ray: as one device
+    for c in (curves, curves[5]):
+        a = pj.intersect(rays, c, "cylinders", chunk_size=16)
+        b = pj.intersect(rays, c, "cylinders", chunk_size=16, devices=1)
+        assert a.s.sharding.device_set == {jax.devices()[0]}
+        for f in ("hit", "result", "iterations"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+        for f in ("s", "t", "point", "normal"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12, err_msg=f)
+    np.testing.assert_array_equal(a.hit, pj.intersect(rays, curves[5], "cylinders", devices=1).hit)
 
     # under jit and grad, rays and curves laid out over both devices: moving the origin (or
     # the curve) by e d moves the hit by -e (+e) in s, exactly, so per pair the gradient of s
