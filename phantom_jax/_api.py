@@ -264,24 +264,21 @@ def _broadcaster(shardings: tuple):
     return jax.jit(_broadcast_to, static_argnums=1, out_shardings=shardings)
 
 
-def _on(x, dev):
-    """`x` (a committed array on one device) on device `dev`. Between two CPU devices through
-    a numpy view of its buffer: JAX's CPU client shares aligned host memory both ways, so
-    nothing is copied (measured: 4 MB in 0.03 ms; `jax.device_put` between host devices
-    copies at ~2.5 GB/s here, 1.45 ms). Elsewhere `jax.device_put`."""
-    if not isinstance(x, jax.Array) or len(x.devices()) != 1:
-        return jax.device_put(x, dev)
-    (src,) = x.devices()
-    if src == dev:
-        return x
-    if src.platform == "cpu" and dev.platform == "cpu":
-        return jax.device_put(np.asarray(x), dev)
-    return jax.device_put(x, dev)
-
-
-def _on_tree(tree, dev):
-    """`_on` for every array of a pytree."""
-    return jax.tree_util.tree_map(lambda x: _on(x, dev), tree)
+def _on(xs: list, dev) -> list:
+    """The committed single-device arrays `xs` on device `dev`, in one batched transfer.
+    Between two CPU devices through numpy views of their buffers: JAX's CPU client shares
+    aligned host memory both ways, so nothing is copied (measured: 4 MB in 0.03 ms;
+    `jax.device_put` between host devices copies at ~2.5 GB/s here, 1.45 ms)."""
+    if not xs:
+        return []
+    cpu = dev.platform == "cpu" and all(
+        len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu" for x in xs)
+    moved = [x for x in xs if x.devices() != {dev}]
+    if not moved:
+        return list(xs)
+    put = jax.device_put([np.asarray(x) for x in moved] if cpu else moved, dev)
+    it = iter(put)
+    return [x if x.devices() == {dev} else next(it) for x in xs]
 
 
 def _split_side(src: _Sources, start, chunk: int, side: str, devs: tuple) -> tuple:
@@ -290,28 +287,36 @@ def _split_side(src: _Sources, start, chunk: int, side: str, devs: tuple) -> tup
     and moved by `_on`. Needs start + chunk <= n (the slices of `_rows_of`)."""
     ndev = len(devs)
     per = chunk // ndev
-    parts = [_side(src, start + np.int32(k * per), chunk=per, side=side) for k in range(ndev)]
+    parts = [_on(list(_side(src, start + np.int32(k * per), chunk=per, side=side)), devs[k])
+             for k in range(ndev)]
     mesh = _mesh(devs)
-    out = []
-    for i in range(len(parts[0])):
-        arrs = [_on(parts[k][i], devs[k]) for k in range(ndev)]
-        shape = arrs[0].shape[:-1] + (chunk,)
-        out.append(jax.make_array_from_single_device_arrays(
-            shape, NamedSharding(mesh, _pair_spec(arrs[0])), arrs))
-    return tuple(out)
+    return tuple(
+        jax.make_array_from_single_device_arrays(
+            parts[0][i].shape[:-1] + (chunk,), NamedSharding(mesh, _pair_spec(parts[0][i])),
+            [p[i] for p in parts])
+        for i in range(len(parts[0])))
+
+
+def _write_parts_impl(out: Hit, parts: tuple, starts: tuple) -> Hit:
+    for h, start in zip(parts, starts):
+        out = _write_impl(out, h, start)
+    return out
+
+
+_write_parts = jax.jit(_write_parts_impl, donate_argnums=0)
 
 
 def _write_home(out: Hit, h: Hit, start, home) -> Hit:
-    """`_write` of a chunk's answer `h` (split over devices) into `out` (on `home`), one
-    device's part at a time, each moved by `_on`."""
+    """`_write` of a chunk's answer `h` (split over devices) into `out` (on `home`): each
+    device's part moved by `_on`, all written by one call."""
     leaves, treedef = jax.tree_util.tree_flatten(h)
     by_device = [{sh.device: sh for sh in leaf.addressable_shards} for leaf in leaves]
+    parts, starts = [], []
     for dev in by_device[0]:
         shards = [b[dev] for b in by_device]
-        offset = shards[0].index[-1].start or 0
-        part = jax.tree_util.tree_unflatten(treedef, [_on(sh.data, home) for sh in shards])
-        out = _write(out, part, start + np.int32(offset))
-    return out
+        parts.append(jax.tree_util.tree_unflatten(treedef, _on([sh.data for sh in shards], home)))
+        starts.append(start + np.int32(shards[0].index[-1].start or 0))
+    return _write_parts(out, tuple(parts), tuple(starts))
 
 
 def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs: tuple,
