@@ -30,6 +30,7 @@ release's) fail with an AttributeError; time such a tree as a whole instead
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -44,7 +45,7 @@ import phantom_jax as pj
 from phantom_jax import families
 from phantom_jax._certified import CertifiedPhantom
 from phantom_jax._compare import (add_cpu_devices_arg, batch_minor_args, device_string,
-                                  time_call, use_cpu_devices)
+                                  time_alternating, time_call, use_cpu_devices)
 
 
 def _load():
@@ -106,6 +107,14 @@ def main(argv=None):
               f"{np.mean(h.hit):.3f} |", flush=True)
     print(f"\ncertified cost / phantom cost: {rate['phantom'] / rate['certified']:.2f}x "
           f"(goal <= 3x)")
+    # the same ratio with the two calls alternating round by round (a noisy machine moves
+    # both alike; phantom's ~10 ms call at 65536 pairs is the noisier of the two)
+    alt = time_alternating({"phantom": lambda: pj.intersect(rays, curves, "phantom"),
+                            "certified": lambda: pj.intersect(rays, curves, cert)},
+                           rounds=max(repeats, 9))
+    print(f"alternating, {max(repeats, 9)} rounds: phantom {n / alt['phantom']:.3g}, certified "
+          f"{n / alt['certified']:.3g} pairs/s, certified cost / phantom cost "
+          f"{alt['certified'] / alt['phantom']:.2f}x", flush=True)
     if a.before:
         print(f"certified at {a.before} cost / phantom cost: "
               f"{rate['phantom'] / rate[f'certified at {a.before}']:.2f}x")
@@ -116,10 +125,11 @@ def main(argv=None):
 
     # --- stages -------------------------------------------------------------------------
     args = batch_minor_args(rays, curves)
-    f1 = jax.jit(cert.certify_stage)
-    f2 = jax.jit(cert.iterate_stage)
-    fr = jax.jit(cert.refine_stage)
-    f3 = jax.jit(cert.fallback_stage)
+    jit = functools.partial(jax.jit, compiler_options=pj.compiler_options())  # as pj.intersect
+    f1 = jit(cert.certify_stage)
+    f2 = jit(cert.iterate_stage)
+    fr = jit(cert.refine_stage)
+    f3 = jit(cert.fallback_stage)
     t1 = time_call(f1, *args, repeats=repeats)
     c = t1.result
     t2 = time_call(f2, c, repeats=repeats)
@@ -135,7 +145,7 @@ def main(argv=None):
     for name, t in stages:
         print(f"| {name} | {t.median_s:.4f} | {t.median_s / total:.0%} |")
     print(f"| sum of stages | {total:.4f} | |", flush=True)
-    tb = time_call(jax.jit(cert.batch_kernel), *args, repeats=repeats)
+    tb = time_call(jit(cert.batch_kernel), *args, repeats=repeats)
     print(f"| batch_kernel, one jit (no input guard) | {tb.median_s:.4f} | |", flush=True)
 
     # --- work counts --------------------------------------------------------------------

@@ -102,9 +102,13 @@ solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
-Cost (`python experiments/bench_certified.py --n 65536 --no-exact`, float32 "general"
-pairs, two host devices): 3.28-3.64x plain phantom's cost on 2026-12-24 at 06:00 (phantom
-4.93e6 pairs/s, certified 1.5e6; float64 2.84x), after `pj.intersect` ran certified in
+Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`, float32
+"general" pairs, two host devices, the two calls alternating in one process): 3.33-3.51x
+plain phantom's cost on 2026-12-24 at 07:40 (phantom 5.0-5.2e6 pairs/s, certified
+1.47-1.51e6; float64 3.36x), after the eager kernels moved to 512-bit vectors and the chunk
+loop stopped copying between devices, which sped plain phantom up more than certified
+(docs/speed.md, "session 24"); 3.28-3.64x at 06:00 (phantom 4.93e6, certified 1.5e6; float64
+2.84x), after `pj.intersect` ran certified in
 chunks of 16384 pairs per device (`_memory.preferred_chunk`: its temporaries are then reused
 by malloc, not faulted in afresh on every call); 3.86-4.28x before that, and 6.38x that
 morning, before the pieces were cut outside the vmap (`Phantom.batch_pieces`) and the
