@@ -325,29 +325,28 @@ def test_compiler_options_per_backend_and_only_at_top_level():
     np.testing.assert_array_equal(np.asarray(jax.vmap(lambda x: f(x, 3))(x)), np.asarray(eager))
 
 
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_tuned_kernel_is_bit_identical_to_the_plain_one(dtype):
-    """Every method with `wide_vectors`: the eager kernel, compiled with
+@pytest.mark.parametrize("name, dtype", [("phantom", np.float32), ("phantom", np.float64),
+                                         ("linearized", np.float32), ("exact", np.float32)])
+def test_tuned_kernel_is_bit_identical_to_the_plain_one(name, dtype, monkeypatch):
+    """A method with `wide_vectors`: `pj.intersect`'s eager kernel, compiled with
     `pj.compiler_options()`, gives its answers bit for bit as the same kernel compiled
-    without them (so the eager answer stays the one under the caller's jit); the others
-    run the plain kernel eagerly."""
+    without them (so the eager answer stays the one under the caller's jit). The tuned
+    programs are this module's 64-pair programs; the plain ones are compiled here, so the
+    slow-compiling certified (and float64 exact, linearized) are left to
+    experiments/bench_compile_options.py (bit-identical on 2^18 pairs, both dtypes).
+    CPA and cylinders, whose answers move by an ulp with the option, run the plain kernel."""
     from phantom_jax import _api
-    from phantom_jax._compare import batch_minor_args
 
+    wide = {m for m in METHODS + ["certified"] if _resolve(m).wide_vectors}
+    assert wide == {"phantom", "certified", "exact", "linearized"}
     rays, curves = pj.families.make_family("general", N, seed=8, dtype=dtype)
     with jax.enable_x64(dtype == np.float64):
-        args = batch_minor_args(rays, curves)
-        devs = (jax.devices()[0],)
-        wide = [m for m in METHODS + ["certified"] if _resolve(m).wide_vectors]
-        assert {"phantom", "certified", "exact", "linearized"} <= set(wide)
-        assert not {"cpa", "cylinders"} & set(wide)
-        for name in wide:
-            m = _resolve(name)
-            tuned = _api._kernel(m, devs, *args)
-            plain = _api._kernel.plain(m, devs, *args)
-            assert 5 < int(tuned.hit.sum()) < N - 5, name
-            for a, b in zip(jax.tree_util.tree_leaves(tuned), jax.tree_util.tree_leaves(plain)):
-                np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+        tuned = pj.intersect(rays, curves, name, chunk_size=N)
+        monkeypatch.setattr(_api, "_kernel", _api._kernel.plain)
+        plain = pj.intersect(rays, curves, name, chunk_size=N)
+    assert 5 < int(tuned.hit.sum()) < N - 5
+    for a, b in zip(jax.tree_util.tree_leaves(tuned), jax.tree_util.tree_leaves(plain)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def _resolve(name):
