@@ -15,16 +15,18 @@ lane-steps/s. Every output bit-identical (elementwise IEEE arithmetic at another
 except float32 CPA (s on 377 of 2^18 pairs, |ds| <= 2e-6; normals by <= 3e-5; no hit flag)
 and float64 cylinders (|ds| <= 2e-15); not traced to one op (elementwise arithmetic gives
 the same bits at any width, so a reduction or a math routine vectorised differently is the
-likely cause). On a CPU without AVX-512 the preference has no effect (LLVM does
-not pick a width the target lacks); other backends get no options.
+likely cause). On a CPU without AVX-512 the option should change nothing: LLVM takes the
+width as a preference within the target's vector registers (not tested here: this box has
+AVX-512). Other backends get no options.
 
 `jit(f)` is `jax.jit(f)` (or `eqx.filter_jit(f)`) whose *top-level* calls compile with
 `compiler_options()` on the CPU backend, for the methods whose answers do not move with them
-(`AbstractMethod.wide_vectors`: phantom, certified, exact, linearized; not CPA and cylinders,
-whose eager answers then stay bit-identical to their answers under the caller's `jax.jit`). JAX refuses compiler options on a jit nested in
-another trace, so a call with traced arguments (under the caller's `jax.jit`, `vmap`, `grad`)
-takes the same function jitted without them: there the caller's own program decides. A
-caller who jits a whole pipeline can pass `pj.compiler_options()` to their `jax.jit`.
+(`AbstractMethod.wide_vectors`: phantom, certified, exact, linearized; not CPA and
+cylinders, whose eager answers then stay bit-identical to their answers under the caller's
+`jax.jit`). JAX refuses compiler options on a jit nested in another trace, so a call with
+traced arguments (under the caller's `jax.jit`, `vmap`, `grad`) takes the same function
+jitted without them: there the caller's own program decides. A caller who jits a whole
+pipeline can pass `pj.compiler_options()` to their `jax.jit`.
 """
 
 from __future__ import annotations
