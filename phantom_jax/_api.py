@@ -344,16 +344,13 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
              if _side_rows(src, side) == 1}
 
     def gather(src, start, chunk):
-        if chunk > n:  # (one chunk, padded: gathered whole, the indices past n clipped)
-            sides = [fixed.get(side) or tuple(map(split, _side(src, start, chunk=chunk,
-                                                                   side=side)))
-                     for side in ("rays", "curves")]
-        elif ndev == 1:
-            sides = [fixed.get(side) or _side(src, start, chunk=chunk, side=side)
-                     for side in ("rays", "curves")]
-        else:
-            sides = [fixed.get(side) or _split_side(src, start, chunk, side, devs)
-                     for side in ("rays", "curves")]
+        def part(side):
+            if ndev == 1 or chunk > n:  # (chunk > n: one chunk, padded, the indices past n
+                # clipped: gathered whole, then split)
+                return tuple(map(split, _side(src, start, chunk=chunk, side=side)))
+            return _split_side(src, start, chunk, side, devs)
+
+        sides = [fixed.get(side) or part(side) for side in ("rays", "curves")]
         return sides[0] + sides[1]
 
     keep = (lambda h: h) if kind else without_kind
@@ -391,11 +388,6 @@ def _run_traced(method, src: _Sources, n: int, chunk: int, dtype, devs: tuple) -
         return _write_impl(out, h, start)
 
     return jax.lax.fori_loop(0, -(-n // chunk), body, miss_hit((n,), dtype))
-
-
-def _is_traced(*trees) -> bool:
-    leaves = jax.tree_util.tree_leaves(trees)
-    return any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
 # --- derivatives: attached to the finished Hit --------------------------------------------
@@ -528,7 +520,7 @@ def _intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     # the devices: under a trace all of jax.devices(), eagerly this process's own (one host:
     # the same), as pj.trace. The kernel never sees a tangent (module docstring,
     # "Derivatives"): under jax.grad of an eager call it runs eagerly, as a forward call
-    traced = _is_traced(jax.lax.stop_gradient((rays, curves)))
+    traced = _xla.is_traced(jax.lax.stop_gradient((rays, curves)))
     pool = jax.devices() if traced else jax.local_devices()
     ndev = len(pool) if devices is None else devices
     if (isinstance(ndev, bool) or not isinstance(ndev, (int, np.integer))
@@ -549,7 +541,7 @@ def _intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
     src = _Sources.build(rays, curves, batch)
     core = jax.lax.stop_gradient(src)
     # a tracer the kernel does not see: attach the derivative (unless the caller will)
-    tangents = _is_traced(src) and not keep_kind
+    tangents = _xla.is_traced(src) and not keep_kind
     if traced:
         h = _run_traced(m, core, n, plan.chunk, jnp.dtype(dtype), devs)
     else:

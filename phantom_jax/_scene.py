@@ -255,7 +255,7 @@ def trace_brute_force(curves: Curves, rays: Rays, method="phantom", **options) -
         raise ValueError(f"rays must be a pj.Rays, got {type(rays).__name__}")
     call = {k: options.pop(k) for k in _CALL_OPTIONS if k in options}  # the rest: method's
     m = resolve_method(method, options)
-    tangents = _is_traced((curves, rays))  # attached at each ray's winner, as pj.trace does
+    tangents = _xla.is_traced((curves, rays))  # attached at each ray's winner, as pj.trace does
     shape = rays.shape
     fixed_curves, fixed_rays = jax.lax.stop_gradient((curves, rays)) if tangents else (curves, rays)
     out = brute_force_hits(fixed_curves, fixed_rays, m, **call)
@@ -450,7 +450,7 @@ def trace(scene: Scene, rays: Rays, method="phantom", *, chunk_size: int | None 
     # on the inputs with their tangents stopped (a while loop, which reverse mode cannot
     # transpose), so under jax.grad of an eager call they run the forward programs; the
     # derivative of each ray's hit at its curve is then attached to the finished Hit.
-    tangents = _is_traced((scene.curves, rays))
+    tangents = _xla.is_traced((scene.curves, rays))
     curves_in, rays_in = scene.curves, rays
     if tangents:  # only then: eagerly it would copy the scene, a new Scene for the Warp cache
         scene, rays = jax.lax.stop_gradient((scene, rays))
@@ -491,7 +491,7 @@ def side_kind(h: Hit) -> Hit:
 def _reshape_flat(tree, shape):
     """Flat `(n, ...)` results to the rays' batch `shape` (in place where they are concrete:
     donated, not held twice)."""
-    if _is_traced(tree):
+    if _xla.is_traced(tree):
         return jax.tree_util.tree_map(lambda x: x.reshape(shape + x.shape[1:]), tree)
     return _reshape_out(tree, shape)
 
@@ -514,7 +514,7 @@ def _trace_hits(m, scene, rays, *, chunk_size=None, memory_limit=None, progress=
     inputs): the flat `(n,)` Hit, with `kind`, and the flat stats or None."""
     n = math.prod(rays.shape)
     # default: every device (eagerly this process's, which on one host are all of them)
-    ndev = devices or len(jax.devices() if _is_traced(scene, rays) else jax.local_devices())
+    ndev = devices or len(jax.devices() if _xla.is_traced(scene, rays) else jax.local_devices())
     if ndev < 1 or ndev > len(jax.devices()):
         raise ValueError(f"devices must be in 1..{len(jax.devices())}, got {devices}")
     if n == 0:
@@ -531,7 +531,7 @@ def _trace_hits(m, scene, rays, *, chunk_size=None, memory_limit=None, progress=
             kernel_batch=kernel_batch, ndev=ndev, stats=return_stats,
         ).chunk
     settings = (buffer, kernel_batch, shrink_tmax)
-    if n == 0 or _is_traced(scene, rays):
+    if n == 0 or _xla.is_traced(scene, rays):
         out = _trace_all(m, scene, *args, chunk, *settings, ndev)
         out = jax.tree_util.tree_map(lambda x: x[:n], out)
     else:
@@ -547,8 +547,4 @@ def _warp_traces(m, scene, return_stats=False, devices=None) -> bool:
 
     return (isinstance(m, _warp.WarpPhantom) and m.splits == 1 and not m.endcaps
             and scene.dtype == jnp.float32 and not return_stats and devices in (None, 1)
-            and not _is_traced(scene))
-
-
-def _is_traced(*trees) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
+            and not _xla.is_traced(scene))

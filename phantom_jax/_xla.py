@@ -47,8 +47,9 @@ def compiler_options(backend: str | None = None) -> dict:
     return dict(_CPU_OPTIONS) if backend == "cpu" else {}
 
 
-def _traced(args, kwargs) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs)))
+def is_traced(*trees) -> bool:
+    """Whether any leaf of `trees` is a tracer (the call runs inside a jit, vmap or grad)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 def jit(fun=None, *, filter: bool = False, method_arg: int | None = None, **jit_kwargs):
@@ -69,7 +70,7 @@ def jit(fun=None, *, filter: bool = False, method_arg: int | None = None, **jit_
     @functools.wraps(fun)
     def call(*args, **kwargs):
         wide = method_arg is None or getattr(args[method_arg], "wide_vectors", False)
-        if not wide or _traced(args, kwargs):
+        if not wide or is_traced(args, kwargs):
             return plain(*args, **kwargs)
         return tuned(jax.default_backend())(*args, **kwargs)
 
