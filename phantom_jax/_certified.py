@@ -48,7 +48,8 @@ The iteration, the refinement and the fallback
    root) - is "in doubt". Each piece in doubt is halved `_REFINE` = 2 more times
    (`refine_piece`: G's coefficients, the control points and the radii, on 4 sub-pieces of
    width 1/32) and dropped when every sub-piece is root-free, either by the certificate's
-   own test (G's coefficients beyond the same band) or because the ray is farther than a
+   own test (G's coefficients beyond the same band, or beyond the piece's own band,
+   `_piece_band`, when that is the smaller) or because the ray is farther than a
    roundoff margin from the sub-piece's tube: a separating line in the ray frame's xy
    plane, min over the control points of u . p_xy minus the largest radius > margin, u the
    unit direction to the control points' mean. The margin is 64 eps times the size of the
@@ -72,6 +73,16 @@ The iteration, the refinement and the fallback
    looseness, or coefficients inside the band) are the typical piece in doubt; on 16384
    "general" float32 pairs the refinement cuts the pieces the fallback solves from 3963 to
    1168 (the rest are mostly V = 1 pieces next to a hit: its exit root).
+   The piece's own band: the curve's band follows the size of G's terms over the whole
+   curve, and on a piece near the ray that is ~20x the size of the piece's own terms (the
+   median over the live pieces of those pairs). The fallback's exact solve of a piece
+   scales G to the piece and found 334 of the 360 V = 0 pieces it was given root-free at
+   its first step. The refinement now tests each sub-piece against the smaller of the two
+   bands (the piece's from bounds on its own terms, with the curve's coordinate size for
+   the roundoff: `_piece_band`), and the fallback's pieces fell from 1168 to 647 of 16384
+   "general" float32 pairs (V = 0: 360 -> 29, V = 1: 513 -> 405, V = 2: 271 -> 194), with
+   the same answers bit for bit on 16384 pairs of each of the six families, float32 and
+   float64 (float64's band is narrow enough already: nothing changed there).
 3. A piece still in doubt whose lower depth bound is below the best phantom hit is solved
    exactly: every such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by
    Descartes' rule, Newton-bisection polishing; Exact's own batch schedule) on the piece's
@@ -220,6 +231,39 @@ def piece_certificate(qp, rp, inv, tol):
     return ~_root_free(g, tol), bz.sign_variations(g), g
 
 
+def _piece_band(q, rr, g_units, size, band: float):
+    """G's roundoff band on one piece from the size of the piece's own terms, in the units
+    of `piece_certificate`'s `g` (the whole curve's scaling `g_units` = its `inv`, times
+    `_PIECES`^2): `band` eps times `coord` times the largest coefficient of the bound `mag`
+    on G's terms (`_exact._g_bernstein`) on the piece, as `Exact._prepare` forms it for the
+    piece alone (the fallback's solve), except that `coord` (the coordinates' roundoff in
+    units of the piece's xy scale) is taken from the whole curve's ray-frame `size` (max
+    |coordinate| + max radius: the piece's control points are de Casteljau pieces of the
+    whole curve's, with its absolute roundoff), not from the piece's own coordinates. So
+    the band is at least the fallback's wherever the piece lies within the curve's size.
+
+    From the piece's ray-frame control points `q` `(4, 3)` and radius coefficients `rr`
+    `(4,)`. The whole curve's band (`_pair_band`) follows the size of G's terms over the
+    whole curve, which its far parts set: on a piece near the ray it is ~20x this one
+    (median over the live pieces of 16384 "general" float32 pairs), so a piece near a
+    grazing ray keeps coefficients inside it on which the fallback's exact solve then
+    finds no root."""
+    eps = jnp.finfo(q.dtype).eps
+    amax = lambda xs: functools.reduce(jnp.maximum, xs)
+    scale = amax([jnp.abs(q[i, j]) for i in range(4) for j in range(2)]) + amax(list(rr))
+    scale = jnp.where(scale > 0, scale, 1)
+    coord = jnp.maximum(size / scale, 1)
+    # max of G's term bound: each Bernstein coefficient of a product is a convex
+    # combination of products of the factors' coefficients, so products of maxima bound it
+    top = lambda a: amax([jnp.abs(v) for v in a])
+    xs, ys, zs = ([q[i, j] * g_units for i in range(4)] for j in range(3))
+    rs = [rr[i] * g_units for i in range(4)]
+    der = lambda a: [3 * (a[k + 1] - a[k]) for k in range(3)]
+    ax, ay, ar = top(xs), top(ys), top(rs)
+    mag = top(der(zs)) ** 2 * (ax * ax + ay * ay + ar * ar) + (ax * top(der(xs)) + ay * top(der(ys))) ** 2
+    return band * eps * coord * mag * float(_PIECES**2)
+
+
 def _stacked(qs, rr):
     """A block's pieces as arrays: `qs` (4 x 3 lane arrays) -> `(4, 3, block)`, `rr` (4) ->
     `(4, block)`."""
@@ -292,7 +336,8 @@ def _faces_away(x, y, z, r, margin, band: float):
 def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0):
     """One doubtful piece, halved `levels` more times: may it hold a root, and how near.
 
-    **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` the certificate's band,
+    **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` its band (the smaller
+    of the certificate's and the piece's own, `_piece_band`),
     `q` `(4, 3)` the piece's ray-frame control points, `rr` `(4,)` its radius coefficients,
     `margin` the roundoff allowance of the ray-frame coordinates (see the module docstring).
 
@@ -447,7 +492,7 @@ class CertifiedPhantom(AbstractMethod):
         variations = code >> 1
         return dict(pieces=pieces, culled=culled, frame=frame, live=live,
                     variations=variations.reshape((n, n_pairs)), zlo=zlo,
-                    inv=inv, tol=tol, margin=margin)
+                    inv=inv, tol=tol, size=size, margin=margin)
 
     def iterate_stage(self, cert: dict) -> dict:
         """The phantom iteration on the live pieces (the certificate replaces the paper's
@@ -512,14 +557,19 @@ class CertifiedPhantom(AbstractMethod):
         def refine(lane, qs, rr):
             at = _take_at(lane % n_pairs)
             q, r = _stacked(qs, rr)
-            _, _, g = vm(piece_certificate)(q, r, at(cert["inv"]), at(tol))
+            inv = at(cert["inv"])
+            _, _, g = vm(piece_certificate)(q, r, inv, at(tol))
+            # the smaller of the curve's band and the fallback's own on the piece: a piece
+            # root-free by either is one the fallback's exact solve finds no root on
+            size = at(cert["size"])
+            band_piece = vm(lambda *a: _piece_band(*a, self.band))(q, r, inv, size)
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
             # only the depth bound: +inf exactly where no sub-piece may hold a root (the
             # bounds of finite coordinates are finite), so it also says `live`; as two
             # outputs, XLA copied the whole refinement into each one's loop fusion
             # (measured: 2 x 18 ms on 65536 general float32 pairs)
-            return vm(one)(g, at(tol), q, r, at(margin))[1]
+            return vm(one)(g, jnp.minimum(at(tol), band_piece), q, r, at(margin))[1]
 
         zlo = map_live(refine, flat(todo),
                        (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),

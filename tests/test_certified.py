@@ -135,3 +135,31 @@ def test_bad_input_and_gradient():
     # effect on it (measured: |dt| <= 7e-10, max |g - g_ref| 3e-16, and the same 3e-16
     # between Exact's own gradient and g_ref; the bound is the one this test had)
     np.testing.assert_allclose(g, g_ref, rtol=1e-7, atol=1e-9)
+
+
+def test_refinement_by_the_piece_band_drops_only_pieces_without_a_hit(monkeypatch):
+    """The refinement tests a piece in doubt against the smaller of the curve's band and
+    the piece's own (`_certified._piece_band`). On float32 pairs (where the curve's band is
+    wide) that drops pieces from the exact fallback; the answers stay the same, and the
+    fallback, run on the dropped pieces alone, finds no hit on any of them."""
+    rays, curves = pj.families.make_family("general", 2048, seed=23, dtype=np.float32)
+    args = pj._compare.batch_minor_args(rays, curves)
+    method = _certified.CertifiedPhantom()
+    c = jax.jit(method.certify_stage)(*args)
+    s0 = jax.jit(method.iterate_stage)(c)
+    refine, fallback = jax.jit(method.refine_stage), jax.jit(method.fallback_stage)
+    new = refine(c, s0)
+    with monkeypatch.context() as m:  # the curve's band alone, as before the piece band
+        m.setattr(_certified, "_piece_band", lambda *a: jnp.full_like(a[0][0, 0], jnp.inf))
+        old = jax.jit(lambda c, s: method.refine_stage(c, s))(c, s0)  # traced anew
+    pending = lambda s: np.asarray(method.fallback_pending(c, s))
+    assert (pending(new) <= pending(old)).all()
+    assert pending(new).sum() < 0.8 * pending(old).sum(), (pending(new).sum(), pending(old).sum())
+    h_new, h_old = (jax.device_get(fallback(c, s, *args)) for s in (new, old))
+    np.testing.assert_array_equal(h_new.hit, h_old.hit)
+    np.testing.assert_array_equal(h_new.s, h_old.s)
+    dropped = np.asarray(old["todo"]) & ~np.asarray(new["todo"])
+    assert dropped.sum() > 0
+    only = dict(new, todo=jnp.asarray(dropped), s_best=jnp.full_like(new["s_best"], jnp.inf))
+    h = jax.device_get(fallback(c, only, *args))
+    assert not h.hit.any()
