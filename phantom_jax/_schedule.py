@@ -15,7 +15,9 @@ cost follow the work of its live lanes instead:
   costing anything at the next round. With `tail`, the lanes beyond a round's last full
   block run in small blocks, so the last rounds, with a few hundred lanes left, no longer
   step a whole block of padding (2026-12-21, 65536 float32 "general" pairs, interleaved in
-  one process: phantom 0.97-1.11x, exact 1.22x, CPA 1.20x, linearized 1.24x).
+  one process: phantom 0.97-1.11x, exact 1.22x, CPA 1.20x, linearized 1.24x). The last few
+  hundred running lanes (`finish`) are gathered once into one block that steps until they
+  are all done, instead of a round with its compaction per `first_pass` steps.
 - `map_live(f, live, args, fill)`: a function applied only to the live entries of a batch,
   gathered into blocks; the others get `fill`.
 - `compact_indices(mask, size, fill)`: the gathering itself, `jnp.nonzero` with a fixed size
@@ -149,8 +151,12 @@ def _dense_round(state, inputs, inner, block: int):
     return lax.fori_loop(0, -(-n // blk), body, state)
 
 
+FINISH = 256
+"""`run_lanes`'s default `finish`: lanes of the last block, stepped until done."""
+
+
 def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
-              tail: int | None = None, dense_first: bool = False):
+              tail: int | None = None, dense_first: bool = False, finish: int | None = None):
     """Step the lanes of `state` until none is running (see the module docstring).
 
     **Arguments:**
@@ -172,6 +178,18 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
       pairs do not), whose first round then costs no gather and no scatter. Measured
       (2026-12-24, `pj.intersect` phantom float32, 2 host devices, interleaved, same bits):
       1.03-1.05x on 2^20 rays at the bent curve, 1.01x on 2^18 "general" pairs.
+    - `finish` (default `FINISH` = 256 lanes): once no more than `finish` lanes run, they are
+      gathered into one block of `finish` lanes, which steps until all of them are done
+      (one gather and one scatter), instead of a round per `first_pass` steps, each with its
+      compaction over the whole batch and a block of at least `tail` lanes. A batch's
+      slowest lanes (a few dozen pieces that take 40-80 steps where the median takes 3-8)
+      made ~10 such rounds. 0 (or a block that is no larger) keeps the rounds to the end.
+      Measured (2026-12-24, 16384 float32 pairs, one device, interleaved, same bits):
+      phantom 1.06-1.12x, certified 1.11-1.15x; at 2048 pairs 1.7x and 1.8x. Through
+      `pj.intersect` on 2 host devices (general pairs, float32, interleaved): phantom
+      1.01x (2^18 pairs), certified 1.03-1.04x (2^16), exact 1.13x, linearized 1.09x, CPA
+      1.01x (2^18); a `finish` of 64 or 32 measured 0.95-0.97x of 256 for exact and
+      certified.
 
     **Returns:** the final state.
     """
@@ -182,15 +200,23 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
 
         return over_live_blocks(running(state), block, state, body, tail=tail)
 
+    until_done = lambda s, x: lax.while_loop(lambda s: jnp.any(running(s)), lambda s: step(s, x), s)
     if first_pass == 0:
-        until_done = lambda s, x: lax.while_loop(
-            lambda s: jnp.any(running(s)), lambda s: step(s, x), s
-        )
         return one_round(state, until_done)
     fixed = lambda s, x: lax.fori_loop(0, first_pass, lambda i, s: step(s, x), s)
     if dense_first:
         state = _dense_round(state, inputs, fixed, block)
-    return lax.while_loop(lambda s: jnp.any(running(s)), lambda s: one_round(s, fixed), state)
+    finish = FINISH if finish is None else finish
+    n = jax.tree_util.tree_leaves(state)[0].shape[-1]
+    if not finish or block_size(finish, n) >= block_size(block, n):
+        return lax.while_loop(lambda s: jnp.any(running(s)), lambda s: one_round(s, fixed), state)
+    more = lambda s: jnp.sum(running(s).astype(jnp.int32)) > block_size(finish, n)
+    state = lax.while_loop(more, lambda s: one_round(s, fixed), state)
+
+    def last(idx, state):  # at most one block: no more than `finish` lanes run
+        return _put(state, idx, until_done(_take(state, idx), _take(inputs, idx)))
+
+    return over_live_blocks(running(state), finish, state, last)
 
 
 def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False):
@@ -214,6 +240,8 @@ def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False
 
     def g(idx):  # the arguments of `f` for the lanes `idx`
         block_args = tuple(_take(args, idx))
+        if with_index == "raw":
+            return (idx,) + block_args
         return ((jnp.minimum(idx, n - 1),) + block_args) if with_index else block_args
 
     shapes = jax.eval_shape(f, *g(jnp.zeros((blk,), jnp.int32)))

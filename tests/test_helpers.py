@@ -252,6 +252,32 @@ def test_tail_blocks_reach_every_live_lane_once_and_change_no_lane():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_finish_block_ends_every_lane_as_the_rounds_do():
+    """`run_lanes` with `finish`: once no more than `finish` lanes run, one block steps them
+    until done. Every lane ends after exactly its own steps, as with rounds to the end
+    (`finish=0`), for a few stragglers far beyond the others, a finish block larger than the
+    stragglers, one smaller than them (rounds first), and none running at all."""
+    from phantom_jax import _schedule
+
+    n, block = 1000, 256
+    k0 = rng.integers(0, 6, size=n)
+    k0[rng.permutation(n)[:40]] = rng.integers(50, 200, size=40)  # the stragglers
+    step = lambda s, _: (s[0] - (s[0] > 0), s[1] + (s[0] > 0))
+
+    def lanes(k, finish):
+        return _schedule.run_lanes(step, lambda s: s[0] > 0, (k, jnp.zeros(n, jnp.int32)), (),
+                                   first_pass=3, block=block, tail=64, finish=finish)
+
+    run = jax.jit(lambda k: [lanes(k, f) for f in (0, 64, 16, 512)])
+    for k in (jnp.asarray(k0, jnp.int32), jnp.zeros(n, jnp.int32)):
+        rounds, *others = run(k)
+        np.testing.assert_array_equal(np.asarray(rounds[1]), np.asarray(k))
+        np.testing.assert_array_equal(np.asarray(rounds[0]), 0)
+        for other in others:
+            for a, b in zip(other, rounds):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_compact_indices_equals_nonzero():
     """`_schedule.compact_indices` (the lane compaction of the schedules and the scene
     traversal) is `jnp.nonzero(mask, size=, fill_value=)` with the count, for masks empty,
