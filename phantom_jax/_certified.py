@@ -30,8 +30,10 @@ the other pieces (1.3 of 8 per pair on "general" pairs) are G's Bernstein coeffi
 formed, from the piece's own control points (`piece_certificate`, `_exact._g_bernstein`,
 times 64 = 8^2, exact, to put the piece's parameter back into t). By the convex-hull
 property of the Bernstein basis, a piece whose coefficients all lie strictly on one side of
-zero, outside the roundoff band of `_exact.Exact` (64 eps times the size of the terms of the
-whole curve's G, `_pair_band`), holds no root of G and hence no hit: it is skipped. Every
+zero, outside the roundoff band (64 eps times the size of G's terms: the smaller of the
+whole curve's band, `_exact.Exact`'s, `_pair_band`, and the piece's own from bounds on its
+own terms, `_piece_band`; see the refinement below for why both), holds no root of G and
+hence no hit: it is skipped. Every
 other piece ("live") may hold a hit. This is stronger than Descartes' V = 0 (which may
 still allow a double root inside the band) and weaker than nothing: the G test never skips a
 piece with a sign variation (`variations` is 0 on the pieces the cheap tests skipped). The
@@ -82,7 +84,10 @@ The iteration, the refinement and the fallback
    the roundoff: `_piece_band`), and the fallback's pieces fell from 1168 to 647 of 16384
    "general" float32 pairs (V = 0: 360 -> 29, V = 1: 513 -> 405, V = 2: 271 -> 194), with
    the same answers bit for bit on 16384 pairs of each of the six families, float32 and
-   float64 (float64's band is narrow enough already: nothing changed there).
+   float64 (float64's band is narrow enough already: nothing changed there). The
+   certificate itself then took the same smaller band, so those pieces no longer run the
+   iteration either (891 of 15048 live pieces on those pairs; same answers on the six
+   families; the kernel 1.01-1.05x, `pj.intersect` on two host devices 1.00-1.01x).
 3. A piece still in doubt whose lower depth bound is below the best phantom hit is solved
    exactly: every such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by
    Descartes' rule, Newton-bisection polishing; Exact's own batch schedule) on the piece's
@@ -222,7 +227,8 @@ def piece_certificate(qp, rp, inv, tol):
     points `qp` `(4, 3)` and radius coefficients `rp` `(4,)` (one of the `_PIECES` equal
     pieces), with the whole curve's scaling `inv` and band `tol` (`_pair_band`): `g`
     `(11,)` G's Bernstein coefficients on the piece (in the curve's parameter t), `live`
-    False exactly where they are all beyond the band on one side of 0."""
+    False exactly where they are all beyond the band `tol` on one side of 0 (the method
+    passes the smaller of the curve's band and the piece's own, `_piece_band`)."""
     g, _ = _g_bernstein(qp * inv, rp * inv)
     # G in the piece's own parameter u = n t - k (n = _PIECES): its derivatives are 1/n of
     # those in t and G has two factors of them, so G_u = G_t / n^2; times n^2 (exact, a
@@ -473,7 +479,10 @@ class CertifiedPhantom(AbstractMethod):
             # one output (live in bit 0, the sign variations above it): XLA emits a loop
             # fusion per output and copies G's formation into each
             at = _take_at(lane % n_pairs)
-            live, variations, _ = vm(piece_certificate)(*_stacked(qs, rr), at(inv), at(tol))
+            q, r = _stacked(qs, rr)
+            u = at(inv)
+            band_piece = vm(lambda *a: _piece_band(*a, self.band))(q, r, u, at(size))
+            live, variations, _ = vm(piece_certificate)(q, r, u, jnp.minimum(at(tol), band_piece))
             return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces

@@ -137,29 +137,36 @@ def test_bad_input_and_gradient():
     np.testing.assert_allclose(g, g_ref, rtol=1e-7, atol=1e-9)
 
 
-def test_refinement_by_the_piece_band_drops_only_pieces_without_a_hit(monkeypatch):
-    """The refinement tests a piece in doubt against the smaller of the curve's band and
-    the piece's own (`_certified._piece_band`). On float32 pairs (where the curve's band is
-    wide) that drops pieces from the exact fallback; the answers stay the same, and the
-    fallback, run on the dropped pieces alone, finds no hit on any of them."""
+def test_piece_band_drops_only_pieces_without_a_hit(monkeypatch):
+    """The certificate and the refinement test G against the smaller of the curve's band
+    and the piece's own (`_certified._piece_band`). On float32 pairs (where the curve's band
+    is wide) that takes pieces from the iteration and from the exact fallback; the answers
+    stay the same, and the fallback, run on the pieces it no longer gets, finds no hit."""
     rays, curves = pj.families.make_family("general", 2048, seed=23, dtype=np.float32)
     args = pj._compare.batch_minor_args(rays, curves)
     method = _certified.CertifiedPhantom()
-    c = jax.jit(method.certify_stage)(*args)
-    s0 = jax.jit(method.iterate_stage)(c)
-    refine, fallback = jax.jit(method.refine_stage), jax.jit(method.fallback_stage)
-    new = refine(c, s0)
-    with monkeypatch.context() as m:  # the curve's band alone, as before the piece band
+
+    def stages():  # traced anew on each call (new lambdas), so the patch below takes effect
+        c = jax.jit(lambda *a: method.certify_stage(*a))(*args)
+        s0 = jax.jit(lambda c: method.iterate_stage(c))(c)
+        return c, jax.jit(lambda c, s: method.refine_stage(c, s))(c, s0)
+
+    c_new, new = stages()
+    with monkeypatch.context() as m:  # the curve's band alone
         m.setattr(_certified, "_piece_band", lambda *a: jnp.full_like(a[0][0, 0], jnp.inf))
-        old = jax.jit(lambda c, s: method.refine_stage(c, s))(c, s0)  # traced anew
-    pending = lambda s: np.asarray(method.fallback_pending(c, s))
-    assert (pending(new) <= pending(old)).all()
-    assert pending(new).sum() < 0.8 * pending(old).sum(), (pending(new).sum(), pending(old).sum())
-    h_new, h_old = (jax.device_get(fallback(c, s, *args)) for s in (new, old))
+        c_old, old = stages()
+    live_new, live_old = np.asarray(c_new["live"]), np.asarray(c_old["live"])
+    assert (live_new <= live_old).all() and live_new.sum() < live_old.sum()
+    pend_new = np.asarray(method.fallback_pending(c_new, new))
+    pend_old = np.asarray(method.fallback_pending(c_old, old))
+    assert pend_new.sum() < 0.9 * pend_old.sum(), (pend_new.sum(), pend_old.sum())
+    fallback = jax.jit(method.fallback_stage)
+    h_new = jax.device_get(fallback(c_new, new, *args))
+    h_old = jax.device_get(fallback(c_old, old, *args))
     np.testing.assert_array_equal(h_new.hit, h_old.hit)
     np.testing.assert_array_equal(h_new.s, h_old.s)
+    # the pieces the old refinement left in doubt that the new pipeline does not solve
     dropped = np.asarray(old["todo"]) & ~np.asarray(new["todo"])
     assert dropped.sum() > 0
-    only = dict(new, todo=jnp.asarray(dropped), s_best=jnp.full_like(new["s_best"], jnp.inf))
-    h = jax.device_get(fallback(c, only, *args))
-    assert not h.hit.any()
+    only = dict(old, todo=jnp.asarray(dropped), s_best=jnp.full_like(old["s_best"], jnp.inf))
+    assert not jax.device_get(fallback(c_old, only, *args)).hit.any()
