@@ -240,8 +240,6 @@ def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False
 
     def g(idx):  # the arguments of `f` for the lanes `idx`
         block_args = tuple(_take(args, idx))
-        if with_index == "raw":
-            return (idx,) + block_args
         return ((jnp.minimum(idx, n - 1),) + block_args) if with_index else block_args
 
     shapes = jax.eval_shape(f, *g(jnp.zeros((blk,), jnp.int32)))
