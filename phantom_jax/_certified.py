@@ -122,8 +122,8 @@ Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`,
 "general" pairs, two host devices, the two calls alternating in one process): 2.87x, 2.98x,
 3.04x and 3.04x plain phantom's cost on 2026-12-24 at 09:55-10:10 (certified 1.50-1.60e6
 pairs/s; float64 3.30-3.33x), after the piece's own band (above) and the last lanes of each
-lane loop in one block (`_schedule.run_lanes`'s `finish`); 3.33-3.51x at 07:40 (phantom 5.0-5.2e6 pairs/s, certified
-1.47-1.51e6; float64 3.36x), after the eager kernels moved to 512-bit vectors and the chunk
+lane loop in one block (`_schedule.run_lanes`'s `finish`); 3.33-3.51x at 07:40 (phantom
+5.0-5.2e6 pairs/s, certified 1.47-1.51e6; float64 3.36x), after the eager kernels moved to 512-bit vectors and the chunk
 loop stopped copying between devices, which sped plain phantom up more than certified
 (docs/speed.md, "session 24"); 3.28-3.64x at 06:00 (phantom 4.93e6, certified 1.5e6; float64
 2.84x), after `pj.intersect` ran certified in
@@ -268,7 +268,8 @@ def _piece_band(q, rr, g_units, size, band: float):
     rs = [rr[i] * g_units for i in range(4)]
     der = lambda a: [3 * (a[k + 1] - a[k]) for k in range(3)]
     ax, ay, ar = top(xs), top(ys), top(rs)
-    mag = top(der(zs)) ** 2 * (ax * ax + ay * ay + ar * ar) + (ax * top(der(xs)) + ay * top(der(ys))) ** 2
+    mag = (top(der(zs)) ** 2 * (ax * ax + ay * ay + ar * ar)
+           + (ax * top(der(xs)) + ay * top(der(ys))) ** 2)
     return band * eps * coord * mag * float(_PIECES**2)
 
 
