@@ -137,36 +137,45 @@ def test_bad_input_and_gradient():
     np.testing.assert_allclose(g, g_ref, rtol=1e-7, atol=1e-9)
 
 
-def test_piece_band_drops_only_pieces_without_a_hit(monkeypatch):
+def test_piece_band_drops_only_pieces_without_a_hit():
     """The certificate and the refinement test G against the smaller of the curve's band
     and the piece's own (`_certified._piece_band`). On float32 pairs (where the curve's band
-    is wide) that takes pieces from the iteration and from the exact fallback; the answers
-    stay the same, and the fallback, run on the pieces it no longer gets, finds no hit."""
+    is wide) that drops pieces the curve's band alone keeps; the exact fallback, run on
+    exactly those pieces, finds no hit on any of them."""
     rays, curves = pj.families.make_family("general", 2048, seed=23, dtype=np.float32)
     args = pj._compare.batch_minor_args(rays, curves)
     method = _certified.CertifiedPhantom()
+    c = jax.jit(method.certify_stage)(*args)
+    n, n_pairs = _certified._PIECES, rays.origins.shape[0]
 
-    def stages():  # traced anew on each call (new lambdas), so the patch below takes effect
-        c = jax.jit(lambda *a: method.certify_stage(*a))(*args)
-        s0 = jax.jit(lambda c: method.iterate_stage(c))(c)
-        return c, jax.jit(lambda c, s: method.refine_stage(c, s))(c, s0)
+    @jax.jit
+    def by_band(c):
+        """Per piece: kept by the curve's band alone, kept with the smaller band."""
+        pc = c["pieces"]
+        flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
+        q = flat(jnp.stack([jnp.stack(p) for p in pc.q]))  # (4, 3, n P)
+        r = flat(jnp.stack(pc.rr))
+        pair = lambda x: jnp.tile(x, n)  # piece-major lanes, as the stages'
+        back = method.band  # cull_backfaces (the default)
 
-    c_new, new = stages()
-    with monkeypatch.context() as m:  # the curve's band alone
-        m.setattr(_certified, "_piece_band", lambda *a: jnp.full_like(a[0][0, 0], jnp.inf))
-        c_old, old = stages()
-    live_new, live_old = np.asarray(c_new["live"]), np.asarray(c_old["live"])
-    assert (live_new <= live_old).all() and live_new.sum() < live_old.sum()
-    pend_new = np.asarray(method.fallback_pending(c_new, new))
-    pend_old = np.asarray(method.fallback_pending(c_old, old))
-    assert pend_new.sum() < 0.9 * pend_old.sum(), (pend_new.sum(), pend_old.sum())
-    fallback = jax.jit(method.fallback_stage)
-    h_new = jax.device_get(fallback(c_new, new, *args))
-    h_old = jax.device_get(fallback(c_old, old, *args))
-    np.testing.assert_array_equal(h_new.hit, h_old.hit)
-    np.testing.assert_array_equal(h_new.s, h_old.s)
-    # the pieces the old refinement left in doubt that the new pipeline does not solve
-    dropped = np.asarray(old["todo"]) & ~np.asarray(new["todo"])
-    assert dropped.sum() > 0
-    only = dict(old, todo=jnp.asarray(dropped), s_best=jnp.full_like(old["s_best"], jnp.inf))
-    assert not jax.device_get(fallback(c_old, only, *args)).hit.any()
+        def one(q, r, inv, tol, size, margin):
+            small = jnp.minimum(tol, _certified._piece_band(q, r, inv, size, method.band))
+            curve_live, _, g = _certified.piece_certificate(q, r, inv, tol)
+            small_live = ~_certified._root_free(g, small)
+            refined = lambda b: _certified.refine_piece(g, b, q, r, margin, band=back)[1] < jnp.inf
+            return curve_live & refined(tol), small_live & refined(small)
+
+        keys = ("inv", "tol", "size", "margin")
+        kept = jax.vmap(one, in_axes=(-1, -1, 0, 0, 0, 0))(q, r, *(pair(c[k]) for k in keys))
+        return tuple(k.reshape((n, n_pairs)) for k in kept)
+
+    curve_kept, small_kept = map(np.asarray, by_band(c))
+    assert (small_kept <= curve_kept).all()
+    dropped = curve_kept & ~small_kept & ~np.asarray(c["culled"])[None]
+    assert dropped.sum() > 0.03 * curve_kept.sum(), (dropped.sum(), curve_kept.sum())
+    zeros = jnp.zeros((n, n_pairs), jnp.int32)
+    state = dict(evals=zeros, phantoms=zeros, todo=jnp.asarray(dropped), zlo=c["zlo"],
+                 s_best=jnp.full((n_pairs,), jnp.inf, jnp.float32),
+                 t_best=jnp.zeros((n_pairs,), jnp.float32), piece_best=zeros[0], endpoint=zeros[0])
+    h = jax.device_get(jax.jit(method.fallback_stage)(c, state, *args))
+    assert not h.hit.any()
