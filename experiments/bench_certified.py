@@ -60,8 +60,11 @@ def method_at(rev: str):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     src = subprocess.run(["git", "show", f"{rev}:phantom_jax/_certified.py"], cwd=root,
                          check=True, capture_output=True, text=True).stdout
+    # not registered (the package's own class keeps the name), but named as registered: the
+    # name picks `pj.intersect`'s chunk (`_memory.preferred_chunk`), so both run alike
     src = src.replace("from ._base import AbstractMethod, register",
-                      "from ._base import AbstractMethod\nregister = lambda *a, **k: (lambda c: c)")
+                      "from ._base import AbstractMethod\n"
+                      "register = lambda name, **k: (lambda c: setattr(c, 'name', name) or c)")
     name = "phantom_jax._certified_at_" + rev.replace("/", "_").replace("~", "_")
     mod = types.ModuleType(name)
     mod.__package__ = "phantom_jax"
