@@ -617,6 +617,12 @@ class CertifiedPhantom(AbstractMethod):
         ray = tuple(map(lax.stop_gradient, (o, d, tmin, tmax, points)))
         rflat = tuple(r.reshape(-1) for r in pieces.rr)  # radius pieces: frame-independent
 
+        # blocks of 1024 lanes (992) in float32, 512 (480) in float64: its chunks of 8192 pairs
+        # per device leave ~280 pending pieces ("general"), and a float64 lane costs more
+        # (measured, 65536 pairs, 2 host devices, interleaved, same bits: float64 1.02-1.03x
+        # "general" and "hits"; float32 0.99x, so 1024 stays there)
+        fallback_block = 512 if dtype == jnp.float64 else 1024
+
         def solve(lane, *rw):
             pair, piece = lane % n_pairs, lane // n_pairs
             at = lambda x: jnp.take(x, pair, axis=-1, mode="clip")
@@ -628,7 +634,7 @@ class CertifiedPhantom(AbstractMethod):
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
         hk, sk, tk, k, ok = map_live(
-            solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=1024, with_index=True,
+            solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=fallback_block, with_index=True,
         )
         shape = lambda x: x.reshape((n, n_pairs))
         pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))
