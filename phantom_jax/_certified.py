@@ -571,8 +571,10 @@ class CertifiedPhantom(AbstractMethod):
             q, r = _stacked(qs, rr)
             inv = at(cert["inv"])
             _, _, g = vm(piece_certificate)(q, r, inv, at(tol))
-            # the smaller of the curve's band and the fallback's own on the piece: a piece
-            # root-free by either is one the fallback's exact solve finds no root on
+            # the smaller of the curve's band and the piece's own: a sub-piece beyond either
+            # holds no root of G outside its coefficients' roundoff, and the fallback's
+            # exact solve, whose band on the piece is no larger (`_piece_band`), would find
+            # none there either (tested: tests/test_certified.py)
             size = at(cert["size"])
             band_piece = vm(lambda *a: _piece_band(*a, self.band))(q, r, inv, size)
             back = self.band if self.cull_backfaces else 0.0
