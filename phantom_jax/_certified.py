@@ -244,7 +244,9 @@ def _piece_band(q, rr, g_units, size, band: float):
     of `piece_certificate`'s `g` (the whole curve's scaling `g_units` = its `inv`, times
     `_PIECES`^2): `band` eps times `coord` times the largest coefficient of the bound `mag`
     on G's terms (`_exact._g_bernstein`) on the piece, as `Exact._prepare` forms it for the
-    piece alone (the fallback's solve), except that `coord` (the coordinates' roundoff in
+    piece alone (the fallback's solve), except that that coefficient is bounded from above
+    by products of the factors' maxima (cheaper than the Bernstein products, and no
+    smaller), and that `coord` (the coordinates' roundoff in
     units of the piece's xy scale) is taken from the whole curve's ray-frame `size` (max
     |coordinate| + max radius: the piece's control points are de Casteljau pieces of the
     whole curve's, with its absolute roundoff), not from the piece's own coordinates. So
@@ -271,6 +273,13 @@ def _piece_band(q, rr, g_units, size, band: float):
     mag = (top(der(zs)) ** 2 * (ax * ax + ay * ay + ar * ar)
            + (ax * top(der(xs)) + ay * top(der(ys))) ** 2)
     return band * eps * coord * mag * float(_PIECES**2)
+
+
+def _smaller_band(q, rr, g_units, tol, size, band: float):
+    """Per lane of a block (`q` `(4, 3, m)`, `rr` `(4, m)`, the rest `(m,)`): the smaller of
+    the curve's band `tol` and the piece's own (`_piece_band`), the band the certificate
+    and the refinement test G against."""
+    return jnp.minimum(tol, vm(lambda *a: _piece_band(*a, band))(q, rr, g_units, size))
 
 
 def _stacked(qs, rr):
@@ -484,8 +493,8 @@ class CertifiedPhantom(AbstractMethod):
             at = _take_at(lane % n_pairs)
             q, r = _stacked(qs, rr)
             u = at(inv)
-            band_piece = vm(lambda *a: _piece_band(*a, self.band))(q, r, u, at(size))
-            live, variations, _ = vm(piece_certificate)(q, r, u, jnp.minimum(at(tol), band_piece))
+            small = _smaller_band(q, r, u, at(tol), at(size), self.band)
+            live, variations, _ = vm(piece_certificate)(q, r, u, small)
             return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces
@@ -575,15 +584,14 @@ class CertifiedPhantom(AbstractMethod):
             # holds no root of G outside its coefficients' roundoff, and the fallback's
             # exact solve, whose band on the piece is no larger (`_piece_band`), would find
             # none there either (tested: tests/test_certified.py)
-            size = at(cert["size"])
-            band_piece = vm(lambda *a: _piece_band(*a, self.band))(q, r, inv, size)
+            small = _smaller_band(q, r, inv, at(tol), at(cert["size"]), self.band)
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
             # only the depth bound: +inf exactly where no sub-piece may hold a root (the
             # bounds of finite coordinates are finite), so it also says `live`; as two
             # outputs, XLA copied the whole refinement into each one's loop fusion
             # (measured: 2 x 18 ms on 65536 general float32 pairs)
-            return vm(one)(g, jnp.minimum(at(tol), band_piece), q, r, at(margin))[1]
+            return vm(one)(g, small, q, r, at(margin))[1]
 
         zlo = map_live(refine, flat(todo),
                        (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),

@@ -159,7 +159,8 @@ def test_piece_band_drops_only_pieces_without_a_hit():
         back = method.band  # cull_backfaces (the default)
 
         def one(q, r, inv, tol, size, margin):
-            small = jnp.minimum(tol, _certified._piece_band(q, r, inv, size, method.band))
+            small = _certified._smaller_band(q[..., None], r[..., None], inv[None], tol[None],
+                                             size[None], method.band)[0]
             curve_live, _, g = _certified.piece_certificate(q, r, inv, tol)
             small_live = ~_certified._root_free(g, small)
             refined = lambda b: _certified.refine_piece(g, b, q, r, margin, band=back)[1] < jnp.inf
