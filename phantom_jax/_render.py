@@ -68,7 +68,6 @@ A scene is a `pj.Scene` (BVH, `pj.trace`) or, for tiny scenes, a `pj.Curves` of 
 
 from __future__ import annotations
 
-import functools
 import math
 
 import equinox as eqx
@@ -77,10 +76,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _xla
-from ._api import _attach
 from ._base import resolve_method
 from ._progress import reporter
-from ._scene import _trace_hits, brute_force_hits, side_kind
+from ._scene import _trace_hits, at_winning_curves, brute_force_hits, side_kind
 from ._spawn import offset_origin
 from ._types import Curves, Rays
 from . import _bezier as bz
@@ -306,8 +304,9 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         hit, s, t, n, curve, iters, kind = _primary(fixed, method, o, d, wscene)
     if differentiable:
         curves = _scene_curves(scene)
-        s, t, n = _attach_pixels(method.normal_mode, hit, kind, s, t, n, curve, o, d,
-                                 curves.points, curves.radii)
+        point = o + s[:, None] * d  # a field the rule carries; not used here
+        s, t, _, n = at_winning_curves(method.normal_mode, (s, t, point, n), hit, kind, curve,
+                                       o, d, curves.points, curves.radii)
     if ao_samples > 0:
         sg = jax.lax.stop_gradient  # AO visibility is piecewise constant: no gradient
         if eager:
@@ -322,16 +321,6 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         ao = jnp.ones(hit.shape, o.dtype)
     rgb, depth = _shade(d, hit, s, n, ao, albedo, ambient, background)
     return rgb, ao, depth, hit, n, curve, t, iters
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _attach_pixels(normal_mode, hit, kind, s, t, n, curve, o, d, points, radii):
-    """`s, t, n` of the primary hits with their derivative along the scene's `points, radii`
-    (and `o, d`) attached: the identity on values."""
-    rows = (jnp.arange(hit.shape[0], dtype=jnp.int32), jnp.maximum(curve, 0))
-    point = o + s[:, None] * d  # a field _attach carries; not used here
-    s, t, _, n = _attach(normal_mode, (s, t, point, n), hit, kind, rows, o, d, points, radii)
-    return s, t, n
 
 
 # Pixels per call of the jitted stages (with 4 AO rays a chunk traces up to 5x as many rays).

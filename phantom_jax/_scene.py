@@ -85,8 +85,7 @@ from jax.sharding import Mesh, PartitionSpec
 from . import _geometry as geo
 from . import _memory
 from . import _xla
-from ._api import (_guarded_batch, _intersect, _reshape_out, attach_derivatives,
-                   pairwise_rays)
+from ._api import _attach, _guarded_batch, _intersect, _reshape_out, pairwise_rays
 from ._base import resolve_method
 from ._bvh import Bvh, closest_hits
 from ._progress import reporter
@@ -497,14 +496,27 @@ def _reshape_flat(tree, shape):
 
 
 @functools.partial(jax.jit, static_argnums=0)  # one program with the rows, not eager ops
+@functools.partial(jax.jit, static_argnums=(0,))
+def at_winning_curves(normal_mode, fields, hit, kind, curve, origins, directions, points,
+                      radii):
+    """`fields = (s, t, point, normal)` of flat results `i`, ray `i` of `origins, directions`
+    against curve `curve[i]` of `points, radii` (-1 on a miss: no derivative), with that
+    pair's implicit derivative attached (`_api._attach`, the rule of
+    `_api.attach_derivatives`): the identity on values. `pj.trace` and `pj.render` both
+    attach their hits' derivatives through it."""
+    rows = (jnp.arange(hit.shape[0], dtype=jnp.int32), jnp.maximum(curve, 0))
+    return _attach(normal_mode, fields, hit, kind, rows, origins, directions, points, radii)
+
+
 def _with_ray_derivatives(normal_mode, h: Hit, rays: Rays, curves: Curves) -> Hit:
     """Flat `h` (with `kind`) with the derivative of ray `i` against its curve `h.curve[i]`
-    attached (`_api.attach_derivatives`; a miss, curve -1, has none)."""
+    attached (`at_winning_curves`)."""
     n = h.hit.shape[0]
     flat = lambda x, tail: x.reshape((n,) + tail)
-    rows = (jnp.arange(n, dtype=jnp.int32), jnp.maximum(h.curve, 0))
-    return attach_derivatives(normal_mode, h, rows, flat(rays.origins, (3,)),
-                              flat(rays.directions, (3,)), curves.points, curves.radii)
+    s, t, point, normal = at_winning_curves(
+        normal_mode, (h.s, h.t, h.point, h.normal), h.hit, h.kind, h.curve,
+        flat(rays.origins, (3,)), flat(rays.directions, (3,)), curves.points, curves.radii)
+    return dataclasses.replace(h, s=s, t=t, point=point, normal=normal)
 
 
 def _trace_hits(m, scene, rays, *, chunk_size=None, memory_limit=None, progress=None,
