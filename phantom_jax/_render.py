@@ -304,8 +304,7 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         hit, s, t, n, curve, iters, kind = _primary(fixed, method, o, d, wscene)
     if differentiable:
         curves = _scene_curves(scene)
-        point = o + s[:, None] * d  # a field the rule carries; not used here
-        s, t, _, n = at_winning_curves(method.normal_mode, (s, t, point, n), hit, kind, curve,
+        s, t, _, n = at_winning_curves(method.normal_mode, (s, t, None, n), hit, kind, curve,
                                        o, d, curves.points, curves.radii)
     if ao_samples > 0:
         sg = jax.lax.stop_gradient  # AO visibility is piecewise constant: no gradient

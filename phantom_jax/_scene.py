@@ -495,7 +495,6 @@ def _reshape_flat(tree, shape):
     return _reshape_out(tree, shape)
 
 
-@functools.partial(jax.jit, static_argnums=0)  # one program with the rows, not eager ops
 @functools.partial(jax.jit, static_argnums=(0,))
 def at_winning_curves(normal_mode, fields, hit, kind, curve, origins, directions, points,
                       radii):
@@ -503,11 +502,17 @@ def at_winning_curves(normal_mode, fields, hit, kind, curve, origins, directions
     against curve `curve[i]` of `points, radii` (-1 on a miss: no derivative), with that
     pair's implicit derivative attached (`_api._attach`, the rule of
     `_api.attach_derivatives`): the identity on values. `pj.trace` and `pj.render` both
-    attach their hits' derivatives through it."""
+    attach their hits' derivatives through it. A `point` of None (the render keeps none) is
+    `origins + s directions` here."""
+    s, t, point, normal = fields
+    if point is None:
+        point = origins + s[:, None] * directions
     rows = (jnp.arange(hit.shape[0], dtype=jnp.int32), jnp.maximum(curve, 0))
-    return _attach(normal_mode, fields, hit, kind, rows, origins, directions, points, radii)
+    return _attach(normal_mode, (s, t, point, normal), hit, kind, rows, origins, directions,
+                   points, radii)
 
 
+@functools.partial(jax.jit, static_argnums=0)  # one program with the rows, not eager ops
 def _with_ray_derivatives(normal_mode, h: Hit, rays: Rays, curves: Curves) -> Hit:
     """Flat `h` (with `kind`) with the derivative of ray `i` against its curve `h.curve[i]`
     attached (`at_winning_curves`)."""
