@@ -123,8 +123,8 @@ Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`,
 3.04x and 3.04x plain phantom's cost on 2026-12-24 at 09:55-10:10 (certified 1.50-1.60e6
 pairs/s; float64 3.30-3.33x), after the piece's own band (above) and the last lanes of each
 lane loop in one block (`_schedule.run_lanes`'s `finish`); 3.33-3.51x at 07:40 (phantom
-5.0-5.2e6 pairs/s, certified 1.47-1.51e6; float64 3.36x), after the eager kernels moved to 512-bit vectors and the chunk
-loop stopped copying between devices, which sped plain phantom up more than certified
+5.0-5.2e6 pairs/s, certified 1.47-1.51e6; float64 3.36x), after the eager kernels moved to
+512-bit vectors and the chunk loop stopped copying between devices, which sped plain phantom up more than certified
 (docs/speed.md, "session 24"); 3.28-3.64x at 06:00 (phantom 4.93e6, certified 1.5e6; float64
 2.84x), after `pj.intersect` ran certified in
 chunks of 16384 pairs per device (`_memory.preferred_chunk`: its temporaries are then reused
@@ -644,7 +644,8 @@ class CertifiedPhantom(AbstractMethod):
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
         hk, sk, tk, k, ok = map_live(
-            solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=fallback_block, with_index=True,
+            solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=fallback_block,
+            with_index=True,
         )
         shape = lambda x: x.reshape((n, n_pairs))
         pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))
