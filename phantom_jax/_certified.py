@@ -174,7 +174,7 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
 from ._phantom import Phantom, _to_lanes
-from ._schedule import batch_minor as vm, map_live, run_lanes
+from ._schedule import batch_minor as vm, map_live, map_prefix, run_lanes
 from ._types import RESULTS
 
 _LEVELS = 3
@@ -536,11 +536,20 @@ class CertifiedPhantom(AbstractMethod):
         cap = min(n * n_pairs, max(self.block, 2 * n_pairs))
 
         def iterate(lanes, skip):
-            it = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))(lanes, skip)
-            it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, lanes,
+            # the block's live pieces come first (map_live): their start cones and the first
+            # `first_pass` steps run on slices of them alone (map_prefix), not on the padding
+            # (1.1 P of the 2 P lanes on "general" pairs, decided at its start), and with no
+            # gather (run_lanes compacts the running pieces for every later round)
+            live = jnp.sum(~skip)
+            start = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))
+            step = vm(ph.piece_step)
+            first = lambda p, k: lax.fori_loop(0, self.first_pass, lambda _, s: step(s, p),
+                                               start(p, k))
+            it = map_prefix(first, live, (lanes, skip), block=self.block // 4)
+            it = run_lanes(step, vm(ph.piece_running), it, lanes,
                            first_pass=self.first_pass, block=self.block,
                            tail=self.tail)
-            r = vm(ph.piece_result)(it, lanes)
+            r = map_prefix(vm(ph.piece_result), live, (it, lanes), block=self.block // 4)
             return r.found, r.t, r.depth, r.second, r.evaluations, r.phantoms
 
         out = map_live(iterate, flat_live, (lanes, skip), (False, 0.0, 0.0, False, 0, 0),

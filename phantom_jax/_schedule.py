@@ -219,6 +219,33 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
     return over_live_blocks(running(state), finish, state, last)
 
 
+def map_prefix(f, count, args, *, block: int = 1024):
+    """`f(*args)` on lanes `0 .. count - 1` of `args` (lane axis last), by slices of
+    `block_size(block, n)` lanes; a lane from `count` on gets either `f` of itself (it shares
+    a slice with the last of those) or `f` of lane n - 1.
+
+    For a block whose live lanes come first and whose other lanes all repeat its last lane
+    (a block that `map_live` gathered: padding repeats lane n - 1): every lane then gets `f`
+    of itself, at the cost of the live lanes, not of the whole block. `f` must act lane by
+    lane: the last slice ends at lane n and may repeat lanes of the one before it, which get
+    the same values again.
+    """
+    n = jax.tree_util.tree_leaves(args)[0].shape[-1]
+    blk = block_size(block, n)
+    cut = lambda tree, start, size: jax.tree_util.tree_map(
+        lambda x: lax.dynamic_slice_in_dim(x, start, size, axis=-1), tree)
+    last = f(*cut(args, n - 1, 1))
+    out = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, x.shape[:-1] + (n,)), last)
+
+    def body(b, out):
+        start = jnp.minimum(b * blk, n - blk)
+        sub = f(*cut(args, start, blk))
+        return jax.tree_util.tree_map(
+            lambda x, y: lax.dynamic_update_slice_in_dim(x, y, start, axis=-1), out, sub)
+
+    return lax.fori_loop(0, (count + blk - 1) // blk, body, out)
+
+
 def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False):
     """`f(*args)` on the live lanes only, gathered `block` at a time; `fill` elsewhere.
 

@@ -218,6 +218,36 @@ def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
     np.testing.assert_array_equal(np.asarray(out), np.where(live, 0.0, -1.0))
 
 
+def test_map_prefix_equals_f_on_a_block_padded_with_its_last_lane():
+    """`_schedule.map_prefix` (certified's start and result cones on a block's live lanes):
+    on lanes below `count` it is `f`; past them it is `f` of the lane itself or of the last
+    lane, so on a block whose lanes from `count` on repeat its last lane (as `map_live`
+    pads) it equals `f` everywhere. Counts of none, under a slice, a slice's worth, between
+    slices (the last slice then overlaps the one before it) and all lanes; pytrees in and
+    out."""
+    from phantom_jax import _schedule
+
+    n, block = 1000, 256  # slices of 256 lanes, the last one ending at lane 1000
+    f = lambda x, k: (x[0] - x[1], {"k": 2 * k})  # (one rounding: equal to numpy's)
+    run = jax.jit(lambda c, x, k: _schedule.map_prefix(f, c, (x, k), block=block))
+    x0 = rng.normal(size=(2, n)).astype(np.float32)
+    k0 = rng.integers(0, 9, size=n).astype(np.int32)
+    for count in (0, 5, 256, 700, 999, 1000):
+        lane = np.arange(n) < count
+        for x, k, padded in ((x0, k0, False),
+                             (np.where(lane, x0, x0[:, -1:]), np.where(lane, k0, k0[-1]), True)):
+            want_x, want_k = x[0] - x[1], 2 * k
+            got_x, got_k = run(jnp.int32(count), jnp.asarray(x), jnp.asarray(k))
+            got_x, got_k = np.asarray(got_x), np.asarray(got_k["k"])
+            np.testing.assert_array_equal(got_x[lane], want_x[lane])
+            np.testing.assert_array_equal(got_k[lane], want_k[lane])
+            own_or_last = lambda got, want: np.all((got == want) | (got == want[-1]))
+            assert own_or_last(got_x, want_x) and own_or_last(got_k, want_k)
+            if padded:
+                np.testing.assert_array_equal(got_x, want_x)
+                np.testing.assert_array_equal(got_k, want_k)
+
+
 def test_tail_blocks_reach_every_live_lane_once_and_change_no_lane():
     """`over_live_blocks` with `tail` visits each live lane exactly once (full blocks, then
     small blocks for the rest) for live counts of none, under one small block, between the
