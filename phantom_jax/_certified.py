@@ -500,14 +500,18 @@ class CertifiedPhantom(AbstractMethod):
         # G's coefficients are not kept: the refinement forms them again on its few pieces
         # (an (11, n P) array of them, filled and scattered, cost more than that: 46 MB of
         # fresh pages per 65536 pairs, measured ~20-30 ms of the certificate's ~0.2 s).
-        # Blocks of 2 `block` pieces (8192 by default), not one block of all the near pieces
-        # (2 P, with 1.35 P near on "general" pairs): G's ~30 temporaries per lane then stay
-        # in cache (measured, 2 host devices, interleaved: certified 62-64 -> 60 ms on 65536
-        # general float32 pairs, 71 -> 63 on "hits", 257 -> 240 on 262144 general; 65536
-        # general pairs on one device, this map alone: 15 -> 5 ms)
+        # Blocks of `block // 2` pieces (2016 lanes by default), not one block of all the
+        # near pieces (2 P, with 1.35 P near on "general" pairs): G's ~30 temporaries per
+        # lane then stay in cache (measured, 2 host devices, interleaved: blocks of 8160
+        # instead of one block, certified 62-64 -> 60 ms on 65536 general float32 pairs, 71
+        # -> 63 on "hits", 257 -> 240 on 262144 general; 65536 general pairs on one device,
+        # this map alone: 15 -> 5 ms). 2016 lanes instead of 8160 (2026-12-24, one core,
+        # 8192 general float64 pairs, interleaved, same answers): less padding in the last
+        # block (~11000 near pieces ran in 2 x 8160 lanes), the kernel 10.29 -> 9.92 ms;
+        # 992 lanes measured the same as 2016
         code = map_live(
             cert, flat(near), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
-            0, block=2 * self.block, with_index=True,
+            0, block=self.block // 2, with_index=True,
         )
         live = near & ((code & 1) != 0).reshape((n, n_pairs))
         variations = code >> 1
