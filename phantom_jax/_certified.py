@@ -575,11 +575,16 @@ class CertifiedPhantom(AbstractMethod):
         )
 
     def refine_stage(self, cert: dict, state: dict) -> dict:
-        """The pieces left in doubt (`todo`), halved `_REFINE` more times (`refine_piece`):
-        those whose sub-pieces are all root-free leave `todo`, the others get the sharper
-        depth bound of their sub-pieces that may hold a root."""
+        """The pieces left in doubt (`todo`) that may still beat the best phantom hit,
+        halved `_REFINE` more times (`refine_piece`): those whose sub-pieces are all
+        root-free leave `todo`, the others get the sharper depth bound of their sub-pieces
+        that may hold a root. The pieces in doubt whose depth bound is already beyond the
+        best hit leave `todo` unrefined: a sub-piece's bound is no lower than its piece's
+        (its control points lie in the piece's hull, its radii below the piece's largest),
+        so refined they would not reach the fallback either (`fallback_pending`)."""
         n = _PIECES
-        todo = state["todo"]
+        # the comparison of `fallback_pending`, on the piece's bound from the certificate
+        todo = state["todo"] & (cert["zlo"] / cert["frame"][1] < state["s_best"])
         n_pairs = todo.shape[-1]
         pc = cert["pieces"]
         margin = cert["margin"]  # (P,)
