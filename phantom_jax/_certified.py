@@ -113,14 +113,20 @@ formed only on the pieces of the others that pass the cheap tests, gathered into
 when there are more than 2 per pair) and run as lanes of `_schedule.run_lanes` (the plain
 phantom schedule, which compacts the running pieces before each round; the earlier blocks
 of `block // 4` pieces, each with its own rounds, stepped whole blocks of mostly finished
-pieces); only the pieces in doubt are refined; only the pending pieces reach the exact
-solve. A pair sees the same computation as alone, so the answers
+pieces), their start cones, first pass and result cones on slices of the block's live
+pieces alone (`_schedule.map_prefix`); only the pieces in doubt whose depth bound is below
+the best phantom hit are refined; only the pending pieces reach the exact solve. A pair sees the same computation as alone, so the answers
 do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
 `refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`, float32
-"general" pairs, two host devices, the two calls alternating in one process): 2.87x, 2.98x,
-3.04x and 3.04x plain phantom's cost on 2026-12-24 at 09:55-10:10 (certified 1.50-1.60e6
+"general" pairs, two host devices, the two calls alternating in one process): 2.79x and 2.80x
+plain phantom's cost on 2026-12-24 at 15:40-15:43 (certified 1.73-1.85e6 pairs/s; float64
+2.99x and 2.95x), after the iteration's start, first pass and result ran on the live pieces
+alone, the certificate's blocks went to 2016 lanes and the refinement to the pieces that may
+beat the phantom hit (each measured against the code before it, interleaved in one process:
+`pj.intersect` float32 0.95x, float64 0.93x; docs/speed.md, "session 27"); 2.87x, 2.98x,
+3.04x and 3.04x at 09:55-10:10 (certified 1.50-1.60e6
 pairs/s; float64 3.30-3.33x), after the piece's own band (above) and the last lanes of each
 lane loop in one block (`_schedule.run_lanes`'s `finish`); 3.33-3.51x at 07:40 (phantom
 5.0-5.2e6 pairs/s, certified 1.47-1.51e6; float64 3.36x), after the eager kernels moved to
