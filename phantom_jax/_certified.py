@@ -115,9 +115,10 @@ phantom schedule, which compacts the running pieces before each round; the earli
 of `block // 4` pieces, each with its own rounds, stepped whole blocks of mostly finished
 pieces), their start cones, first pass and result cones on slices of the block's live
 pieces alone (`_schedule.map_prefix`); only the pieces in doubt whose depth bound is below
-the best phantom hit are refined; only the pending pieces reach the exact solve. A pair sees the same computation as alone, so the answers
-do not depend on the batch. The four stages are methods (`certify_stage`, `iterate_stage`,
-`refine_stage`, `fallback_stage`) so that experiments/bench_certified.py can time each.
+the best phantom hit are refined; only the pending pieces reach the exact solve. A pair
+sees the same computation as alone, so the answers do not depend on the batch. The four
+stages are methods (`certify_stage`, `iterate_stage`, `refine_stage`, `fallback_stage`) so
+that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`, float32
 "general" pairs, two host devices, the two calls alternating in one process): 2.79x and 2.80x
