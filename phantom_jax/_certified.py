@@ -121,9 +121,9 @@ stages are methods (`certify_stage`, `iterate_stage`, `refine_stage`, `fallback_
 that experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`, float32
-"general" pairs, two host devices, the two calls alternating in one process): 2.79x and 2.80x
-plain phantom's cost on 2026-12-24 at 15:40-15:43 (certified 1.73-1.85e6 pairs/s; float64
-2.99x and 2.95x), after the iteration's start, first pass and result ran on the live pieces
+"general" pairs, two host devices, the two calls alternating in one process): 2.79x, 2.80x
+and 2.91x plain phantom's cost on 2026-12-24 at 15:40-16:01 (certified 1.73-1.95e6 pairs/s;
+float64 2.99x, 2.95x and 3.04x), after the iteration's start, first pass and result ran on the live pieces
 alone, the certificate's blocks went to 2016 lanes and the refinement to the pieces that may
 beat the phantom hit (each measured against the code before it, interleaved in one process:
 `pj.intersect` float32 0.95x, float64 0.93x; docs/speed.md, "session 27"); 2.87x, 2.98x,
