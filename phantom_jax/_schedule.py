@@ -234,8 +234,11 @@ def map_prefix(f, count, args, *, block: int = 1024):
     blk = block_size(block, n)
     cut = lambda tree, start, size: jax.tree_util.tree_map(
         lambda x: lax.dynamic_slice_in_dim(x, start, size, axis=-1), tree)
-    last = f(*cut(args, n - 1, 1))
-    out = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, x.shape[:-1] + (n,)), last)
+    # lane n - 1's values from the last slice (a slice of 1 lane would compile `f` for a
+    # second size: ~4-7 s more for certified's program)
+    last = f(*cut(args, n - blk, blk))
+    out = jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x[..., -1:], x.shape[:-1] + (n,)), last)
 
     def body(b, out):
         start = jnp.minimum(b * blk, n - blk)
