@@ -219,10 +219,10 @@ def test_block_size_avoids_multiples_of_512_and_covers_every_lane():
 
 
 def test_map_prefix_equals_f_on_a_block_padded_with_its_last_lane():
-    """`_schedule.map_prefix` (certified's start and result cones on a block's live lanes):
-    on lanes below `count` it is `f`; past them it is `f` of the lane itself or of the last
-    lane, so on a block whose lanes from `count` on repeat its last lane (as `map_live`
-    pads) it equals `f` everywhere. Counts of none, under a slice, a slice's worth, between
+    """`_schedule.map_prefix` (certified's start, first pass and result on a block's live
+    lanes): on lanes below `count` it is `f`; past them it is `f` of the lane itself or of
+    the last lane, so on a block whose lanes from `count` on repeat its last lane (as
+    `map_live` pads) it equals `f` everywhere. Counts of none, under a slice, a slice's worth, between
     slices (the last slice then overlaps the one before it) and all lanes; pytrees in and
     out."""
     from phantom_jax import _schedule
