@@ -590,8 +590,7 @@ class CertifiedPhantom(AbstractMethod):
         (its control points lie in the piece's hull, its radii below the piece's largest),
         so refined they would not reach the fallback either (`fallback_pending`)."""
         n = _PIECES
-        # the comparison of `fallback_pending`, on the piece's bound from the certificate
-        todo = state["todo"] & (cert["zlo"] / cert["frame"][1] < state["s_best"])
+        todo = self.fallback_pending(cert, state)  # on the certificate's depth bounds
         n_pairs = todo.shape[-1]
         pc = cert["pieces"]
         margin = cert["margin"]  # (P,)
@@ -625,8 +624,11 @@ class CertifiedPhantom(AbstractMethod):
         return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
 
     def fallback_pending(self, cert: dict, state: dict):
-        """`(n, P)`: the pieces that the exact fallback would solve (for diagnostics)."""
-        return state["todo"] & (state.get("zlo", cert["zlo"]) / cert["frame"][1] < state["s_best"])
+        """`(n, P)`: the pieces in doubt whose depth bound (the refinement's where it ran,
+        else the certificate's) is below the pair's best phantom hit: before the refinement
+        the pieces it refines, after it those the exact fallback solves."""
+        zlo = state.get("zlo", cert["zlo"])
+        return state["todo"] & (zlo / cert["frame"][1] < state["s_best"])
 
     def fallback_stage(self, cert: dict, state: dict, o, d, tmin, tmax, points, radii):
         """The exact fallback, nearest doubtful piece first, only where it may beat the best;
@@ -639,8 +641,6 @@ class CertifiedPhantom(AbstractMethod):
         q, dlen, zmin, zmax, tiny = frame
         evals, phantoms = state["evals"], state["phantoms"]
         exact = Exact(cull_backfaces=self.cull_backfaces)
-        zlo_w = state["zlo"] / dlen
-        todo = state["todo"]
         s_best, t_best = state["s_best"], state["t_best"]
         piece_best, endpoint = state["piece_best"], state["endpoint"]
 
@@ -648,7 +648,7 @@ class CertifiedPhantom(AbstractMethod):
         # into blocks (map_live): the cost follows the number of pending pieces. A lane's
         # ray and world piece are built inside its block from the pair index (no n-fold
         # copies of the rays or world pieces of every pair)
-        pend = (todo & (zlo_w < s_best)).reshape(-1)  # piece-major lanes, as _to_lanes
+        pend = self.fallback_pending(cert, state).reshape(-1)  # piece-major, as _to_lanes
         ray = tuple(map(lax.stop_gradient, (o, d, tmin, tmax, points)))
         rflat = tuple(r.reshape(-1) for r in pieces.rr)  # radius pieces: frame-independent
 
