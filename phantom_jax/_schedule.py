@@ -132,6 +132,24 @@ def over_live_blocks(live, block: int, carry, body, *, tail: int | None = None):
     return lax.fori_loop(0, (rest + small - 1) // small, at(full * blk, small), carry)
 
 
+def _cut(tree, start, size: int):
+    """Lanes `start .. start + size - 1` of every leaf (lane axis last)."""
+    return jax.tree_util.tree_map(lambda x: lax.dynamic_slice_in_dim(x, start, size, axis=-1),
+                                  tree)
+
+
+def _paste(tree, sub, start):
+    """`tree` with lanes from `start` on replaced by `sub`'s."""
+    return jax.tree_util.tree_map(
+        lambda x, y: lax.dynamic_update_slice_in_dim(x, y, start, axis=-1), tree, sub)
+
+
+def _by_slices(n: int, blk: int, slices, carry, body):
+    """`carry = body(start, carry)` for the first `slices` slices of `blk` of `n` lanes, in
+    order; a slice that would pass lane n ends at it instead (and overlaps the one before)."""
+    return lax.fori_loop(0, slices, lambda b, c: body(jnp.minimum(b * blk, n - blk), c), carry)
+
+
 def _dense_round(state, inputs, inner, block: int):
     """One round over every lane in order, `block_size(block, n)` lanes at a time, by slices
     instead of gathers (the last block ends at lane n and may overlap the one before it: its
@@ -139,16 +157,11 @@ def _dense_round(state, inputs, inner, block: int):
     running one further along)."""
     n = jax.tree_util.tree_leaves(state)[0].shape[-1]
     blk = block_size(block, n)
-    cut = lambda tree, start: jax.tree_util.tree_map(
-        lambda x: lax.dynamic_slice_in_dim(x, start, blk, axis=-1), tree)
 
-    def body(b, state):
-        start = jnp.minimum(b * blk, n - blk)
-        sub = inner(cut(state, start), cut(inputs, start))
-        return jax.tree_util.tree_map(
-            lambda x, y: lax.dynamic_update_slice_in_dim(x, y, start, axis=-1), state, sub)
+    def body(start, state):
+        return _paste(state, inner(_cut(state, start, blk), _cut(inputs, start, blk)), start)
 
-    return lax.fori_loop(0, -(-n // blk), body, state)
+    return _by_slices(n, blk, -(-n // blk), state, body)
 
 
 FINISH = 256
@@ -232,21 +245,13 @@ def map_prefix(f, count, args, *, block: int = 1024):
     """
     n = jax.tree_util.tree_leaves(args)[0].shape[-1]
     blk = block_size(block, n)
-    cut = lambda tree, start, size: jax.tree_util.tree_map(
-        lambda x: lax.dynamic_slice_in_dim(x, start, size, axis=-1), tree)
     # lane n - 1's values from the last slice (a slice of 1 lane would compile `f` for a
     # second size: ~4-7 s more for certified's program)
-    last = f(*cut(args, n - blk, blk))
+    last = f(*_cut(args, n - blk, blk))
     out = jax.tree_util.tree_map(
         lambda x: jnp.broadcast_to(x[..., -1:], x.shape[:-1] + (n,)), last)
-
-    def body(b, out):
-        start = jnp.minimum(b * blk, n - blk)
-        sub = f(*cut(args, start, blk))
-        return jax.tree_util.tree_map(
-            lambda x, y: lax.dynamic_update_slice_in_dim(x, y, start, axis=-1), out, sub)
-
-    return lax.fori_loop(0, (count + blk - 1) // blk, body, out)
+    body = lambda start, out: _paste(out, f(*_cut(args, start, blk)), start)
+    return _by_slices(n, blk, (count + blk - 1) // blk, out, body)
 
 
 def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False):
