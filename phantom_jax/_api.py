@@ -9,7 +9,9 @@ the broadcast shape `S`, `c` pairs at a time, where `c` comes from the memory bu
    the inputs, only one chunk's;
 2. **kernel**: every pair is checked (`_geometry.check_pair`); a bad pair gets its result
    code and `hit=False`, and runs the kernel on a benign stand-in so that it costs no more
-   than a clean miss (`_guarded_batch`, batch-minor);
+   than a clean miss (`_guarded_batch`, batch-minor; `_guarded_chunk` takes the rays and
+   gives the Hit batch-major, as the caller's arrays are, and moves their batch axis inside
+   the kernel's program, where XLA fuses the transposes into the first and last fusions);
 3. **write**: the chunk's answer is written in place into the output `Hit`, which is the
    only `n`-sized allocation.
 
@@ -91,9 +93,30 @@ def _guarded_batch(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> H
     return batch_minor(_override_bad)(h, code)
 
 
-def _pair_spec(x):
-    """The batch-minor axis split over the mesh's "pairs" axis."""
-    return PartitionSpec(*(None,) * (x.ndim - 1), "pairs")
+# The batch axis of each kernel argument (`o, d, tmin, tmax, points, radii`): the rays as the
+# caller holds them (a chunk's rays are a slice of the caller's arrays, handed to the kernel
+# without a copy where they are host memory: `_host_rows`), the curves batch-minor (a curve
+# for all rays is broadcast once per call: inside the kernel its transposes were re-read by
+# every fusion that reads the points, 0.92x on 2^20 rays at one curve; `_rows_of`)
+_ARG_AXES = (0, 0, 0, 0, -1, -1)
+_SIDE_AXES = {"rays": _ARG_AXES[:4], "curves": _ARG_AXES[4:]}
+
+
+def _guarded_chunk(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> Hit:
+    """`_guarded_batch` on a chunk laid out as `_ARG_AXES` says (`o, d` `(B, 3)`, `points`
+    `(4, 3, B)`), its Hit batch-major. The rays' and the Hit's batch axes move inside the
+    kernel's program, fused into its first and last fusions (measured, 2^20 float32 rays at
+    one curve on two host devices: moved outside it, by programs of their own, and the
+    rays sliced into a copy, they cost 4-5% of the call)."""
+    h = _guarded_batch(method, _to_minor(o), _to_minor(d), tmin, tmax, points, radii)
+    return jax.tree_util.tree_map(_from_minor, h)
+
+
+def _pair_spec(x, axis: int = 0):
+    """Axis `axis` of `x` (its batch axis) split over the mesh's "pairs" axis."""
+    spec = [None] * x.ndim
+    spec[axis] = "pairs"
+    return PartitionSpec(*spec)
 
 
 def _mesh(devs: tuple) -> Mesh:
@@ -101,28 +124,30 @@ def _mesh(devs: tuple) -> Mesh:
 
 
 def _sharded_batch(method: AbstractMethod, devs: tuple, *args) -> Hit:
-    """`_guarded_batch` with the pairs (the last axis) split evenly over the devices `devs`
-    by `jax.shard_map` (padded with copies of the last pair to a multiple of their number,
-    and cut back); one device is `_guarded_batch` itself."""
+    """`_guarded_chunk` (arguments laid out as `_ARG_AXES`, the Hit batch-major) with the
+    pairs split evenly over the devices `devs` by `jax.shard_map` (padded with copies of
+    the last pair to a multiple of their number, and cut back); one device is
+    `_guarded_chunk` itself."""
     ndev = len(devs)
     if ndev == 1:
-        return _guarded_batch(method, *args)
-    n = args[0].shape[-1]
+        return _guarded_chunk(method, *args)
+    n = args[0].shape[0]
     pad = -n % ndev
     if pad:
-        edge = lambda a: jnp.broadcast_to(a[..., -1:], a.shape[:-1] + (pad,))
-        args = tuple(jnp.concatenate([a, edge(a)], axis=-1) for a in args)
+        edge = lambda a, ax: jnp.repeat(jax.lax.slice_in_dim(a, -1, None, axis=ax), pad, ax)
+        args = tuple(jnp.concatenate([a, edge(a, ax)], axis=ax) for a, ax in zip(args, _ARG_AXES))
+    local_shape = lambda a, ax: a.shape[:ax % a.ndim] + (a.shape[ax] // ndev,) + a.shape[ax % a.ndim + 1:]
     local = jax.eval_shape(
-        partial(_guarded_batch, method),
-        *(jax.ShapeDtypeStruct(a.shape[:-1] + (a.shape[-1] // ndev,), a.dtype) for a in args),
+        partial(_guarded_chunk, method),
+        *(jax.ShapeDtypeStruct(local_shape(a, ax), a.dtype) for a, ax in zip(args, _ARG_AXES)),
     )
     f = jax.shard_map(
-        partial(_guarded_batch, method), mesh=_mesh(devs),
-        in_specs=tuple(_pair_spec(a) for a in args),
+        partial(_guarded_chunk, method), mesh=_mesh(devs),
+        in_specs=tuple(_pair_spec(a, ax) for a, ax in zip(args, _ARG_AXES)),
         out_specs=jax.tree_util.tree_map(_pair_spec, local), check_vma=False,
     )
     h = f(*args)
-    return jax.tree_util.tree_map(lambda x: x[..., :n], h) if pad else h
+    return jax.tree_util.tree_map(lambda x: x[:n], h) if pad else h
 
 
 def _to_minor(x):
@@ -186,42 +211,43 @@ def _pair_rows(start, chunk: int, batch: tuple, ray_shape: tuple, curve_shape: t
     return _source_index(i, batch, ray_shape), _source_index(i, batch, curve_shape)
 
 
-def _rows_of(xs, shape: tuple, batch: tuple, start, chunk: int):
+def _rows_of(xs, shape: tuple, batch: tuple, start, chunk: int, minor: bool):
     """The rows of the arrays `xs` (one side's sources, batch shape `shape` broadcast to
-    `batch`) that pairs `start .. start + chunk - 1` read, batch-minor. Two layouts are
+    `batch`) that pairs `start .. start + chunk - 1` read, batch-minor if `minor`. Two layouts are
     read without an index gather (XLA's gather costs ~0.7 ns an entry here; measured,
     2^20 rays at one curve in chunks of 131072: the chunks' gathers 17 ms of a 150 ms
     call): a side as large as the batch (its rows `start ..`, a slice: `start` <= n - chunk
     whenever chunk <= n, as the callers make it) and a side of one row (broadcast)."""
     n_rows = xs[0].shape[0]
+    lay = _to_minor if minor else (lambda x: x)
     if shape == batch and chunk <= n_rows:
-        return tuple(_to_minor(jax.lax.dynamic_slice_in_dim(x, start, chunk, axis=0)) for x in xs)
+        return tuple(lay(jax.lax.dynamic_slice_in_dim(x, start, chunk, axis=0)) for x in xs)
     if n_rows == 1:
-        return tuple(jnp.broadcast_to(_to_minor(x), x.shape[1:] + (chunk,)) for x in xs)
+        return _broadcast_to(tuple(map(lay, xs)), chunk, -1 if minor else 0)
     i = jnp.asarray(start, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
     k = _source_index(i, batch, shape)
-    return tuple(_to_minor(jnp.take(x, k, axis=0, mode="clip")) for x in xs)
+    return tuple(lay(jnp.take(x, k, axis=0, mode="clip")) for x in xs)
 
 
 def _side_impl(src: _Sources, start, chunk: int, side: str) -> tuple:
-    """The batch-minor kernel arguments of one side ("rays": `o, d, tmin, tmax`; "curves":
-    `points, radii`) of pairs `start .. start + chunk - 1`."""
+    """The kernel arguments (laid out as `_ARG_AXES`) of one side ("rays": `o, d, tmin,
+    tmax`; "curves": `points, radii`) of pairs `start .. start + chunk - 1`."""
     start = jnp.asarray(start, jnp.int32)
     if side == "rays":
         return _rows_of((src.origins, src.directions, src.tmin, src.tmax),
-                        src.ray_shape, src.batch, start, chunk)
-    return _rows_of((src.points, src.radii), src.curve_shape, src.batch, start, chunk)
+                        src.ray_shape, src.batch, start, chunk, minor=False)
+    return _rows_of((src.points, src.radii), src.curve_shape, src.batch, start, chunk,
+                    minor=True)
 
 
 def _gather_impl(src: _Sources, start, chunk: int):
-    """The batch-minor kernel arguments of pairs `start .. start + chunk - 1`."""
+    """The kernel arguments (laid out as `_ARG_AXES`) of pairs `start .. start + chunk - 1`."""
     return _side_impl(src, start, chunk, "rays") + _side_impl(src, start, chunk, "curves")
 
 
 def _write_impl(out: Hit, h: Hit, start) -> Hit:
-    """`out` (batch-major, `n` pairs) with pairs `start ..` replaced by the chunk `h`
-    (batch-minor)."""
-    upd = lambda o, x: jax.lax.dynamic_update_slice_in_dim(o, _from_minor(x), start, axis=0)
+    """`out` (`n` pairs) with pairs `start ..` replaced by the chunk `h`."""
+    upd = lambda o, x: jax.lax.dynamic_update_slice_in_dim(o, x, start, axis=0)
     return jax.tree_util.tree_map(upd, out, h)
 
 
@@ -232,8 +258,7 @@ _gather = jax.jit(_gather_impl, static_argnames="chunk")
 _side = jax.jit(_side_impl, static_argnames=("chunk", "side"))
 _kernel = _xla.jit(_sharded_batch, filter=True, method_arg=0)  # eager only: with the CPU options (_xla)
 _write = jax.jit(_write_impl, donate_argnums=0)  # in place: the output is never copied
-_finish = jax.jit(lambda h: jax.tree_util.tree_map(_from_minor, h))  # one batch: to batch-major
-_cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[..., :n], h), static_argnums=1)
+_cut = jax.jit(lambda h, n: jax.tree_util.tree_map(lambda x: x[:n], h), static_argnums=1)
 _alloc = jax.jit(lambda shape, dtype, kind: miss_hit(shape, dtype) if kind
                  else without_kind(miss_hit(shape, dtype)), static_argnums=(0, 1, 2))
 
@@ -246,22 +271,25 @@ def _broadcast_side(src: _Sources, chunk: int, side: str, devs: tuple) -> tuple:
     """The kernel arguments of a one-row side for a whole chunk, split over `devs` like
     the gathered ones: each device broadcasts its own part (XLA's partitioner: no copy of
     the broadcast between devices)."""
-    args = _side(src, np.int32(0), chunk=1, side=side)  # batch-minor, one column
+    args = _side(src, np.int32(0), chunk=1, side=side)  # one row
+    axis = _SIDE_AXES[side][0]
     if len(devs) == 1:
-        return _broadcast_to(args, chunk)
+        return _broadcast_to(args, chunk, axis)
     mesh = _mesh(devs)
     rows = jax.device_put(args, NamedSharding(mesh, PartitionSpec()))  # one row per device
-    shardings = tuple(NamedSharding(mesh, _pair_spec(a)) for a in args)
-    return _broadcaster(shardings)(rows, chunk)
+    shardings = tuple(NamedSharding(mesh, _pair_spec(a, axis)) for a in args)
+    return _broadcaster(shardings)(rows, chunk, axis)
 
 
-def _broadcast_to(args, chunk: int):
-    return tuple(jnp.broadcast_to(a, a.shape[:-1] + (chunk,)) for a in args)
+def _broadcast_to(args, chunk: int, axis: int):
+    """`args` (one pair each, its batch axis `axis`: 0 or -1) broadcast to `chunk` pairs."""
+    shape = lambda a: (chunk,) + a.shape[1:] if axis == 0 else a.shape[:-1] + (chunk,)
+    return tuple(jnp.broadcast_to(a, shape(a)) for a in args)
 
 
 @functools.lru_cache(maxsize=None)
 def _broadcaster(shardings: tuple):
-    return jax.jit(_broadcast_to, static_argnums=1, out_shardings=shardings)
+    return jax.jit(_broadcast_to, static_argnums=(1, 2), out_shardings=shardings)
 
 
 def _on(xs: list, dev) -> list:
@@ -281,20 +309,44 @@ def _on(xs: list, dev) -> list:
     return [x if x.devices() == {dev} else next(it) for x in xs]
 
 
-def _split_side(src: _Sources, start, chunk: int, side: str, devs: tuple) -> tuple:
+def _host_rows(src: _Sources, devs: tuple):
+    """Numpy views of the rays' arrays where a chunk's rays are a slice of them (rays as
+    many as the pairs, `_rows_of`) and they and `devs` are host memory, else None. A slice
+    of such a view is handed to a device without a copy (JAX's CPU client shares aligned
+    host memory; an array split over devices is left out: numpy would copy it whole)."""
+    xs = (src.origins, src.directions, src.tmin, src.tmax)
+    host = lambda x: len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"
+    if (src.ray_shape != src.batch or not all(map(host, xs))
+            or any(d.platform != "cpu" for d in devs)):
+        return None
+    return tuple(np.asarray(x) for x in xs)
+
+
+def _split_side(src: _Sources, start, chunk: int, side: str, devs: tuple, views=None) -> tuple:
     """One side's kernel arguments of pairs `start .. start + chunk - 1` as arrays split
     over `devs` (`_pair_spec`): each device's part gathered where the caller's arrays are
-    and moved by `_on`. Needs start + chunk <= n (the slices of `_rows_of`)."""
+    and moved by `_on`, or with `views` (`_host_rows`) sliced from them, not copied. Needs
+    start + chunk <= n (the slices of `_rows_of`)."""
     ndev = len(devs)
     per = chunk // ndev
-    parts = [_on(list(_side(src, start + np.int32(k * per), chunk=per, side=side)), devs[k])
-             for k in range(ndev)]
+    if views is None:
+        parts = [_on(list(_side(src, start + np.int32(k * per), chunk=per, side=side)),
+                     devs[k]) for k in range(ndev)]
+    else:
+        parts = [jax.device_put([v[int(start) + k * per:][:per] for v in views], devs[k])
+                 for k in range(ndev)]
+    if ndev == 1:
+        return tuple(parts[0])
     mesh = _mesh(devs)
-    return tuple(
-        jax.make_array_from_single_device_arrays(
-            parts[0][i].shape[:-1] + (chunk,), NamedSharding(mesh, _pair_spec(parts[0][i])),
-            [p[i] for p in parts])
-        for i in range(len(parts[0])))
+
+    def whole(i, axis):
+        shape = list(parts[0][i].shape)
+        shape[axis] = chunk
+        sharding = NamedSharding(mesh, _pair_spec(parts[0][i], axis))
+        return jax.make_array_from_single_device_arrays(tuple(shape), sharding,
+                                                        [p[i] for p in parts])
+
+    return tuple(whole(i, axis) for i, axis in enumerate(_SIDE_AXES[side]))
 
 
 def _write_parts_impl(out: Hit, parts: tuple, starts: tuple) -> Hit:
@@ -315,7 +367,7 @@ def _write_home(out: Hit, h: Hit, start, home) -> Hit:
     for dev in by_device[0]:
         shards = [b[dev] for b in by_device]
         parts.append(jax.tree_util.tree_unflatten(treedef, _on([sh.data for sh in shards], home)))
-        starts.append(start + np.int32(shards[0].index[-1].start or 0))
+        starts.append(start + np.int32(shards[0].index[0].start or 0))
     return _write_parts(out, tuple(parts), tuple(starts))
 
 
@@ -332,10 +384,10 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
     ndev = len(devs)
     chunk = -(-min(chunk, n) // ndev) * ndev
     if ndev == 1:
-        split, home = (lambda a: a), (lambda h: h)
+        split, home = (lambda a, axis: a), (lambda h: h)
     else:
         mesh, home_dev = _mesh(devs), devs[0]
-        split = lambda a: jax.device_put(a, NamedSharding(mesh, _pair_spec(a)))
+        split = lambda a, axis: jax.device_put(a, NamedSharding(mesh, _pair_spec(a, axis)))
         home = lambda h: jax.device_put(h, home_dev)
     # a side of one row (one curve for all rays, say) is the same in every chunk: broadcast
     # once per call, on each device (`_broadcast_side`), instead of being gathered and split
@@ -343,12 +395,15 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
     fixed = {side: _broadcast_side(src, chunk, side, devs) for side in ("rays", "curves")
              if _side_rows(src, side) == 1}
 
+    views = {"rays": _host_rows(src, devs), "curves": None}
+
     def gather(src, start, chunk):
         def part(side):
-            if ndev == 1 or chunk > n:  # (chunk > n: one chunk, padded, the indices past n
-                # clipped: gathered whole, then split)
-                return tuple(map(split, _side(src, start, chunk=chunk, side=side)))
-            return _split_side(src, start, chunk, side, devs)
+            if chunk > n or (ndev == 1 and views[side] is None):  # (chunk > n: one chunk,
+                # padded, the indices past n clipped: gathered whole, then split)
+                return tuple(map(split, _side(src, start, chunk=chunk, side=side),
+                                 _SIDE_AXES[side]))
+            return _split_side(src, start, chunk, side, devs, views[side])
 
         sides = [fixed.get(side) or part(side) for side in ("rays", "curves")]
         return sides[0] + sides[1]
@@ -356,7 +411,7 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
     keep = (lambda h: h) if kind else without_kind
     if chunk >= n:
         h = keep(home(_kernel(method, devs, *gather(src, np.int32(0), chunk=chunk))))
-        out = _finish(h if chunk == n else _cut(h, n))
+        out = h if chunk == n else _cut(h, n)
         if progress:
             with reporter(progress, n, "pj.intersect") as report:
                 jax.block_until_ready(out)
@@ -379,8 +434,7 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
 # kernel is not run op by op (n, chunk and dtype are static)
 def _run_traced(method, src: _Sources, n: int, chunk: int, dtype, devs: tuple) -> Hit:
     if chunk >= n:
-        h = _sharded_batch(method, devs, *_gather_impl(src, 0, n))
-        return jax.tree_util.tree_map(_from_minor, h)
+        return _sharded_batch(method, devs, *_gather_impl(src, 0, n))
 
     def body(j, out):
         start = jnp.minimum(j * chunk, n - chunk).astype(jnp.int32)

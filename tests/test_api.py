@@ -262,12 +262,18 @@ _TWO_DEVICES = textwrap.dedent(
         for f in ("s", "t", "point", "normal"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12, err_msg=f)
     np.testing.assert_array_equal(a.hit, pj.intersect(rays, curves[5], "cylinders", devices=1).hit)
+    # eagerly with the origins split over both devices (their chunks gathered, not sliced
+    # from a host view of the caller's array): the same answer
+    sh = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(jax.devices()), ("r",)),
+                                    jax.sharding.PartitionSpec("r"))
+    split_o = pj.Rays(jax.device_put(rays.origins, sh), rays.directions)
+    c = pj.intersect(split_o, curves[5], "cylinders", chunk_size=16)
+    for f in ("hit", "result", "iterations", "s"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(c, f), err_msg=f)
 
     # under jit and grad, rays and curves laid out over both devices: moving the origin (or
     # the curve) by e d moves the hit by -e (+e) in s, exactly, so per pair the gradient of s
     # dotted with d is -1 (+1 summed over the control points) on a hit, 0 on a miss
-    sh = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(jax.devices()), ("r",)),
-                                    jax.sharding.PartitionSpec("r"))
     o, p = (jax.device_put(x, sh) for x in (rays.origins, curves.points))
 
     @jax.jit
