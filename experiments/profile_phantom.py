@@ -88,7 +88,7 @@ def profile(name, rays, curves, method, chunk, repeats):
                               tuple(np.broadcast_shapes(rays.shape, curves.shape)))
     c = min(chunk, n_total)
     n_chunks = -(-n_total // c)
-    args = jax.block_until_ready(_api._gather(src, np.int32(0), chunk=c))
+    args = jax.block_until_ready(_api._minor_args(_api._gather(src, np.int32(0), chunk=c)))
 
     guarded = jax.jit(lambda *a: _api._guarded_batch(m, *a))
     kernel = jax.jit(lambda *a: m.batch_kernel(*a))

@@ -108,8 +108,15 @@ def _guarded_chunk(method: AbstractMethod, o, d, tmin, tmax, points, radii) -> H
     kernel's program, fused into its first and last fusions (measured, 2^20 float32 rays at
     one curve on two host devices: moved outside it, by programs of their own, and the
     rays sliced into a copy, they cost 4-5% of the call)."""
-    h = _guarded_batch(method, _to_minor(o), _to_minor(d), tmin, tmax, points, radii)
+    h = _guarded_batch(method, *_minor_args((o, d, tmin, tmax, points, radii)))
     return jax.tree_util.tree_map(_from_minor, h)
+
+
+def _minor_args(args: tuple) -> tuple:
+    """Kernel arguments laid out as `_ARG_AXES` -> batch-minor, as `_guarded_batch` and
+    `batch_kernel` take them."""
+    o, d, *rest = args
+    return (_to_minor(o), _to_minor(d), *rest)
 
 
 def _pair_spec(x, axis: int = 0):

@@ -253,6 +253,12 @@ _TWO_DEVICES = textwrap.dedent(
         np.testing.assert_allclose(ref[f][:63], getattr(two, f), rtol=1e-12, atol=1e-12, err_msg=f)
     # the chunk loop (4 chunks of 16 pairs, each gathered per device and its answer moved
     # back without a copy), paired and with one curve broadcast to every ray: as one device
+    # under jit, the odd batch padded inside the split program (each argument along its own
+    # batch axis): as one device
+    jt = jax.jit(lambda r, c: pj.intersect(r, c, "cylinders"))(rays[:63], curves[:63])
+    for f in ("hit", "result", "iterations"):
+        np.testing.assert_array_equal(ref[f][:63], getattr(jt, f), err_msg=f)
+    np.testing.assert_allclose(ref["point"][:63], jt.point, rtol=1e-12, atol=1e-12)
     for c in (curves, curves[5]):
         a = pj.intersect(rays, c, "cylinders", chunk_size=16)
         b = pj.intersect(rays, c, "cylinders", chunk_size=16, devices=1)
