@@ -38,6 +38,7 @@ only, so float64 input is rounded to float32; build quality is Embree's default 
 from __future__ import annotations
 
 import ctypes
+import functools
 import glob
 import hashlib
 import os
@@ -419,8 +420,12 @@ def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
     Embree: one scene of one segment, `threads` pthreads, each `packets` mode
     (rtcIntersect16 / rtcIntersect1), front-facing filter on. `pj.intersect(rays, curves,
     method)` with the curve of batch shape `()` broadcast against the `(n,)` rays (the call a
-    user writes), jitted inside `pj.intersect`, warm. Each timing: one warm-up call, then the
-    median of `repeats`, JAX results ended by `block_until_ready`.
+    user writes), jitted inside `pj.intersect`, warm. Every intersector runs once per round,
+    in turn, for `repeats` rounds after one warm-up call each (`_compare.time_alternating`),
+    and each timing is its median over the rounds, JAX results ended by
+    `block_until_ready`: on this box the speed of the machine swings by 1.5-2x within
+    seconds, so a ratio of medians taken one intersector after the other measured
+    0.88-1.04x in three runs a minute apart (2026-12-24, session 28).
 
     **Returns:** dict with `n`, `threads`, `embree` ({packet: rays/s}), `embree_best`
     (rays/s of the faster packet mode) and `embree_best_packet`, `jax` ({method: rays/s}),
@@ -430,31 +435,33 @@ def bench_single_curve(n: int = 1 << 20, repeats: int = 5, threads: int = 2,
     import jax
 
     import phantom_jax as pj
+    from phantom_jax._compare import time_alternating
 
     load0 = os.getloadavg()
     cp, cr = bent_tapered_curve(np.float32)
     o, d = rays_at_curve(n, cp, cr, seed=seed, dtype=np.float32)
     scene = EmbreeCurves(cp[None], cr[None])
-    emb_rate = {}
-    for packet in packets:
-        sec = _median_s(lambda: scene.intersect(o, d, threads=threads, packet=packet), repeats)
-        emb_rate[packet] = n / sec
-    best = max(emb_rate, key=emb_rate.get)
-    emb = scene.intersect(o, d, threads=threads, packet=best)
     rays, curves = pj.Rays(o, d), pj.Curves(cp, cr)
-    jax_rate, agree = {}, {}
-    for m in methods:
-        out = {}
+    calls, out = {}, {}
+    for packet in packets:
+        calls[("embree", packet)] = functools.partial(
+            scene.intersect, o, d, threads=threads, packet=packet)
 
-        def call():
-            out["h"] = jax.block_until_ready(pj.intersect(rays, curves, m))
-
+    def jax_call(m):
         # float32 rays: timed with x64 off (JAX's default) whatever the caller enabled (x64 on
         # was ~3x slower until the input guard's result codes became int32, commit 2468094)
         with jax.enable_x64(False):
-            sec = _median_s(call, repeats)
-        jax_rate[str(m)] = n / sec
-        agree[str(m)] = float(np.mean(np.asarray(out["h"].hit) == emb["hit"]))
+            out[str(m)] = jax.block_until_ready(pj.intersect(rays, curves, m))
+        return out[str(m)]
+
+    for m in methods:
+        calls[("jax", str(m))] = functools.partial(jax_call, m)
+    sec = time_alternating(calls, repeats)
+    emb_rate = {packet: n / sec[("embree", packet)] for packet in packets}
+    best = max(emb_rate, key=emb_rate.get)
+    emb = scene.intersect(o, d, threads=threads, packet=best)
+    jax_rate = {str(m): n / sec[("jax", str(m))] for m in methods}
+    agree = {str(m): float(np.mean(np.asarray(out[str(m)].hit) == emb["hit"])) for m in methods}
     return dict(n=n, threads=threads, embree=emb_rate, embree_best=emb_rate[best],
                 embree_best_packet=best, jax=jax_rate,
                 ratio={m: v / emb_rate[best] for m, v in jax_rate.items()}, agree=agree,
