@@ -142,12 +142,16 @@ def _sharded_batch(method: AbstractMethod, devs: tuple, *args) -> Hit:
     pad = -n % ndev
     if pad:
         edge = lambda a, ax: jnp.repeat(jax.lax.slice_in_dim(a, -1, None, axis=ax), pad, ax)
-        args = tuple(jnp.concatenate([a, edge(a, ax)], axis=ax) for a, ax in zip(args, _ARG_AXES))
-    local_shape = lambda a, ax: a.shape[:ax % a.ndim] + (a.shape[ax] // ndev,) + a.shape[ax % a.ndim + 1:]
-    local = jax.eval_shape(
-        partial(_guarded_chunk, method),
-        *(jax.ShapeDtypeStruct(local_shape(a, ax), a.dtype) for a, ax in zip(args, _ARG_AXES)),
-    )
+        args = tuple(jnp.concatenate([a, edge(a, ax)], axis=ax)
+                     for a, ax in zip(args, _ARG_AXES))
+
+    def local(a, ax):  # one device's part of `a`
+        shape = list(a.shape)
+        shape[ax] //= ndev
+        return jax.ShapeDtypeStruct(tuple(shape), a.dtype)
+
+    local = jax.eval_shape(partial(_guarded_chunk, method),
+                           *(local(a, ax) for a, ax in zip(args, _ARG_AXES)))
     f = jax.shard_map(
         partial(_guarded_chunk, method), mesh=_mesh(devs),
         in_specs=tuple(_pair_spec(a, ax) for a, ax in zip(args, _ARG_AXES)),
@@ -220,11 +224,12 @@ def _pair_rows(start, chunk: int, batch: tuple, ray_shape: tuple, curve_shape: t
 
 def _rows_of(xs, shape: tuple, batch: tuple, start, chunk: int, minor: bool):
     """The rows of the arrays `xs` (one side's sources, batch shape `shape` broadcast to
-    `batch`) that pairs `start .. start + chunk - 1` read, batch-minor if `minor`. Two layouts are
-    read without an index gather (XLA's gather costs ~0.7 ns an entry here; measured,
-    2^20 rays at one curve in chunks of 131072: the chunks' gathers 17 ms of a 150 ms
-    call): a side as large as the batch (its rows `start ..`, a slice: `start` <= n - chunk
-    whenever chunk <= n, as the callers make it) and a side of one row (broadcast)."""
+    `batch`) that pairs `start .. start + chunk - 1` read, batch-minor if `minor`. Two
+    layouts are read without an index gather (XLA's gather costs ~0.7 ns an entry here;
+    measured, 2^20 rays at one curve in chunks of 131072: the chunks' gathers 17 ms of a
+    150 ms call): a side as large as the batch (its rows `start ..`, a slice: `start` <=
+    n - chunk whenever chunk <= n, as the callers make it) and a side of one row
+    (broadcast)."""
     n_rows = xs[0].shape[0]
     lay = _to_minor if minor else (lambda x: x)
     if shape == batch and chunk <= n_rows:
