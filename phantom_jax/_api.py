@@ -325,7 +325,8 @@ def _host_rows(src: _Sources, devs: tuple):
     """Numpy views of the rays' arrays where a chunk's rays are a slice of them (rays as
     many as the pairs, `_rows_of`) and they and `devs` are host memory, else None. A slice
     of such a view is handed to a device without a copy (JAX's CPU client shares aligned
-    host memory; an array split over devices is left out: numpy would copy it whole)."""
+    host memory; an array split over devices is left out: numpy would copy it whole). Only
+    the call holds the views: the caller's arrays stay donatable after it (tested)."""
     xs = (src.origins, src.directions, src.tmin, src.tmax)
     host = lambda x: len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"
     if (src.ray_shape != src.batch or not all(map(host, xs))

@@ -221,6 +221,19 @@ def test_user_vmap_over_intersect():
     np.testing.assert_allclose(np.asarray(vs), run(rays, curves).s, rtol=1e-12)
 
 
+def test_eager_call_leaves_the_callers_rays_donatable():
+    """An eager call hands the caller's host rays to the kernel without a copy (a view of
+    their buffer, `_api._host_rows`) and keeps no reference to it afterwards: a later
+    program that donates them still takes their buffer (JAX silently copies instead while
+    something else, such as a numpy view cached on the array, holds it)."""
+    rays, curves = pj.families.make_family("general", N, seed=5)
+    o = jnp.array(rays.origins)  # an array of the caller's own
+    h = pj.intersect(pj.Rays(o, rays.directions), curves, "cylinders", chunk_size=N)
+    np.testing.assert_array_equal(h.hit, run(rays, curves, "cylinders").hit)
+    jax.block_until_ready(jax.jit(lambda a: a + 1, donate_argnums=0)(o))
+    assert o.is_deleted()
+
+
 def test_chunked_equals_unchunked():
     """64 pairs in chunks of 24 (the last chunk padded) equal the unchunked call."""
     rays, curves = pj.families.make_family("general", N, seed=5)
