@@ -67,12 +67,18 @@ def jit(fun=None, *, filter: bool = False, method_arg: int | None = None, **jit_
         opts = compiler_options(backend)
         return make(fun, compiler_options=opts, **jit_kwargs) if opts else plain
 
-    @functools.wraps(fun)
-    def call(*args, **kwargs):
+    def pick(args, kwargs):
         wide = method_arg is None or getattr(args[method_arg], "wide_vectors", False)
         if not wide or is_traced(args, kwargs):
-            return plain(*args, **kwargs)
-        return tuned(jax.default_backend())(*args, **kwargs)
+            return plain
+        return tuned(jax.default_backend())
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        return pick(args, kwargs)(*args, **kwargs)
 
     call.plain = plain
+    # the program a call with these arguments runs, lowered (its `.compile()` is the one the
+    # call compiled: experiments/bench_memory.py reads its memory analysis)
+    call.lower = lambda *args, **kwargs: pick(args, kwargs).lower(*args, **kwargs)
     return call
