@@ -224,8 +224,8 @@ def test_user_vmap_over_intersect():
 def test_eager_call_leaves_the_callers_rays_donatable():
     """An eager call hands the caller's host rays to the kernel without a copy (a view of
     their buffer, `_api._host_rows`) and keeps no reference to it afterwards: a later
-    program that donates them still takes their buffer (JAX silently copies instead while
-    something else, such as a numpy view cached on the array, holds it)."""
+    program that donates them still takes their buffer (while anything else holds a
+    reference to it, JAX silently copies instead)."""
     rays, curves = pj.families.make_family("general", N, seed=5)
     o = jnp.array(rays.origins)  # an array of the caller's own
     h = pj.intersect(pj.Rays(o, rays.directions), curves, "cylinders", chunk_size=N)
@@ -264,14 +264,15 @@ _TWO_DEVICES = textwrap.dedent(
         np.testing.assert_array_equal(ref[f][:63], getattr(two, f), err_msg=f)
     for f in ("s", "t", "point", "normal"):  # the partitioned program: floats to rounding
         np.testing.assert_allclose(ref[f][:63], getattr(two, f), rtol=1e-12, atol=1e-12, err_msg=f)
-    # the chunk loop (4 chunks of 16 pairs, each gathered per device and its answer moved
-    # back without a copy), paired and with one curve broadcast to every ray: as one device
     # under jit, the odd batch padded inside the split program (each argument along its own
     # batch axis): as one device
     jt = jax.jit(lambda r, c: pj.intersect(r, c, "cylinders"))(rays[:63], curves[:63])
     for f in ("hit", "result", "iterations"):
         np.testing.assert_array_equal(ref[f][:63], getattr(jt, f), err_msg=f)
     np.testing.assert_allclose(ref["point"][:63], jt.point, rtol=1e-12, atol=1e-12)
+    # the chunk loop (4 chunks of 16 pairs: each device's rays a view of the caller's array,
+    # its answer moved back without a copy), paired and with one curve broadcast to every
+    # ray: as one device
     for c in (curves, curves[5]):
         a = pj.intersect(rays, c, "cylinders", chunk_size=16)
         b = pj.intersect(rays, c, "cylinders", chunk_size=16, devices=1)
