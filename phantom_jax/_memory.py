@@ -52,20 +52,24 @@ import numpy as np
 # after their kernels changed (session 3, quiet machine, chunks 4096 / 16384 / 65536 and a loop
 # of 4 x 4096, both dtypes): refit / measured 1.08 .. 1.22 (the old rows under-predicted them
 # at 0.68 .. 0.88). A method not listed (or non-default settings, see `method_key`) gets the
-# largest F and W of the table.
+# largest F and W of the table. Every row re-fitted 2026-12-24 (session 28, quiet machine,
+# chunks 4096 / 16384 / 65536 and a loop of 16 x 4096, both dtypes): refit / measured
+# 1.08 .. 1.32; the rows of 2026-12-15 had fallen to 0.47 .. 1.00 of the measured first-call
+# peaks (exact, CPA, phantom, cylinders, linearized) after the kernels changed, certified's
+# stood at 1.2 .. 1.8 (docs/memory.md).
 _MODEL: dict[tuple[str, str], tuple[int, int]] = {
-    ("certified", "float32"): (1442 << 20, 7952),
-    ("certified", "float64"): (1755 << 20, 14768),
-    ("cpa", "float32"): (229 << 20, 2032),
-    ("cpa", "float64"): (222 << 20, 3968),
-    ("cylinders", "float32"): (104 << 20, 1184),
-    ("cylinders", "float64"): (108 << 20, 2352),
-    ("exact", "float32"): (341 << 20, 4112),
-    ("exact", "float64"): (375 << 20, 8192),
-    ("linearized", "float32"): (219 << 20, 976),
-    ("linearized", "float64"): (251 << 20, 1216),
-    ("phantom", "float32"): (277 << 20, 720),
-    ("phantom", "float64"): (287 << 20, 1504),
+    ("certified", "float32"): (1325 << 20, 1824),
+    ("certified", "float64"): (1405 << 20, 3776),
+    ("cpa", "float32"): (441 << 20, 1904),
+    ("cpa", "float64"): (405 << 20, 2288),
+    ("cylinders", "float32"): (147 << 20, 1200),
+    ("cylinders", "float64"): (146 << 20, 2352),
+    ("exact", "float32"): (808 << 20, 5632),
+    ("exact", "float64"): (884 << 20, 5744),
+    ("linearized", "float32"): (270 << 20, 704),
+    ("linearized", "float64"): (259 << 20, 1648),
+    ("phantom", "float32"): (347 << 20, 1456),
+    ("phantom", "float64"): (370 << 20, 832),
 }
 
 PREFERRED_CHUNK = 1 << 16
