@@ -10,7 +10,7 @@ $$\\text{bytes}(n, c) = F + W c + H n,$$
 - $H$: the output `Hit`, exactly `8 * itemsize + 1 + 5 * 4` bytes per pair (s, t, point,
   normal; the bool `hit`; five int32 fields). It exists for the whole call.
 - $W$: the working set per pair of a chunk (gathered inputs, the kernel's temporaries and
-  its batch-minor output), per method and dtype, measured (see `_MODEL`).
+  its output for the chunk), per method and dtype, measured (see `_MODEL`).
 - $F$: a fixed part (compiling the kernel, XLA's runtime), measured.
 
 The caller's inputs are not counted: they exist before the call, so the available memory the
