@@ -222,20 +222,21 @@ def _pair_rows(start, chunk: int, batch: tuple, ray_shape: tuple, curve_shape: t
     return _source_index(i, batch, ray_shape), _source_index(i, batch, curve_shape)
 
 
-def _rows_of(xs, shape: tuple, batch: tuple, start, chunk: int, minor: bool):
+def _rows_of(xs, shape: tuple, batch: tuple, start, chunk: int, axis: int):
     """The rows of the arrays `xs` (one side's sources, batch shape `shape` broadcast to
-    `batch`) that pairs `start .. start + chunk - 1` read, batch-minor if `minor`. Two
+    `batch`) that pairs `start .. start + chunk - 1` read, their batch axis `axis` (0, or
+    -1: batch-minor). Two
     layouts are read without an index gather (XLA's gather costs ~0.7 ns an entry here;
     measured, 2^20 rays at one curve in chunks of 131072: the chunks' gathers 17 ms of a
     150 ms call): a side as large as the batch (its rows `start ..`, a slice: `start` <=
     n - chunk whenever chunk <= n, as the callers make it) and a side of one row
     (broadcast)."""
     n_rows = xs[0].shape[0]
-    lay = _to_minor if minor else (lambda x: x)
+    lay = _to_minor if axis == -1 else (lambda x: x)
     if shape == batch and chunk <= n_rows:
         return tuple(lay(jax.lax.dynamic_slice_in_dim(x, start, chunk, axis=0)) for x in xs)
     if n_rows == 1:
-        return _broadcast_to(tuple(map(lay, xs)), chunk, -1 if minor else 0)
+        return _broadcast_to(tuple(map(lay, xs)), chunk, axis)
     i = jnp.asarray(start, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
     k = _source_index(i, batch, shape)
     return tuple(lay(jnp.take(x, k, axis=0, mode="clip")) for x in xs)
@@ -245,11 +246,11 @@ def _side_impl(src: _Sources, start, chunk: int, side: str) -> tuple:
     """The kernel arguments (laid out as `_ARG_AXES`) of one side ("rays": `o, d, tmin,
     tmax`; "curves": `points, radii`) of pairs `start .. start + chunk - 1`."""
     start = jnp.asarray(start, jnp.int32)
+    axis = _SIDE_AXES[side][0]
     if side == "rays":
         return _rows_of((src.origins, src.directions, src.tmin, src.tmax),
-                        src.ray_shape, src.batch, start, chunk, minor=False)
-    return _rows_of((src.points, src.radii), src.curve_shape, src.batch, start, chunk,
-                    minor=True)
+                        src.ray_shape, src.batch, start, chunk, axis)
+    return _rows_of((src.points, src.radii), src.curve_shape, src.batch, start, chunk, axis)
 
 
 def _gather_impl(src: _Sources, start, chunk: int):
@@ -304,6 +305,11 @@ def _broadcaster(shardings: tuple):
     return jax.jit(_broadcast_to, static_argnums=(1, 2), out_shardings=shardings)
 
 
+def _on_host(x) -> bool:
+    """`x` is one CPU device's array (its buffer is host memory that numpy can view)."""
+    return len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"
+
+
 def _on(xs: list, dev) -> list:
     """The committed single-device arrays `xs` on device `dev`, in one batched transfer.
     Between two CPU devices through numpy views of their buffers: JAX's CPU client shares
@@ -311,8 +317,7 @@ def _on(xs: list, dev) -> list:
     `jax.device_put` between host devices copies at ~2.5 GB/s here, 1.45 ms)."""
     if not xs:
         return []
-    cpu = dev.platform == "cpu" and all(
-        len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu" for x in xs)
+    cpu = dev.platform == "cpu" and all(map(_on_host, xs))
     moved = [x for x in xs if x.devices() != {dev}]
     if not moved:
         return list(xs)
@@ -328,8 +333,7 @@ def _host_rows(src: _Sources, devs: tuple):
     host memory; an array split over devices is left out: numpy would copy it whole). Only
     the call holds the views: the caller's arrays stay donatable after it (tested)."""
     xs = (src.origins, src.directions, src.tmin, src.tmax)
-    host = lambda x: len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"
-    if (src.ray_shape != src.batch or not all(map(host, xs))
+    if (src.ray_shape != src.batch or not all(map(_on_host, xs))
             or any(d.platform != "cpu" for d in devs)):
         return None
     return tuple(np.asarray(x) for x in xs)
@@ -390,7 +394,8 @@ def _run_eager(method, src: _Sources, n: int, chunk: int, dtype, progress, devs:
     # attached (`kind`), the kernel program is the same either way
     # several devices: a chunk is a multiple of ndev pairs (the gather clips the indices of
     # the few pairs past n; their answers are dropped), each device's part gathered where
-    # the caller's arrays are and handed to it (only a chunk is ever gathered: replicating
+    # the caller's arrays are (host rays: sliced from a view of them, `_host_rows`) and
+    # handed to it (only a chunk is ever gathered: replicating
     # the sources on every device was a few ms per chunk faster but would hold the caller's
     # arrays ndev times), and its answer comes back to the first device, where the output
     # lives; between host devices nothing is copied (`_on`)
