@@ -20,9 +20,9 @@ segments, `--side`^2 primary camera rays and as many random secondary rays): `pj
 pj.Phantom and with WarpPhantom as the pair kernel (the traversal is the JAX one of `_bvh`),
 `_warp.trace` (traversal and phantom in one Warp kernel per ray, jitted) in one launch and
 in two (XLA runs them one after another), Embree on the same curves and rays. The row
-"pj.trace WarpPhantom" is the eager call a user writes (`_warp.trace_chunked`: chunks from
-`_warp.workers()` Python threads, each launching the kernel itself by `wp.launch`, the
-default `_warp._EAGER_LAUNCH = True`); the row "eager, chunks as the jitted trace" the same
+"pj.trace WarpPhantom" is the eager call a user writes (`_warp.trace_chunked`: the kernel
+launched by `wp.launch` on blocks of `_warp._BLOCK` rays taken by `_warp.workers()` Python
+threads, the default `_warp._EAGER_LAUNCH = True`); the row "eager, chunks as the jitted trace" the same
 with each chunk the jitted trace, its kernel an XLA custom call; "trace kernel only" one
 `wp.launch` of the kernel on inputs prepared beforehand (with its wide-node visits and
 segment tests per ray). `--old REV`: also git revision REV's `_warp.py` (loaded beside the
@@ -307,8 +307,8 @@ def scene_main(args):
             row = "Embree, %d threads" % args.threads
             rows[row] = n / _median_s(
                 lambda: emb.intersect(o, d, threads=args.threads), args.repeats, row)
-        eager = (f"pj.trace WarpPhantom (eager; {_warp.workers()} threads from "
-                 f"{_warp.workers() * _warp._MIN_SPLIT} rays)")
+        eager = (f"pj.trace WarpPhantom (eager; {_warp._BLOCK}-ray launches from "
+                 f"{_warp.workers()} threads)")
         jax_rows = () if args.no_jax else (("pj.trace Phantom", pj.Phantom()),)
         for name, m in jax_rows + ((eager, _warp.WarpPhantom()),):
             rows[name] = n / _median_s(lambda: jax.block_until_ready(pj.trace(scene, rays, m)),

@@ -125,7 +125,7 @@ from . import _bvh
 from . import _geometry as geo
 from ._phantom import Phantom, _PieceResult, _to_lanes
 from ._schedule import batch_minor as vm
-from ._types import RESULTS
+from ._types import RESULTS, Rays
 
 _STACK = 128  # the Warp trace's per-ray node stack (`_bvh.sah_binary` keeps the depth below it)
 _NO_CHILD = 2**24  # a node row's "no child" (children are floats there, exact below 2^24)
@@ -821,7 +821,6 @@ class WarpScene:
         # looking at boxes entered beyond the best hit plus this margin.
         self.margin = float(1e-3 * np.linalg.norm(hi - lo, axis=-1).max())
         self.radius = float(np.linalg.norm(hi.max(0) - lo.min(0)) / 2)
-        self.warm = set()  # the (chunk, method) whose trace program `trace_chunked` has run
         self._host = None
 
     def host_inputs(self):
@@ -854,11 +853,6 @@ def workers() -> int:
     except AttributeError:  # pragma: no cover - not Linux
         return os.cpu_count() or 1
 
-
-# rays per thread below which trace_chunked does not split a call: a chunk's fixed cost
-# (dispatch, slice, write; ~ms) was 30-60% of the CPU time of 8192-ray chunks (10^4-10^5
-# curly, load 8); 65536 rays are ~40-300 ms of work
-_MIN_SPLIT = 65536
 
 
 def _prepare(wscene: WarpScene, rays, m: Phantom):
@@ -940,9 +934,56 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     return _finish(rays, m, curves, code, fout, iout)
 
 
+@jax.jit
+def _assemble(part, put, code):
+    """The Hit of all rays from `part`, `_finish`'s Hit of the rays `put` (the hits), its
+    last row a miss (padding): that row for every other ray, with its ray's result code.
+    Only moves values, so each hit's fields are `part`'s bits."""
+    n = code.shape[0]
+    full = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a[-1], (n,) + a.shape[1:]), part)
+    full = dataclasses.replace(full, result=code.astype(jnp.int32))
+    return jax.tree_util.tree_map(lambda a, x: a.at[put].set(x, mode="drop"), full, part)
+
+
 _trace_jit = eqx.filter_jit(trace)  # wscene, method, threads static (not arrays)
 _prepare_jit = eqx.filter_jit(_prepare)
 _finish_jit = eqx.filter_jit(_finish)
+# the eager `_launch` runs `make_hit` on the hits only, padded to k / 2^j rays (the
+# smallest of those above the hit count, at least k / 2^_HIT_BUCKETS and `_MIN_BUCKET`):
+# a few program shapes per chunk shape. `_finish` compiled for fewer rays than ~1030-1536
+# (XLA's CPU code for a small batch) gives other last bits of s and the normal on some
+# rays (measured on 65536 secondary rays at 10^4 curly: 969 of 6157 hits at 1025 rays and
+# below, none at 1536 and above), so no bucket is smaller than 2048 rays
+_HIT_BUCKETS = 6
+_MIN_BUCKET = 2048
+
+
+def _hits_finish(rays, method, curves, code, fout, iout):
+    """The Hit from the kernel's host outputs (`_launch`): `_finish` (the same program as
+    for all rays) on the hit rays gathered on the host and padded with misses to a bucket,
+    then `_assemble`; or `_finish` of all rays where the bucket would not be smaller."""
+    k = iout.shape[0]
+    take = np.flatnonzero(iout[:, 0] >= 0)
+    size = k
+    for _ in range(_HIT_BUCKETS):
+        half = -(-size // 2)
+        if len(take) >= half or half < _MIN_BUCKET:
+            break
+        size = half  # > len(take): at least one padding row, the miss
+    if size >= k:
+        return _finish_jit(rays, method, curves, code, jnp.asarray(fout), jnp.asarray(iout))
+    pad = size - len(take)
+    rows = np.concatenate([take, np.zeros(pad, take.dtype)])
+    sub_iout = iout[rows]
+    sub_iout[len(take):] = (-1, 0, 0, 0)  # the padding: misses
+    o = np.asarray(rays.origins).reshape(-1, 3)[rows]
+    d = np.asarray(rays.directions).reshape(-1, 3)[rows]
+    part = _finish_jit(Rays(jnp.asarray(o), jnp.asarray(d)), method, curves,
+                       jnp.asarray(np.asarray(code)[rows]), jnp.asarray(fout[rows]),
+                       jnp.asarray(sub_iout))
+    put = np.concatenate([take, np.full(pad, k, take.dtype)]).astype(np.int32)
+    h = _assemble(part, jnp.asarray(put), code)
+    return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
 
 
 _SCRATCH = threading.local()
@@ -956,30 +997,56 @@ _SCRATCH = threading.local()
 _EAGER_LAUNCH = True
 
 
+# rays per `wp.launch` in the eager trace: a chunk's launches are taken from one queue by
+# `workers()` threads, so that the threads end together whatever the rays cost (two
+# contiguous halves of a camera image, one per thread, had one thread's kernel at 80 ms and
+# the other's at 56 ms; see `_launch`)
+_BLOCK = 8192
+_POOL: list = []  # the eager trace's thread pool, made on first use
+
+
+def _pool():
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=workers(), thread_name_prefix="pj-warp"))
+    return _POOL[0]
+
+
 def _launch(wscene: WarpScene, rays, method: Phantom):
     """`trace` eagerly: the rays' rows and the Hit in two jitted programs, between them the
     trace kernel launched by `wp.launch` on Warp arrays over host buffers (no XLA custom
-    call: Warp's ctypes call releases the GIL, so launches from several Python threads run
-    at once). Same kernel, same inputs, same `_finish`: the same bits as `trace` (tested)."""
+    call), `_BLOCK` rays per launch, the launches shared by `workers()` threads (Warp's
+    ctypes call releases the GIL, so they run at once; each thread takes the next block
+    when it is done). Same kernel, same inputs, same `_finish`: the same bits as `trace`
+    (tested), whatever the blocks."""
     wp = _wp()
     rr, fp, ip, code = _prepare_jit(wscene, rays, method)
+    view = lambda a: wp.array(a, device="cpu", copy=False)  # no copies
+    rr = np.asarray(rr)  # the CPU buffer itself
     k = rr.shape[0]
-    host = lambda a: wp.array(np.asarray(a), device="cpu", copy=False)  # views, no copies
-    x = getattr(_SCRATCH, "x", None)  # the kernel's scratch rows, kept per thread
-    if x is None or x.shape[0] != k:
-        x = _SCRATCH.x = wp.empty((k, _NIN), dtype=wp.float32, device="cpu")
-    fout = wp.empty((k, 2), dtype=wp.float32, device="cpu")
-    iout = wp.empty((k, 4), dtype=wp.int32, device="cpu")
-    wp.launch(_trace_kernel("float32").kernel, dim=k, device="cpu",
-              inputs=[*wscene.host_inputs(), host(rr), host(fp), host(ip)],
-              outputs=[x, fout, iout])
-    return _finish_jit(rays, method, wscene.curves, code, jnp.asarray(fout.numpy()),
-                       jnp.asarray(iout.numpy()))
+    fout = np.empty((k, 2), np.float32)
+    iout = np.empty((k, 4), np.int32)
+    inputs = [*wscene.host_inputs(), None, view(np.asarray(fp)), view(np.asarray(ip))]
+    kern = _trace_kernel("float32").kernel
 
+    def run(start):
+        stop = min(start + _BLOCK, k)
+        x = getattr(_SCRATCH, "x", None)  # the kernel's scratch rows, kept per thread
+        if x is None or x.shape[0] < stop - start:
+            x = _SCRATCH.x = wp.empty((stop - start, _NIN), dtype=wp.float32, device="cpu")
+        inputs_b = list(inputs)
+        inputs_b[3] = view(rr[start:stop])
+        wp.launch(kern, dim=stop - start, device="cpu", inputs=inputs_b,
+                  outputs=[x, view(fout[start:stop]), view(iout[start:stop])])
 
-def _done(job):
-    start, future = job
-    return start, future.result()
+    starts = range(0, k, _BLOCK)
+    if len(starts) > 1 and workers() > 1:
+        list(_pool().map(run, starts))
+    else:
+        for start in starts:
+            run(start)
+    return _hits_finish(rays, method, wscene.curves, code, fout, iout)
 
 
 def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, progress=None):
@@ -987,25 +1054,16 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
     chunk has the same shape (the last one moved back to end at n), so one program serves.
 
-    Eagerly each chunk is the jitted `trace` (or `_launch`, the kernel by `wp.launch`, with
-    `_EAGER_LAUNCH`) and the chunks run from `workers()` Python threads at once (a Warp CPU
-    launch is one thread; JAX and Warp's ctypes call release the GIL: a Python loop in
-    another thread kept running through either, measured), at most that many chunks in
-    flight, written into the output in order; without `chunk_size`, rays of at least `workers() * _MIN_SPLIT` are cut into
-    that many chunks. Each ray's answer is the same bits whatever the chunking, and the same
-    as the jitted `trace` (tested)."""
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
-
+    Eagerly each chunk is `_launch` (the kernel by `wp.launch`, `_BLOCK` rays per launch
+    from `workers()` Python threads: a Warp CPU launch is one thread, and its ctypes call
+    releases the GIL) or, with `_EAGER_LAUNCH = False`, the jitted `trace`; the chunks run
+    one after another, written into the output in order. Each ray's answer is the same bits
+    whatever the chunking, and the same as the jitted `trace` (tested)."""
     from ._progress import reporter
     from ._scene import _alloc_rows, _slice_rays, _write_rows
-    from ._types import Rays
 
     n = math.prod(rays.shape)
-    k = workers()
     chunk = min(chunk_size or 2**20, max(n, 1))
-    if chunk_size is None and k > 1 and n >= k * _MIN_SPLIT:
-        chunk = min(chunk, -(-n // k))
     # one compiled program per chunk shape (eagerly, op by op, each small op would compile
     # its own); the curves enter as arguments, not as constants of the program
     if isinstance(rays.origins, jax.core.Tracer):  # inside jax.jit: the FFI kernel
@@ -1021,34 +1079,13 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
                 jnp.broadcast_to(rays.tmax, rays.shape).reshape(-1))
     args = (flat.origins, flat.directions, flat.tmin, flat.tmax)
     piece = lambda start: np.int32(min(start, n - chunk))  # the last one moved back to end at n
-    run_piece = lambda start: jax.block_until_ready(  # in its thread
-        run(Rays(*_slice_rays(args, piece(start), size=chunk))))
-    starts = list(range(0, n, chunk))
     with reporter(progress, n, "pj.trace (warp)") as report:
-        out = [None]  # the output, shaped from the first chunk's answer (jax.eval_shape would
-        # trace the program again each call, ~1/5 of a 65536-ray trace), written in place
-
-        def write(start, rows):
-            if out[0] is None:
-                out[0] = _alloc_rows(rows, n, lambda x: x)
-            out[0] = _write_rows(out[0], rows, piece(start))
+        h = None  # the output, shaped from the first chunk's answer, written in place
+        for start in range(0, n, chunk):
+            rows = run(Rays(*_slice_rays(args, piece(start), size=chunk)))
+            h = _alloc_rows(rows, n, lambda x: x) if h is None else h
+            h = _write_rows(h, rows, piece(start))
+            if report.active:
+                jax.block_until_ready(h)
             report(min(start + chunk, n))
-
-        warm = (chunk, method)
-        if warm not in wscene.warm:
-            # the first call of this chunk shape: compile the program (and load the Warp
-            # module) once, here, before the threads share it; later calls start every
-            # chunk in the pool (with two chunks and a first chunk run here, nothing overlaps)
-            write(0, run_piece(0))
-            wscene.warm.add(warm)
-            starts = starts[1:]
-        flight = deque()  # (start, future), at most k, written in order
-        with ThreadPoolExecutor(max_workers=k) as pool:
-            for start in starts:
-                flight.append((start, pool.submit(run_piece, start)))
-                if len(flight) >= k:
-                    write(*_done(flight.popleft()))
-            while flight:
-                write(*_done(flight.popleft()))
-        h = out[0]
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)

@@ -208,6 +208,42 @@ def test_warp_trace_equals_brute_force_float32():
         assert np.isfinite(getattr(h, f)).all(), f
 
 
+def test_eager_warp_trace_blocks_and_hits_only_finish_float32(monkeypatch):
+    """The eager Warp trace launches the kernel on blocks of `_BLOCK` rays from the worker
+    threads and runs `make_hit` on the hits only, gathered and padded with misses to a
+    bucket (`_hits_finish`): the same bits as one jitted trace, with a bucket smaller than
+    the rays when few of them hit."""
+    from phantom_jax import _warp
+
+    curves = pj.models.curly_hair(n_segments=256, seed=4).to_curves()
+    scene = pj.Scene(curves)
+    flat = np.asarray(curves.points).reshape(-1, 3)
+    rng = np.random.default_rng(6)
+    n = 8192
+    o = rng.uniform(flat.min(0), flat.max(0), (n, 3)).astype(np.float32)
+    d = rng.normal(size=(n, 3)).astype(np.float32)  # random directions: few hits
+    d[::10] = flat[rng.integers(0, len(flat), len(o[::10]))] - o[::10]  # a tenth at the hair
+    d[7] = 0  # a zero direction: its result code, no hit
+    o[9, 0] = np.nan
+    rays = pj.Rays(o, d)
+    m = WarpPhantom()
+    ws = _warp.scene_for(scene)
+    sizes = []
+    real = _warp._assemble
+    monkeypatch.setattr(_warp, "_assemble", lambda part, put, code: sizes.append(len(put))
+                        or real(part, put, code))
+    monkeypatch.setattr(_warp, "_BLOCK", 1000)  # 9 launches, shared by the threads
+    eager = jax.device_get(_warp.trace_chunked(ws, rays, m))
+    direct = jax.device_get(jax.jit(lambda r: _warp.trace(ws, r, m))(rays))
+    hits = int(eager.hit.sum())
+    assert 0 < hits < n // 4
+    assert sizes and hits < sizes[0] < n  # the bucket path: every hit and a padding miss
+    for a, b in zip(jax.tree_util.tree_leaves(eager), jax.tree_util.tree_leaves(direct)):
+        np.testing.assert_array_equal(a, b)
+    assert eager.result[7] != 0 and eager.result[9] != 0 and not eager.hit[[7, 9]].any()
+    assert (eager.curve[~eager.hit] == -1).all() and np.isinf(eager.s[~eager.hit]).all()
+
+
 def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     """`pj.trace(scene, rays, method=WarpPhantom())` is the Warp trace (cached per scene);
     eagerly in chunks (each the jitted trace, or `wp.launch`: `_EAGER_LAUNCH`) it gives the
