@@ -63,10 +63,15 @@ in one XLA program, which XLA's CPU runtime runs one after another on one OS thr
 thread CPU times of one call: all of it on one thread, 1, 2 or 4 launches), so the eager
 `pj.trace` uses the cores from Python threads instead (`trace_chunked`); each eager chunk
 launches the trace kernel itself with `wp.launch` on host arrays (`_launch`,
-`_EAGER_LAUNCH`; the rays' rows and the Hit in two jitted programs around it; same bits as
+`_EAGER_LAUNCH`; the rays' rows and the Hit in jitted programs around it; same bits as
 the jitted trace, tested), because chunks through the XLA custom call overlapped weakly
-(cpu/wall 1.08-1.24 on the quiet machine against 1.75-1.88 for `_launch`); the Warp trace's boxes are the control points' box padded
-by the largest radius coefficient and one float32 ulp.
+(cpu/wall 1.08-1.24 on the quiet machine against 1.75-1.88 for `_launch`). A chunk's
+launches are blocks of `_BLOCK` rays that the threads take from one queue (two halves of a
+camera image, one per thread, had taken 80 and 56 ms of kernel; the blocks alone measured
+0.98-1.07x), and `make_hit` runs on the chunk's hits only (`_hits_finish`; the rays of a
+camera or AO pass, mostly misses, had spent ~18% of the call there; both together
+1.04-1.38x, `python experiments/bench_warp.py --scene 10000 --old REV`). The Warp trace's boxes are the
+control points' box padded by the largest radius coefficient and one float32 ulp.
 
 The Warp trace's BVH (replacing a `wp.Bvh` ray query, whose walk visits every box the ray
 pierces in no particular order): a binary SAH tree from numpy (0.1-0.2 s at 10^4
@@ -99,9 +104,12 @@ sequence. Earlier (wp.Bvh) measurements, kept: boxes from the curve's own extrem
 candidates than the control points' box on this model); splitting each segment into 2-4
 sub-boxes (fewer candidates, but more overlapping leaves: 1.6x slower at 10^5); the cuBQL
 builder; sorting rays by origin Morton code and direction octant (within noise);
-`make_hit` on the hit rows only (1.19x primary, but XLA fuses the gathered rows differently,
-so the exact normal's last bits, up to 8e-5 where x - c(t) cancels, then depend on the
-batch's shape and hit count: chunked would no longer be bit-identical to one call).
+`make_hit` on the hit rows only inside the chunk's program (1.19x primary, but XLA fuses
+the gathered rows differently, so the exact normal's last bits, up to 8e-5 where x - c(t)
+cancels, then depend on the batch's shape and hit count). Since 2026-12-24 the eager trace
+does it the other way (`_hits_finish`): the hits gathered on the host, `_finish` (the one
+program, compiled for a bucket of at least `_MIN_BUCKET` rays) on them, the values moved
+into place by a program of their own (`_assemble`): the same bits as one call, tested.
 """
 
 # (no `from __future__ import annotations`: Warp reads the kernels' annotations, which name
