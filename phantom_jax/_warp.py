@@ -539,8 +539,19 @@ def _trace_kernel(dtype_name: str):
     widen = F(4.0) * eps  # the slab test's relative widening (as `_bvh._children`)
 
     @wp.func(module=f"pj_trace_{dtype_name}")
-    def row4(b: wp.array2d(dtype=F), k: int, col: int):
-        return wp.vec4(b[k, col], b[k, col + 1], b[k, col + 2], b[k, col + 3])
+    def vmin(a: wp.vec4, b: wp.vec4):
+        # the slab test's min (its operands are never NaN: the inverse direction is finite)
+        return wp.vec4(wp.where(a[0] < b[0], a[0], b[0]), wp.where(a[1] < b[1], a[1], b[1]),
+                       wp.where(a[2] < b[2], a[2], b[2]), wp.where(a[3] < b[3], a[3], b[3]))
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def vabs(a: wp.vec4):
+        return wp.vec4(wp.abs(a[0]), wp.abs(a[1]), wp.abs(a[2]), wp.abs(a[3]))
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def vmax(a: wp.vec4, b: wp.vec4):
+        return wp.vec4(wp.where(a[0] > b[0], a[0], b[0]), wp.where(a[1] > b[1], a[1], b[1]),
+                       wp.where(a[2] > b[2], a[2], b[2]), wp.where(a[3] > b[3], a[3], b[3]))
 
     @wp.func(module=f"pj_trace_{dtype_name}")
     def candidate(pr: wp.array2d(dtype=F), c: int, x: wp.array2d(dtype=F), i: int,
@@ -580,7 +591,7 @@ def _trace_kernel(dtype_name: str):
             tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
         return flags, tp, sp, ev, ph
 
-    def trace(nodes: wp.array2d(dtype=F), prims: wp.array(dtype=wp.int32),
+    def trace(nodes: wp.array2d(dtype=wp.vec4), prims: wp.array(dtype=wp.int32),
               pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
               fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
               x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
@@ -653,24 +664,26 @@ def _trace_kernel(dtype_name: str):
                 node = st_node[top]
                 if node >= 0:  # an inner node: its four child boxes, pushed farthest first
                     visits += 1
-                    ta = wp.cw_mul(row4(nodes, node, 0) - S0, V0)
-                    tb = wp.cw_mul(row4(nodes, node, 12) - S0, V0)
-                    tn = wp.min(ta, tb)
-                    tf = wp.max(ta, tb)
-                    ta = wp.cw_mul(row4(nodes, node, 4) - S1, V1)
-                    tb = wp.cw_mul(row4(nodes, node, 16) - S1, V1)
-                    tn = wp.max(tn, wp.min(ta, tb))
-                    tf = wp.min(tf, wp.max(ta, tb))
-                    ta = wp.cw_mul(row4(nodes, node, 8) - S2, V2)
-                    tb = wp.cw_mul(row4(nodes, node, 20) - S2, V2)
-                    tn = wp.max(tn, wp.min(ta, tb))
-                    tf = wp.min(tf, wp.max(ta, tb))
+                    ta = wp.cw_mul(nodes[node, 0] - S0, V0)
+                    tb = wp.cw_mul(nodes[node, 3] - S0, V0)
+                    tn = vmin(ta, tb)
+                    tf = vmax(ta, tb)
+                    ta = wp.cw_mul(nodes[node, 1] - S1, V1)
+                    tb = wp.cw_mul(nodes[node, 4] - S1, V1)
+                    tn = vmax(tn, vmin(ta, tb))
+                    tf = vmin(tf, vmax(ta, tb))
+                    ta = wp.cw_mul(nodes[node, 2] - S2, V2)
+                    tb = wp.cw_mul(nodes[node, 5] - S2, V2)
+                    kids = nodes[node, 6]
+                    tn = vmax(tn, vmin(ta, tb))
+                    tf = vmin(tf, vmax(ta, tb))
                     base = top
+                    tn = vmax(tn - widen * vabs(tn), wp.vec4(F(0.0)))
+                    tf = vmin(tf + widen * vabs(tf), wp.vec4(reach))
                     for j in range(4):
-                        cj = int(nodes[node, 24 + j])
-                        tnj = wp.max(tn[j] - widen * wp.abs(tn[j]), F(0.0))
-                        tfj = wp.min(tf[j] + widen * wp.abs(tf[j]), reach)
-                        if cj != empty and tnj <= tfj:
+                        cj = int(kids[j])
+                        tnj = tn[j]
+                        if cj != empty and tnj <= tf[j]:
                             p = top
                             while p > base:  # keep st[base:top] nearest on top
                                 if st_t[p - 1] >= tnj:
@@ -818,7 +831,7 @@ class WarpScene:
         if bvh.depth > _STACK:  # pragma: no cover - sah_binary's median fallback prevents it
             raise ValueError(f"BVH depth {bvh.depth} exceeds the trace's stack ({_STACK})")
         self.bvh = bvh
-        self.tree = (jnp.asarray(_node_rows(bvh)), jnp.asarray(bvh.prim))
+        self.tree = (jnp.asarray(_node_rows(bvh).reshape(-1, 8, 4)), jnp.asarray(bvh.prim))
         self.pr = _rows(scene.curves)
         ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         lo, hi = (lo[ok], hi[ok]) if ok.any() else (np.zeros((1, 3), np.float32),) * 2
@@ -835,7 +848,8 @@ class WarpScene:
         """The BVH arrays and segment rows as Warp host arrays (made once), for `_launch`."""
         if self._host is None:
             wp = _wp()
-            self._host = [wp.array(np.asarray(a), device="cpu") for a in (*self.tree, self.pr)]
+            self._host = [wp.array(np.asarray(self.tree[0]), dtype=wp.vec4, device="cpu")] + [
+                wp.array(np.asarray(a), device="cpu") for a in (self.tree[1], self.pr)]
         return self._host
 
 
