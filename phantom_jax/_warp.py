@@ -558,8 +558,9 @@ def _trace_kernel(dtype_name: str):
                   o0: F, o1: F, o2: F, e10: F, e11: F, e12: F, e20: F, e21: F, e22: F,
                   n0: F, n1: F, n2: F, zmin: F, zmax: F, fp: wp.array(dtype=F),
                   ip: wp.array(dtype=wp.int32)):
-        """Segment c in the ray frame (as `Phantom.pair_pieces`: rows 0-17 of x[i]), its
-        culling, then `run_piece`: (flags, t, ray-frame depth, evaluations, phantoms)."""
+        """Segment row c (`WarpScene.pr`, in leaf order) in the ray frame (as
+        `Phantom.pair_pieces`: rows 0-17 of x[i]), its culling, then `run_piece`: (flags,
+        t, ray-frame depth, evaluations, phantoms)."""
         size = F(0.0)
         for j in range(4):
             px = pr[c, 3 * j] - o0
@@ -595,8 +596,10 @@ def _trace_kernel(dtype_name: str):
               pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
               fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
               x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
-        """nodes, children, boxes, prims: a `_bvh.BinaryBvh`; rays[i] = (o, d, tmin, tmax,
-        query start depth, bad); pr[c] = (12 control-point coordinates, 4 radii); x: scratch
+        """nodes: `_node_rows` as (wide nodes, 8) vec4s; prims: the leaves' segment ids
+        (`_bvh.BinaryBvh.prim`); rays[i] = (o, d, tmin, tmax,
+        query start depth, bad); pr[k] = (12 control-point coordinates, 4 radii) of segment
+        prims[k] (leaf order: a leaf's rows are the ones its prims entries name); x: scratch
         rows; fout[i] = (t, ray-frame depth); iout[i] = (curve or -1, flags, evaluations,
         phantom evaluations) of the closest hit."""
         i = wp.tid()
@@ -702,7 +705,7 @@ def _trace_kernel(dtype_name: str):
                         c = prims[k]
                         tests += 1
                         flags, tp, sp, ev, ph = candidate(
-                            pr, c, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
+                            pr, k, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
                             n0, n1, n2, zmin, zmax, fp, ip)
                         if (flags & 1) != 0:
                             if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
@@ -806,8 +809,12 @@ class WarpScene:
     the largest radius coefficient and one float32 ulp (the bounds `pj.Scene(split=1)`
     uses), a binary SAH tree built in numpy (`_bvh.sah_binary`, one segment per leaf, which
     measured fastest against 2 and 4) collapsed to 4-wide nodes (`_bvh.collapse4`), stored
-    as one 32-float row per node (`_node_rows`). `tree` holds them as JAX arrays;
-    `host_inputs()` as Warp host arrays for the eager launch.
+    as one 32-float row per node (`_node_rows`; eight vec4s, so that the kernel loads a
+    row of four boxes' coordinates as one vector: as a float array the strided loads had
+    compiled to AVX-512 gathers), and the segments' rows in leaf order (`pr`: a leaf's
+    segments side by side, no index to follow before their loads; 1.05-1.07x at 10^5
+    segments). `tree` holds them as JAX arrays; `host_inputs()` as Warp host arrays for
+    the eager launch.
     """
 
     def __init__(self, scene):
@@ -832,7 +839,7 @@ class WarpScene:
             raise ValueError(f"BVH depth {bvh.depth} exceeds the trace's stack ({_STACK})")
         self.bvh = bvh
         self.tree = (jnp.asarray(_node_rows(bvh).reshape(-1, 8, 4)), jnp.asarray(bvh.prim))
-        self.pr = _rows(scene.curves)
+        self.pr = _rows(scene.curves)[jnp.asarray(bvh.prim)]  # in leaf order
         ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         lo, hi = (lo[ok], hi[ok]) if ok.any() else (np.zeros((1, 3), np.float32),) * 2
         self.centre = (lo.min(0) + hi.max(0)) / 2
@@ -940,12 +947,12 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     hit's (t, s) (implicit gradients w.r.t. the rays as in `pj.trace`).
     """
     m = method or Phantom()
+    tree = wscene.tree if tree is None else tree
     if curves is None:
         curves, pr = wscene.curves, wscene.pr
     else:
-        pr = _rows(curves)
+        pr = _rows(curves)[tree[1]]
     rr, fp, ip, code = _prepare(wscene, rays, m)
-    tree = wscene.tree if tree is None else tree
     kern = _trace_kernel("float32").jax
 
     def call(rr, k):
