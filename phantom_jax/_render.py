@@ -41,9 +41,11 @@ is the depth image for a depth loss (misses `+inf`: use `jnp.where(hit, depth, 0
 With `method=pj.WarpPhantom()` (optional `warp-lang`) and a scene the Warp trace supports
 (float32, splits=1, no caps: `_scene._warp_traces`), the primary and AO traces run in the Warp
 trace (its BVH built once per scene before the jitted stages): eagerly, between the jitted
-stages, where the rays are concrete (`_warp.trace_chunked`, chunks from several threads;
-inside `jax.jit` XLA runs the Warp FFI calls one at a time), else `_warp.trace`; the
-derivative at each pixel's hit is attached as for every method (below).
+stages, where the rays are concrete (`_warp.trace_chunked`, its launches from several
+threads; inside `jax.jit` XLA runs the Warp FFI calls one at a time), else `_warp.trace`;
+eagerly only the hit pixels' AO rays are traced (`_occluded_live`: a missed pixel's AO is 1
+whatever its rays hit; the same image bits); the derivative at each pixel's hit is attached
+as for every method (below).
 
 How: the closest-hit search runs on `stop_gradient` of the scene (a BVH traversal is a
 while loop, which reverse mode cannot transpose), so under `jax.grad` of an eager render its
@@ -274,6 +276,33 @@ _ao_rays_jit = eqx.filter_jit(_ao_rays)
 _ao_of_jit = jax.jit(_ao_of, static_argnums=(2, 3))
 
 
+# the eager trace of a chunk's AO rays traces those of the hit pixels only (a missed
+# pixel's AO is 1 whatever its rays hit), gathered and padded to a power of two of at least
+# this many rays (zero directions: a ray's result code, never a hit), so that a render
+# compiles the trace for a few sizes
+_MIN_LIVE = 4096
+
+
+def _occluded_live(scene, rays: Rays, live, method, wscene):
+    """The hit flags of flat concrete `rays`, traced where `live` (host bools), False
+    elsewhere: the same flags as tracing all of them where `live`."""
+    idx = np.flatnonzero(live)
+    n = live.shape[0]
+    size = max(_MIN_LIVE, 1 << max(len(idx) - 1, 0).bit_length())
+    if size >= n:
+        return _trace(scene, rays, method, wscene)[0]
+    take = np.concatenate([idx, np.zeros(size - len(idx), idx.dtype)])
+    o = np.asarray(rays.origins)[take]
+    d = np.asarray(rays.directions)[take]
+    d[len(idx):] = 0  # padding: a zero direction never hits
+    tmax = np.broadcast_to(np.asarray(rays.tmax), (n,))[take]
+    tmin = np.broadcast_to(np.asarray(rays.tmin), (n,))[take]
+    occ = np.asarray(_trace(scene, Rays(o, d, tmin, tmax), method, wscene)[0])
+    out = np.zeros(n, bool)
+    out[idx] = occ[:len(idx)]
+    return jnp.asarray(out)
+
+
 def _warp_eager(rays: Rays, wscene) -> bool:
     """The Warp trace runs eagerly, outside the jitted stages (`_trace` then calls
     `_warp.trace_chunked`: from 2 x 65536 rays on, its pieces run from one Python thread per
@@ -311,7 +340,8 @@ def _chunk(scene, method, o, d, pix, key, ao_samples, ao_distance, albedo, ambie
         if eager:
             ao_rays = _ao_rays_jit(fixed, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,
                                    ao_samples, ao_distance)
-            occ = _trace(fixed, ao_rays, method, wscene)[0]
+            live = np.repeat(np.asarray(hit), ao_samples)
+            occ = _occluded_live(fixed, ao_rays, live, method, wscene)
             ao = _ao_of_jit(hit, occ, ao_samples, o.dtype)
         else:
             ao = _occlusion(fixed, method, o, d, hit, sg(s), sg(t), sg(n), curve, pix, key,

@@ -315,11 +315,19 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     np.testing.assert_array_less(np.abs(gw - gj).max(1)[calm], 1e-3 * norm[calm])
 
 
-def test_render_with_warp_method_uses_the_warp_trace_float32():
+def test_render_with_warp_method_uses_the_warp_trace_float32(monkeypatch):
     """`pj.render_layers(scene, camera, method=WarpPhantom())` hands its primary and AO traces
     to the Warp trace (built before the jitted stages): its hits, curves and depths are those
-    of `pj.trace` on the camera's rays, and its AO a fraction in [0, 1] (1 on a miss)."""
+    of `pj.trace` on the camera's rays, and its AO a fraction in [0, 1] (1 on a miss). The
+    eager AO traces the hit pixels' rays only (`_render._occluded_live`, here with buckets
+    from 256 rays): the same AO as the jitted stage, which traces them all."""
     from phantom_jax import _render, _warp
+
+    monkeypatch.setattr(_render, "_MIN_LIVE", 256)
+    sizes = []
+    real = _render._trace
+    monkeypatch.setattr(_render, "_trace", lambda sc, r, *a: sizes.append(r.shape[0])
+                        or real(sc, r, *a))
 
     curves = pj.models.curly_hair(n_segments=512, seed=6, radius=0.03,
                                   segments_per_strand=8).to_curves()
@@ -340,6 +348,7 @@ def test_render_with_warp_method_uses_the_warp_trace_float32():
     np.testing.assert_allclose(L.depth[L.hit], ref.s[ref.hit], rtol=1e-6)
     assert ((L.ao >= 0) & (L.ao <= 1)).all() and (L.ao[~L.hit] == 1).all()
     assert (L.ao[L.hit] < 1).any()  # strands occlude each other somewhere
+    assert sizes[1] < 4 * L.hit.size  # the AO trace: the live rays' bucket, not all rays
     # the render traced eagerly, between its jitted stages (`_warp.trace_chunked`, chunks in
     # threads); the jitted AO stage with the Warp trace inside (its FFI call) gives the same AO
     rays = cam.rays(jnp.float32, flat=True)
