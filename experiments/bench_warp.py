@@ -39,6 +39,7 @@ machine rays / s is the answer.
 
     python experiments/bench_warp.py [--log2n 20] [--repeats 5] [--threads 2] [--old REV]
     python experiments/bench_warp.py --scene 10000 [--side 128] [--old REV] [--no-jax]
+    python experiments/bench_warp.py --scene 10000 --side 512 --alternate [--old REV] [--repeats 7]
 """
 
 from __future__ import annotations
@@ -85,7 +86,12 @@ def main(argv=None):
                     help="also this git revision's _warp (scene mode: its trace; pair mode: its WarpPhantom)")
     ap.add_argument("--no-jax", action="store_true",
                     help="scene mode: skip the pure-JAX traversal (pj.trace Phantom, pair tests)")
+    ap.add_argument("--alternate", action="store_true",
+                    help="scene mode: only the eager pj.trace WarpPhantom, --old's and Embree, "
+                         "round by round in one process (the ratios a drifting box allows)")
     args = ap.parse_args(argv)
+    if args.scene and args.alternate:
+        return alternate_main(args)
     if args.scene:
         return scene_main(args)
 
@@ -259,6 +265,54 @@ def _old_rows(mod, ws, rays, m):
     cols = [o, d, tmin[:, None], tmax[:, None], z0[:, None]]
     rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols, axis=1))
     return np.asarray(jnp.concatenate([rr, bad[:, None].astype(o.dtype)], axis=1))
+
+
+def alternate_main(args):
+    """`--scene M --alternate [--old REV]`: the eager `pj.trace(..., WarpPhantom())` of this
+    tree, of REV's `_warp` (its `trace_chunked`) and Embree on the same rays, one call each
+    per round (`_compare.time_alternating`), for 10^4-style scenes whose speed drifts between
+    rows timed one after another; also whether REV gives the same bits in every Hit field."""
+    import jax
+
+    import bench_scene
+    import phantom_jax as pj
+    from phantom_jax import _warp
+    from phantom_jax._compare import device_string, time_alternating
+
+    curves = pj.models.curly_hair(n_segments=args.scene, seed=0).to_curves()
+    pts, rad = np.asarray(curves.points), np.asarray(curves.radii)
+    flat = pts.reshape(-1, 3)
+    n = args.side * args.side
+    print(f"device {device_string('float32')}, curly hair {len(pts)} segments, {n} rays per "
+          f"kind, {os.cpu_count()} cores, load before {os.getloadavg()}", flush=True)
+    scene = pj.Scene(curves)
+    ws, m = _warp.scene_for(scene), _warp.WarpPhantom()
+    old = oscene = None
+    if args.old:
+        old = _old_warp(args.old)
+        oscene = old.WarpScene(scene)
+    emb = None if args.no_embree or not _embree.available() else _embree.EmbreeCurves(pts, rad)
+    for kind, (o, d) in {"primary": bench_scene.camera_rays(flat, args.side),
+                         "secondary": bench_scene.secondary_rays(flat, n)}.items():
+        o, d = np.ascontiguousarray(o.reshape(-1, 3)), np.ascontiguousarray(d.reshape(-1, 3))
+        rays = pj.Rays(o, d)
+        calls = {"now": lambda: _warp.trace_chunked(ws, rays, m)}
+        if old is not None:
+            calls[args.old] = lambda: old.trace_chunked(oscene, rays, old.WarpPhantom())
+        if emb is not None:
+            calls["Embree"] = lambda: emb.intersect(o, d, threads=args.threads)
+        rate = {k: n / t for k, t in time_alternating(calls, args.repeats).items()}
+        line = ", ".join(f"{k} {v:.3g}" for k, v in rate.items())
+        if old is not None:
+            same = all(np.array_equal(a, b) for a, b in zip(
+                jax.tree_util.tree_leaves(jax.device_get(calls["now"]())),
+                jax.tree_util.tree_leaves(jax.device_get(calls[args.old]()))))
+            line += f"; now / {args.old} {rate['now'] / rate[args.old]:.3f}, same bits {same}"
+        if emb is not None:
+            line += "; / Embree: " + ", ".join(
+                f"{k} {v / rate['Embree']:.3f}" for k, v in rate.items() if k != "Embree")
+        print(f"{kind} rays/s: {line}", flush=True)
+    print(f"load after {os.getloadavg()}")
 
 
 def scene_main(args):

@@ -1087,7 +1087,9 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     from `workers()` Python threads: a Warp CPU launch is one thread, and its ctypes call
     releases the GIL) or, with `_EAGER_LAUNCH = False`, the jitted `trace`; the chunks run
     one after another, written into the output in order. Each ray's answer is the same bits
-    whatever the chunking, and the same as the jitted `trace` (tested)."""
+    as the jitted `trace` of all rays (tested) for chunks of 2048 rays or more (XLA compiles
+    `_finish` for a batch below ~1030-1536 rays into code whose s and normals differ in the
+    last bits on some rays), and for a call that is one chunk."""
     from ._progress import reporter
     from ._scene import _alloc_rows, _slice_rays, _write_rows
 
