@@ -964,6 +964,15 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
 
 
 @jax.jit
+def _gather_hits(o, d, code, fout, iout, rows, count):
+    """The rows `rows` of the kernel's inputs and outputs (a program of its own, so that
+    `_finish` compiles as for all rays); rows from `count` on are padding: misses."""
+    pad = jnp.arange(rows.shape[0]) >= count
+    sub_iout = jnp.where(pad[:, None], jnp.asarray([-1, 0, 0, 0], iout.dtype), iout[rows])
+    return o[rows], d[rows], code[rows], fout[rows], sub_iout
+
+
+@jax.jit
 def _assemble(part, put, code):
     """The Hit of all rays from `part`, `_finish`'s Hit of the rays `put` (the hits), its
     last row a miss (padding): that row for every other ray, with its ray's result code.
@@ -989,8 +998,8 @@ _MIN_BUCKET = 2048
 
 def _hits_finish(rays, method, curves, code, fout, iout):
     """The Hit from the kernel's host outputs (`_launch`): `_finish` (the same program as
-    for all rays) on the hit rays gathered on the host and padded with misses to a bucket,
-    then `_assemble`; or `_finish` of all rays where the bucket would not be smaller."""
+    for all rays) on the hit rays (`_gather_hits`, padded with misses to a bucket), then
+    `_assemble`; or `_finish` of all rays where the bucket would not be smaller."""
     k = iout.shape[0]
     take = np.flatnonzero(iout[:, 0] >= 0)
     size = k
@@ -1002,14 +1011,11 @@ def _hits_finish(rays, method, curves, code, fout, iout):
     if size >= k:
         return _finish_jit(rays, method, curves, code, jnp.asarray(fout), jnp.asarray(iout))
     pad = size - len(take)
-    rows = np.concatenate([take, np.zeros(pad, take.dtype)])
-    sub_iout = iout[rows]
-    sub_iout[len(take):] = (-1, 0, 0, 0)  # the padding: misses
-    o = np.asarray(rays.origins).reshape(-1, 3)[rows]
-    d = np.asarray(rays.directions).reshape(-1, 3)[rows]
-    part = _finish_jit(Rays(jnp.asarray(o), jnp.asarray(d)), method, curves,
-                       jnp.asarray(np.asarray(code)[rows]), jnp.asarray(fout[rows]),
-                       jnp.asarray(sub_iout))
+    rows = jnp.asarray(np.concatenate([take, np.zeros(pad, take.dtype)]).astype(np.int32))
+    o, d, sub_code, sub_fout, sub_iout = _gather_hits(
+        rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3), code, jnp.asarray(fout),
+        jnp.asarray(iout), rows, len(take))
+    part = _finish_jit(Rays(o, d), method, curves, sub_code, sub_fout, sub_iout)
     put = np.concatenate([take, np.full(pad, k, take.dtype)]).astype(np.int32)
     h = _assemble(part, jnp.asarray(put), code)
     return jax.tree_util.tree_map(lambda a: a.reshape(rays.shape + a.shape[1:]), h)
