@@ -1049,9 +1049,9 @@ def _pool():
 
 
 def _launch(wscene: WarpScene, rays, method: Phantom):
-    """`trace` eagerly: the rays' rows and the Hit in two jitted programs, between them the
-    trace kernel launched by `wp.launch` on Warp arrays over host buffers (no XLA custom
-    call), `_BLOCK` rays per launch, the launches shared by `workers()` threads (Warp's
+    """`trace` eagerly: the rays' rows (`_prepare`) and the Hit (`_hits_finish`) in jitted
+    programs, between them the trace kernel launched by `wp.launch` on Warp arrays over
+    host buffers (no XLA custom call), `_BLOCK` rays per launch, the launches shared by `workers()` threads (Warp's
     ctypes call releases the GIL, so they run at once; each thread takes the next block
     when it is done). Same kernel, same inputs, same `_finish`: the same bits as `trace`
     (tested), whatever the blocks."""
