@@ -288,15 +288,18 @@ def _occluded_live(scene, rays: Rays, live, method, wscene):
     elsewhere: the same flags as tracing all of them where `live`."""
     idx = np.flatnonzero(live)
     n = live.shape[0]
-    size = max(_MIN_LIVE, 1 << max(len(idx) - 1, 0).bit_length())
+    if not len(idx):
+        return jnp.zeros(n, bool)
+    size = max(_MIN_LIVE, 1 << (len(idx) - 1).bit_length())
     if size >= n:
         return _trace(scene, rays, method, wscene)[0]
     take = np.concatenate([idx, np.zeros(size - len(idx), idx.dtype)])
     o = np.asarray(rays.origins)[take]
     d = np.asarray(rays.directions)[take]
     d[len(idx):] = 0  # padding: a zero direction never hits
-    tmax = np.broadcast_to(np.asarray(rays.tmax), (n,))[take]
-    tmin = np.broadcast_to(np.asarray(rays.tmin), (n,))[take]
+    dt = o.dtype
+    tmax = np.broadcast_to(np.asarray(rays.tmax, dt), (n,))[take]
+    tmin = np.broadcast_to(np.asarray(rays.tmin, dt), (n,))[take]
     occ = np.asarray(_trace(scene, Rays(o, d, tmin, tmax), method, wscene)[0])
     out = np.zeros(n, bool)
     out[idx] = occ[:len(idx)]
