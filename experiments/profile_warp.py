@@ -2,13 +2,13 @@
 
 Warp compiles the kernel with its own LLVM and loads it into anonymous memory, so `perf
 report` names no symbol there. This script (1) runs the kernel alone (one `wp.launch` on
-prepared inputs, as `bench_warp.py`'s "trace kernel only" row) on `experiments/bench_scene.py`'s
-curly-hair scene and rays for `--seconds` under `perf record -e cpu-clock` (software
-sampling: this VM has no hardware counters), (2) takes the kernel's entry address from Warp
-(`wp_lookup` of its `_cpu_forward` symbol; the kernel body is inlined into it), (3) maps
-every sample into the kernel's object file in Warp's kernel cache and prints the share of
-samples per 256-byte block of code and the hottest instructions with their neighbours, from
-`objdump -d` of that object. A sample lands on the instruction after a stall, so read a hot
+prepared inputs, as `bench_warp.py`'s "trace kernel only" row) on
+`experiments/bench_scene.py`'s curly-hair scene and rays for `--seconds` under `perf record
+-e cpu-clock` (software sampling: this VM has no hardware counters), (2) takes the kernel's
+entry address from Warp (`wp_lookup` of its `_cpu_forward` symbol; the kernel body is
+inlined into it), (3) maps every sample into the object file Warp loaded
+(`ModuleExec.binary_path`) and prints the share of samples per 256-byte block of code and
+the hottest instructions with the two before each, from `objdump -d` of that object. A sample lands on the instruction after a stall, so read a hot
 line as "waiting on what came just before".
 
 Needs `perf` and `objdump` (binutils) on the PATH and the `bench` extra (warp-lang).
@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import glob
 import os
 import re
 import subprocess
@@ -63,7 +62,7 @@ def _run_kernel(args, base_file):
     name = next(iter(exe.kernel_hooks))
     addr = runtime.llvm.wp_lookup(exe.handle.encode(), (name + "_cpu_forward").encode())
     with open(base_file, "w") as f:
-        f.write(f"{addr} {kern.module.name}\n")
+        f.write(f"{addr} {exe.binary_path}\n")
     t0, calls = time.perf_counter(), 0
     while time.perf_counter() - t0 < args.seconds:
         launch()
@@ -71,15 +70,6 @@ def _run_kernel(args, base_file):
     dt = (time.perf_counter() - t0) / calls
     print(f"{args.scene} segments, {args.kind} rays: {n / dt:.3g} rays/s on one thread "
           f"({dt / n * 1e9:.0f} ns a ray), {calls} launches", flush=True)
-
-
-def _object_file(module_name: str) -> str:
-    cache = os.path.expanduser(os.environ.get("WARP_CACHE_PATH", "~/.cache/warp"))
-    found = sorted(glob.glob(os.path.join(cache, "*", f"wp_{module_name}_*", "*.o")),
-                   key=os.path.getmtime)
-    if not found:
-        raise SystemExit(f"no object file of {module_name} under {cache}")
-    return found[-1]
 
 
 def main(argv=None):
@@ -100,11 +90,10 @@ def main(argv=None):
            "--child", base_file]
     subprocess.run(["perf", "record", "-q", "-e", "cpu-clock", "-F", "5000", "-o", data, "--",
                     *cmd], check=True)
-    addr, module_name = open(base_file).read().split()
-    addr = int(addr)
+    addr, obj = open(base_file).read().split(maxsplit=1)
+    addr, obj = int(addr), obj.strip()
     ips = subprocess.run(["perf", "script", "-i", data, "-F", "ip"], capture_output=True,
                          text=True, check=True).stdout.split()
-    obj = _object_file(module_name)
     dis = subprocess.run(["objdump", "-d", "--no-show-raw-insn", obj], capture_output=True,
                          text=True, check=True).stdout
     code = [(int(m.group(1), 16), m.group(2).strip())
