@@ -308,7 +308,7 @@ def _occluded_live(scene, rays: Rays, live, method, wscene):
 
 def _warp_eager(rays: Rays, wscene) -> bool:
     """The Warp trace runs eagerly, outside the jitted stages (`_trace` then calls
-    `_warp.trace_chunked`: from 2 x 65536 rays on, its pieces run from one Python thread per
+    `_warp.trace_chunked`: its kernel launched on blocks of rays from one Python thread per
     core; inside `jax.jit` XLA runs the Warp FFI calls one at a time; the same bits either
     way, tested there), wherever the rays are concrete arrays."""
     return wscene is not None and not isinstance(rays.origins, jax.core.Tracer)
