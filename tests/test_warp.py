@@ -349,8 +349,8 @@ def test_render_with_warp_method_uses_the_warp_trace_float32(monkeypatch):
     assert ((L.ao >= 0) & (L.ao <= 1)).all() and (L.ao[~L.hit] == 1).all()
     assert (L.ao[L.hit] < 1).any()  # strands occlude each other somewhere
     assert sizes[1] < 4 * L.hit.size  # the AO trace: the live rays' bucket, not all rays
-    # the render traced eagerly, between its jitted stages (`_warp.trace_chunked`, chunks in
-    # threads); the jitted AO stage with the Warp trace inside (its FFI call) gives the same AO
+    # the render traced eagerly, between its jitted stages (`_warp.trace_chunked`, its
+    # launches in threads); the jitted AO stage with the Warp trace inside (its FFI call) gives the same AO
     rays = cam.rays(jnp.float32, flat=True)
     wscene = _render._warp_scene(scene, m)
     assert _render._warp_eager(rays, wscene)
