@@ -540,7 +540,9 @@ def _trace_kernel(dtype_name: str):
 
     @wp.func(module=f"pj_trace_{dtype_name}")
     def vmin(a: wp.vec4, b: wp.vec4):
-        # the slab test's min (its operands are never NaN: the inverse direction is finite)
+        # the slab test's min and max as compare-selects, not Warp's NaN-aware ones (two
+        # compares each): its operands are never NaN (the build drops non-finite boxes, a
+        # bad ray never walks, the inverse direction is clamped finite)
         return wp.vec4(wp.where(a[0] < b[0], a[0], b[0]), wp.where(a[1] < b[1], a[1], b[1]),
                        wp.where(a[2] < b[2], a[2], b[2]), wp.where(a[3] < b[3], a[3], b[3]))
 
