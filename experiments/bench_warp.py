@@ -267,6 +267,21 @@ def _old_rows(mod, ws, rays, m):
     return np.asarray(jnp.concatenate([rr, bad[:, None].astype(o.dtype)], axis=1))
 
 
+def _scene_and_rays(args):
+    """`--scene`'s curly-hair curves (seed 0), their points and radii as numpy, and the rays
+    of each kind: `args.side`^2 camera rays and as many random secondary rays
+    (`bench_scene`'s)."""
+    import bench_scene
+    import phantom_jax as pj
+
+    curves = pj.models.curly_hair(n_segments=args.scene, seed=0).to_curves()
+    pts, rad = np.asarray(curves.points), np.asarray(curves.radii)
+    flat = pts.reshape(-1, 3)
+    kinds = {"primary": bench_scene.camera_rays(flat, args.side),
+             "secondary": bench_scene.secondary_rays(flat, args.side * args.side)}
+    return curves, pts, rad, kinds
+
+
 def alternate_main(args):
     """`--scene M --alternate [--old REV]`: the eager `pj.trace(..., WarpPhantom())` of this
     tree, of REV's `_warp` (its `trace_chunked`) and Embree on the same rays, one call each
@@ -274,14 +289,11 @@ def alternate_main(args):
     rows timed one after another; also whether REV gives the same bits in every Hit field."""
     import jax
 
-    import bench_scene
     import phantom_jax as pj
     from phantom_jax import _warp
     from phantom_jax._compare import device_string, time_alternating
 
-    curves = pj.models.curly_hair(n_segments=args.scene, seed=0).to_curves()
-    pts, rad = np.asarray(curves.points), np.asarray(curves.radii)
-    flat = pts.reshape(-1, 3)
+    curves, pts, rad, kinds = _scene_and_rays(args)
     n = args.side * args.side
     print(f"device {device_string('float32')}, curly hair {len(pts)} segments, {n} rays per "
           f"kind, {os.cpu_count()} cores, load before {os.getloadavg()}", flush=True)
@@ -292,8 +304,7 @@ def alternate_main(args):
         old = _old_warp(args.old)
         oscene = old.WarpScene(scene)
     emb = None if args.no_embree or not _embree.available() else _embree.EmbreeCurves(pts, rad)
-    for kind, (o, d) in {"primary": bench_scene.camera_rays(flat, args.side),
-                         "secondary": bench_scene.secondary_rays(flat, n)}.items():
+    for kind, (o, d) in kinds.items():
         o, d = np.ascontiguousarray(o.reshape(-1, 3)), np.ascontiguousarray(d.reshape(-1, 3))
         rays = pj.Rays(o, d)
         calls = {"now": lambda: _warp.trace_chunked(ws, rays, m)}
@@ -318,17 +329,13 @@ def alternate_main(args):
 def scene_main(args):
     import jax
 
-    import bench_scene
     import phantom_jax as pj
     from phantom_jax import _warp
 
     from phantom_jax._compare import device_string
 
     load0 = os.getloadavg()
-    hair = pj.models.curly_hair(n_segments=args.scene, seed=0)
-    curves = hair.to_curves()
-    pts, rad = np.asarray(curves.points), np.asarray(curves.radii)
-    flat = pts.reshape(-1, 3)
+    curves, pts, rad, kinds = _scene_and_rays(args)
     n = args.side * args.side
     print(f"device {device_string('float32')}, x64 {jax.config.jax_enable_x64}, curly hair "
           f"{len(pts)} segments, {n} rays per kind, {os.cpu_count()} cores, load before {load0}",
@@ -349,8 +356,6 @@ def scene_main(args):
     emb = None
     if not args.no_embree and _embree.available():
         emb = _embree.EmbreeCurves(pts, rad)
-    kinds = {"primary": bench_scene.camera_rays(flat, args.side),
-             "secondary": bench_scene.secondary_rays(flat, n)}
     ref = "the eager pj.trace WarpPhantom" if args.no_jax else "pj.trace Phantom"
     print(f"\n| rays | intersector | rays / s | / {ref} | / Embree | cpu/wall | rays / CPU s | / Embree per CPU s | pair tests / ray | hit flags, curves = {ref}'s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
