@@ -841,7 +841,7 @@ class WarpScene:
             raise ValueError(f"BVH depth {bvh.depth} exceeds the trace's stack ({_STACK})")
         self.bvh = bvh
         self.tree = (jnp.asarray(_node_rows(bvh).reshape(-1, 8, 4)), jnp.asarray(bvh.prim))
-        self.pr = _rows(scene.curves)[jnp.asarray(bvh.prim)]  # in leaf order
+        self.pr = _rows(scene.curves)[self.tree[1]]  # in leaf order
         ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
         lo, hi = (lo[ok], hi[ok]) if ok.any() else (np.zeros((1, 3), np.float32),) * 2
         self.centre = (lo.min(0) + hi.max(0)) / 2
@@ -1064,7 +1064,7 @@ def _launch(wscene: WarpScene, rays, method: Phantom):
     k = rr.shape[0]
     fout = np.empty((k, 2), np.float32)
     iout = np.empty((k, 4), np.int32)
-    inputs = [*wscene.host_inputs(), None, view(np.asarray(fp)), view(np.asarray(ip))]
+    tree, params = wscene.host_inputs(), (view(np.asarray(fp)), view(np.asarray(ip)))
     kern = _trace_kernel("float32").kernel
 
     def run(start):
@@ -1072,9 +1072,8 @@ def _launch(wscene: WarpScene, rays, method: Phantom):
         x = getattr(_SCRATCH, "x", None)  # the kernel's scratch rows, kept per thread
         if x is None or x.shape[0] < stop - start:
             x = _SCRATCH.x = wp.empty((stop - start, _NIN), dtype=wp.float32, device="cpu")
-        inputs_b = list(inputs)
-        inputs_b[3] = view(rr[start:stop])
-        wp.launch(kern, dim=stop - start, device="cpu", inputs=inputs_b,
+        wp.launch(kern, dim=stop - start, device="cpu",
+                  inputs=[*tree, view(rr[start:stop]), *params],
                   outputs=[x, view(fout[start:stop]), view(iout[start:stop])])
 
     starts = range(0, k, _BLOCK)
