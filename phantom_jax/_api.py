@@ -246,11 +246,9 @@ def _side_impl(src: _Sources, start, chunk: int, side: str) -> tuple:
     """The kernel arguments (laid out as `_ARG_AXES`) of one side ("rays": `o, d, tmin,
     tmax`; "curves": `points, radii`) of pairs `start .. start + chunk - 1`."""
     start = jnp.asarray(start, jnp.int32)
-    axis = _SIDE_AXES[side][0]
-    if side == "rays":
-        return _rows_of((src.origins, src.directions, src.tmin, src.tmax),
-                        src.ray_shape, src.batch, start, chunk, axis)
-    return _rows_of((src.points, src.radii), src.curve_shape, src.batch, start, chunk, axis)
+    xs, shape = (((src.origins, src.directions, src.tmin, src.tmax), src.ray_shape)
+                 if side == "rays" else ((src.points, src.radii), src.curve_shape))
+    return _rows_of(xs, shape, src.batch, start, chunk, _SIDE_AXES[side][0])
 
 
 def _gather_impl(src: _Sources, start, chunk: int):
