@@ -137,6 +137,10 @@ from ._types import RESULTS, Rays
 
 _STACK = 128  # the Warp trace's per-ray node stack (`_bvh.sah_binary` keeps the depth below it)
 _NO_CHILD = 2**24  # a node row's "no child" (children are floats there, exact below 2^24)
+_PACKET = 8  # rays per thread of the trace kernel (a packet walk where they are coherent)
+_COHERENT_COS = 0.99985  # a coherent packet's directions: within ~1 degree of its first ray's
+_COHERENT_SPREAD = 1e-3  # and its start points within this many scene radii of its first's
+_BIG = 3.0e38
 _NIN = 20  # per lane: 12 control-point coordinates, 4 radii, zmin, zmax, tiny, skip
 
 
@@ -555,6 +559,31 @@ def _trace_kernel(dtype_name: str):
         return wp.vec4(wp.where(a[0] > b[0], a[0], b[0]), wp.where(a[1] > b[1], a[1], b[1]),
                        wp.where(a[2] > b[2], a[2], b[2]), wp.where(a[3] > b[3], a[3], b[3]))
 
+    P = _PACKET
+    vecP = wp.types.vector(length=P, dtype=F)
+    ivecP = wp.types.vector(length=P, dtype=wp.int32)
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def pmin(a: vecP, b: vecP):
+        r = vecP()
+        for l in range(P):
+            r[l] = wp.where(a[l] < b[l], a[l], b[l])
+        return r
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def pmax(a: vecP, b: vecP):
+        r = vecP()
+        for l in range(P):
+            r[l] = wp.where(a[l] > b[l], a[l], b[l])
+        return r
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def pabs(a: vecP):
+        r = vecP()
+        for l in range(P):
+            r[l] = wp.abs(a[l])
+        return r
+
     @wp.func(module=f"pj_trace_{dtype_name}")
     def candidate(pr: wp.array2d(dtype=F), c: int, x: wp.array2d(dtype=F), i: int,
                   o0: F, o1: F, o2: F, e10: F, e11: F, e12: F, e20: F, e21: F, e22: F,
@@ -594,17 +623,52 @@ def _trace_kernel(dtype_name: str):
             tp, sp, flags, ev, ph = run_piece(x, i, fp, ip)
         return flags, tp, sp, ev, ph
 
-    def trace(nodes: wp.array2d(dtype=wp.vec4), prims: wp.array(dtype=wp.int32),
-              pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
-              fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
-              x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
-        """nodes: `_node_rows` as (wide nodes, 8) vec4s; prims: the leaves' segment ids
-        (`_bvh.BinaryBvh.prim`); rays[i] = (o, d, tmin, tmax,
-        query start depth, bad); pr[k] = (12 control-point coordinates, 4 radii) of segment
-        prims[k] (leaf order: a leaf's rows are the ones its prims entries name); x: scratch
-        rows; fout[i] = (t, ray-frame depth); iout[i] = (curve or -1, flags, evaluations,
-        phantom evaluations) of the closest hit."""
-        i = wp.tid()
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def ray_frame(rays: wp.array2d(dtype=F), i: int):
+        """Row i of the rays in the ray-centric frame of `Phantom.pair_pieces`: the origin,
+        the unit direction n, the frame's rows e1 and e2, the depth range [zmin, zmax] along
+        n and the walk's start depth z0."""
+        o0 = rays[i, 0]
+        o1 = rays[i, 1]
+        o2 = rays[i, 2]
+        d0 = rays[i, 3]
+        d1 = rays[i, 4]
+        d2 = rays[i, 5]
+        dlen = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        inv = dlen
+        if not (dlen > F(0.0)):
+            inv = F(1.0)
+        n0 = d0 / inv
+        n1 = d1 / inv
+        n2 = d2 / inv
+        sign = F(1.0)
+        if not (n2 >= F(0.0)):
+            sign = F(-1.0)
+        a = F(-1.0) / (sign + n2)
+        b = n0 * n1 * a
+        e10 = F(1.0) + sign * n0 * n0 * a
+        e11 = sign * b
+        e12 = -sign * n0
+        e20 = b
+        e21 = sign + n1 * n1 * a
+        e22 = -n1
+        return (o0, o1, o2, n0, n1, n2, e10, e11, e12, e20, e21, e22,
+                rays[i, 6] * dlen, rays[i, 7] * dlen, rays[i, 8])
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def inverse(n: F):
+        # the slab test's inverse direction, finite (no 0 * inf)
+        return F(1.0) / wp.where(wp.abs(n) < F(1e-20), F(1e-20), n)
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def walk(nodes: wp.array2d(dtype=wp.vec4), prims: wp.array(dtype=wp.int32),
+             pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F), fp: wp.array(dtype=F),
+             ip: wp.array(dtype=wp.int32), x: wp.array2d(dtype=F), i: int):
+        """One ray's walk (row i, not a bad ray): returns (curve or -1, s, t, flags,
+        evaluations, phantom evaluations, wide nodes visited, segments tested). (It
+        computes the ray's frame itself: the packet kernel's lanes are vectors that a
+        dynamic index here would keep in memory, 1.25x slower packet walks, measured.)"""
+        o0, o1, o2, n0, n1, n2, e10, e11, e12, e20, e21, e22, zmin, zmax, z0 = ray_frame(rays, i)
         best_c = int(-1)
         best_s = F(0.0)
         best_t = F(0.0)
@@ -613,121 +677,341 @@ def _trace_kernel(dtype_name: str):
         best_p = int(0)
         visits = int(0)
         tests = int(0)
-        if rays[i, 9] == F(0.0):
-            o0 = rays[i, 0]
-            o1 = rays[i, 1]
-            o2 = rays[i, 2]
-            d0 = rays[i, 3]
-            d1 = rays[i, 4]
-            d2 = rays[i, 5]
-            dlen = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            inv = dlen
-            if not (dlen > F(0.0)):
-                inv = F(1.0)
-            n0 = d0 / inv
-            n1 = d1 / inv
-            n2 = d2 / inv
-            sign = F(1.0)
-            if not (n2 >= F(0.0)):
-                sign = F(-1.0)
-            a = F(-1.0) / (sign + n2)
-            b = n0 * n1 * a
-            e10 = F(1.0) + sign * n0 * n0 * a
-            e11 = sign * b
-            e12 = -sign * n0
-            e20 = b
-            e21 = sign + n1 * n1 * a
-            e22 = -n1
-            zmin = rays[i, 6] * dlen
-            zmax = rays[i, 7] * dlen
-            z0 = rays[i, 8]
-            x[i, 16] = zmin
-            x[i, 17] = zmax
-            # the walk: from s = o + z0 n along n, distances from s; a box entered beyond
-            # `reach` holds no closer hit
-            s0 = o0 + z0 * n0
-            s1 = o1 + z0 * n1
-            s2 = o2 + z0 * n2
-            v0 = F(1.0) / wp.where(wp.abs(n0) < F(1e-20), F(1e-20), n0)
-            v1 = F(1.0) / wp.where(wp.abs(n1) < F(1e-20), F(1e-20), n1)
-            v2 = F(1.0) / wp.where(wp.abs(n2) < F(1e-20), F(1e-20), n2)
-            reach = zmax - z0
-            found_any = bool(False)
-            st_node = stack_i()
-            st_t = stack_f()
-            top = int(1)  # st_node[0] = 0, the root, at distance 0
-            S0 = wp.vec4(s0, s0, s0, s0)
-            S1 = wp.vec4(s1, s1, s1, s1)
-            S2 = wp.vec4(s2, s2, s2, s2)
-            V0 = wp.vec4(v0, v0, v0, v0)
-            V1 = wp.vec4(v1, v1, v1, v1)
-            V2 = wp.vec4(v2, v2, v2, v2)
-            while top > 0:
-                top -= 1
-                if st_t[top] > reach:  # entered beyond the closest hit so far
-                    continue
-                node = st_node[top]
-                if node >= 0:  # an inner node: its four child boxes, pushed farthest first
-                    visits += 1
-                    ta = wp.cw_mul(nodes[node, 0] - S0, V0)
-                    tb = wp.cw_mul(nodes[node, 3] - S0, V0)
-                    tn = vmin(ta, tb)
-                    tf = vmax(ta, tb)
-                    ta = wp.cw_mul(nodes[node, 1] - S1, V1)
-                    tb = wp.cw_mul(nodes[node, 4] - S1, V1)
-                    tn = vmax(tn, vmin(ta, tb))
-                    tf = vmin(tf, vmax(ta, tb))
-                    ta = wp.cw_mul(nodes[node, 2] - S2, V2)
-                    tb = wp.cw_mul(nodes[node, 5] - S2, V2)
-                    kids = nodes[node, 6]
-                    tn = vmax(tn, vmin(ta, tb))
-                    tf = vmin(tf, vmax(ta, tb))
-                    base = top
-                    tn = vmax(tn - widen * vabs(tn), wp.vec4(F(0.0)))
-                    tf = vmin(tf + widen * vabs(tf), wp.vec4(reach))
-                    for j in range(4):
-                        cj = int(kids[j])
-                        tnj = tn[j]
-                        if cj != empty and tnj <= tf[j]:
+        x[i, 16] = zmin
+        x[i, 17] = zmax
+        # the walk: from s = o + z0 n along n, distances from s; a box entered beyond
+        # `reach` holds no closer hit
+        s0 = o0 + z0 * n0
+        s1 = o1 + z0 * n1
+        s2 = o2 + z0 * n2
+        reach = zmax - z0
+        found_any = bool(False)
+        st_node = stack_i()
+        st_t = stack_f()
+        top = int(1)  # st_node[0] = 0, the root, at distance 0
+        S0 = wp.vec4(s0)
+        S1 = wp.vec4(s1)
+        S2 = wp.vec4(s2)
+        V0 = wp.vec4(inverse(n0))
+        V1 = wp.vec4(inverse(n1))
+        V2 = wp.vec4(inverse(n2))
+        while top > 0:
+            top -= 1
+            if st_t[top] > reach:  # entered beyond the closest hit so far
+                continue
+            node = st_node[top]
+            # inner nodes, descending into the nearest hit child without a stack round trip
+            while node >= 0 and node != empty:
+                visits += 1
+                ta = wp.cw_mul(nodes[node, 0] - S0, V0)
+                tb = wp.cw_mul(nodes[node, 3] - S0, V0)
+                tn = vmin(ta, tb)
+                tf = vmax(ta, tb)
+                ta = wp.cw_mul(nodes[node, 1] - S1, V1)
+                tb = wp.cw_mul(nodes[node, 4] - S1, V1)
+                tn = vmax(tn, vmin(ta, tb))
+                tf = vmin(tf, vmax(ta, tb))
+                ta = wp.cw_mul(nodes[node, 2] - S2, V2)
+                tb = wp.cw_mul(nodes[node, 5] - S2, V2)
+                kids = nodes[node, 6]
+                tn = vmax(tn, vmin(ta, tb))
+                tf = vmin(tf, vmax(ta, tb))
+                base = top
+                tn = vmax(tn - widen * vabs(tn), wp.vec4(F(0.0)))
+                tf = vmin(tf + widen * vabs(tf), wp.vec4(reach))
+                # the nearest hit child (ties: the later one) is held, the others pushed
+                # nearest on top: the order a push of all four and a pop would give
+                bn = empty
+                bt = F(0.0)
+                for j in range(4):
+                    cj = int(kids[j])
+                    tnj = tn[j]
+                    if cj != empty and tnj <= tf[j]:
+                        qn = cj
+                        qt = tnj
+                        if bn == empty:
+                            bn = cj
+                            bt = tnj
+                            qn = empty
+                        elif tnj <= bt:
+                            qn = bn
+                            qt = bt
+                            bn = cj
+                            bt = tnj
+                        if qn != empty:
                             p = top
                             while p > base:  # keep st[base:top] nearest on top
-                                if st_t[p - 1] >= tnj:
+                                if st_t[p - 1] >= qt:
                                     break
                                 st_t[p] = st_t[p - 1]
                                 st_node[p] = st_node[p - 1]
                                 p -= 1
-                            st_t[p] = tnj
-                            st_node[p] = cj
+                            st_t[p] = qt
+                            st_node[p] = qn
                             top += 1
-                else:  # a leaf: its segments
+                node = bn
+            if node != empty:  # a leaf: its segments
+                code = -1 - node
+                first = code >> 3
+                count = (code & 7) + 1
+                for k in range(first, first + count):
+                    c = prims[k]
+                    tests += 1
+                    flags, tp, sp, ev, ph = candidate(
+                        pr, k, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
+                        n0, n1, n2, zmin, zmax, fp, ip)
+                    if (flags & 1) != 0:
+                        if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
+                            found_any = True
+                            best_c = c
+                            best_s = sp
+                            # a box entered beyond best_s + margin holds no closer hit
+                            reach = wp.min(reach, sp + fp[3] - z0)
+                            best_t = tp
+                            best_f = flags
+                            best_e = ev
+                            best_p = ph
+        return best_c, best_s, best_t, best_f, best_e, best_p, visits, tests
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
+    def put(x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32),
+            i: int, c: int, s: F, t: F, f: int, e: int, p: int, visits: F, tests: int):
+        fout[i, 0] = t
+        fout[i, 1] = s
+        iout[i, 0] = c
+        iout[i, 1] = f
+        iout[i, 2] = e
+        iout[i, 3] = p
+        x[i, 0] = visits  # the scratch row's last use: the walk's counts
+        x[i, 1] = F(float(tests))
+
+    def trace(nodes: wp.array2d(dtype=wp.vec4), prims: wp.array(dtype=wp.int32),
+              pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F),
+              fp: wp.array(dtype=F), ip: wp.array(dtype=wp.int32),
+              x: wp.array2d(dtype=F), fout: wp.array2d(dtype=F), iout: wp.array2d(dtype=wp.int32)):
+        """One thread per packet of `_PACKET` consecutive rays: a packet walk where the
+        packet is coherent, else each ray's own walk (`walk`); the same answers either way.
+
+        nodes: `_node_rows` as (wide nodes, 8) vec4s; prims: the leaves' segment ids
+        (`_bvh.BinaryBvh.prim`); rays[i] = (o, d, tmin, tmax, query start depth, bad);
+        pr[k] = (12 control-point coordinates, 4 radii) of segment prims[k] (leaf order: a
+        leaf's rows are the ones its prims entries name); fp = (tol, clamp, 1 + tol, margin,
+        scene radius); x: scratch rows; fout[i] = (t, ray-frame depth); iout[i] = (curve or
+        -1, flags, evaluations, phantom evaluations) of the closest hit; x[i, 0:2] = (wide
+        nodes visited, a packet's visits shared among its rays; segments tested)."""
+        g = wp.tid()
+        k0 = g * P
+        nrays = rays.shape[0]
+        # the packet's rays in the frame of `walk`, one lane each; `live`: the lanes that
+        # walk (not past the end, not a bad ray)
+        O0 = vecP()
+        O1 = vecP()
+        O2 = vecP()
+        N0 = vecP()
+        N1 = vecP()
+        N2 = vecP()
+        E10 = vecP()
+        E11 = vecP()
+        E12 = vecP()
+        E20 = vecP()
+        E21 = vecP()
+        E22 = vecP()
+        ZMIN = vecP()
+        ZMAX = vecP()
+        Z0 = vecP()
+        S0 = vecP()
+        S1 = vecP()
+        S2 = vecP()
+        V0 = vecP()
+        V1 = vecP()
+        V2 = vecP()
+        R = vecP()
+        BS = vecP()
+        BT = vecP()
+        BC = ivecP()
+        BF = ivecP()
+        BE = ivecP()
+        BPH = ivecP()
+        TESTS = ivecP()
+        live = int(0)
+        # first, from the rays' rows: a packet whose directions are not within
+        # `_COHERENT_COS` of its first ray's (or a last, partial packet) walks ray by ray,
+        # without computing its lanes' frames here
+        near = int(1)
+        if k0 + P <= nrays:
+            a0 = rays[k0, 3]
+            a1 = rays[k0, 4]
+            a2 = rays[k0, 5]
+            aa = a0 * a0 + a1 * a1 + a2 * a2
+            for l in range(P):
+                b0 = rays[k0 + l, 3]
+                b1 = rays[k0 + l, 4]
+                b2 = rays[k0 + l, 5]
+                ab = a0 * b0 + a1 * b1 + a2 * b2
+                bb = b0 * b0 + b1 * b1 + b2 * b2
+                near = near & wp.where(ab >= F(0.0), 1, 0)
+                near = near & wp.where(ab * ab >= F(_COHERENT_COS * _COHERENT_COS) * (aa * bb), 1, 0)
+        else:
+            near = 0
+        for l in range(P):
+            i = k0 + l
+            if i < nrays and near != 0:
+                if rays[i, 9] == F(0.0):
+                    o0, o1, o2, n0, n1, n2, e10, e11, e12, e20, e21, e22, zmin, zmax, z0 = ray_frame(rays, i)
+                    O0[l] = o0
+                    O1[l] = o1
+                    O2[l] = o2
+                    N0[l] = n0
+                    N1[l] = n1
+                    N2[l] = n2
+                    E10[l] = e10
+                    E11[l] = e11
+                    E12[l] = e12
+                    E20[l] = e20
+                    E21[l] = e21
+                    E22[l] = e22
+                    ZMIN[l] = zmin
+                    ZMAX[l] = zmax
+                    Z0[l] = z0
+                    S0[l] = o0 + z0 * n0
+                    S1[l] = o1 + z0 * n1
+                    S2[l] = o2 + z0 * n2
+                    V0[l] = inverse(n0)
+                    V1[l] = inverse(n1)
+                    V2[l] = inverse(n2)
+                    R[l] = zmax - z0
+                    x[i, 16] = zmin
+                    x[i, 17] = zmax
+                    live = live | (1 << l)
+        # coherent (a packet walk): every lane walks, the directions within `_COHERENT_COS`
+        # of the first lane's and the start points within `_COHERENT_SPREAD` scene radii of
+        # its start point
+        spread = fp[4] * F(_COHERENT_SPREAD)
+        far = wp.where(live == (1 << P) - 1 and near != 0, 0, 1)
+        for l in range(P):
+            dot = N0[l] * N0[0] + N1[l] * N1[0] + N2[l] * N2[0]
+            g0 = S0[l] - S0[0]
+            g1 = S1[l] - S1[0]
+            g2 = S2[l] - S2[0]
+            far = far | wp.where(dot >= F(_COHERENT_COS), 0, 1)
+            far = far | wp.where(g0 * g0 + g1 * g1 + g2 * g2 <= spread * spread, 0, 1)
+        if far != 0:  # each ray its own walk
+            l = int(0)
+            while l < P:
+                i = k0 + l
+                if i < nrays:
+                    c = int(-1)
+                    s = F(0.0)
+                    t = F(0.0)
+                    f = int(0)
+                    e = int(0)
+                    p = int(0)
+                    visits = int(0)
+                    tests = int(0)
+                    if rays[i, 9] == F(0.0):
+                        c, s, t, f, e, p, visits, tests = walk(nodes, prims, pr, rays, fp, ip, x, i)
+                    put(x, fout, iout, i, c, s, t, f, e, p, F(float(visits)), tests)
+                l += 1
+        else:
+            # the packet walk: one stack of (node, lanes that entered it, their nearest
+            # entry); a child is tested for every lane on the exact arithmetic of `walk`
+            # (so each ray tests the segments whose boxes it enters, as in its own walk),
+            # and pushed with the lanes that hit it
+            for l in range(P):
+                BC[l] = -1
+            st_node = stack_i()
+            st_m = stack_i()
+            st_t = stack_f()
+            st_m[0] = live
+            top = int(1)
+            visits = int(0)
+            while top > 0:
+                top -= 1
+                key = st_t[top]
+                m = int(0)
+                for l in range(P):  # the lanes whose closest hit so far is not nearer
+                    m = m | wp.where(R[l] >= key, 1 << l, 0)
+                m = m & st_m[top]
+                if m == 0:
+                    continue
+                node = st_node[top]
+                if node >= 0:
+                    visits += 1
+                    kids = nodes[node, 6]
+                    lx = nodes[node, 0]
+                    ly = nodes[node, 1]
+                    lz = nodes[node, 2]
+                    hx = nodes[node, 3]
+                    hy = nodes[node, 4]
+                    hz = nodes[node, 5]
+                    base = top
+                    for j in range(4):
+                        cj = int(kids[j])
+                        if cj != empty:
+                            ta = wp.cw_mul(vecP(lx[j]) - S0, V0)
+                            tb = wp.cw_mul(vecP(hx[j]) - S0, V0)
+                            tn = pmin(ta, tb)
+                            tf = pmax(ta, tb)
+                            ta = wp.cw_mul(vecP(ly[j]) - S1, V1)
+                            tb = wp.cw_mul(vecP(hy[j]) - S1, V1)
+                            tn = pmax(tn, pmin(ta, tb))
+                            tf = pmin(tf, pmax(ta, tb))
+                            ta = wp.cw_mul(vecP(lz[j]) - S2, V2)
+                            tb = wp.cw_mul(vecP(hz[j]) - S2, V2)
+                            tn = pmax(tn, pmin(ta, tb))
+                            tf = pmin(tf, pmax(ta, tb))
+                            tn = pmax(tn - widen * pabs(tn), vecP(F(0.0)))
+                            tf = pmin(tf + widen * pabs(tf), R)
+                            mj = int(0)
+                            kj = F(_BIG)
+                            for l in range(P):  # (no `and`: it would branch per lane)
+                                okl = tn[l] <= tf[l]
+                                mj = mj | wp.where(okl, 1 << l, 0)
+                                kj = wp.where(okl, wp.where(tn[l] < kj, tn[l], kj), kj)
+                            mj = mj & m
+                            if mj != 0:
+                                p = top
+                                while p > base:  # keep st[base:top] nearest on top
+                                    if st_t[p - 1] >= kj:
+                                        break
+                                    st_t[p] = st_t[p - 1]
+                                    st_node[p] = st_node[p - 1]
+                                    st_m[p] = st_m[p - 1]
+                                    p -= 1
+                                st_t[p] = kj
+                                st_node[p] = cj
+                                st_m[p] = mj
+                                top += 1
+                else:  # a leaf: its segments, for each lane that entered it
                     code = -1 - node
                     first = code >> 3
                     count = (code & 7) + 1
                     for k in range(first, first + count):
                         c = prims[k]
-                        tests += 1
-                        flags, tp, sp, ev, ph = candidate(
-                            pr, k, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
-                            n0, n1, n2, zmin, zmax, fp, ip)
-                        if (flags & 1) != 0:
-                            if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
-                                found_any = True
-                                best_c = c
-                                best_s = sp
-                                # a box entered beyond best_s + margin holds no closer hit
-                                reach = wp.min(reach, sp + fp[3] - z0)
-                                best_t = tp
-                                best_f = flags
-                                best_e = ev
-                                best_p = ph
-        fout[i, 0] = best_t
-        fout[i, 1] = best_s
-        iout[i, 0] = best_c
-        iout[i, 1] = best_f
-        iout[i, 2] = best_e
-        iout[i, 3] = best_p
-        x[i, 0] = F(float(visits))  # the scratch row's last use: the walk's counts
-        x[i, 1] = F(float(tests))
+                        l = int(0)
+                        mm = m
+                        while mm != 0:
+                            if (mm & 1) != 0:
+                                i = k0 + l
+                                TESTS[l] = TESTS[l] + 1
+                                flags, tp, sp, ev, ph = candidate(
+                                    pr, k, x, i, O0[l], O1[l], O2[l], E10[l], E11[l], E12[l],
+                                    E20[l], E21[l], E22[l], N0[l], N1[l], N2[l], ZMIN[l],
+                                    ZMAX[l], fp, ip)
+                                if (flags & 1) != 0:
+                                    if BC[l] < 0 or sp < BS[l] or (sp == BS[l] and c < BC[l]):
+                                        BC[l] = c
+                                        BS[l] = sp
+                                        R[l] = wp.min(R[l], sp + fp[3] - Z0[l])
+                                        BT[l] = tp
+                                        BF[l] = flags
+                                        BE[l] = ev
+                                        BPH[l] = ph
+                            mm = mm >> 1
+                            l += 1
+            share = F(float(visits)) / F(float(P))
+            for l in range(P):
+                put(x, fout, iout, k0 + l, BC[l], BS[l], BT[l], BF[l], BE[l], BPH[l], share, TESTS[l])
 
     @wp.func(module=f"pj_trace_{dtype_name}")
     def box_misses_z(x: wp.array2d(dtype=F), i: int, rmax: F, zmin: F, zmax: F):
@@ -906,7 +1190,7 @@ def _prepare(wscene: WarpScene, rays, m: Phantom):
     rr = jnp.where(bad[:, None], 0, jnp.concatenate(cols[:-1], axis=1))
     rr = jnp.concatenate([rr, cols[-1]], axis=1)
     fp, ip = _params(m, o.dtype)
-    fp = jnp.concatenate([fp, jnp.asarray([wscene.margin], o.dtype)])
+    fp = jnp.concatenate([fp, jnp.asarray([wscene.margin, wscene.radius], o.dtype)])
     return rr, fp, ip, code
 
 
@@ -958,7 +1242,7 @@ def trace(wscene: WarpScene, rays, method: Phantom | None = None, threads: int =
     kern = _trace_kernel("float32").jax
 
     def call(rr, k):
-        return kern(*tree, pr, rr, fp, ip, launch_dims=(k,),
+        return kern(*tree, pr, rr, fp, ip, launch_dims=(-(-k // _PACKET),),
                     output_dims={"x": (k, _NIN), "fout": (k, 2), "iout": (k, 4)})
 
     _, fout, iout = _split_calls(call, (rr,), rr.shape[0], threads)
@@ -1072,7 +1356,7 @@ def _launch(wscene: WarpScene, rays, method: Phantom):
         x = getattr(_SCRATCH, "x", None)  # the kernel's scratch rows, kept per thread
         if x is None or x.shape[0] < stop - start:
             x = _SCRATCH.x = wp.empty((stop - start, _NIN), dtype=wp.float32, device="cpu")
-        wp.launch(kern, dim=stop - start, device="cpu",
+        wp.launch(kern, dim=-(-(stop - start) // _PACKET), device="cpu",
                   inputs=[*tree, view(rr[start:stop]), *params],
                   outputs=[x, view(fout[start:stop]), view(iout[start:stop])])
 

@@ -244,6 +244,65 @@ def test_eager_warp_trace_blocks_and_hits_only_finish_float32(monkeypatch):
     assert (eager.curve[~eager.hit] == -1).all() and np.isinf(eager.s[~eager.hit]).all()
 
 
+def test_packet_walk_same_bits_as_each_rays_walk_float32():
+    """The trace kernel walks `_PACKET` consecutive rays together where they are coherent
+    (camera rays: one origin, directions within a degree) and each ray alone otherwise. The
+    same rays in image order (packet walks) and shuffled (each ray alone) give the same bits
+    in every Hit field, and the curves of the minimum over every pair; a bad ray inside a
+    packet and a last, partial packet take the per-ray walk."""
+    from phantom_jax import _warp
+
+    hair = pj.models.curly_hair(n_segments=256, seed=7).to_curves()
+    curves = pj.Curves(hair.points, 8 * hair.radii)  # thick: more of the image hits
+    scene = pj.Scene(curves)
+    flat = np.asarray(curves.points).reshape(-1, 3)
+    lo, hi = flat.min(0), flat.max(0)
+    centre, size = (lo + hi) / 2, np.linalg.norm(hi - lo)
+    side = 64  # a narrow camera 10 model sizes away: ~0.1 degree a pixel
+    u = (np.arange(side) + 0.5) / side - 0.5
+    gx, gy = np.meshgrid(u * size, u * size)
+    eye = centre + np.array([0, 0, 10 * size])
+    d = np.stack([gx.ravel(), gy.ravel(), np.full(side * side, -10 * size)], 1) + centre - eye
+    d = np.concatenate([d, d[:3]]).astype(np.float32)  # n = 8 k + 3: a partial last packet
+    n = len(d)
+    o = np.broadcast_to(eye, (n, 3)).astype(np.float32).copy()
+    d[100] = 0  # a zero direction: its packet walks ray by ray
+    rays = pj.Rays(o, d)
+    perm = np.random.default_rng(8).permutation(n)
+    shuffled = pj.Rays(o[perm], d[perm])
+    ws, m = _warp.scene_for(scene), WarpPhantom()
+    a = jax.device_get(_warp.trace_chunked(ws, rays, m))
+    b = jax.device_get(_warp.trace_chunked(ws, shuffled, m))
+    assert a.hit.sum() >= 200
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x[perm], y)
+    assert a.result[100] == pj.RESULTS.zero_direction and not a.hit[100]
+    ref = jax.device_get(pj.trace_brute_force(curves, rays, m))
+    np.testing.assert_array_equal(a.hit, ref.hit)
+    np.testing.assert_array_equal(a.curve, ref.curve)
+
+    # the walks taken: the kernel's node-visit counts (a packet's shared among its rays)
+    wp = _warp._wp()
+
+    def visits(r):
+        rr, fp, ip, _ = _warp._prepare_jit(ws, r, m)
+        x = wp.zeros((n, _warp._NIN), dtype=wp.float32, device="cpu")
+        outs = [x, wp.zeros((n, 2), dtype=wp.float32, device="cpu"),
+                wp.zeros((n, 4), dtype=wp.int32, device="cpu")]
+        ins = [*ws.host_inputs(), *(wp.array(np.asarray(v), device="cpu") for v in (rr, fp, ip))]
+        wp.launch(_warp._trace_kernel("float32").kernel, dim=-(-n // _warp._PACKET),
+                  inputs=ins, outputs=outs, device="cpu")
+        return x.numpy()[:, 0]
+
+    packed, alone = visits(rays), visits(shuffled)
+    assert packed.sum() < 0.5 * alone.sum()  # packet walks: fewer visits than each ray's
+    per_packet = packed[: n // 8 * 8].reshape(-1, 8)
+    shared = (per_packet == per_packet[:, :1]).all(1)  # one share for the whole packet
+    assert shared.mean() > 0.9
+    assert not shared[100 // 8] and per_packet[100 // 8, 100 % 8] == 0  # alone; no walk
+    np.testing.assert_array_equal(packed[-3:], np.round(packed[-3:]))  # the last, alone
+
+
 def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
     """`pj.trace(scene, rays, method=WarpPhantom())` is the Warp trace (cached per scene);
     eagerly in chunks (each the jitted trace, or `wp.launch`: `_EAGER_LAUNCH`) it gives the
