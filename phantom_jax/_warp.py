@@ -96,7 +96,7 @@ nothing shrinks the reach).
 What limits it (10^4 curly, 262144 rays, one run at load ~4.3): Embree on 2 threads 7.4e6
 primary / 4.4e6 secondary rays per CPU second; the whole jitted `trace` 1.9e6 / 1.1e6
 (0.26x / 0.26x), of which the kernel alone 3.4e6 / 1.6e6 (0.46x / 0.37x) and the JAX
-around it (`_prepare`, mostly `make_hit` in `_finish`) ~40% of the CPU time on primary rays.
+around it (the rays' rows, mostly `make_hit` in `_finish`) ~40% of the CPU time on primary rays.
 A wide node costs ~45 ns of scalar CPU time here (the kernel without its segment tests, over
 its visits; four slab tests in `wp.vec4`, the pushes):
 Warp's CPU code is scalar per thread, where Embree tests 8 boxes in one AVX instruction
@@ -528,10 +528,22 @@ def _trace_kernel(dtype_name: str):
     The walk: a per-ray stack of (node, entry distance) in `_STACK` local slots; the ray's
     inverse direction computed once (components below 1e-20 in magnitude taken as 1e-20, so
     no 0 * inf); a node's four child boxes slab-tested together (`wp.vec4`), entry and exit
-    widened by 4 ulps relative (as `_bvh._children`; the boxes are padded by an ulp too), the hit
-    children pushed farthest first so that the nearest is popped next; a popped node whose
-    entry lies beyond the best hit so far plus `WarpScene.margin` is skipped, and every
-    child test clips at that same bound, which shrinks as hits are found."""
+    widened by 4 ulps relative (as `_bvh._children`; the boxes are padded by an ulp too), the
+    nearest hit child descended into at once and the others pushed nearest on top (the
+    order a push of all four and a pop would give); a popped node whose entry lies beyond
+    the best hit so far plus `WarpScene.margin` is skipped, and every child test clips at
+    that same bound, which shrinks as hits are found.
+
+    A thread takes `_PACKET` consecutive rays. Where they are coherent (each walks, the
+    directions within `_COHERENT_COS` of the first's, the start points within
+    `_COHERENT_SPREAD` scene radii: a camera's neighbouring pixels) they walk together:
+    one stack of (node, the lanes that entered it, their nearest entry); each child box
+    slab-tested for every lane with the single walk's arithmetic and pushed with the lanes
+    that hit it; at a leaf each of those lanes tests the segments as its own walk would.
+    So each ray tests the boxes and segments its own walk would (the order, and with it
+    what pruning skips, may differ) and gets the same closest hit, bit for bit (tested).
+    Other packets walk ray by ray. Camera rays at 512^2: the kernel 1.07-1.25x, the eager
+    trace 1.02-1.18x (docs/speed.md, "Packets of coherent rays")."""
     ns = _kernel(dtype_name)
     wp, F, run_piece = ns.wp, ns.F, ns.run_piece
     eps = F(float(np.finfo(dtype_name).eps))
