@@ -240,7 +240,7 @@ def _kernel_launch(mod, ws, rays):
     outs = [wp.empty((k, mod._NIN), dtype=wp.float32, device="cpu"),
             wp.empty((k, 2), dtype=wp.float32, device="cpu"),
             wp.empty((k, 4), dtype=wp.int32, device="cpu")]
-    threads = -(-k // getattr(mod, "_PACKET", 1))  # a thread per packet of rays (since 2026-12-25)
+    threads = -(-k // getattr(mod, "_PACKET", 1))  # a thread per packet (session 30)
     launch = lambda: wp.launch(kern, dim=threads, inputs=ins, outputs=outs, device="cpu")
     if hasattr(mod, "_prepare"):
         launch()

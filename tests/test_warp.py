@@ -294,13 +294,17 @@ def test_packet_walk_same_bits_as_each_rays_walk_float32():
                   inputs=ins, outputs=outs, device="cpu")
         return x.numpy()[:, 0]
 
-    packed, alone = visits(rays), visits(shuffled)
+    P = _warp._PACKET
+    packed = visits(rays)
+    alone = visits(shuffled)[np.argsort(perm)]  # ray by ray (8 random pixels: incoherent)
     assert packed.sum() < 0.5 * alone.sum()  # packet walks: fewer visits than each ray's
-    per_packet = packed[: n // 8 * 8].reshape(-1, 8)
+    per_packet = packed[: n // P * P].reshape(-1, P)
     shared = (per_packet == per_packet[:, :1]).all(1)  # one share for the whole packet
     assert shared.mean() > 0.9
-    assert not shared[100 // 8] and per_packet[100 // 8, 100 % 8] == 0  # alone; no walk
-    np.testing.assert_array_equal(packed[-3:], np.round(packed[-3:]))  # the last, alone
+    bad = slice(100 // P * P, 100 // P * P + P)  # the bad ray's packet: each ray alone
+    np.testing.assert_array_equal(packed[bad], alone[bad])
+    assert packed[100] == 0  # no walk
+    np.testing.assert_array_equal(packed[-3:], alone[-3:])  # the last, partial packet
 
 
 def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
