@@ -899,7 +899,7 @@ def _trace_kernel(dtype_name: str):
         # of the first lane's and the start points within `_COHERENT_SPREAD` scene radii of
         # its start point
         spread = fp[4] * F(_COHERENT_SPREAD)
-        far = wp.where(live == (1 << P) - 1 and near != 0, 0, 1)
+        far = wp.where(live == (1 << P) - 1, 0, 1)  # (a lane is live only where near)
         for l in range(P):
             dot = N0[l] * N0[0] + N1[l] * N1[0] + N2[l] * N2[0]
             g0 = S0[l] - S0[0]
@@ -912,17 +912,11 @@ def _trace_kernel(dtype_name: str):
             while l < P:
                 i = k0 + l
                 if i < nrays:
-                    c = int(-1)
-                    s = F(0.0)
-                    t = F(0.0)
-                    f = int(0)
-                    e = int(0)
-                    p = int(0)
-                    visits = int(0)
-                    tests = int(0)
                     if rays[i, 9] == F(0.0):
                         c, s, t, f, e, p, visits, tests = walk(nodes, prims, pr, rays, fp, ip, x, i)
-                    put(x, fout, iout, i, c, s, t, f, e, p, F(float(visits)), tests)
+                        put(x, fout, iout, i, c, s, t, f, e, p, F(float(visits)), tests)
+                    else:  # a bad ray: a miss, no walk
+                        put(x, fout, iout, i, -1, F(0.0), F(0.0), 0, 0, 0, F(0.0), 0)
                 l += 1
         else:
             # the packet walk: one stack of (node, lanes that entered it, their nearest
