@@ -45,9 +45,10 @@ This module adds the curve bounds and the chunking / sharding of rays:
   scene, `splits=1`, no end caps, `return_stats=False` and one device, the traversal and the
   phantom iteration run in one Warp kernel per ray (`_warp.trace` over its own 4-wide BVH,
   built in numpy once per scene and cached): same hits and curves, floats to rounding
-  (tests/test_warp.py). Eagerly the kernel is launched by Python threads, one per usable
-  core, on blocks of rays taken from one queue (`_warp.trace_chunked`; XLA runs the Warp
-  launches of one program on one OS thread). Every other case traces with the
+  (tests/test_warp.py). Eagerly, on rays on the host, the kernel is launched by Python
+  threads, one per usable core, on blocks of rays taken from one queue
+  (`_warp.trace_chunked`; XLA runs the Warp launches of one program on one OS thread);
+  rays on a GPU take the jitted trace (Warp's CUDA kernel). Every other case traces with the
   JAX traversal below, `WarpPhantom` as its pair kernel.
 - **Derivatives.** As `pj.intersect`'s (`_api`, "Derivatives"): the traversal and its
   kernel run on the scene and rays with their tangents stopped (the traversal is a while

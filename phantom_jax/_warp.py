@@ -1375,6 +1375,14 @@ def _launch(wscene: WarpScene, rays, method: Phantom):
     return _hits_finish(rays, method, wscene.curves, code, fout, iout)
 
 
+def on_host(rays) -> bool:
+    """Whether the rays' arrays live on CPU devices: there the eager trace launches the
+    kernel itself on host buffers (`_launch`, one Python thread per core); elsewhere (a GPU)
+    it runs the jitted `trace`, whose Warp custom call runs on the rays' device."""
+    return all(dev.platform == "cpu" for a in (rays.origins, rays.directions)
+               for dev in getattr(a, "devices", lambda: ())())
+
+
 def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, progress=None):
     """`trace` a chunk of rays at a time (default 2^20, ~0.2 GiB of working set in float32),
     eagerly in a host loop with `progress=` as `pj.trace`; one call under `jax.jit`. Every
@@ -1382,7 +1390,9 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
 
     Eagerly each chunk is `_launch` (the kernel by `wp.launch`, `_BLOCK` rays per launch
     from `workers()` Python threads: a Warp CPU launch is one thread, and its ctypes call
-    releases the GIL) or, with `_EAGER_LAUNCH = False`, the jitted `trace`; the chunks run
+    releases the GIL) or, with `_EAGER_LAUNCH = False` or rays that are not on the host
+    (`on_host`: on a GPU, where the custom call is Warp's CUDA kernel; not run here: no
+    GPU was lent to this project's sessions), the jitted `trace`; the chunks run
     one after another, written into the output in order. Each ray's answer is the same bits
     as the jitted `trace` of all rays (tested) for chunks of 2048 rays or more (XLA compiles
     `_finish` for a batch below ~1030-1536 rays into code whose s and normals differ in the
@@ -1396,9 +1406,10 @@ def trace_chunked(wscene: WarpScene, rays, method: Phantom, chunk_size=None, pro
     # its own); the curves enter as arguments, not as constants of the program
     if isinstance(rays.origins, jax.core.Tracer):  # inside jax.jit: the FFI kernel
         return _trace_jit(wscene, rays, method, method.threads, wscene.curves, wscene.tree)
-    if _EAGER_LAUNCH:
+    if _EAGER_LAUNCH and on_host(rays):
         run = lambda r: _launch(wscene, r, method)
-    else:  # the jitted trace, its kernel an XLA custom call (bench_warp measures both)
+    else:  # the jitted trace, its kernel an XLA custom call on the rays' device (bench_warp
+        # measures both on the CPU; on a GPU the custom call is Warp's CUDA kernel)
         run = lambda r: _trace_jit(wscene, r, method, method.threads, wscene.curves, wscene.tree)
     if n <= chunk:
         return run(rays)

@@ -346,12 +346,21 @@ def test_pj_trace_with_warp_method_uses_the_warp_trace_float32():
         ffi = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
     finally:
         _warp._EAGER_LAUNCH = default
-    for a, b, c, e, f in zip(*(jax.tree_util.tree_leaves(x)
-                               for x in (h, direct, chunked, again, ffi))):
+    # rays that are not on the host (a GPU's) take the jitted trace, never the host launch
+    launch, host = _warp._launch, _warp.on_host
+    _warp._launch = lambda *a: pytest.fail("the host launch ran for rays off the host")
+    _warp.on_host = lambda r: False
+    try:
+        off_host = jax.device_get(pj.trace(scene, rays, method=m, chunk_size=48))
+    finally:
+        _warp._launch, _warp.on_host = launch, host
+    for a, b, c, e, f, g in zip(*(jax.tree_util.tree_leaves(x)
+                                  for x in (h, direct, chunked, again, ffi, off_host))):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
         np.testing.assert_array_equal(a, e)
         np.testing.assert_array_equal(a, f)
+        np.testing.assert_array_equal(a, g)
     ref, _ = jax.device_get(pj.trace(scene, rays, method=m, return_stats=True))
     assert h.hit.sum() >= N // 2
     np.testing.assert_array_equal(h.hit, ref.hit)
