@@ -673,6 +673,12 @@ def _trace_kernel(dtype_name: str):
         return F(1.0) / wp.where(wp.abs(n) < F(1e-20), F(1e-20), n)
 
     @wp.func(module=f"pj_trace_{dtype_name}")
+    def closer(s: F, c: int, best_s: F, best_c: int):
+        # a hit at depth s on curve c beats the best so far (none: best_c < 0); ties go to
+        # the lower curve index
+        return best_c < 0 or s < best_s or (s == best_s and c < best_c)
+
+    @wp.func(module=f"pj_trace_{dtype_name}")
     def walk(nodes: wp.array2d(dtype=wp.vec4), prims: wp.array(dtype=wp.int32),
              pr: wp.array2d(dtype=F), rays: wp.array2d(dtype=F), fp: wp.array(dtype=F),
              ip: wp.array(dtype=wp.int32), x: wp.array2d(dtype=F), i: int):
@@ -697,7 +703,6 @@ def _trace_kernel(dtype_name: str):
         s1 = o1 + z0 * n1
         s2 = o2 + z0 * n2
         reach = zmax - z0
-        found_any = bool(False)
         st_node = stack_i()
         st_t = stack_f()
         top = int(1)  # st_node[0] = 0, the root, at distance 0
@@ -773,8 +778,7 @@ def _trace_kernel(dtype_name: str):
                         pr, k, x, i, o0, o1, o2, e10, e11, e12, e20, e21, e22,
                         n0, n1, n2, zmin, zmax, fp, ip)
                     if (flags & 1) != 0:
-                        if (not found_any) or sp < best_s or (sp == best_s and c < best_c):
-                            found_any = True
+                        if closer(sp, c, best_s, best_c):
                             best_c = c
                             best_s = sp
                             # a box entered beyond best_s + margin holds no closer hit
@@ -895,17 +899,15 @@ def _trace_kernel(dtype_name: str):
                     x[i, 16] = zmin
                     x[i, 17] = zmax
                     live = live | (1 << l)
-        # coherent (a packet walk): every lane walks, the directions within `_COHERENT_COS`
-        # of the first lane's and the start points within `_COHERENT_SPREAD` scene radii of
-        # its start point
+        # coherent (a packet walk): every lane walks (so its direction passed `near`'s
+        # test) and the start points lie within `_COHERENT_SPREAD` scene radii of the first
+        # lane's
         spread = fp[4] * F(_COHERENT_SPREAD)
         far = wp.where(live == (1 << P) - 1, 0, 1)  # (a lane is live only where near)
         for l in range(P):
-            dot = N0[l] * N0[0] + N1[l] * N1[0] + N2[l] * N2[0]
             g0 = S0[l] - S0[0]
             g1 = S1[l] - S1[0]
             g2 = S2[l] - S2[0]
-            far = far | wp.where(dot >= F(_COHERENT_COS), 0, 1)
             far = far | wp.where(g0 * g0 + g1 * g1 + g2 * g2 <= spread * spread, 0, 1)
         if far != 0:  # each ray its own walk
             l = int(0)
@@ -1005,7 +1007,7 @@ def _trace_kernel(dtype_name: str):
                                     E20[l], E21[l], E22[l], N0[l], N1[l], N2[l], ZMIN[l],
                                     ZMAX[l], fp, ip)
                                 if (flags & 1) != 0:
-                                    if BC[l] < 0 or sp < BS[l] or (sp == BS[l] and c < BC[l]):
+                                    if closer(sp, c, BS[l], BC[l]):
                                         BC[l] = c
                                         BS[l] = sp
                                         R[l] = wp.min(R[l], sp + fp[3] - Z0[l])
