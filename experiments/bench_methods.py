@@ -14,7 +14,8 @@ round Bezier curves (the same swept-circle surface, front-facing hits) through
 `experiments/_embree.py`. Where it is installed (or with `--embree`) the script also times
 the issue's setting, `--curve-n` float32 rays (2^20) at one bent, tapered curve: Embree
 (rtcIntersect16 and rtcIntersect1, `--embree-threads` threads) against `pj.intersect(...,
-method)` warm, with the rays/s ratio; and puts Embree's rays/s on one curve beside the
+method)` warm for "phantom" and `pj.Phantom(hull=0)` (without its hull early-out), with
+the rays/s ratios; and puts Embree's rays/s on one curve beside the
 float32 pair table (Embree has no "one curve per ray" mode: a BVH over 10^6 separate pairs
 would time traversal, not the intersector). `--no-embree` skips it. The load average is
 printed before and after.
@@ -106,7 +107,9 @@ def main(argv=None):
                 print(f"  {key}: {rate[x] / rate[y]:.2f}x (paper {paper}x)")
     if peer is not None:
         curve_n = (1 << 14) if a.quick else a.curve_n
-        results["embree_single_curve"] = embree_single_curve(peer, curve_n, repeats, a.embree_threads)
+        # phantom with and without its hull early-out, alternating with Embree in one run
+        results["embree_single_curve"] = embree_single_curve(
+            peer, curve_n, repeats, a.embree_threads, methods=("phantom", pj.Phantom(hull=0)))
     print(f"\nload after {tuple(round(x, 2) for x in os.getloadavg())}", flush=True)
     return results
 

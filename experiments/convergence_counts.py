@@ -10,7 +10,9 @@ the "bent" family: bisection every 4th bracketed step vs none (bisect_every=0), 
 phantom iteration count over an image of one curve (`curve_images.py`'s S curve); (f) the
 worst case over every family and both dtypes against the paper's 36 (the paper counts
 iterations of one start on its worst model; our count adds the endpoint evaluations and
-both starts, and the cap is 40 per start).
+both starts, and the cap is 40 per start). Phantom runs as `pj.Phantom(hull=0)` throughout: the
+paper's iteration, without the default hull early-out, which answers most near misses before
+the iteration starts.
 
 Run: `python experiments/convergence_counts.py [--quick]` -> figures/convergence_counts.png.
 """
@@ -34,6 +36,9 @@ import curve_images  # noqa: E402
 import phantom_jax as pj  # noqa: E402
 
 PAPER_WORST = 36
+# the paper's iteration: without the hull early-out of `pj.Phantom` (`hull`, default 8), which
+# answers most near misses before any iteration (their count would read 0)
+PHANTOM = pj.Phantom(hull=0)
 
 
 def _hist(ax, data, label, color, bins, ls="-"):
@@ -54,7 +59,7 @@ def main(quick: bool = False) -> dict:
     ex = style.run(rays, curves, "exact")
     per = {}
     for m in methods:
-        h = ex if m == "exact" else style.run(rays, curves, m)
+        h = ex if m == "exact" else style.run(rays, curves, PHANTOM if m == "phantom" else m)
         per[m] = h
         it = h.iterations
         numbers[m] = dict(hit_mean=float(it[h.hit].mean()), hit_max=int(it[h.hit].max()),
@@ -67,7 +72,7 @@ def main(quick: bool = False) -> dict:
     axes[0, 1].set_title("iterations per miss")
 
     r32, c32 = pj.families.make_family("general", n, seed=3, dtype=np.float32)
-    ph32 = style.run(r32, c32, "phantom")
+    ph32 = style.run(r32, c32, PHANTOM)
     for h, lab, ls in ((per["phantom"], "float64", "-"), (ph32, "float32", "--")):
         _hist(axes[0, 2], h.iterations[h.hit], f"hits {lab}", style.color("phantom"), bins, ls)
         _hist(axes[0, 2], h.iterations[~h.hit], f"misses {lab}", "0.4", bins, ls)
@@ -83,10 +88,10 @@ def main(quick: bool = False) -> dict:
     # (d) ablations on the bent family
     rb, cb = pj.families.make_family("bent", n, seed=4)
     exb = style.run(rb, cb, "exact")
-    variants = {"default\n(bisect 4, clamp 0.5)": pj.Phantom()}
+    variants = {"default\n(bisect 4, clamp 0.5)": PHANTOM}
     if not quick:  # each variant is one more compile (about 12 s of CPU)
-        variants["bisect_every=0"] = pj.Phantom(bisect_every=0)
-        variants["clamp=10"] = pj.Phantom(clamp=10.0)
+        variants["bisect_every=0"] = pj.Phantom(bisect_every=0, hull=0)
+        variants["clamp=10"] = pj.Phantom(clamp=10.0, hull=0)
     ab = {}
     for lab, m in variants.items():
         h = style.run(rb, cb, m)
@@ -112,7 +117,7 @@ def main(quick: bool = False) -> dict:
     res = 96 if quick else 256
     p, r = curve_images.CURVES["S curve, r 0.06 -> 0.03"]
     ir, ic = curve_images.camera_rays(p, r, res)
-    hi = style.run(ir, ic, "phantom")
+    hi = style.run(ir, ic, PHANTOM)
     im = axes[1, 1].imshow(hi.iterations.reshape(res, res), cmap="inferno")
     fig.colorbar(im, ax=axes[1, 1], fraction=0.046, label="cone evaluations")
     axes[1, 1].contour(hi.hit.reshape(res, res), levels=[0.5], colors="c", linewidths=0.6)
@@ -129,7 +134,7 @@ def main(quick: bool = False) -> dict:
     for fam in pj.families.FAMILIES:
         for dt in (np.float64, np.float32) if not quick else (np.float64,):
             rf, cf = pj.families.make_family(fam, nw, seed=5, dtype=dt)
-            h = style.run(rf, cf, "phantom")
+            h = style.run(rf, cf, PHANTOM)
             worst[f"{fam} {np.dtype(dt).name}"] = dict(max=int(h.iterations.max()), hit_max=int(h.iterations[h.hit].max()) if h.hit.any() else 0)
     numbers["worst_by_family"] = worst
     wk = max(worst, key=lambda k: worst[k]["hit_max"])

@@ -180,7 +180,7 @@ from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
-from ._phantom import Phantom, _to_lanes
+from ._phantom import Phantom, _to_lanes, hull_apart
 from ._schedule import batch_minor as vm, map_live, map_prefix, run_lanes
 from ._types import RESULTS
 
@@ -408,10 +408,15 @@ class CertifiedPhantom(AbstractMethod):
     """The phantom iteration where a root certificate allows a root, and an exact solve
     wherever it may have missed one: never hides a root (see the module docstring).
 
-    **Arguments (all static):** `max_iterations`, `tol`, `clamp`, `bisect_every`, `culling`,
+    **Arguments (all static):** `max_iterations`, `tol`, `clamp`, `bisect_every`, `culling`, `hull`,
     `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`, `tail`: as for `Phantom`
-    (they set the iteration on each piece); `band`: the certificate's roundoff band in units
-    of eps times the size of G's terms (default 64, as `Exact`).
+    (they set the iteration on each piece), except `hull`: nonzero (default 8), the cheap
+    test of each of the certificate's pieces is the hull test of `Phantom`'s `hull`
+    (`_phantom.hull_apart`: the ray line farther than the piece's largest radius plus the
+    roundoff margin from the xy hull of its control points, so G has no root there:
+    x^2 + y^2 > r^2 on the piece), 0 the separating line (`_apart`, weaker); `band`: the
+    certificate's roundoff band in units of eps times the size of G's terms (default 64, as
+    `Exact`).
 
     **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts one certificate test per
     piece, the ray-cone evaluations of the live pieces and the isolation and polishing steps
@@ -427,6 +432,7 @@ class CertifiedPhantom(AbstractMethod):
     clamp: float = eqx.field(default=0.5, static=True)
     bisect_every: int = eqx.field(default=4, static=True)
     culling: bool = eqx.field(default=True, static=True)
+    hull: int = eqx.field(default=8, static=True)
     endcaps: bool = eqx.field(default=False, static=True)
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
@@ -438,7 +444,7 @@ class CertifiedPhantom(AbstractMethod):
     @classmethod
     def from_phantom(cls, p: Phantom) -> "CertifiedPhantom":
         """The certified method with a `Phantom`'s settings (`splits` does not apply)."""
-        names = ("max_iterations", "tol", "clamp", "bisect_every", "culling", "endcaps",
+        names = ("max_iterations", "tol", "clamp", "bisect_every", "culling", "hull", "endcaps",
                  "normal", "cull_backfaces", "first_pass", "block", "tail")
         return cls(**{k: getattr(p, k) for k in names})
 
@@ -447,7 +453,7 @@ class CertifiedPhantom(AbstractMethod):
         """The plain phantom that runs on each piece."""
         return Phantom(
             splits=_PIECES, max_iterations=self.max_iterations, tol=self.tol,
-            clamp=self.clamp, bisect_every=self.bisect_every, culling=self.culling,
+            clamp=self.clamp, bisect_every=self.bisect_every, culling=self.culling, hull=0,
             endcaps=self.endcaps, normal=self.normal, cull_backfaces=self.cull_backfaces,
             first_pass=self.first_pass, block=self.block, tail=self.tail,
         )
@@ -476,8 +482,6 @@ class CertifiedPhantom(AbstractMethod):
         radii_ = lax.stop_gradient(radii)
         n, n_pairs = _PIECES, o.shape[-1]
         q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
-        inv, tol = map_live(vm(lambda q, r: _pair_band(q, r, self.band)), ~culled,
-                            (q_arr, radii_), (1.0, 0.0), block=self.block // 4)  # (P,) each
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
         size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q for c in p])
@@ -485,13 +489,21 @@ class CertifiedPhantom(AbstractMethod):
         size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
         margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
         # cheap tests first, on the control points of the n pieces: the depth range against
-        # the ray interval and the separating line (`_apart`); G is formed only on the
-        # pieces that pass (1.3 of 8 per pair on "general" pairs)
+        # the ray interval and the hull test (or the separating line, `_apart`); G is formed
+        # only on the pieces that pass (with the hull test 0.95 of 8 per pair on "general"
+        # float32 pairs, 1.3 with the separating line)
         xs, ys, zq = ([pieces.q[i][j] for i in range(4)] for j in range(3))  # each (n, P)
         rmax = functools.reduce(jnp.maximum, pieces.rr)
         zlo = functools.reduce(jnp.minimum, zq) - rmax
         zhi = functools.reduce(jnp.maximum, zq) + rmax
-        near = (~culled & (zhi > zmin) & (zlo < zmax) & ~_apart(xs, ys, pieces.rr, margin))
+        if self.hull:  # the hull of the piece's control points (`_phantom.hull_apart`)
+            apart = hull_apart(xs, ys, rmax + margin)
+        else:  # a separating line, weaker
+            apart = _apart(xs, ys, pieces.rr, margin)
+        near = ~culled & (zhi > zmin) & (zlo < zmax) & ~apart
+        # the pair's band only where a piece is near: the others' is never read
+        inv, tol = map_live(vm(lambda q, r: _pair_band(q, r, self.band)), jnp.any(near, axis=0),
+                            (q_arr, radii_), (1.0, 0.0), block=self.block // 4)  # (P,) each
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
 
         def cert(lane, qs, rr):

@@ -194,6 +194,79 @@ def _enclosing_cylinder_misses(q, rmax):
     return ok_axis & (dl * dl > rcyl * rcyl * (ax * ax + ay * ay))
 
 
+def hull_apart(px, py, r):
+    """Is the origin of the xy plane outside the hull of the 4 points (`px[j]`, `py[j]`) and
+    farther than `r` from it? (`_hull_misses`' test of one piece; every control point and
+    every segment between two of them, the hull's edges among the 6, farther than `r`, by
+    squared distances without a division, and the origin in none of the 4 triangles.)"""
+    r2 = r * r
+    far = _fold(jnp.logical_and, [x * x + y * y > r2 for x, y in zip(px, py)])
+    cross = {}
+    for j in range(4):
+        for m in range(j + 1, 4):
+            ex, ey = px[m] - px[j], py[m] - py[j]
+            along = px[j] * ex + py[j] * ey  # the nearest point is inside the segment
+            ee = ex * ex + ey * ey  # iff -ee < along < 0
+            c = px[j] * ey - py[j] * ex  # (its distance is then |c| / |e|)
+            far = far & ((along >= 0) | (-along >= ee) | (c * c > r2 * ee))
+            cross[j, m] = px[j] * py[m] - py[j] * px[m]
+    sign = lambda j, m: cross[j, m] if j < m else -cross[m, j]
+    inside = None
+    for u, v, w in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
+        s1, s2, s3 = sign(u, v), sign(v, w), sign(w, u)
+        tri = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+        inside = tri if inside is None else inside | tri
+    return far & ~inside
+
+
+def _hull_misses(q, rr, size, tol: float, k: int):
+    """Does the ray line miss the curve by the hull of each of its `k` equal pieces? A sound
+    early-out for misses, tighter than the enclosing cylinder.
+
+    The swept circle of radius r(t) around c(t) lies in the ball of that radius, so the ray
+    (the z axis of the ray frame) can meet the piece on [a, b] only where the xy projection
+    of c(t) comes within r(t) of the origin. c(t) on the piece lies in the convex hull of the
+    piece's de Casteljau control points (`_halve`, applied log2 k times) and r(t) is at most the
+    largest of its radius coefficients, so the piece holds no hit when the origin is outside
+    the xy hull of its 4 control points and farther from it than that radius (`hull_apart`).
+    The radius is padded for roundoff and for the iteration's tolerance: by 2^-10 of itself, 64 eps times the size of
+    the ray-frame coordinates, and 3 tol times the longest leg of the curve's polygon in xy
+    (an accepted cone hit may lie up to tol in t beyond an end, where |c'| = 3 legs), so a
+    pair it culls has no hit that the iteration or `Exact` could accept (tests/test_phantom.py
+    checks this against exact on every family).
+
+    **Arguments:** `q`, `rr`: the curve in the ray frame (4 tuples (x, y, z) and 4 radius
+    coefficients, scalars under vmap); `size`: the largest |coordinate| plus the largest
+    radius (`Phantom.pair_pieces`'s); `tol`: the iteration's tolerance in t; `k`: pieces, a
+    power of two (halvings share their work: measured 1.04x over blossoms at each knot where
+    nothing is culled).
+    **Returns:** bool, True where no piece can hold a hit.
+    """
+    dtype = rr[0].dtype
+    xs, ys = [p[0] for p in q], [p[1] for p in q]
+    legs = [jnp.abs(xs[i + 1] - xs[i]) + jnp.abs(ys[i + 1] - ys[i]) for i in range(3)]
+    pad = 64 * jnp.finfo(dtype).eps * size + 3 * tol * _fold(jnp.maximum, legs)
+    pieces = [(xs, ys, list(rr))]
+    while len(pieces) < k:  # de Casteljau halvings (k a power of two)
+        halves = [[_halve(c) for c in p] for p in pieces]
+        pieces = [tuple(h[j] for h in hs) for hs in halves for j in (0, 1)]
+    miss = None
+    for px, py, pr in pieces:
+        r = _fold(jnp.maximum, pr)
+        piece = hull_apart(px, py, r + r * (2.0**-10) + pad)
+        miss = piece if miss is None else miss & piece
+    return miss
+
+
+def _halve(p):
+    """The control coefficients of a cubic's two halves (de Casteljau at 1/2)."""
+    a, b, c, d = p
+    ab, bc, cd = 0.5 * (a + b), 0.5 * (b + c), 0.5 * (c + d)
+    abc, bcd = 0.5 * (ab + bc), 0.5 * (bc + cd)
+    m = 0.5 * (abc + bcd)
+    return (a, ab, abc, m), (m, bcd, cd, d)
+
+
 def _fold(op, xs):
     return functools.reduce(op, xs)
 
@@ -279,7 +352,19 @@ class Phantom(AbstractMethod):
     - `clamp`: steps are clamped to [-clamp, clamp]. Default 0.5.
     - `bisect_every`: inside a bracket, every n-th step bisects instead of regula falsi.
       Default 4; 0 disables bisection (an ablation).
-    - `culling`: test the enclosing cylinder and the ray-space box first. Default True.
+    - `culling`: test the enclosing cylinder and the ray-space box first, and (with `hull`)
+      the hull test below. Default True.
+    - `hull`: with `culling`, a pair whose ray line passes farther than the radius from the
+      xy hull of each of `hull` (0 or a power of two) equal de Casteljau pieces of the curve (in the ray frame,
+      padded for roundoff and for `tol`: `_hull_misses`) is answered as a miss before any
+      iteration. Sound: it culls no hit of the iteration or of `Exact` (tested on every
+      family against both); only the counters of the pairs it culls change (`iterations` 0,
+      as for the cylinder's, instead of the ~13 cone evaluations a near miss takes, and a
+      miss that hit the iteration cap reports `successful`). The paper has no such test (its early-out is the
+      enclosing cylinder), so experiments/convergence_counts.py, which counts the paper's
+      iteration, sets 0. Default 8: on issue 9's rays at one bent curve it culls 35% of the
+      rays (71% of the misses) and `pj.intersect` runs 1.13-1.18x faster (docs/speed.md,
+      session 32); 0 turns it off.
     - `endcaps`: add flat caps at t = 0 and t = 1. Default False.
     - `normal`: "exact" (swept-circle normal, default), "cone" or "radial".
     - `cull_backfaces`: default True; False lets a ray starting inside a cone take its far
@@ -322,6 +407,7 @@ class Phantom(AbstractMethod):
     clamp: float = eqx.field(default=0.5, static=True)
     bisect_every: int = eqx.field(default=4, static=True)
     culling: bool = eqx.field(default=True, static=True)
+    hull: int = eqx.field(default=8, static=True)
     endcaps: bool = eqx.field(default=False, static=True)
     normal: str = eqx.field(default="exact", static=True)
     cull_backfaces: bool = eqx.field(default=True, static=True)
@@ -339,6 +425,9 @@ class Phantom(AbstractMethod):
             )
         if not self.tol > 0:
             raise ValueError(f"tol must be > 0, got {self.tol!r}")
+        if not (isinstance(self.hull, int) and not isinstance(self.hull, bool) and self.hull >= 0
+                and self.hull & (self.hull - 1) == 0):
+            raise ValueError(f"hull must be 0 or a power of two, got {self.hull!r}")
         if not self.clamp > 0:
             raise ValueError(f"clamp must be > 0, got {self.clamp!r}")
         if not (isinstance(self.bisect_every, int) and self.bisect_every >= 0):
@@ -567,6 +656,8 @@ class Phantom(AbstractMethod):
         culled = jnp.zeros((), bool)
         if self.culling:
             culled = _enclosing_cylinder_misses(q, rmax) | _box_misses(q, rmax, zmin, zmax)
+            if self.hull:
+                culled = culled | _hull_misses(q, rr, size, self.tol, self.hull)
         fields = (q, rr, zmin, zmax, tiny)
         if not split:
             return fields, culled, (q, dlen, zmin, zmax, tiny)
@@ -694,9 +785,12 @@ class Phantom(AbstractMethod):
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.concatenate([culled] * n)  # (materialised: see pair_pieces)
         it = vm(self.piece_start)(lanes, culled_l)
+        # the first round by slices (every lane) only where nearly every lane runs at the
+        # start: with the hull test a third of the lanes or more may be culled, and gathering
+        # the running ones measured faster (issue 9's rays: 1.08-1.10x, docs/speed.md)
         it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block,
-                       tail=self.tail, dense_first=n == 1)
+                       tail=self.tail, dense_first=n == 1 and not (self.culling and self.hull))
         res = vm(self.piece_result)(it, lanes)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)

@@ -187,8 +187,8 @@ def run_lanes(step, running, state, inputs, *, first_pass: int, block: int,
       both block sizes. None or 0: one block size.
     - `dense_first`: the first round steps every lane, in order, by slices of the state and
       inputs (`_dense_round`) instead of gathering the running ones: for batches where
-      nearly every lane runs at the start (plain phantom with `splits` = 1: only the culled
-      pairs do not), whose first round then costs no gather and no scatter. Measured
+      nearly every lane runs at the start (plain phantom with `splits` = 1 and `hull` = 0:
+      only the culled pairs do not), whose first round then costs no gather and no scatter. Measured
       (2026-12-24, `pj.intersect` phantom float32, 2 host devices, interleaved, same bits):
       1.03-1.05x on 2^20 rays at the bent curve, 1.01x on 2^18 "general" pairs.
     - `finish` (default `FINISH` = 256 lanes): once no more than `finish` lanes run, they are

@@ -17,7 +17,10 @@ lazily on first use). Two entry points:
    curve index, the ray's own `[tmin, tmax]`; nodes entered beyond the best hit so far plus
    a margin are skipped (`WarpScene.margin`), which leaves the answer the brute-force
    minimum of `WarpPhantom` over all curves, tested); the Hit comes from `make_hit` at
-   that hit. float32, splits=1, no end caps.
+   that hit. float32, splits=1, no end caps. Its candidates take the enclosing cylinder
+   and the box culls only, not `Phantom`'s hull early-out (`hull` is ignored there: a
+   culled candidate is a miss either way, so the hits are the same; the hull test in the
+   kernel measured 0.97-1.04x on the curly scenes, docs/speed.md, session 32).
 
     import phantom_jax as pj
     from phantom_jax import _warp                        # needs `pip install warp-lang`

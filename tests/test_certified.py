@@ -95,9 +95,13 @@ def test_certificate_never_skips_a_piece_with_a_root():
 def test_iterations_count_certificate_and_cone_work():
     rays, curves = pj.families.make_family("general", N, seed=21)
     hc = cert(rays, curves)
-    plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom()))
+    # certified culls pairs by the enclosing cylinder and box alone (its pieces take the hull
+    # test one by one): the pairs Phantom(hull=0) culls
+    plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom(hull=0)))
     culled = plain.iterations == 0  # the enclosing cylinder / box rule out any hit
     assert culled.any() and (~culled).any()
+    hull = jax.device_get(pj.intersect(rays, curves, pj.Phantom())).iterations == 0
+    assert (hull & ~culled).any() and not hc.hit[hull].any()
     assert (hc.iterations[culled] == 0).all() and not hc.hit[culled].any()
     # one certificate test per piece of every pair the bounds do not cull
     assert (hc.iterations[~culled] >= _certified._PIECES).all()

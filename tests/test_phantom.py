@@ -175,3 +175,43 @@ def test_batch_schedule_matches_per_pair_kernel_and_restarts_work():
     close = np.abs(np.asarray(batched.s)[second] - np.asarray(ex.s)[second]) < 1e-3
     assert close.mean() >= 0.9
     assert (np.asarray(batched.result) == pj.RESULTS.max_iterations).mean() < 0.01
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_hull_early_out_culls_no_hit(dtype):
+    """`Phantom(hull=8)` (the default) answers a pair as a miss before any iteration when its
+    ray line passes farther than the radius from the hull of each of 8 pieces
+    (`_phantom._hull_misses`): on every family and on rays that graze the silhouette
+    (0.98-1.02 radii off the axis, at the ends too), no pair it culls is a hit of the
+    iteration without it or of exact, the hits of the two settings are the same, and the
+    culled pairs report no iterations."""
+    from phantom_jax import families
+
+    rng = np.random.default_rng(5)
+    batches = [families.make_family(f, 1024, seed=13, dtype=dtype) for f in families.FAMILIES]
+    p, r = families.random_curves(rng, 3072)
+    ta = np.concatenate([np.zeros(1024), np.ones(1024), rng.uniform(0, 1, 1024)])
+    o, d, _ = families.aimed_rays(rng, p, r, offset_range=(0.98, 1.02), ta=ta)
+    batches.append((pj.Rays(o.astype(dtype), d.astype(dtype)), pj.Curves(p.astype(dtype), r.astype(dtype))))
+    culled_any = 0
+    for rays, curves in batches:
+        h = run(rays, curves)
+        h0 = run(rays, curves, pj.Phantom(hull=0))
+        ex = run(rays, curves, "exact")
+        # the pairs only the hull test culls: a miss with no iterations here, more there
+        culled = (h.iterations == 0) & (h0.iterations > 0)
+        culled_any += culled.sum()
+        assert not (h0.hit & culled).any() and not (ex.hit & culled).any()
+        assert not h.hit[culled].any()
+        np.testing.assert_array_equal(h.hit, h0.hit)
+        both = h.hit
+        eps = np.finfo(dtype).eps
+        np.testing.assert_allclose(h.s[both], h0.s[both], rtol=8 * eps, atol=0)  # (FMA contraction: an ulp)
+        np.testing.assert_array_equal(h.t, h0.t)
+    assert culled_any > 0.15 * sum(rays.shape[0] for rays, _ in batches)
+
+
+def test_hull_setting_is_checked():
+    for bad in (-1, True, 1.5, 3):
+        with pytest.raises(ValueError, match="hull"):
+            pj.Phantom(hull=bad)
