@@ -24,9 +24,12 @@ The ray meets the swept circle exactly at the real roots of the degree-10 polyno
 (`_exact.py`, module docstring). Each pair is cut into `_PIECES` = 8 equal pieces (the
 de Casteljau control points of `Phantom.pair_pieces`). Cheap tests on those control points
 come first: a piece whose depth range (control depths padded by the largest radius) misses
-the ray interval, or that a separating line in the ray frame's xy plane keeps farther than a
-roundoff margin from the ray (`_apart`, the refinement's test below), holds no hit. Only on
-the other pieces (1.3 of 8 per pair on "general" pairs) are G's Bernstein coefficients
+the ray interval, or whose tube the ray line passes farther than a roundoff margin from
+(the xy hull of its control points farther than its largest radius plus the margin:
+`_phantom.hull_apart`, with `hull` nonzero, the default; with `hull=0` a separating line,
+`_apart`, the refinement's test below, which is weaker), holds no hit: there
+x^2 + y^2 > r^2, so G > 0. Only on the other pieces (1.14 of 8 per pair on "general"
+float32 pairs; 1.35 with the separating line) are G's Bernstein coefficients
 formed, from the piece's own control points (`piece_certificate`, `_exact._g_bernstein`,
 times 64 = 8^2, exact, to put the piece's parameter back into t). By the convex-hull
 property of the Bernstein basis, a piece whose coefficients all lie strictly on one side of
@@ -490,8 +493,8 @@ class CertifiedPhantom(AbstractMethod):
         margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
         # cheap tests first, on the control points of the n pieces: the depth range against
         # the ray interval and the hull test (or the separating line, `_apart`); G is formed
-        # only on the pieces that pass (with the hull test 0.95 of 8 per pair on "general"
-        # float32 pairs, 1.3 with the separating line)
+        # only on the pieces that pass (with the hull test 1.14 of 8 per pair on "general"
+        # float32 pairs, 1.35 with the separating line)
         xs, ys, zq = ([pieces.q[i][j] for i in range(4)] for j in range(3))  # each (n, P)
         rmax = functools.reduce(jnp.maximum, pieces.rr)
         zlo = functools.reduce(jnp.minimum, zq) - rmax

@@ -225,15 +225,17 @@ def _hull_misses(q, rr, size, tol: float, k: int):
 
     The swept circle of radius r(t) around c(t) lies in the ball of that radius, so the ray
     (the z axis of the ray frame) can meet the piece on [a, b] only where the xy projection
-    of c(t) comes within r(t) of the origin. c(t) on the piece lies in the convex hull of the
-    piece's de Casteljau control points (`_halve`, applied log2 k times) and r(t) is at most the
-    largest of its radius coefficients, so the piece holds no hit when the origin is outside
-    the xy hull of its 4 control points and farther from it than that radius (`hull_apart`).
-    The radius is padded for roundoff and for the iteration's tolerance: by 2^-10 of itself, 64 eps times the size of
-    the ray-frame coordinates, and 3 tol times the longest leg of the curve's polygon in xy
-    (an accepted cone hit may lie up to tol in t beyond an end, where |c'| = 3 legs), so a
-    pair it culls has no hit that the iteration or `Exact` could accept (tests/test_phantom.py
-    checks this against exact on every family).
+    of c(t) comes within r(t) of the origin. c(t) on the piece lies in the convex hull of
+    the piece's de Casteljau control points (`_halve`, applied log2 k times) and r(t) is at
+    most the largest of its radius coefficients, so the piece holds no hit when the origin
+    is outside the xy hull of its 4 control points and farther from it than that radius
+    (`hull_apart`). The radius is padded for roundoff and for the iteration's tolerance: by
+    2^-10 of itself, 64 eps times the size of the ray-frame coordinates, and 3 tol times the
+    longest leg of the curve's polygon in xy (an accepted cone hit may lie up to tol in t
+    beyond an end, where |c'| = 3 legs; the same term covers the cone's second-order
+    departure from the tube within tol of its base while a leg is below ~1/tol radii), so
+    a pair it culls has no hit that the iteration or `Exact` could accept
+    (tests/test_phantom.py checks this against both on every family and on grazing rays).
 
     **Arguments:** `q`, `rr`: the curve in the ray frame (4 tuples (x, y, z) and 4 radius
     coefficients, scalars under vmap); `size`: the largest |coordinate| plus the largest
@@ -355,16 +357,17 @@ class Phantom(AbstractMethod):
     - `culling`: test the enclosing cylinder and the ray-space box first, and (with `hull`)
       the hull test below. Default True.
     - `hull`: with `culling`, a pair whose ray line passes farther than the radius from the
-      xy hull of each of `hull` (0 or a power of two) equal de Casteljau pieces of the curve (in the ray frame,
-      padded for roundoff and for `tol`: `_hull_misses`) is answered as a miss before any
-      iteration. Sound: it culls no hit of the iteration or of `Exact` (tested on every
-      family against both); only the counters of the pairs it culls change (`iterations` 0,
-      as for the cylinder's, instead of the ~13 cone evaluations a near miss takes, and a
-      miss that hit the iteration cap reports `successful`). The paper has no such test (its early-out is the
-      enclosing cylinder), so experiments/convergence_counts.py, which counts the paper's
-      iteration, sets 0. Default 8: on issue 9's rays at one bent curve it culls 35% of the
-      rays (71% of the misses) and `pj.intersect` runs 1.13-1.18x faster (docs/speed.md,
-      session 32); 0 turns it off.
+      xy hull of each of `hull` (0 or a power of two) equal de Casteljau pieces of the
+      curve (in the ray frame, padded for roundoff and for `tol`: `_hull_misses`) is
+      answered as a miss before any iteration. Sound: it culls no hit of the iteration or
+      of `Exact` (tested on every family and on grazing rays against both); only the
+      counters of the pairs it culls change (`iterations` 0, as for the cylinder's, instead
+      of the ~13 cone evaluations a near miss takes, and a miss that hit the iteration cap
+      reports `successful`). The paper has no such test (its early-out is the enclosing
+      cylinder), so experiments/convergence_counts.py, which counts the paper's iteration,
+      sets 0. Default 8: on issue 9's rays at one bent curve it culls 35% of the rays (72%
+      of the misses) and `pj.intersect` runs 1.12-1.16x faster, on 2^18 "general" pairs
+      1.20-1.28x (docs/speed.md, session 32); 0 turns it off.
     - `endcaps`: add flat caps at t = 0 and t = 1. Default False.
     - `normal`: "exact" (swept-circle normal, default), "cone" or "radial".
     - `cull_backfaces`: default True; False lets a ray starting inside a cone take its far
@@ -787,7 +790,8 @@ class Phantom(AbstractMethod):
         it = vm(self.piece_start)(lanes, culled_l)
         # the first round by slices (every lane) only where nearly every lane runs at the
         # start: with the hull test a third of the lanes or more may be culled, and gathering
-        # the running ones measured faster (issue 9's rays: 1.08-1.10x, docs/speed.md)
+        # the running ones measured faster (1.05-1.10x on issue 9's rays, 1.07x on general
+        # pairs; docs/speed.md, session 32)
         it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
                        first_pass=self.first_pass, block=self.block,
                        tail=self.tail, dense_first=n == 1 and not (self.culling and self.hull))
