@@ -411,8 +411,8 @@ class CertifiedPhantom(AbstractMethod):
     """The phantom iteration where a root certificate allows a root, and an exact solve
     wherever it may have missed one: never hides a root (see the module docstring).
 
-    **Arguments (all static):** `max_iterations`, `tol`, `clamp`, `bisect_every`, `culling`, `hull`,
-    `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`, `tail`: as for `Phantom`
+    **Arguments (all static):** `max_iterations`, `tol`, `clamp`, `bisect_every`, `culling`,
+    `hull`, `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`, `tail`: as for `Phantom`
     (they set the iteration on each piece), except `hull`: nonzero (default 8), the cheap
     test of each of the certificate's pieces is the hull test of `Phantom`'s `hull`
     (`_phantom.hull_apart`: the ray line farther than the piece's largest radius plus the

@@ -192,7 +192,8 @@ def test_hull_early_out_culls_no_hit(dtype):
     p, r = families.random_curves(rng, 3072)
     ta = np.concatenate([np.zeros(1024), np.ones(1024), rng.uniform(0, 1, 1024)])
     o, d, _ = families.aimed_rays(rng, p, r, offset_range=(0.98, 1.02), ta=ta)
-    batches.append((pj.Rays(o.astype(dtype), d.astype(dtype)), pj.Curves(p.astype(dtype), r.astype(dtype))))
+    grazing = (pj.Rays(o.astype(dtype), d.astype(dtype)), pj.Curves(p.astype(dtype), r.astype(dtype)))
+    batches.append(grazing)
     culled_any = 0
     for rays, curves in batches:
         h = run(rays, curves)
@@ -206,7 +207,8 @@ def test_hull_early_out_culls_no_hit(dtype):
         np.testing.assert_array_equal(h.hit, h0.hit)
         both = h.hit
         eps = np.finfo(dtype).eps
-        np.testing.assert_allclose(h.s[both], h0.s[both], rtol=8 * eps, atol=0)  # (FMA contraction: an ulp)
+        # s within an ulp or so (XLA contracts the finish's multiply-adds per fusion)
+        np.testing.assert_allclose(h.s[both], h0.s[both], rtol=8 * eps, atol=0)
         np.testing.assert_array_equal(h.t, h0.t)
     assert culled_any > 0.15 * sum(rays.shape[0] for rays, _ in batches)
 
