@@ -70,6 +70,17 @@ def cubic_subsegment(p, t0, t1):
     )
 
 
+def halve_cubic(c):
+    """de Casteljau at 1/2 on the 4 coefficients `c` of a cubic, given as separate scalars (or
+    arrays of one shape: no stacking, so under vmap each stays its own vector): the two
+    halves' coefficients, `(c0, ..., c3)` each. Shared by `_linearized`'s depth bounds and
+    `_phantom`'s hull test."""
+    a = [0.5 * c[i] + 0.5 * c[i + 1] for i in range(3)]
+    b = [0.5 * a[i] + 0.5 * a[i + 1] for i in range(2)]
+    m = 0.5 * b[0] + 0.5 * b[1]
+    return (c[0], a[0], b[0], m), (m, b[1], a[2], c[3])
+
+
 def cubic_split_uniform(p, n: int):
     """Split a cubic into `n` equal pieces in $t$: `(n, 4, ...)`. `n` is a static int."""
     knots = np.linspace(0.0, 1.0, n + 1)

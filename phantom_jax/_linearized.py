@@ -151,11 +151,9 @@ def _max4(c):
 
 def _halves_min(c):
     """The least coefficient of each half of a de Casteljau split of `c` (4 scalars) at 1/2."""
-    a = [0.5 * c[i] + 0.5 * c[i + 1] for i in range(3)]
-    b = [0.5 * a[i] + 0.5 * a[i + 1] for i in range(2)]
-    m = 0.5 * b[0] + 0.5 * b[1]
-    return (jnp.minimum(jnp.minimum(c[0], a[0]), jnp.minimum(b[0], m)),
-            jnp.minimum(jnp.minimum(m, b[1]), jnp.minimum(a[2], c[3])))
+    lo, hi = bz.halve_cubic(c)
+    return (jnp.minimum(jnp.minimum(lo[0], lo[1]), jnp.minimum(lo[2], lo[3])),
+            jnp.minimum(jnp.minimum(hi[0], hi[1]), jnp.minimum(hi[2], hi[3])))
 
 
 def _depth(p, radii, eps_scale, max_depth: int):

@@ -226,10 +226,10 @@ def _hull_misses(q, rr, size, tol: float, k: int):
     The swept circle of radius r(t) around c(t) lies in the ball of that radius, so the ray
     (the z axis of the ray frame) can meet the piece on [a, b] only where the xy projection
     of c(t) comes within r(t) of the origin. c(t) on the piece lies in the convex hull of
-    the piece's de Casteljau control points (`_halve`, applied log2 k times) and r(t) is at
-    most the largest of its radius coefficients, so the piece holds no hit when the origin
-    is outside the xy hull of its 4 control points and farther from it than that radius
-    (`hull_apart`). The radius is padded for roundoff and for the iteration's tolerance: by
+    the piece's de Casteljau control points (`_bezier.halve_cubic`, log2 k times) and r(t)
+    is at most the largest of its radius coefficients, so the piece holds no hit when the
+    origin is outside the xy hull of its 4 control points and farther from it than that
+    radius (`hull_apart`). The radius is padded for roundoff and for the iteration's tolerance: by
     2^-10 of itself, 64 eps times the size of the ray-frame coordinates, and 3 tol times the
     longest leg of the curve's polygon in xy (an accepted cone hit may lie up to tol in t
     beyond an end, where |c'| = 3 legs; the same term covers the cone's second-order
@@ -250,7 +250,7 @@ def _hull_misses(q, rr, size, tol: float, k: int):
     pad = 64 * jnp.finfo(dtype).eps * size + 3 * tol * _fold(jnp.maximum, legs)
     pieces = [(xs, ys, list(rr))]
     while len(pieces) < k:  # de Casteljau halvings (k a power of two)
-        halves = [[_halve(c) for c in p] for p in pieces]
+        halves = [[bz.halve_cubic(c) for c in p] for p in pieces]
         pieces = [tuple(h[j] for h in hs) for hs in halves for j in (0, 1)]
     miss = None
     for px, py, pr in pieces:
@@ -258,15 +258,6 @@ def _hull_misses(q, rr, size, tol: float, k: int):
         piece = hull_apart(px, py, r + r * (2.0**-10) + pad)
         miss = piece if miss is None else miss & piece
     return miss
-
-
-def _halve(p):
-    """The control coefficients of a cubic's two halves (de Casteljau at 1/2)."""
-    a, b, c, d = p
-    ab, bc, cd = 0.5 * (a + b), 0.5 * (b + c), 0.5 * (c + d)
-    abc, bcd = 0.5 * (ab + bc), 0.5 * (bc + cd)
-    m = 0.5 * (abc + bcd)
-    return (a, ab, abc, m), (m, bcd, cd, d)
 
 
 def _fold(op, xs):
