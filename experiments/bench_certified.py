@@ -129,19 +129,23 @@ def main(argv=None):
     # --- stages -------------------------------------------------------------------------
     args = batch_minor_args(rays, curves)
     jit = functools.partial(jax.jit, compiler_options=pj.compiler_options())  # as pj.intersect
-    f1 = jit(cert.certify_stage)
-    f2 = jit(cert.iterate_stage)
+    f0 = jit(cert.bounds_stage)
+    f1 = jit(cert.iterate_stage)
+    fc = jit(cert.certify_stage)
     fr = jit(cert.refine_stage)
     f3 = jit(cert.fallback_stage)
-    t1 = time_call(f1, *args, repeats=repeats)
-    c = t1.result
-    t2 = time_call(f2, c, repeats=repeats)
-    s0 = t2.result
+    t0 = time_call(f0, *args, repeats=repeats)
+    b = t0.result
+    t1 = time_call(f1, b, repeats=repeats)
+    s0 = t1.result
+    tc = time_call(fc, b, s0, repeats=repeats)
+    c, s0 = tc.result
     tr = time_call(fr, c, s0, repeats=repeats)
     s = tr.result
     t3 = time_call(f3, c, s, *args, repeats=repeats)
-    stages = (("frame + certificate", t1), ("phantom on live pieces", t2),
-              ("refinement of doubtful pieces", tr), ("exact fallback + finish", t3))
+    stages = (("frame, bounds, pieces", t0), ("phantom on the whole curve", t1),
+              ("certificate", tc), ("refinement of doubtful pieces", tr),
+              ("exact fallback + finish", t3))
     total = sum(t.median_s for _, t in stages)
     print("\n| stage | median s | share |")
     print("|---|---|---|")
@@ -159,13 +163,14 @@ def main(argv=None):
     var = np.asarray(cd["variations"])
     culled = np.asarray(cd["culled"])
     todo = np.asarray(jax.device_get(s0)["todo"])
-    print(f"pieces left in doubt by the iteration: {todo.sum()}; after refinement: "
+    print(f"pieces past the cheap tests: {np.asarray(cd['near']).sum()}")
+    print(f"pieces left in doubt by the certificate: {todo.sum()}; after refinement: "
           f"{np.asarray(sd['todo']).sum()}")
-    print(f"\npairs culled by bounds: {culled.sum()} of {n}")
+    print(f"\npairs culled by bounds (cylinder, box, hull): {culled.sum()} of {n}")
     print(f"live pieces: {live.sum()} ({live.sum() / n:.2f} per pair; "
           f"pairs with any: {live.any(0).sum()})")
-    print(f"pending before the first "
-          f"round (may beat the phantom hit): {pend.sum()} on {pend.any(0).sum()} pairs; "
+    print(f"pieces the exact fallback solves (may beat the phantom hit): {pend.sum()} on "
+          f"{pend.any(0).sum()} pairs; "
           f"most on one pair {pend.sum(0).max() if pend.size else 0}")
     vs = var[pend]
     print("sign variations of pending pieces: "

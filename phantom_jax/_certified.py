@@ -183,8 +183,8 @@ from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
-from ._phantom import Phantom, _to_lanes, hull_apart
-from ._schedule import batch_minor as vm, map_live, map_prefix, run_lanes
+from ._phantom import Phantom, _Piece, _split_pieces, hull_apart
+from ._schedule import batch_minor as vm, map_live, run_lanes
 from ._types import RESULTS
 
 _LEVELS = 3
@@ -217,6 +217,14 @@ def _pair_band(q, radii, band: float):
     coord = jnp.maximum(amax([jnp.abs(q[i, j]) for i in range(4) for j in range(3)]) * inv, 1)
     _, mag = _g_bernstein(q * inv, radii * inv)
     return inv, band * eps * coord * amax(list(mag))
+
+
+def _pair_scale(q, rr):
+    """`_pair_band`'s scaling `inv` alone, of every pair (batch-minor `q`, 4 tuples of
+    (x, y, z), and radius coefficients `rr`)."""
+    amax = lambda xs: functools.reduce(jnp.maximum, xs)
+    scale = amax([jnp.abs(p[j]) for p in q for j in range(2)]) + amax(list(rr))
+    return 1 / jnp.where(scale > 0, scale, 1)
 
 
 def _apart(xs, ys, rs, margin):
@@ -402,7 +410,9 @@ def certificate(o, d, points, radii, band: float = 64.0):
     mv = lambda x: jnp.moveaxis(jnp.asarray(x), 0, -1)
     n = o.shape[0]
     tmin, tmax = jnp.zeros((n,), points.dtype), jnp.full((n,), jnp.inf, points.dtype)
-    cert = CertifiedPhantom(band=band).certify_stage(mv(o), mv(d), tmin, tmax, mv(points), mv(radii))
+    method = CertifiedPhantom(band=band)
+    bounds = method.bounds_stage(mv(o), mv(d), tmin, tmax, mv(points), mv(radii))
+    cert, _ = method.certify_stage(bounds)
     return cert["live"].T, cert["variations"].T
 
 
@@ -453,12 +463,13 @@ class CertifiedPhantom(AbstractMethod):
 
     @property
     def phantom(self) -> Phantom:
-        """The plain phantom that runs on each piece."""
+        """The plain phantom that runs on the whole curve (one piece, the method's `hull`)."""
         return Phantom(
-            splits=_PIECES, max_iterations=self.max_iterations, tol=self.tol,
-            clamp=self.clamp, bisect_every=self.bisect_every, culling=self.culling, hull=0,
-            endcaps=self.endcaps, normal=self.normal, cull_backfaces=self.cull_backfaces,
-            first_pass=self.first_pass, block=self.block, tail=self.tail,
+            splits=1, max_iterations=self.max_iterations, tol=self.tol / _PIECES,
+            clamp=self.clamp, bisect_every=self.bisect_every, culling=self.culling,
+            hull=self.hull, endcaps=self.endcaps, normal=self.normal,
+            cull_backfaces=self.cull_backfaces, first_pass=self.first_pass, block=self.block,
+            tail=self.tail,
         )
 
     def kernel(self, o, d, tmin, tmax, points, radii):
@@ -468,23 +479,28 @@ class CertifiedPhantom(AbstractMethod):
         return jax.tree_util.tree_map(lambda x: x[..., 0], h)
 
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
-        """The three stages below, in order (batch-minor arrays, as `AbstractMethod`)."""
+        """The stages below, in order (batch-minor arrays, as `AbstractMethod`)."""
         args = (o, d, tmin, tmax, points, radii)
-        cert = self.certify_stage(*args)
-        state = self.iterate_stage(cert)
+        bounds = self.bounds_stage(*args)
+        state = self.iterate_stage(bounds)
+        cert, state = self.certify_stage(bounds, state)
         state = self.refine_stage(cert, state)
         return self.fallback_stage(cert, state, *args)
 
     # -- the stages (separate methods so experiments/bench_certified.py can time each) -----
 
-    def certify_stage(self, o, d, tmin, tmax, points, radii) -> dict:
-        """Frame, bounds, the `_PIECES` pieces and the certificate of every pair not culled."""
-        ph = self.phantom
-        pieces, culled, frame = ph.batch_pieces(o, d, tmin, tmax, points, radii)
+    def bounds_stage(self, o, d, tmin, tmax, points, radii) -> dict:
+        """Frame, bounds (the plain phantom's culling, its hull test included), the whole
+        curve as one lane and its `_PIECES` pieces, and the cheap tests of every piece."""
+        n = _PIECES
+        # the frame and culling of `phantom` (hull test included); splits = n only for the
+        # pieces' coefficients held in memory (`Phantom.pair_pieces`)
+        cut = Phantom(splits=n, tol=self.tol / n, culling=self.culling, hull=self.hull)
+        one = functools.partial(cut.pair_pieces, split=False)
+        fields, culled, frame = vm(one)(o, d, tmin, tmax, points, radii)
+        pieces = _split_pieces(*fields, n, held=True)
+        whole = _Piece(*fields)
         q, dlen, zmin, zmax, tiny = frame
-        radii_ = lax.stop_gradient(radii)
-        n, n_pairs = _PIECES, o.shape[-1]
-        q_arr = jnp.stack([jnp.stack(p) for p in q])  # (4, 3, P)
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
         size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q for c in p])
@@ -504,10 +520,55 @@ class CertifiedPhantom(AbstractMethod):
         else:  # a separating line, weaker
             apart = _apart(xs, ys, pieces.rr, margin)
         near = ~culled & (zhi > zmin) & (zlo < zmax) & ~apart
-        # the pair's band only where a piece is near: the others' is never read
-        inv, tol = map_live(vm(lambda q, r: _pair_band(q, r, self.band)), jnp.any(near, axis=0),
-                            (q_arr, radii_), (1.0, 0.0), block=self.block // 4)  # (P,) each
+        return dict(pieces=pieces, whole=whole, culled=culled, frame=frame, near=near,
+                    zlo=zlo, size=size, margin=margin)
+
+    def iterate_stage(self, bounds: dict) -> dict:
+        """The plain phantom iteration on the whole curve (`phantom`: its schedule, its
+        culling); its hit, kept where the piece that holds it passed the cheap tests."""
+        ph = self.phantom
+        n = _PIECES
+        whole, culled = bounds["whole"], bounds["culled"]
+        dtype = bounds["zlo"].dtype
+        dlen = bounds["frame"][1]
+        it = vm(ph.piece_start)(whole, culled)
+        it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, whole,
+                       first_pass=self.first_pass, block=self.block, tail=self.tail,
+                       dense_first=not (self.culling and self.hull))
+        r = vm(ph.piece_result)(it, whole)
+        best = jnp.clip(jnp.floor(r.t * n).astype(jnp.int32), 0, n - 1)  # its piece
+        at_best = jnp.arange(n, dtype=jnp.int32)[:, None] == best[None]  # (n, P)
+        # a hit on a piece the cheap tests rule out lies off the tube: not a hit
+        found = r.found & jnp.any(at_best & bounds["near"], axis=0)
+        first_row = lambda x: jnp.where(jnp.arange(n)[:, None] == 0, x[None], 0)
+        return dict(
+            evals=first_row(r.evaluations),
+            phantoms=first_row(r.phantoms),
+            found=found,
+            at_best=at_best,
+            s_best=jnp.where(found, r.depth / dlen, jnp.inf),  # units of |d|
+            t_best=jnp.where(found, r.t, 0).astype(dtype),
+            piece_best=best,
+            endpoint=r.second.astype(jnp.int32),
+        )
+
+    def certify_stage(self, bounds: dict, state: dict | None = None):
+        """The certificate of the pieces that passed the cheap tests and may hold a hit
+        nearer than the phantom's (`state`: `iterate_stage`'s; None certifies every piece
+        that passed). **Returns:** `(cert, state)`, `cert` the bounds with `live`,
+        `variations` and the scaling `inv` and band `tol` of each pair, and `state` with
+        `todo`: the live pieces in doubt."""
+        n = _PIECES
+        pieces, near, frame = bounds["pieces"], bounds["near"], bounds["frame"]
+        q, dlen = frame[0], frame[1]
+        n_pairs = near.shape[-1]
+        need = near
+        if state is not None:
+            need = near & ((bounds["zlo"] / dlen < state["s_best"]) | state["at_best"])
+        inv = _pair_scale(q, bounds["whole"].rr)
+        tol = jnp.full_like(inv, jnp.inf)
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
+        size = bounds["size"]
 
         def cert(lane, qs, rr):
             # one output (live in bit 0, the sign variations above it): XLA emits a loop
@@ -532,69 +593,29 @@ class CertifiedPhantom(AbstractMethod):
         # block (~11000 near pieces ran in 2 x 8160 lanes), the kernel 10.29 -> 9.92 ms;
         # 992 lanes measured the same as 2016
         code = map_live(
-            cert, flat(near), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
+            cert, flat(need), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
             0, block=self.block // 2, with_index=True,
         )
-        live = near & ((code & 1) != 0).reshape((n, n_pairs))
-        variations = code >> 1
-        return dict(pieces=pieces, culled=culled, frame=frame, live=live,
-                    variations=variations.reshape((n, n_pairs)), zlo=zlo,
-                    inv=inv, tol=tol, size=size, margin=margin)
-
-    def iterate_stage(self, cert: dict) -> dict:
-        """The phantom iteration on the live pieces (the certificate replaces the paper's
-        skip rule and the piece bounds); the best phantom hit of each pair."""
-        ph = self.phantom
-        n = _PIECES
-        dtype = cert["zlo"].dtype
-        pieces, live = cert["pieces"], cert["live"]
-        n_pairs = live.shape[-1]
-        dlen = cert["frame"][1]
-        lanes = jax.tree_util.tree_map(_to_lanes, pieces)
-
-        flat_live = live.reshape(-1)
-        # one block of map_live holds every live piece (unless there are more than 2 per
-        # pair): run_lanes then compacts the running pieces of the whole batch before each
-        # round. (Blocks of block // 4 pieces, each with its own rounds, stepped whole
-        # blocks of mostly finished pieces.) The lanes that pad the block read the extra
-        # `True` of `skip` (map_live gathers index n P for them): decided at their start.
-        skip = jnp.concatenate([~flat_live, jnp.ones((1,), bool)])
-        cap = min(n * n_pairs, max(self.block, 2 * n_pairs))
-
-        def iterate(lanes, skip):
-            # the block's live pieces come first (map_live): their start cones and the first
-            # `first_pass` steps run on slices of them alone (map_prefix), not on the padding
-            # (1.1 P of the 2 P lanes on "general" pairs, decided at its start), and with no
-            # gather (run_lanes compacts the running pieces for every later round)
-            live = jnp.sum(~skip)
-            start = vm(lambda p, k: ph.piece_start(p, k, skip_rule=False))
-            step = vm(ph.piece_step)
-            first = lambda p, k: lax.fori_loop(0, self.first_pass, lambda _, s: step(s, p),
-                                               start(p, k))
-            it = map_prefix(first, live, (lanes, skip), block=self.block // 4)
-            it = run_lanes(step, vm(ph.piece_running), it, lanes,
-                           first_pass=self.first_pass, block=self.block,
-                           tail=self.tail)
-            r = map_prefix(vm(ph.piece_result), live, (it, lanes), block=self.block // 4)
-            return r.found, r.t, r.depth, r.second, r.evaluations, r.phantoms
-
-        out = map_live(iterate, flat_live, (lanes, skip), (False, 0.0, 0.0, False, 0, 0),
-                       block=cap)
-        found, t, s, second, evaluations, phantoms = (x.reshape((n, n_pairs)) for x in out)
-        found_ph = live & found
-        s_ph = jnp.where(found_ph, s / dlen, jnp.inf)  # units of |d|
-        best = jnp.argmin(s_ph, axis=0)
-        pick = lambda a: jnp.take_along_axis(a, best[None], axis=0)[0]
-        ph_found = pick(found_ph)
-        return dict(
-            evals=jnp.where(live, evaluations, 0),
-            phantoms=jnp.where(live, phantoms, 0),
-            todo=live & (~found | (cert["variations"] >= 3)),
-            s_best=jnp.where(ph_found, pick(s_ph), jnp.inf),
-            t_best=jnp.where(ph_found, (best.astype(dtype) + pick(t)) / n, 0).astype(dtype),
-            piece_best=best.astype(jnp.int32),
-            endpoint=pick(second).astype(jnp.int32),
-        )
+        live = need & ((code & 1) != 0).reshape((n, n_pairs))
+        variations = (code >> 1).reshape((n, n_pairs))
+        cert = dict(bounds, live=live, variations=variations, inv=inv, tol=tol)
+        if state is None:
+            return cert, None
+        # a phantom hit on a piece the certificate shows root-free (within tol in t of an
+        # open end, beyond it, as plain phantom accepts) is not a hit of G: dropped, and the
+        # near pieces beyond it, not certified above, are in doubt (the refinement forms
+        # their G)
+        at_best = state["at_best"]
+        found = state["found"]
+        dropped = found & ~jnp.any(at_best & live, axis=0)
+        found = found & ~dropped
+        # in doubt: every live piece but the phantom hit's, unless it has room for a
+        # second front-facing root there (three or more sign variations)
+        sure = at_best & found[None] & (variations < 3)
+        todo = (live & ~sure) | (dropped[None] & near & ~need)
+        return cert, dict(state, found=found, todo=todo,
+                          s_best=jnp.where(found, state["s_best"], jnp.inf),
+                          t_best=jnp.where(found, state["t_best"], 0).astype(state["t_best"].dtype))
 
     def refine_stage(self, cert: dict, state: dict) -> dict:
         """The pieces left in doubt (`todo`) that may still beat the best phantom hit,
@@ -677,6 +698,10 @@ class CertifiedPhantom(AbstractMethod):
             pair, piece = lane % n_pairs, lane // n_pairs
             at = lambda x: jnp.take(x, pair, axis=-1, mode="clip")
             o_, d_, tmin_, tmax_, p_ = map(at, ray)
+            # the block's padding (lane index n P) gets an empty ray interval: Exact's box
+            # cull ends it before any isolation step (it repeated the last pending piece's
+            # whole solve)
+            tmax_ = jnp.where(lane < n * n_pairs, tmax_, -jnp.inf)
             t0 = piece.astype(dtype) / n
             t1 = (piece + 1).astype(dtype) / n
             pw = vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
@@ -685,7 +710,7 @@ class CertifiedPhantom(AbstractMethod):
 
         hk, sk, tk, k, ok = map_live(
             solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=fallback_block,
-            with_index=True,
+            with_index=True, pad_index=True,
         )
         shape = lambda x: x.reshape((n, n_pairs))
         pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))

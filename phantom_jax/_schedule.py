@@ -254,14 +254,17 @@ def map_prefix(f, count, args, *, block: int = 1024):
     return _by_slices(n, blk, (count + blk - 1) // blk, out, body)
 
 
-def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False):
+def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False,
+             pad_index: bool = False):
     """`f(*args)` on the live lanes only, gathered `block` at a time; `fill` elsewhere.
 
     **Arguments:** `f` maps batch-minor args to a batch-minor pytree; `live` `(L,)` bool;
     `fill` a pytree of scalars (one per output leaf) for the lanes that are not live;
     `with_index`: call `f(lane, *args)` with the block's lane indices (int32; the block's
     padding repeats lane L - 1, as a gather of `arange(L)` would), instead of passing an
-    `arange(L)` among the args (an L-long array of fresh pages per call).
+    `arange(L)` among the args (an L-long array of fresh pages per call); `pad_index`
+    (with `with_index`): the padding's index is L instead, so that `f` can tell its padding
+    lanes (their args still repeat lane L - 1's) and give them no work.
 
     **Returns:** the outputs, `(..., L)` per leaf.
     """
@@ -275,7 +278,8 @@ def map_live(f, live, args, fill, *, block: int = 4096, with_index: bool = False
 
     def g(idx):  # the arguments of `f` for the lanes `idx`
         block_args = tuple(_take(args, idx))
-        return ((jnp.minimum(idx, n - 1),) + block_args) if with_index else block_args
+        lane = idx if pad_index else jnp.minimum(idx, n - 1)
+        return ((lane,) + block_args) if with_index else block_args
 
     shapes = jax.eval_shape(f, *g(jnp.zeros((blk,), jnp.int32)))
     out = jax.tree_util.tree_map(

@@ -95,17 +95,18 @@ def test_certificate_never_skips_a_piece_with_a_root():
 def test_iterations_count_certificate_and_cone_work():
     rays, curves = pj.families.make_family("general", N, seed=21)
     hc = cert(rays, curves)
-    # certified culls pairs by the enclosing cylinder and box alone (its pieces take the hull
-    # test one by one): the pairs Phantom(hull=0) culls
-    plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom(hull=0)))
-    culled = plain.iterations == 0  # the enclosing cylinder / box rule out any hit
+    # certified culls the pairs plain phantom culls (enclosing cylinder, box and hull test)
+    # and runs plain phantom's iteration on the whole curve of the others
+    plain = jax.device_get(pj.intersect(rays, curves, pj.Phantom()))
+    culled = plain.iterations == 0
     assert culled.any() and (~culled).any()
-    hull = jax.device_get(pj.intersect(rays, curves, pj.Phantom())).iterations == 0
-    assert (hull & ~culled).any() and not hc.hit[hull].any()
+    box = jax.device_get(pj.intersect(rays, curves, pj.Phantom(hull=0))).iterations == 0
+    assert (culled & ~box).any()  # the hull test culls more than the bounds alone
     assert (hc.iterations[culled] == 0).all() and not hc.hit[culled].any()
-    # one certificate test per piece of every pair the bounds do not cull
-    assert (hc.iterations[~culled] >= _certified._PIECES).all()
-    assert (hc.phantom_steps <= hc.iterations).all()
+    # the whole curve's cone evaluations plus one certificate test per piece (and the
+    # exact fallback's steps where it ran)
+    assert (hc.iterations[~culled] >= plain.iterations[~culled] + _certified._PIECES).all()
+    assert (hc.phantom_steps == plain.phantom_steps).all()
     assert set(np.unique(hc.piece[hc.hit])) <= set(range(_certified._PIECES))
     assert (hc.endpoint[hc.hit] >= 0).all() and (hc.endpoint[~hc.hit] == -1).all()
 
@@ -142,41 +143,44 @@ def test_bad_input_and_gradient():
 
 
 def test_piece_band_drops_only_pieces_without_a_hit():
-    """The certificate and the refinement test G against the smaller of the curve's band
-    and the piece's own (`_certified._piece_band`). On float32 pairs (where the curve's band
-    is wide) that drops pieces the curve's band alone keeps; the exact fallback, run on
-    exactly those pieces, finds no hit on any of them."""
+    """The certificate and the refinement test G against the piece's own band
+    (`_certified._piece_band`), not the whole curve's (`_certified._pair_band`, Exact's). On
+    float32 pairs (where the curve's band is wide) that drops pieces the curve's band keeps;
+    the exact fallback, run on exactly those pieces, finds no hit on any of them."""
     rays, curves = pj.families.make_family("general", 2048, seed=23, dtype=np.float32)
     args = pj._compare.batch_minor_args(rays, curves)
     method = _certified.CertifiedPhantom()
-    c = jax.jit(method.certify_stage)(*args)
+    c, _ = jax.jit(lambda *a: method.certify_stage(method.bounds_stage(*a)))(*args)
     n, n_pairs = _certified._PIECES, rays.origins.shape[0]
 
     @jax.jit
     def by_band(c):
-        """Per piece: kept by the curve's band alone, kept with the smaller band."""
+        """Per piece that passed the cheap tests: kept by the curve's band, by the piece's."""
         pc = c["pieces"]
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
         q = flat(jnp.stack([jnp.stack(p) for p in pc.q]))  # (4, 3, n P)
         r = flat(jnp.stack(pc.rr))
+        q_curve = jnp.stack([jnp.stack(p) for p in c["frame"][0]])  # (4, 3, P)
+        r_curve = jnp.stack(c["whole"].rr)
+        inv, tol = jax.vmap(lambda q, r: _certified._pair_band(q, r, method.band),
+                            in_axes=(-1, -1))(q_curve, r_curve)
         pair = lambda x: jnp.tile(x, n)  # piece-major lanes, as the stages'
         back = method.band  # cull_backfaces (the default)
 
         def one(q, r, inv, tol, size, margin):
-            small = _certified._smaller_band(q[..., None], r[..., None], inv[None], tol[None],
-                                             size[None], method.band)[0]
+            own = _certified._piece_band(q, r, inv, size, method.band)
             curve_live, _, g = _certified.piece_certificate(q, r, inv, tol)
-            small_live = ~_certified._root_free(g, small)
+            own_live = ~_certified._root_free(g, own)
             refined = lambda b: _certified.refine_piece(g, b, q, r, margin, band=back)[1] < jnp.inf
-            return curve_live & refined(tol), small_live & refined(small)
+            return curve_live & refined(tol), own_live & refined(own)
 
-        keys = ("inv", "tol", "size", "margin")
-        kept = jax.vmap(one, in_axes=(-1, -1, 0, 0, 0, 0))(q, r, *(pair(c[k]) for k in keys))
-        return tuple(k.reshape((n, n_pairs)) for k in kept)
+        kept = jax.vmap(one, in_axes=(-1, -1, 0, 0, 0, 0))(
+            q, r, pair(inv), pair(tol), pair(c["size"]), pair(c["margin"]))
+        return tuple(k.reshape((n, n_pairs)) & c["near"] for k in kept) + (inv,)
 
-    curve_kept, small_kept = map(np.asarray, by_band(c))
-    assert (small_kept <= curve_kept).all()
-    dropped = curve_kept & ~small_kept & ~np.asarray(c["culled"])[None]
+    curve_kept, own_kept, inv = map(np.asarray, by_band(c))
+    np.testing.assert_array_equal(inv, c["inv"])  # the certificate's scaling is the curve's
+    dropped = curve_kept & ~own_kept
     assert dropped.sum() > 0.03 * curve_kept.sum(), (dropped.sum(), curve_kept.sum())
     zeros = jnp.zeros((n, n_pairs), jnp.int32)
     state = dict(evals=zeros, phantoms=zeros, todo=jnp.asarray(dropped), zlo=c["zlo"],
