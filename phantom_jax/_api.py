@@ -531,9 +531,9 @@ def intersect(rays: Rays, curves: Curves, method="phantom", *, chunk_size=None,
       object such as `pj.Phantom(splits=8)`.
     - `chunk_size`: optional int, pairs intersected at a time. Default: chosen from the
       memory budget (the largest power of two that fits, at most
-      `_memory.preferred_chunk` per device: 65536, or 8192-16384 for certified, cylinders
-      and float32 exact, whose temporaries would otherwise be mapped afresh on every call;
-      the whole batch when it is smaller).
+      `_memory.preferred_chunk` per device: 65536, or 8192-16384 for cylinders and float32
+      exact, whose temporaries would otherwise be mapped afresh on every call, and 32768
+      for float64 certified, measured fastest; the whole batch when it is smaller).
     - `memory_limit`: optional bytes (a number, or a string such as `"4GiB"`) the call may
       add. Default: `$PHANTOM_JAX_MEMORY_LIMIT`, else 70% of the available memory
       (`MemAvailable`). `MemoryError` (with the numbers, before anything is allocated) only

@@ -1,19 +1,35 @@
-"""Certified phantom: the phantom iteration, run only where a root certificate allows a root,
-and backed by an exact solve wherever the iteration fails, so no root is ever hidden.
+"""Certified phantom: the phantom iteration, checked by a root certificate and backed by an
+exact solve wherever it may have missed a nearer hit, so no root is ever hidden.
 
 `CertifiedPhantom` is a method of its own (registered as "certified"); the contract's
 spelling `pj.Phantom(certified=True)` builds it from the Phantom's settings
 (`CertifiedPhantom.from_phantom`). It composes the two other kernels through their per-piece
-interfaces: `Phantom.piece_start / piece_step / piece_result` for the iteration on a piece,
-`Exact.batch_kernel` for the exact solve of a piece (one lane per piece). `splits` does not
-apply: the certificate's 8 pieces are the pieces.
+interfaces: `Phantom.piece_start / piece_step / piece_result` for the phantom iteration on
+the whole curve, `Exact.batch_kernel` for the exact solve of a piece (one lane per piece).
+`splits` does not apply: the certificate's 8 pieces are its pieces.
 
 Why plain phantom can hide a root
 ---------------------------------
 Reshetov and Luebke (HPG 2018, Sec. 5, "impossible curves") name the failure: on a curve that
 wraps around too much, the phantom values near t = 0 and t = 1 steer both starts out of
-[0, 1] before they reach the real root in the middle. Pre-splitting into 8 pieces cures most
+[0, 1] before they reach the real root in the middle. Pre-splitting into pieces cures most
 of it, but nothing *certifies* that a skipped or failed piece held no hit.
+
+The order of the work
+---------------------
+1. Bounds (`bounds_stage`): the ray frame and plain phantom's culling (enclosing cylinder,
+   box and, with `hull`, the hull test of `_phantom._hull_misses`: all sound), and cheap
+   tests on the 8 equal pieces of every pair not culled (below).
+2. The phantom iteration (`iterate_stage`): `phantom`, plain phantom with one piece and
+   tolerance `tol / 8` (the iteration on pieces of width 1/8 that this method ran before
+   stopped at `tol` in the piece's parameter: the same accuracy in t), on the whole curve,
+   in plain phantom's lane schedule. Its hit, if any, is the candidate; its depth bounds
+   the work below.
+3. The certificate (`certify_stage`) of each piece that passed the cheap tests and may hold
+   a hit nearer than the candidate (its lower depth bound below the candidate's, or the
+   candidate's own piece).
+4. The refinement (`refine_stage`) of the pieces in doubt, and the exact solve
+   (`fallback_stage`) of those still in doubt whose depth bound is below the best hit.
 
 The certificate
 ---------------
@@ -21,153 +37,112 @@ The ray meets the swept circle exactly at the real roots of the degree-10 polyno
 
     G(t) = z'^2 (x^2 + y^2 - r^2) + (x x' + y y')^2        (ray-centric frame)
 
-(`_exact.py`, module docstring). Each pair is cut into `_PIECES` = 8 equal pieces (the
-de Casteljau control points of `Phantom.pair_pieces`). Cheap tests on those control points
-come first: a piece whose depth range (control depths padded by the largest radius) misses
-the ray interval, or whose tube the ray line passes farther than a roundoff margin from
-(the xy hull of its control points farther than its largest radius plus the margin:
+(`_exact.py`, module docstring). Each pair is cut into `_PIECES` = 8 equal pieces. Cheap
+tests on their control points (de Casteljau halvings of the whole curve's) come first: a
+piece whose depth range (control depths padded by the largest radius) misses the ray
+interval, or whose tube the ray line passes farther than a roundoff margin from (the xy
+hull of its control points farther than its largest radius plus the margin:
 `_phantom.hull_apart`, with `hull` nonzero, the default; with `hull=0` a separating line,
 `_apart`, the refinement's test below, which is weaker), holds no hit: there
-x^2 + y^2 > r^2, so G > 0. Only on the other pieces (1.14 of 8 per pair on "general"
-float32 pairs; 1.35 with the separating line) are G's Bernstein coefficients
-formed, from the piece's own control points (`piece_certificate`, `_exact._g_bernstein`,
-times 64 = 8^2, exact, to put the piece's parameter back into t). By the convex-hull
-property of the Bernstein basis, a piece whose coefficients all lie strictly on one side of
-zero, outside the roundoff band (64 eps times the size of G's terms: the smaller of the
-whole curve's band, `_exact.Exact`'s, `_pair_band`, and the piece's own from bounds on its
-own terms, `_piece_band`; see the refinement below for why both), holds no root of G and
-hence no hit: it is skipped. Every
-other piece ("live") may hold a hit. This is stronger than Descartes' V = 0 (which may
-still allow a double root inside the band) and weaker than nothing: the G test never skips a
-piece with a sign variation (`variations` is 0 on the pieces the cheap tests skipped). The
-paper's own skip rule (dt(t1) < 0 and dt(t2) > 0) is *not* used: it is a heuristic.
+x^2 + y^2 > r^2, so G > 0. On the others that step 3 reaches, G's Bernstein coefficients
+are formed from the piece's own control points (the blossoms of the whole curve's at the
+piece's knots, formed inside the block of lanes: `_lane_pieces`; `piece_certificate`,
+`_exact._g_bernstein`, times 64 = 8^2, exact, to put the piece's parameter back into t). By
+the convex-hull property of the Bernstein basis, a piece whose coefficients all lie strictly
+on one side of zero, outside the roundoff band (64 eps times the size of G's terms on the
+piece, from bounds on its own terms, `_piece_band`), holds no root of G and hence no hit:
+it is skipped. Every other piece ("live") may hold a hit. This is stronger than Descartes'
+V = 0 (which may still allow a double root inside the band) and weaker than nothing: the G
+test never skips a piece with a sign variation (`variations` is 0 on the pieces the cheap
+tests skipped). The paper's own skip rule (dt(t1) < 0 and dt(t2) > 0) decides nothing here
+on its own: plain phantom's starts use it, and a root it skips is a live piece below.
 
-The iteration, the refinement and the fallback
-----------------------------------------------
-1. Every live piece runs the phantom iteration of `Phantom.piece_start / piece_step` on
-   its own de Casteljau control points (pieces of width 1/8 are nearly straight: the
-   iteration converges in a few steps there), with the pieces outside the ray interval
-   (their z range padded by the radius misses (tmin, tmax)) skipped as well.
-2. A live piece that may still hold a hit - the iteration found nothing there, or it found
-   one but the piece has three or more sign variations (room for a second front-facing
-   root) - is "in doubt". Each piece in doubt is halved `_REFINE` = 2 more times
-   (`refine_piece`: G's coefficients, the control points and the radii, on 4 sub-pieces of
-   width 1/32) and dropped when every sub-piece is root-free, either by the certificate's
-   own test (G's coefficients beyond the same band, or beyond the piece's own band,
-   `_piece_band`, when that is the smaller) or because the ray is farther than a
-   roundoff margin from the sub-piece's tube: a separating line in the ray frame's xy
-   plane, min over the control points of u . p_xy minus the largest radius > margin, u the
-   unit direction to the control points' mean. The margin is 64 eps times the size of the
-   ray-frame coordinates (their roundoff is ~eps of that size; `Exact` accepts a crossing
-   only within ~4 eps of it of the tube, so no crossing Exact could accept is dropped).
-   With `cull_backfaces` (the default), a sub-piece is also dropped where every crossing
-   on it faces away from the ray (`_faces_away`: q = x x' + y y' and z' of one strict sign
-   put every root of G on the far branch of the circle, and a lower bound of
-   (|c'|^2 - |c''| r) |q| above an upper bound of r |r'| z'^2 makes the normal of
-   `_geometry.swept_normal` face away there; every bound allows for the coordinates'
-   roundoff margin). This drops many exit roots, the V = 1 pieces next to a hit that the
-   depth bound cannot separate from the entry: on 16384 "general" float32 pairs (16
-   pieces then, refined to 1/128), 250 pairs lost exact solves (their iteration counts
-   fell; hits, s, t and normals were bit for bit the same; time within the noise of a
-   load-7 run, min 0.39 -> 0.34 s). (Checked against the sign changes of G sampled at
-   2001 points and the swept normal there, on 4 x 40000 random tapered sub-pieces of
-   widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on one with a
-   front-facing root.)
-   The sub-pieces that may hold a root give the piece a sharper lower depth bound (min
-   control depth minus max radius over them). Near misses (V = 2 from the hull's
-   looseness, or coefficients inside the band) are the typical piece in doubt; on 16384
-   "general" float32 pairs the refinement cuts the pieces the fallback solves from 3963 to
-   1168 (the rest are mostly V = 1 pieces next to a hit: its exit root).
-   The piece's own band: the curve's band follows the size of G's terms over the whole
-   curve, and on a piece near the ray that is ~20x the size of the piece's own terms (the
-   median over the live pieces of those pairs). The fallback's exact solve of a piece
-   scales G to the piece and found 334 of the 360 V = 0 pieces it was given root-free at
-   its first step. The refinement now tests each sub-piece against the smaller of the two
-   bands (the piece's from bounds on its own terms, with the curve's coordinate size for
-   the roundoff: `_piece_band`), and the fallback's pieces fell from 1168 to 647 of 16384
-   "general" float32 pairs (V = 0: 360 -> 29, V = 1: 513 -> 405, V = 2: 271 -> 194), with
-   the same answers bit for bit on 16384 pairs of each of the six families, float32 and
-   float64 (float64's band is narrow enough already: nothing changed there). The
-   certificate itself then took the same smaller band, so those pieces no longer run the
-   iteration either (891 of 15048 live pieces on those pairs; same answers on the six
-   families; the kernel 1.01-1.05x, `pj.intersect` on two host devices 1.00-1.01x).
-3. A piece still in doubt whose lower depth bound is below the best phantom hit is solved
-   exactly: every such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by
-   Descartes' rule, Newton-bisection polishing; Exact's own batch schedule) on the piece's
-   world control points, gathered into blocks (`_schedule.map_live`), all in one pass; the
-   nearest accepted crossing of each pair wins. (The earlier schedule solved one piece per
-   pair and round, nearest first, with `Exact.candidates` under vmap: it saved a few
-   solves but each round cost a whole block of the slowest lane's work.)
+The piece's own band, not the whole curve's (`_pair_band`, `Exact`'s): that one follows the
+size of G's terms over the whole curve, which its far parts set; on a piece near the ray it
+is ~20x the piece's own (median over the live pieces of 16384 "general" float32 pairs), so
+a piece near a grazing ray kept coefficients inside it on which the fallback's exact solve
+then found no root. The piece's band is at least the fallback's (`_piece_band`), so a
+piece beyond it is one the exact solve of the piece would find root-free as well.
+(Until 2026-12-25 the smaller of the two bands was taken; the curve's was the smaller on
+few pieces and cost a pass of blocks of its own.)
 
-So every transversal hit is found either by a phantom iteration or by the exact solve of
-its piece: the answer agrees with `Exact` up to the phantom tolerance (5e-5 in t).
+Pieces in doubt, the refinement and the fallback
+------------------------------------------------
+- The candidate's own piece, when it is live and has fewer than three sign variations
+  (no room for a second front-facing root there), is settled. A candidate on a piece the
+  certificate shows root-free (a hit accepted within tol in t beyond an open end) is
+  dropped; every near piece of that pair is then in doubt.
+- Every other live piece is in doubt. A piece in doubt whose lower depth bound is beyond
+  the best hit leaves at once (it cannot hold a nearer one).
+- Each remaining piece in doubt is halved `_REFINE` = 2 more times (`refine_piece`: G's
+  coefficients, the control points and the radii, on 4 sub-pieces of width 1/32) and
+  dropped when every sub-piece is root-free, either by the certificate's own test (G's
+  coefficients beyond the piece's band) or because the ray is farther than a roundoff
+  margin from the sub-piece's tube: a separating line in the ray frame's xy plane, min over
+  the control points of u . p_xy minus the largest radius > margin, u the unit direction to
+  the control points' mean. The margin is 64 eps times the size of the ray-frame
+  coordinates (their roundoff is ~eps of that size; `Exact` accepts a crossing only within
+  ~4 eps of it of the tube, so no crossing Exact could accept is dropped). With
+  `cull_backfaces` (the default), a sub-piece is also dropped where every crossing on it
+  faces away from the ray (`_faces_away`: q = x x' + y y' and z' of one strict sign put
+  every root of G on the far branch of the circle, and a lower bound of
+  (|c'|^2 - |c''| r) |q| above an upper bound of r |r'| z'^2 makes the normal of
+  `_geometry.swept_normal` face away there; every bound allows for the coordinates'
+  roundoff margin). This drops many exit roots, the V = 1 pieces next to a hit that the
+  depth bound cannot separate from the entry. (Checked against the sign changes of G
+  sampled at 2001 points and the swept normal there, on 4 x 40000 random tapered
+  sub-pieces of widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on one
+  with a front-facing root.) The sub-pieces that may hold a root give the piece a sharper
+  lower depth bound (min control depth minus max radius over them).
+- A piece still in doubt whose depth bound is below the best hit is solved exactly: every
+  such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by Descartes' rule,
+  Newton-bisection polishing; Exact's own batch schedule) on the piece's world control
+  points, gathered into blocks (`_schedule.map_live`), all in one pass; the block's padding
+  lanes get an empty ray interval, so Exact's box cull ends them at once (they repeated the
+  last pending piece's whole solve: 1.05x on 65536 "general" float32 pairs, same bits); the
+  nearest accepted crossing of each pair wins.
 
-`iterations` counts ray-cone evaluations of the live pieces, plus one per piece for the
-certificate, plus the `iterations` of the exact fallbacks (isolation and polishing).
-`phantom_steps` counts the phantom (det <= 0) steps; `piece` is the index of the piece (of
-8, `_PIECES`) of the hit; `endpoint` is 0 / 1 for a phantom start and 2 for a fallback hit.
+So every transversal hit is found either by the phantom iteration or by the exact solve of
+its piece: the answer agrees with `Exact` up to the phantom tolerance (5e-5 / 8 in t).
+
+`iterations` counts the ray-cone evaluations of the whole curve's iteration, plus one per
+piece for the certificate, plus the `iterations` of the exact fallbacks (isolation and
+polishing); 0 for a pair culled by its bounds. `phantom_steps` counts the phantom
+(det <= 0) steps; `piece` is the index of the piece (of 8, `_PIECES`) of the hit; `endpoint`
+is 0 / 1 for a phantom start and 2 for a fallback hit.
 
 The batch schedule
 ------------------
-Cost follows the work each pair needs, not the worst pair of the batch: pairs whose ray misses
-the curve's enclosing cylinder or box (conservative bounds) are answered at once; G is
-formed only on the pieces of the others that pass the cheap tests, gathered into blocks
-(`_schedule.map_live`); the live pieces of the whole batch are gathered into one block (two
-when there are more than 2 per pair) and run as lanes of `_schedule.run_lanes` (the plain
-phantom schedule, which compacts the running pieces before each round; the earlier blocks
-of `block // 4` pieces, each with its own rounds, stepped whole blocks of mostly finished
-pieces), their start cones, first pass and result cones on slices of the block's live
-pieces alone (`_schedule.map_prefix`); only the pieces in doubt whose depth bound is below
-the best phantom hit are refined; only the pending pieces reach the exact solve. A pair
-sees the same computation as alone, so the answers do not depend on the batch. The four
-stages are methods (`certify_stage`, `iterate_stage`, `refine_stage`, `fallback_stage`) so
-that experiments/bench_certified.py can time each.
+Cost follows the work each pair needs, not the worst pair of the batch: culled pairs are
+answered at once; the iteration runs in plain phantom's lane schedule (`_schedule.run_lanes`,
+which compacts the running pairs before each round); G is formed only on the pieces step 3
+asks for, gathered into blocks (`_schedule.map_live`), each lane forming its piece from the
+whole curve's fields; only the pieces in doubt below the best hit are refined; only the
+pending pieces reach the exact solve. A pair sees the same computation as alone, so the
+answers do not depend on the batch. The stages are methods (`bounds_stage`,
+`iterate_stage`, `certify_stage`, `refine_stage`, `fallback_stage`) so that
+experiments/bench_certified.py can time each.
 
 Cost (`python experiments/bench_certified.py --n 65536 --no-exact --repeats 15`, float32
-"general" pairs, two host devices, the two calls alternating in one process): 2.79x, 2.80x
-and 2.91x plain phantom's cost on 2026-12-24 at 15:40-16:01 (certified 1.73-1.95e6 pairs/s;
-float64 2.99x, 2.95x and 3.04x), after the iteration's start, first pass and result ran on the live pieces
-alone, the certificate's blocks went to 2016 lanes and the refinement to the pieces that may
-beat the phantom hit (each measured against the code before it, interleaved in one process:
-`pj.intersect` float32 0.95x, float64 0.93x; docs/speed.md, "session 27"); 2.87x, 2.98x,
-3.04x and 3.04x at 09:55-10:10 (certified 1.50-1.60e6
-pairs/s; float64 3.30-3.33x), after the piece's own band (above) and the last lanes of each
-lane loop in one block (`_schedule.run_lanes`'s `finish`); 3.33-3.51x at 07:40 (phantom
-5.0-5.2e6 pairs/s, certified 1.47-1.51e6; float64 3.36x), after the eager kernels moved to
-512-bit vectors and the chunk loop stopped copying between devices, which sped plain phantom up more than certified
-(docs/speed.md, "session 24"); 3.28-3.64x at 06:00 (phantom 4.93e6, certified 1.5e6; float64
-2.84x), after `pj.intersect` ran certified in
-chunks of 16384 pairs per device (`_memory.preferred_chunk`: its temporaries are then reused
-by malloc, not faulted in afresh on every call); 3.86-4.28x before that, and 6.38x that
-morning, before the pieces were cut outside the vmap (`Phantom.batch_pieces`) and the
-certificate ran in blocks of 2 `block` lanes (docs/speed.md). Before: on a quiet machine
-(2026-12-21 14:05) phantom 1.71e6 pairs/s,
-certified 2.5e5, 6.86x phantom's cost (5.7x at 09:36, load 1.6-1.7, certified 3.01e5; the
-goal of 3x is not reached); stages frame + certificate 43%, phantom on the live pieces 31%,
-refinement 15%, exact fallback + finish 11% (09:36: 45 / 34 / 10 / 11%); 60647 live
-pieces (0.93 per pair), 4685 pending on 4458 pairs (V = 0: 1469, V = 1: 1990, V = 2: 1118).
-The pieces were 16, refined 3 more times (to 1/128), until that day: 8 pieces, refined 2
-more times (to 1/32), give the same counts of hit-flag disagreements with exact as 16 on
-16384 pairs of each family and the hidden-root loop, float32 and float64 (0 on "general";
-the loop's, 15 float32 and 14 float64, were misses of exact, whose isolation ran out of
-bracket slots there: since exact's 16 slots and merged clusters, 0 on the loop in both
-dtypes, |ds| <= 1e-6 float32, 2e-12 float64), |ds| within 1e-3 wherever both hit, and
-ran 1.24-1.35x faster in float32 ("general", "hits", "bent", "parallel", alternating in one
-process; 1.13x float64); the refinement to 1/32 compiles ~10 s faster
-than to 1/128 and ran 1.01-1.11x faster (the exact solve of the pending pieces costs
-little more). 4 pieces ran 1.06x faster again but let one "near_miss" pair's hit move by
-more than 1e-3 (phantom's tolerance at an open end): not taken. The same command with 16
-pieces: 7.0x at 08:43 (tail blocks), 7.2-7.6x at 06:01-07:01 (`_schedule.compact_indices`,
-the one-output lane functions), 11.1x at 04:51, 8.1x at the release before (load 0.4-1.5,
-phantom 1.16e6, certified 1.44e5), 12.7x the release before that. Earlier: `_bezier.bern_mul`
-written out, the fallback's lanes built inside their blocks, `_faces_away` in the
-refinement. Left: the certificate stage (the per-pair frame and the 8 pieces' control
-points; `_pair_band`; G on the pieces that pass) and the phantom iteration on the live
-pieces, whose one block of 2 P lanes is half padding that pays the endpoint cones of
-`piece_start` and the cone of `piece_result` (tried: blocks of P live pieces with tail
-blocks instead of one block of 2 P: 0.97x "general", 0.83x "hits"; again on 2026-12-24,
-one block of P: within 2%; blocks of P / 4 fallback lanes, padding culled by an empty ray
-interval: no gain measured at load 7).
+"general" pairs, two host devices, the two calls alternating in one process): see the
+README and docs/speed.md for the day's numbers. On 2026-12-25 (session 33), against the
+design before (the phantom iteration on every live piece, as lanes of one block, with the
+certificate on every piece that passed the cheap tests and the smaller of the two bands),
+interleaved in one process, same hit flags against exact on 16384 pairs of the six
+families and the hidden-root loop in both dtypes: the whole-curve iteration with G only
+where a nearer hit may lie, the piece's band alone and the culled padding 1.18-1.24x
+("general" float32), 1.10x ("hits"), 1.05x (float64); the pieces formed inside the blocks
+instead of held in memory (128 arrays of the batch) a further 1.04x float32, 1.02x "hits",
+1.19x float64. Where certified's time went before that (2026-12-25, 65536 "general"
+float32): frame and certificate 37%, the iteration on the live pieces 40% (51878 live
+pieces, 0.79 per pair, each with two endpoint cones, at least `first_pass` steps and a
+result cone), refinement 9%, exact fallback and finish 14%. The design before that was
+measured from 12.7x plain phantom's cost down to 2.8-3.3x over sessions 20-32
+(docs/speed.md), by cutting the pieces outside the vmap (`Phantom.batch_pieces`), blocks
+of lanes for the certificate, the refinement only where it may beat the phantom hit, the
+piece's own band and the last lanes of each lane loop in one block; 8 pieces refined to 1/32
+give the same hit-flag disagreements with exact as 16 refined to 1/128 and compile faster;
+4 pieces let one "near_miss" pair's hit move by more than 1e-3 (not taken).
 """
 
 from __future__ import annotations
@@ -183,7 +158,7 @@ from . import _bezier as bz
 from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
-from ._phantom import Phantom, _Piece, _split_pieces, hull_apart
+from ._phantom import Phantom, _Piece, hull_apart
 from ._schedule import batch_minor as vm, map_live, run_lanes
 from ._types import RESULTS
 
@@ -245,10 +220,11 @@ def _apart(xs, ys, rs, margin):
 def piece_certificate(qp, rp, inv, tol):
     """The certificate of one piece: `(live, variations, g)` from its ray-frame control
     points `qp` `(4, 3)` and radius coefficients `rp` `(4,)` (one of the `_PIECES` equal
-    pieces), with the whole curve's scaling `inv` and band `tol` (`_pair_band`): `g`
-    `(11,)` G's Bernstein coefficients on the piece (in the curve's parameter t), `live`
-    False exactly where they are all beyond the band `tol` on one side of 0 (the method
-    passes the smaller of the curve's band and the piece's own, `_piece_band`)."""
+    pieces), with the whole curve's scaling `inv` (`_pair_scale`) and a band `tol` in its
+    units (the method passes the piece's own, `_piece_band`; `_pair_band` is the whole
+    curve's, Exact's): `g` `(11,)` G's Bernstein coefficients on the piece (in the curve's
+    parameter t), `live` False exactly where they are all beyond the band `tol` on one
+    side of 0."""
     g, _ = _g_bernstein(qp * inv, rp * inv)
     # G in the piece's own parameter u = n t - k (n = _PIECES): its derivatives are 1/n of
     # those in t and G has two factors of them, so G_u = G_t / n^2; times n^2 (exact, a
@@ -293,17 +269,32 @@ def _piece_band(q, rr, g_units, size, band: float):
     return band * eps * coord * mag * float(_PIECES**2)
 
 
-def _smaller_band(q, rr, g_units, tol, size, band: float):
-    """Per lane of a block (`q` `(4, 3, m)`, `rr` `(4, m)`, the rest `(m,)`): the smaller of
-    the curve's band `tol` and the piece's own (`_piece_band`), the band the certificate
-    and the refinement test G against."""
-    return jnp.minimum(tol, vm(lambda *a: _piece_band(*a, band))(q, rr, g_units, size))
+def _own_band(q, rr, g_units, size, band: float):
+    """Per lane of a block (`q` `(4, 3, m)`, `rr` `(4, m)`, the rest `(m,)`): the piece's own
+    band (`_piece_band`), the band the certificate and the refinement test G against."""
+    return vm(lambda *a: _piece_band(*a, band))(q, rr, g_units, size)
 
 
 def _stacked(qs, rr):
     """A block's pieces as arrays: `qs` (4 x 3 lane arrays) -> `(4, 3, block)`, `rr` (4) ->
     `(4, block)`."""
     return jnp.stack([jnp.stack(p) for p in qs]), jnp.stack(rr)
+
+
+def _lane_pieces(lane, whole):
+    """The pieces of a block's lanes (piece-major: piece k of pair p is lane k P + p), from
+    the whole curve's ray-frame fields `whole` (a `_phantom._Piece` of `(P,)` arrays):
+    `(q, rr)`, the control points `(4, 3, m)` and radius coefficients `(4, m)`, the blossoms
+    at the piece's knots k / n, (k + 1) / n (n = `_PIECES`; exact)."""
+    n_pairs = whole.rr[0].shape[-1]
+    at = _take_at(lane % n_pairs)
+    k = (lane // n_pairs).astype(whole.rr[0].dtype)
+    a, b = k / _PIECES, (k + 1) / _PIECES
+    knots = ((a, a, a), (a, a, b), (a, b, b), (b, b, b))
+    cols = [[at(p[j]) for p in whole.q] for j in range(3)]
+    rs = [at(r) for r in whole.rr]
+    q = jnp.stack([jnp.stack([bz.cubic_blossom(c, *u) for c in cols]) for u in knots])
+    return q, jnp.stack([bz.cubic_blossom(rs, *u) for u in knots])
 
 
 def _take_at(pair):
@@ -372,8 +363,8 @@ def _faces_away(x, y, z, r, margin, band: float):
 def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0):
     """One doubtful piece, halved `levels` more times: may it hold a root, and how near.
 
-    **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` its band (the smaller
-    of the certificate's and the piece's own, `_piece_band`),
+    **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` its band (the piece's
+    own, `_piece_band`),
     `q` `(4, 3)` the piece's ray-frame control points, `rr` `(4,)` its radius coefficients,
     `margin` the roundoff allowance of the ray-frame coordinates (see the module docstring).
 
@@ -418,24 +409,27 @@ def certificate(o, d, points, radii, band: float = 64.0):
 
 @register("certified", variant_of="phantom")
 class CertifiedPhantom(AbstractMethod):
-    """The phantom iteration where a root certificate allows a root, and an exact solve
-    wherever it may have missed one: never hides a root (see the module docstring).
+    """Plain phantom's iteration on the whole curve, checked by a root certificate on the
+    pieces that may hold a nearer hit, and an exact solve wherever it may have missed one:
+    never hides a root (see the module docstring).
 
-    **Arguments (all static):** `max_iterations`, `tol`, `clamp`, `bisect_every`, `culling`,
-    `hull`, `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`, `tail`: as for `Phantom`
-    (they set the iteration on each piece), except `hull`: nonzero (default 8), the cheap
-    test of each of the certificate's pieces is the hull test of `Phantom`'s `hull`
+    **Arguments (all static):** `max_iterations`, `clamp`, `bisect_every`, `culling`,
+    `hull`, `endcaps`, `normal`, `cull_backfaces`, `first_pass`, `block`, `tail`: as for
+    `Phantom` (they set the iteration on the whole curve, `phantom`); `tol`: as for
+    `Phantom`, the iteration runs at `tol / 8` (the accuracy in t of an iteration at `tol`
+    on pieces of width 1/8); `hull`: nonzero (default 8) culls pairs by plain phantom's hull
+    test and makes the cheap test of each of the certificate's pieces the same hull test
     (`_phantom.hull_apart`: the ray line farther than the piece's largest radius plus the
     roundoff margin from the xy hull of its control points, so G has no root there:
     x^2 + y^2 > r^2 on the piece), 0 the separating line (`_apart`, weaker); `band`: the
     certificate's roundoff band in units of eps times the size of G's terms (default 64, as
     `Exact`).
 
-    **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts one certificate test per
-    piece, the ray-cone evaluations of the live pieces and the isolation and polishing steps
-    of the exact fallbacks (0 for a pair culled by its bounds); `piece` is the index of the
-    piece (of `_PIECES` = 8) of the hit; `endpoint` 0 / 1 for a phantom start, 2 for a
-    fallback hit.
+    **Returns** (from `pj.intersect`): a `Hit`; `iterations` counts the ray-cone
+    evaluations of the whole curve's iteration, one certificate test per piece and the
+    isolation and polishing steps of the exact fallbacks (0 for a pair culled by its
+    bounds); `piece` is the index of the piece (of `_PIECES` = 8) of the hit; `endpoint`
+    0 / 1 for a phantom start, 2 for a fallback hit.
     """
 
     wide_vectors = True  # answers bit-identical with pj.compiler_options() (AbstractMethod)
@@ -498,29 +492,35 @@ class CertifiedPhantom(AbstractMethod):
         cut = Phantom(splits=n, tol=self.tol / n, culling=self.culling, hull=self.hull)
         one = functools.partial(cut.pair_pieces, split=False)
         fields, culled, frame = vm(one)(o, d, tmin, tmax, points, radii)
-        pieces = _split_pieces(*fields, n, held=True)
         whole = _Piece(*fields)
         q, dlen, zmin, zmax, tiny = frame
         # roundoff of the ray-frame coordinates: ~eps * their size (band: 64 eps, generous
         # against Exact's on-tube test, which allows ~4 eps of that size)
         size = functools.reduce(jnp.maximum, [jnp.abs(c) for p in q for c in p])
-        size = size + functools.reduce(jnp.maximum, pieces.rr)  # (n, P): max over pieces below
-        size = functools.reduce(jnp.maximum, [size[i] for i in range(n)])
+        size = size + functools.reduce(jnp.maximum, whole.rr)  # (P,)
         margin = self.band * jnp.finfo(size.dtype).eps * size  # (P,)
-        # cheap tests first, on the control points of the n pieces: the depth range against
-        # the ray interval and the hull test (or the separating line, `_apart`); G is formed
-        # only on the pieces that pass (with the hull test 1.14 of 8 per pair on "general"
-        # float32 pairs, 1.35 with the separating line)
-        xs, ys, zq = ([pieces.q[i][j] for i in range(4)] for j in range(3))  # each (n, P)
-        rmax = functools.reduce(jnp.maximum, pieces.rr)
-        zlo = functools.reduce(jnp.minimum, zq) - rmax
-        zhi = functools.reduce(jnp.maximum, zq) + rmax
-        if self.hull:  # the hull of the piece's control points (`_phantom.hull_apart`)
-            apart = hull_apart(xs, ys, rmax + margin)
-        else:  # a separating line, weaker
-            apart = _apart(xs, ys, pieces.rr, margin)
-        near = ~culled & (zhi > zmin) & (zlo < zmax) & ~apart
-        return dict(pieces=pieces, whole=whole, culled=culled, frame=frame, near=near,
+        # cheap tests first, on the control points of the n pieces (de Casteljau halvings,
+        # not held in memory: the blocks below form a lane's piece from the whole curve's):
+        # the depth range against the ray interval and the hull test (or the separating
+        # line, `_apart`); G is formed only on the pieces that pass (with the hull test 1.14
+        # of 8 per pair on "general" float32 pairs, 1.35 with the separating line)
+        pieces = [tuple([p[j] for p in q] for j in range(3)) + (list(whole.rr),)]
+        while len(pieces) < n:
+            halves = [[bz.halve_cubic(c) for c in p] for p in pieces]
+            pieces = [tuple(h[j] for h in hs) for hs in halves for j in (0, 1)]
+        near, zlo = [], []
+        for xs, ys, zq, rs in pieces:
+            rmax = functools.reduce(jnp.maximum, rs)
+            lo = functools.reduce(jnp.minimum, zq) - rmax
+            hi = functools.reduce(jnp.maximum, zq) + rmax
+            if self.hull:  # the hull of the piece's control points (`_phantom.hull_apart`)
+                apart = hull_apart(xs, ys, rmax + margin)
+            else:  # a separating line, weaker
+                apart = _apart(xs, ys, rs, margin)
+            near.append(~culled & (hi > zmin) & (lo < zmax) & ~apart)
+            zlo.append(lo)
+        near, zlo = jnp.stack(near), jnp.stack(zlo)  # (n, P)
+        return dict(whole=whole, culled=culled, frame=frame, near=near,
                     zlo=zlo, size=size, margin=margin)
 
     def iterate_stage(self, bounds: dict) -> dict:
@@ -559,25 +559,24 @@ class CertifiedPhantom(AbstractMethod):
         `variations` and the scaling `inv` and band `tol` of each pair, and `state` with
         `todo`: the live pieces in doubt."""
         n = _PIECES
-        pieces, near, frame = bounds["pieces"], bounds["near"], bounds["frame"]
+        near, frame = bounds["near"], bounds["frame"]
         q, dlen = frame[0], frame[1]
         n_pairs = near.shape[-1]
         need = near
         if state is not None:
             need = near & ((bounds["zlo"] / dlen < state["s_best"]) | state["at_best"])
         inv = _pair_scale(q, bounds["whole"].rr)
-        tol = jnp.full_like(inv, jnp.inf)
         flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
         size = bounds["size"]
 
-        def cert(lane, qs, rr):
+        def cert(lane):
             # one output (live in bit 0, the sign variations above it): XLA emits a loop
             # fusion per output and copies G's formation into each
             at = _take_at(lane % n_pairs)
-            q, r = _stacked(qs, rr)
+            q, r = _lane_pieces(lane, bounds["whole"])
             u = at(inv)
-            small = _smaller_band(q, r, u, at(tol), at(size), self.band)
-            live, variations, _ = vm(piece_certificate)(q, r, u, small)
+            own = _own_band(q, r, u, at(size), self.band)
+            live, variations, _ = vm(piece_certificate)(q, r, u, own)
             return live.astype(jnp.int32) | (variations << 1)
 
         # G's coefficients are not kept: the refinement forms them again on its few pieces
@@ -592,13 +591,10 @@ class CertifiedPhantom(AbstractMethod):
         # 8192 general float64 pairs, interleaved, same answers): less padding in the last
         # block (~11000 near pieces ran in 2 x 8160 lanes), the kernel 10.29 -> 9.92 ms;
         # 992 lanes measured the same as 2016
-        code = map_live(
-            cert, flat(need), (jax.tree_util.tree_map(flat, pieces.q), tuple(map(flat, pieces.rr))),
-            0, block=self.block // 2, with_index=True,
-        )
+        code = map_live(cert, flat(need), (), 0, block=self.block // 2, with_index=True)
         live = need & ((code & 1) != 0).reshape((n, n_pairs))
         variations = (code >> 1).reshape((n, n_pairs))
-        cert = dict(bounds, live=live, variations=variations, inv=inv, tol=tol)
+        cert = dict(bounds, live=live, variations=variations, inv=inv)
         if state is None:
             return cert, None
         # a phantom hit on a piece the certificate shows root-free (within tol in t of an
@@ -628,34 +624,30 @@ class CertifiedPhantom(AbstractMethod):
         n = _PIECES
         todo = self.fallback_pending(cert, state)  # on the certificate's depth bounds
         n_pairs = todo.shape[-1]
-        pc = cert["pieces"]
         margin = cert["margin"]  # (P,)
-        tol = cert["tol"]  # (P,)
-        # every (piece, pair) a lane, piece-major (as _to_lanes): the reshapes are free; the
-        # per-pair band and margin are gathered by the lane's pair index inside the block
-        flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
+        # every (piece, pair) a lane, piece-major: the lane's piece is formed inside the
+        # block and the per-pair fields gathered by the lane's pair index
 
-        def refine(lane, qs, rr):
+        def refine(lane):
             at = _take_at(lane % n_pairs)
-            q, r = _stacked(qs, rr)
+            q, r = _lane_pieces(lane, cert["whole"])
             inv = at(cert["inv"])
-            _, _, g = vm(piece_certificate)(q, r, inv, at(tol))
-            # the smaller of the curve's band and the piece's own: a sub-piece beyond either
-            # holds no root of G outside its coefficients' roundoff, and the fallback's
-            # exact solve, whose band on the piece is no larger (`_piece_band`), would find
-            # none there either (tested: tests/test_certified.py)
-            small = _smaller_band(q, r, inv, at(tol), at(cert["size"]), self.band)
+            # the piece's own band: a sub-piece beyond it holds no root of G outside its
+            # coefficients' roundoff, and the fallback's exact solve, whose band on the
+            # piece is no larger (`_piece_band`), would find none there either (tested:
+            # tests/test_certified.py)
+            own = _own_band(q, r, inv, at(cert["size"]), self.band)
+            _, _, g = vm(piece_certificate)(q, r, inv, own)
             back = self.band if self.cull_backfaces else 0.0
             one = functools.partial(refine_piece, band=back)
             # only the depth bound: +inf exactly where no sub-piece may hold a root (the
             # bounds of finite coordinates are finite), so it also says `live`; as two
             # outputs, XLA copied the whole refinement into each one's loop fusion
             # (measured: 2 x 18 ms on 65536 general float32 pairs)
-            return vm(one)(g, small, q, r, at(margin))[1]
+            return vm(one)(g, own, q, r, at(margin))[1]
 
-        zlo = map_live(refine, flat(todo),
-                       (jax.tree_util.tree_map(flat, pc.q), tuple(map(flat, pc.rr))),
-                       jnp.inf, block=self.block // 4, with_index=True).reshape((n, n_pairs))
+        zlo = map_live(refine, todo.reshape(-1), (), jnp.inf, block=self.block // 4,
+                       with_index=True).reshape((n, n_pairs))
         keep = ~(zlo == jnp.inf)
         return dict(state, todo=todo & keep, zlo=jnp.where(todo & keep, zlo, cert["zlo"]))
 
@@ -673,7 +665,7 @@ class CertifiedPhantom(AbstractMethod):
         n = _PIECES
         dtype = points.dtype
         n_pairs = o.shape[-1]
-        pieces, culled, frame = cert["pieces"], cert["culled"], cert["frame"]
+        culled, frame = cert["culled"], cert["frame"]
         q, dlen, zmin, zmax, tiny = frame
         evals, phantoms = state["evals"], state["phantoms"]
         exact = Exact(cull_backfaces=self.cull_backfaces)
@@ -685,8 +677,7 @@ class CertifiedPhantom(AbstractMethod):
         # ray and world piece are built inside its block from the pair index (no n-fold
         # copies of the rays or world pieces of every pair)
         pend = self.fallback_pending(cert, state).reshape(-1)  # piece-major, as _to_lanes
-        ray = tuple(map(lax.stop_gradient, (o, d, tmin, tmax, points)))
-        rflat = tuple(r.reshape(-1) for r in pieces.rr)  # radius pieces: frame-independent
+        ray = tuple(map(lax.stop_gradient, (o, d, tmin, tmax, points, radii)))
 
         # blocks of 1024 lanes (992) in float32, 512 (480) in float64: its chunks of 8192 pairs
         # per device leave ~280 pending pieces ("general"), and a float64 lane costs more
@@ -694,10 +685,10 @@ class CertifiedPhantom(AbstractMethod):
         # "general" and "hits"; float32 0.99x, so 1024 stays there)
         fallback_block = 512 if dtype == jnp.float64 else 1024
 
-        def solve(lane, *rw):
+        def solve(lane):
             pair, piece = lane % n_pairs, lane // n_pairs
             at = lambda x: jnp.take(x, pair, axis=-1, mode="clip")
-            o_, d_, tmin_, tmax_, p_ = map(at, ray)
+            o_, d_, tmin_, tmax_, p_, r_ = map(at, ray)
             # the block's padding (lane index n P) gets an empty ray interval: Exact's box
             # cull ends it before any isolation step (it repeated the last pending piece's
             # whole solve)
@@ -705,11 +696,12 @@ class CertifiedPhantom(AbstractMethod):
             t0 = piece.astype(dtype) / n
             t1 = (piece + 1).astype(dtype) / n
             pw = vm(bz.cubic_subsegment)(p_, t0, t1)  # (4, 3, block) world piece
-            h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, jnp.stack(rw))
+            rw = vm(bz.cubic_subsegment)(r_, t0, t1)  # (4, block)
+            h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, rw)
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
         hk, sk, tk, k, ok = map_live(
-            solve, pend, rflat, (False, jnp.inf, 0.0, 0, True), block=fallback_block,
+            solve, pend, (), (False, jnp.inf, 0.0, 0, True), block=fallback_block,
             with_index=True, pad_index=True,
         )
         shape = lambda x: x.reshape((n, n_pairs))

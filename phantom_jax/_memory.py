@@ -94,9 +94,15 @@ of MiB for every method."""
 # ms at 8192; exact float32 86.6 -> 79.7 ms at 16384 (8192: 165 ms), float64 slower at any
 # smaller chunk (123 ms at 32768 per device, 144 at 16384, 167 at 8192: kept); phantom
 # float32 14.5 -> 18.6 ms at 16384 (kept). Answers do not depend on the chunk.
+# Certified since 2026-12-25 (session 33: plain phantom's iteration on the whole curve, the
+# pieces formed inside the blocks, ~670 bytes of temporaries per pair in float32): a chunk's
+# fixed work (blocks of the certificate, the refinement and the exact fallback, each run to
+# its slowest lane) outweighs the page faults, so larger chunks are faster (measured,
+# `pj.intersect(..., chunk_size=...)`, 2 host devices, alternating, general pairs: float32
+# 16384 -> 32768 1.35x on 65536 pairs, 32768 -> 65536 1.09x on 2^18; float64 8192 -> 16384
+# 1.44x on 65536, 16384 -> 32768 1.26x on 2^18, 32768 -> 65536 0.84x: 32768 kept).
 _PREFERRED_SMALLER: dict[tuple[str, str], int] = {
-    ("certified", "float32"): 1 << 14,
-    ("certified", "float64"): 1 << 13,
+    ("certified", "float64"): 1 << 15,
     ("cylinders", "float32"): 1 << 14,
     ("cylinders", "float64"): 1 << 13,
     ("exact", "float32"): 1 << 14,

@@ -156,10 +156,7 @@ def test_piece_band_drops_only_pieces_without_a_hit():
     @jax.jit
     def by_band(c):
         """Per piece that passed the cheap tests: kept by the curve's band, by the piece's."""
-        pc = c["pieces"]
-        flat = lambda x: x.reshape(x.shape[:-2] + (n * n_pairs,))
-        q = flat(jnp.stack([jnp.stack(p) for p in pc.q]))  # (4, 3, n P)
-        r = flat(jnp.stack(pc.rr))
+        q, r = _certified._lane_pieces(jnp.arange(n * n_pairs), c["whole"])  # (4, 3, n P)
         q_curve = jnp.stack([jnp.stack(p) for p in c["frame"][0]])  # (4, 3, P)
         r_curve = jnp.stack(c["whole"].rr)
         inv, tol = jax.vmap(lambda q, r: _certified._pair_band(q, r, method.band),

@@ -103,12 +103,16 @@ def test_preferred_chunk_keeps_temporaries_below_glibc_mmap_threshold():
     from phantom_jax._compare import batch_minor_args
 
     assert _memory.preferred_chunk("phantom", DT) == _memory.PREFERRED_CHUNK
-    assert _memory.preferred_chunk("certified", DT) < _memory.PREFERRED_CHUNK
+    assert _memory.preferred_chunk("cylinders", DT) < _memory.PREFERRED_CHUNK
     assert _memory.preferred_chunk("exact", np.float64) == _memory.PREFERRED_CHUNK  # measured slower smaller
     # other settings of a method count as its default; `Phantom(certified=True)` is certified
-    assert _memory.preferred_chunk(pj.CertifiedPhantom(first_pass=8), DT) == _memory.preferred_chunk("certified", DT)
-    assert _memory.preferred_chunk(pj.Phantom(certified=True), DT) == _memory.preferred_chunk("certified", DT)
-    for name in ("certified", "cylinders", "phantom"):
+    f64 = np.float64
+    assert _memory.preferred_chunk("certified", f64) < _memory.PREFERRED_CHUNK
+    assert _memory.preferred_chunk(pj.CertifiedPhantom(first_pass=8), f64) == _memory.preferred_chunk("certified", f64)
+    assert _memory.preferred_chunk(pj.Phantom(certified=True), f64) == _memory.preferred_chunk("certified", f64)
+    # (certified's chunks are set by measured speed instead: its fixed work per chunk
+    # outweighs the page faults, `_memory._PREFERRED_SMALLER`)
+    for name in ("cylinders", "phantom"):
         c = _memory.preferred_chunk(name, DT)
         args = batch_minor_args(*families.make_family("general", c, seed=0, dtype=DT))
         temp = jax.jit(resolve_method(name, {}).batch_kernel).lower(*args).compile().memory_analysis()
