@@ -4,11 +4,13 @@ certified's time goes.
 What it measures (float32 unless `--dtype float64`): on N pairs of the seeded "general"
 family, `pj.intersect` under jit with method "phantom" and "certified" (median of `--repeats`
 calls after one warm-up call, each ended by `block_until_ready`: `_compare.time_call`), their
-ratio, and certified's three stages (`CertifiedPhantom.certify_stage`, `iterate_stage`,
-`fallback_stage`, each jitted alone on the batch-minor arrays that `pj.intersect` hands to
-`batch_kernel`, so without the input guard). It also counts the work that reaches each stage:
-pairs culled by their bounds, live pieces (of 8 per pair), pieces and pairs that reach the
-exact fallback, and those pieces' Descartes sign counts.
+ratio, and certified's five stages (`CertifiedPhantom.bounds_stage`, `iterate_stage`,
+`certify_stage`, `refine_stage`, `fallback_stage`, each jitted alone on the batch-minor
+arrays that `pj.intersect` hands to `batch_kernel`, so without the input guard; a stage's
+outputs are then written to memory, so the shares are approximate). It also counts the work
+that reaches each stage: pairs culled by their bounds (cylinder, box, hull), pieces past the
+cheap tests, live pieces (of 8 per pair), pieces in doubt before and after the refinement,
+pieces and pairs that reach the exact fallback, and those pieces' Descartes sign counts.
 
 x64 stays off for a float32 run (JAX's default): with x64 on, XLA CPU compiles the float32
 kernels behind the input guard up to ~4x slower (experiments/bench_methods.py).

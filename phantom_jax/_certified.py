@@ -556,8 +556,8 @@ class CertifiedPhantom(AbstractMethod):
         """The certificate of the pieces that passed the cheap tests and may hold a hit
         nearer than the phantom's (`state`: `iterate_stage`'s; None certifies every piece
         that passed). **Returns:** `(cert, state)`, `cert` the bounds with `live`,
-        `variations` and the scaling `inv` and band `tol` of each pair, and `state` with
-        `todo`: the live pieces in doubt."""
+        `variations` and each pair's scaling `inv`, and `state` with `todo` (the pieces in
+        doubt) and the candidate dropped where its piece is certified root-free."""
         n = _PIECES
         near, frame = bounds["near"], bounds["frame"]
         q, dlen = frame[0], frame[1]
