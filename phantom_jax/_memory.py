@@ -56,10 +56,13 @@ import numpy as np
 # chunks 4096 / 16384 / 65536 and a loop of 16 x 4096, both dtypes): refit / measured
 # 1.08 .. 1.32; the rows of 2026-12-15 had fallen to 0.47 .. 1.00 of the measured first-call
 # peaks (exact, CPA, phantom, cylinders, linearized) after the kernels changed, certified's
-# stood at 1.2 .. 1.8 (docs/memory.md).
+# stood at 1.2 .. 1.8 (docs/memory.md). Certified's rows re-fitted 2026-12-25 (session 33,
+# after its pieces moved into the blocks: `--methods certified`, chunks 4096 / 16384 / 65536
+# and a loop of 16 x 4096, both dtypes, load 1.5): refit / measured 1.10 .. 1.22 (the rows
+# before, 1.06 .. 1.24: the larger per-pair W of the old kernel, a smaller F).
 _MODEL: dict[tuple[str, str], tuple[int, int]] = {
-    ("certified", "float32"): (1325 << 20, 1824),
-    ("certified", "float64"): (1405 << 20, 3776),
+    ("certified", "float32"): (1384 << 20, 992),
+    ("certified", "float64"): (1366 << 20, 2976),
     ("cpa", "float32"): (441 << 20, 1904),
     ("cpa", "float64"): (405 << 20, 2288),
     ("cylinders", "float32"): (147 << 20, 1200),
