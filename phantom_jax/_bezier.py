@@ -81,6 +81,18 @@ def halve_cubic(c):
     return (c[0], a[0], b[0], m), (m, b[1], a[2], c[3])
 
 
+def halvings(fields, k: int):
+    """The `k` equal pieces (k a power of two, in order) of cubics given by `fields`, a tuple
+    of 4-coefficient sequences (one per coordinate, same parameter): repeated `halve_cubic`,
+    each piece a tuple like `fields`. Shared by `_phantom`'s hull test and `_certified`'s
+    cheap tests."""
+    pieces = [tuple(fields)]
+    while len(pieces) < k:
+        halves = [[halve_cubic(c) for c in p] for p in pieces]
+        pieces = [tuple(h[j] for h in hs) for hs in halves for j in (0, 1)]
+    return pieces
+
+
 def cubic_split_uniform(p, n: int):
     """Split a cubic into `n` equal pieces in $t$: `(n, 4, ...)`. `n` is a static int."""
     knots = np.linspace(0.0, 1.0, n + 1)

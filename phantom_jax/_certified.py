@@ -159,7 +159,7 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
 from ._phantom import Phantom, _Piece, hull_apart
-from ._schedule import batch_minor as vm, map_live, run_lanes
+from ._schedule import batch_minor as vm, map_live
 from ._types import RESULTS
 
 _LEVELS = 3
@@ -186,9 +186,7 @@ def _pair_band(q, radii, band: float):
     # maxima over the small axes written out: a reduce over them is slow under vmap (_lanes)
     amax = lambda xs: functools.reduce(jnp.maximum, xs)
     # root locations and signs do not depend on the scaling
-    scale = amax([jnp.abs(q[i, j]) for i in range(4) for j in range(2)]) + amax(list(radii))
-    scale = jnp.where(scale > 0, scale, 1)
-    inv = 1 / scale
+    inv = _pair_scale([tuple(q[i, j] for j in range(3)) for i in range(4)], list(radii))
     coord = jnp.maximum(amax([jnp.abs(q[i, j]) for i in range(4) for j in range(3)]) * inv, 1)
     _, mag = _g_bernstein(q * inv, radii * inv)
     return inv, band * eps * coord * amax(list(mag))
@@ -504,12 +502,9 @@ class CertifiedPhantom(AbstractMethod):
         # the depth range against the ray interval and the hull test (or the separating
         # line, `_apart`); G is formed only on the pieces that pass (with the hull test 1.14
         # of 8 per pair on "general" float32 pairs, 1.35 with the separating line)
-        pieces = [tuple([p[j] for p in q] for j in range(3)) + (list(whole.rr),)]
-        while len(pieces) < n:
-            halves = [[bz.halve_cubic(c) for c in p] for p in pieces]
-            pieces = [tuple(h[j] for h in hs) for hs in halves for j in (0, 1)]
+        fields = tuple([p[j] for p in q] for j in range(3)) + (list(whole.rr),)
         near, zlo = [], []
-        for xs, ys, zq, rs in pieces:
+        for xs, ys, zq, rs in bz.halvings(fields, n):
             rmax = functools.reduce(jnp.maximum, rs)
             lo = functools.reduce(jnp.minimum, zq) - rmax
             hi = functools.reduce(jnp.maximum, zq) + rmax
@@ -531,11 +526,7 @@ class CertifiedPhantom(AbstractMethod):
         whole, culled = bounds["whole"], bounds["culled"]
         dtype = bounds["zlo"].dtype
         dlen = bounds["frame"][1]
-        it = vm(ph.piece_start)(whole, culled)
-        it = run_lanes(vm(ph.piece_step), vm(ph.piece_running), it, whole,
-                       first_pass=self.first_pass, block=self.block, tail=self.tail,
-                       dense_first=not (self.culling and self.hull))
-        r = vm(ph.piece_result)(it, whole)
+        r = ph.batch_iterate(whole, culled)
         best = jnp.clip(jnp.floor(r.t * n).astype(jnp.int32), 0, n - 1)  # its piece
         at_best = jnp.arange(n, dtype=jnp.int32)[:, None] == best[None]  # (n, P)
         # a hit on a piece the cheap tests rule out lies off the tube: not a hit

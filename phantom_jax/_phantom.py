@@ -248,12 +248,8 @@ def _hull_misses(q, rr, size, tol: float, k: int):
     xs, ys = [p[0] for p in q], [p[1] for p in q]
     legs = [jnp.abs(xs[i + 1] - xs[i]) + jnp.abs(ys[i + 1] - ys[i]) for i in range(3)]
     pad = 64 * jnp.finfo(dtype).eps * size + 3 * tol * _fold(jnp.maximum, legs)
-    pieces = [(xs, ys, list(rr))]
-    while len(pieces) < k:  # de Casteljau halvings (k a power of two)
-        halves = [[bz.halve_cubic(c) for c in p] for p in pieces]
-        pieces = [tuple(h[j] for h in hs) for hs in halves for j in (0, 1)]
     miss = None
-    for px, py, pr in pieces:
+    for px, py, pr in bz.halvings((xs, ys, list(rr)), k):  # de Casteljau halvings
         r = _fold(jnp.maximum, pr)
         piece = hull_apart(px, py, r + r * (2.0**-10) + pad)
         miss = piece if miss is None else miss & piece
@@ -761,6 +757,19 @@ class Phantom(AbstractMethod):
         skipped = (_phase(it0.status) == 2) & ~_flag(it0.status, _FOUND)
         return dict(out, skipped=skipped, t_hit=res.t, depth_hit=res.depth, evaluations=res.evaluations)
 
+    def batch_iterate(self, lanes: _Piece, skip) -> _PieceResult:
+        """The iteration of every lane (a piece; batch-minor leaves, `skip` marks the lanes
+        decided beforehand) in the lane schedule of `batch_kernel`: their results."""
+        it = vm(self.piece_start)(lanes, skip)
+        # the first round by slices (every lane) only where nearly every lane runs at the
+        # start: with the hull test a third of the lanes or more may be culled, and gathering
+        # the running ones measured faster (1.05-1.10x on issue 9's rays, 1.07x on general
+        # pairs; docs/speed.md, session 32)
+        it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
+                       first_pass=self.first_pass, block=self.block, tail=self.tail,
+                       dense_first=self.splits == 1 and not (self.culling and self.hull))
+        return vm(self.piece_result)(it, lanes)
+
     def batch_kernel(self, o, d, tmin, tmax, points, radii):
         """The batch as lanes of pieces, scheduled so a lane's cost follows its own steps.
 
@@ -778,15 +787,7 @@ class Phantom(AbstractMethod):
         # lanes: piece-major within the flattened (splits, pairs) axis
         lanes = jax.tree_util.tree_map(_to_lanes, pieces)
         culled_l = jnp.concatenate([culled] * n)  # (materialised: see pair_pieces)
-        it = vm(self.piece_start)(lanes, culled_l)
-        # the first round by slices (every lane) only where nearly every lane runs at the
-        # start: with the hull test a third of the lanes or more may be culled, and gathering
-        # the running ones measured faster (1.05-1.10x on issue 9's rays, 1.07x on general
-        # pairs; docs/speed.md, session 32)
-        it = run_lanes(vm(self.piece_step), vm(self.piece_running), it, lanes,
-                       first_pass=self.first_pass, block=self.block,
-                       tail=self.tail, dense_first=n == 1 and not (self.culling and self.hull))
-        res = vm(self.piece_result)(it, lanes)
+        res = self.batch_iterate(lanes, culled_l)
         res = jax.tree_util.tree_map(lambda x: x.reshape((n, n_pairs)), res)
         return vm(self.pair_finish)(res, culled, frame, o, d, points, radii)
 
