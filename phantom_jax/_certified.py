@@ -92,8 +92,19 @@ Pieces in doubt, the refinement and the fallback
   depth bound cannot separate from the entry. (Checked against the sign changes of G
   sampled at 2001 points and the swept normal there, on 4 x 40000 random tapered
   sub-pieces of widths 1/128 - 1/10: it held on 1351 sub-pieces with a root, never on one
-  with a front-facing root.) The sub-pieces that may hold a root give the piece a sharper
-  lower depth bound (min control depth minus max radius over them).
+  with a front-facing root.) Where the pair has a phantom hit, a sub-piece is also dropped
+  where every crossing on it lies beyond the hit's depth (`beyond_coefficients`: at a root
+  of G the ray meets the circle of t where it crosses the circle's plane, at depth
+  s(t) = z + (x x' + y y') / z', so s(t) > z_best on the whole sub-piece wherever the
+  Bernstein coefficients of H = z'^2 (z - z_best) + (x x' + y y') z', degree 7, all exceed
+  their roundoff band). This drops what the depth bound below cannot: the pieces whose
+  depth range overlaps the hit's but whose crossings all lie behind it (on 65536 "general"
+  float64 pairs the fallback's pieces fell from 2771 to 1588, float32 from 3184 to 2008;
+  every Hit field but `iterations` bit-identical on 16384 pairs of the six families in
+  both dtypes; the same test on each of the certificate's pieces, before the refinement,
+  halved the pieces refined but cost more in the certificate than it saved: 1.0x). The
+  sub-pieces that may hold a root give the piece a sharper lower depth bound (min control
+  depth minus max radius over them).
 - A piece still in doubt whose depth bound is below the best hit is solved exactly: every
   such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by Descartes' rule,
   Newton-bisection polishing; Exact's own batch schedule) on the piece's world control
@@ -358,7 +369,43 @@ def _faces_away(x, y, z, r, margin, band: float):
     return (pos | neg) & (a_lo > 0) & (q_abs_lo > 0) & (lhs - rhs > slack)
 
 
-def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0):
+def beyond_coefficients(q, inv, z_best, size, band: float):
+    """The depth certificate of one piece: `(h, tol)`, the Bernstein coefficients `(8,)` of
+
+        H(t) = z'^2 (z - z_best) + (x x' + y y') z'                 (ray-centric frame)
+
+    on the piece and their roundoff band. At a root t of G the ray meets the circle of t at
+    the depth where it crosses the circle's plane, s(t) = z + (x x' + y y') / z'
+    (`_exact.py`), so H = z'^2 (s(t) - z_best): where every coefficient exceeds `tol`, z' is
+    nowhere 0 on the piece and every crossing there lies beyond `z_best` (the phantom hit's
+    depth): the piece holds no nearer hit, whatever G does there. By the convex-hull
+    property this holds on every sub-piece whose halved coefficients exceed `tol`.
+
+    **Arguments:** `q` `(4, 3)` the piece's ray-frame control points, `inv` the pair's
+    scaling (`_pair_scale`), `z_best` a ray-frame depth, `size` the whole curve's ray-frame
+    size (max |coordinate| + max radius, as `margin`), `band` in eps.
+
+    The band: `band` eps times the size of H's terms (the arithmetic) plus their change
+    under a change of every coordinate by eps times the curve's size (the roundoff of the
+    ray-frame coordinates, as `margin`; a derivative coefficient 3 (a_{k+1} - a_k) moves by
+    6 times that), both bounded from the factors' maxima.
+    """
+    eps = jnp.finfo(q.dtype).eps
+    p = q * inv
+    x, y, z = p[:, 0], p[:, 1], p[:, 2] - z_best * inv
+    xp, yp, zp = bz.bern_deriv(x), bz.bern_deriv(y), bz.bern_deriv(z)
+    qq = bz.bern_mul(x, xp) + bz.bern_mul(y, yp)  # degree 5
+    h = bz.bern_mul(bz.bern_mul(zp, zp), z) + bz.bern_mul(qq, zp)  # degree 7
+    top = lambda a: functools.reduce(jnp.maximum, [jnp.abs(a[k]) for k in range(a.shape[0])])
+    za, zpa, xa, ya, xpa, ypa = map(top, (z, zp, x, y, xp, yp))
+    qa = xa * xpa + ya * ypa  # bounds |q|'s coefficients
+    terms = zpa * zpa * za + qa * zpa
+    moved = 12 * zpa * za + zpa * zpa + zpa * (6 * (xa + ya) + xpa + ypa) + 6 * qa
+    return h, band * eps * (terms + jnp.maximum(size * inv, 1) * moved)
+
+
+def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0,
+                 beyond=None):
     """One doubtful piece, halved `levels` more times: may it hold a root, and how near.
 
     **Arguments:** `g` `(11,)` G's coefficients on the piece, `tol` its band (the piece's
@@ -373,7 +420,9 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0
     direction to the control points' mean); `zlo` the least lower depth bound (min control
     depth minus max radius) over the sub-pieces that may hold a root (+inf when none).
     With `band` > 0 (the method's `cull_backfaces`), a sub-piece on which every crossing
-    faces away from the ray (`_faces_away`, with that band) is dropped as well.
+    faces away from the ray (`_faces_away`, with that band) is dropped as well. With
+    `beyond` = `(h, h_tol, valid)` (`beyond_coefficients` at the best hit's depth, and
+    whether there is one), so is a sub-piece whose every crossing lies beyond that depth.
     """
     m = 2**levels
     gs = _halvings(g, levels)  # (m, 11)
@@ -385,6 +434,11 @@ def refine_piece(g, tol, q, rr, margin, levels: int = _REFINE, band: float = 0.0
     maybe = ~(_root_free(gs, tol) | apart)
     if band > 0:
         maybe = maybe & ~_faces_away(xs.T, ys.T, zs.T, rs.T, margin, band)
+    if beyond is not None:
+        h, h_tol, valid = beyond
+        hs = _halvings(h, levels)  # (m, 8)
+        low = functools.reduce(jnp.minimum, [col(hs, k) for k in range(hs.shape[1])])
+        maybe = maybe & ~(valid & (low > h_tol))
     zlo = functools.reduce(jnp.minimum, [col(zs, k) for k in range(4)]) - rmax
     zlo = jnp.where(maybe, zlo, jnp.inf)
     return (functools.reduce(jnp.logical_or, [maybe[i] for i in range(m)]),
@@ -611,11 +665,16 @@ class CertifiedPhantom(AbstractMethod):
         that may hold a root. The pieces in doubt whose depth bound is already beyond the
         best hit leave `todo` unrefined: a sub-piece's bound is no lower than its piece's
         (its control points lie in the piece's hull, its radii below the piece's largest),
-        so refined they would not reach the fallback either (`fallback_pending`)."""
+        so refined they would not reach the fallback either (`fallback_pending`). Where the
+        pair has a phantom hit, a sub-piece whose crossings all lie beyond its depth is
+        root-free for this purpose (`beyond_coefficients`)."""
         n = _PIECES
         todo = self.fallback_pending(cert, state)  # on the certificate's depth bounds
         n_pairs = todo.shape[-1]
         margin = cert["margin"]  # (P,)
+        found = state["found"]
+        # the best hit's ray-frame depth (0 where none: no inf in the product)
+        z_best = jnp.where(found, state["s_best"], 0) * cert["frame"][1]
         # every (piece, pair) a lane, piece-major: the lane's piece is formed inside the
         # block and the per-pair fields gathered by the lane's pair index
 
@@ -630,12 +689,19 @@ class CertifiedPhantom(AbstractMethod):
             own = _own_band(q, r, inv, at(cert["size"]), self.band)
             _, _, g = vm(piece_certificate)(q, r, inv, own)
             back = self.band if self.cull_backfaces else 0.0
-            one = functools.partial(refine_piece, band=back)
+            # the depth certificate at the best hit's depth (none: nothing beyond it)
+            valid = at(found)
+            h, h_tol = vm(functools.partial(beyond_coefficients, band=self.band))(
+                q, inv, at(z_best), at(cert["size"]))
+
+            def one(g, own, q, r, margin, h, h_tol, valid):
+                return refine_piece(g, own, q, r, margin, band=back, beyond=(h, h_tol, valid))
+
             # only the depth bound: +inf exactly where no sub-piece may hold a root (the
             # bounds of finite coordinates are finite), so it also says `live`; as two
             # outputs, XLA copied the whole refinement into each one's loop fusion
             # (measured: 2 x 18 ms on 65536 general float32 pairs)
-            return vm(one)(g, own, q, r, at(margin))[1]
+            return vm(one)(g, own, q, r, at(margin), h, h_tol, valid)[1]
 
         zlo = map_live(refine, todo.reshape(-1), (), jnp.inf, block=self.block // 4,
                        with_index=True).reshape((n, n_pairs))

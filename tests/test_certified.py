@@ -179,9 +179,112 @@ def test_piece_band_drops_only_pieces_without_a_hit():
     np.testing.assert_array_equal(inv, c["inv"])  # the certificate's scaling is the curve's
     dropped = curve_kept & ~own_kept
     assert dropped.sum() > 0.03 * curve_kept.sum(), (dropped.sum(), curve_kept.sum())
+    h = _fallback_on(c, dropped, args)
+    assert not h.hit.any()
+
+
+_FALLBACK = jax.jit(lambda c, state, *a: _certified.CertifiedPhantom().fallback_stage(c, state, *a))
+
+
+def _fallback_on(c, pieces, args):
+    """The exact fallback's Hit (numpy) on exactly `pieces` `(8, P)` of float32 pairs `args`
+    (batch-minor) with certificate `c`, no phantom hit: its best hit over those pieces. One
+    program for every test that calls it (same pytree, shapes and dtypes)."""
+    n, n_pairs = pieces.shape
     zeros = jnp.zeros((n, n_pairs), jnp.int32)
-    state = dict(evals=zeros, phantoms=zeros, todo=jnp.asarray(dropped), zlo=c["zlo"],
+    state = dict(evals=zeros, phantoms=zeros, todo=jnp.asarray(pieces), zlo=c["zlo"],
                  s_best=jnp.full((n_pairs,), jnp.inf, jnp.float32),
                  t_best=jnp.zeros((n_pairs,), jnp.float32), piece_best=zeros[0], endpoint=zeros[0])
-    h = jax.device_get(jax.jit(method.fallback_stage)(c, state, *args))
-    assert not h.hit.any()
+    return jax.device_get(_FALLBACK(c, state, *args))
+
+
+def test_depth_certificate_never_drops_a_nearer_crossing():
+    """`beyond_coefficients`: where every coefficient of H on a piece (or on one of its
+    halvings, as the refinement tests them) exceeds the band, every crossing of the ray with
+    the piece lies beyond the given depth. Checked on random tapered pieces near the ray
+    (the z axis) against the crossings of G sampled at 2001 points, each crossing's depth
+    z + (x x' + y y') / z' read at the sample; and the test is not vacuous: it holds on
+    many pieces that have crossings."""
+    rng = np.random.default_rng(5)
+    m = 4000
+    pts = np.zeros((m, 4, 3))
+    pts[..., :2] = rng.uniform(-0.4, 0.4, (m, 4, 2))
+    pts[..., 2] = rng.uniform(-1, 1, (m, 4)) + rng.uniform(0, 4, (m, 1))
+    rad = rng.uniform(0.05, 0.3, (m, 4))
+    z_best = rng.uniform(0, 4, m)
+    size = np.abs(pts).max(axis=(1, 2)) + rad.max(axis=1)
+    inv = 1 / (np.abs(pts[..., :2]).max(axis=(1, 2)) + rad.max(axis=1))
+
+    def certified_beyond(q, zb, size, inv):
+        h, tol = _certified.beyond_coefficients(q, inv, zb, size, 64.0)
+        halves = _certified._halvings(h, 1)  # the refinement's sub-pieces, one level
+        return jnp.min(h) > tol, jnp.min(halves, axis=1) > tol
+
+    whole, halves = map(np.asarray, jax.jit(jax.vmap(certified_beyond))(
+        jnp.asarray(pts, jnp.float32), jnp.asarray(z_best, jnp.float32),
+        jnp.asarray(size, jnp.float32), jnp.asarray(inv, jnp.float32)))
+    pts32 = pts.astype(np.float32).astype(np.float64)
+    rad32 = rad.astype(np.float32).astype(np.float64)
+    t = np.linspace(0, 1, 2001)
+    b = np.stack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t**2 * (1 - t), t**3], axis=-1)
+    db = np.stack([-3 * (1 - t) ** 2, 3 * (1 - t) * (1 - 3 * t), 3 * t * (2 - 3 * t), 3 * t**2], -1)
+    c, cp, r = b @ pts32, db @ pts32, b @ rad32[..., None]  # (m, 2001, 3), (m, 2001, 1)
+    q = c[..., 0] * cp[..., 0] + c[..., 1] * cp[..., 1]
+    g = cp[..., 2] ** 2 * (c[..., 0] ** 2 + c[..., 1] ** 2 - r[..., 0] ** 2) + q**2
+    crossing = np.sign(g[:, 1:]) != np.sign(g[:, :-1])  # (m, 2000)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = (c[..., 2] + q / cp[..., 2])[:, :-1]
+    on_half = [np.arange(2000) < 1000, np.arange(2000) >= 1000]
+    certified_somewhere, with_crossing = 0, 0
+    for i in range(m):
+        for mask, ok in [(np.ones(2000, bool), whole[i]), (on_half[0], halves[i, 0]),
+                         (on_half[1], halves[i, 1])]:
+            cr = crossing[i] & mask
+            if ok:
+                certified_somewhere += 1
+                assert (depth[i][cr] > z_best[i]).all(), (i, depth[i][cr], z_best[i])
+                with_crossing += cr.any()
+    # measured: 1482 of the 12000 (piece or half) tests hold, 910 of them with crossings
+    assert certified_somewhere > 1000 and with_crossing > 500, (certified_somewhere, with_crossing)
+
+
+def test_depth_certificate_drops_only_pieces_without_a_nearer_hit():
+    """The refinement also drops a sub-piece whose every crossing lies beyond the phantom's
+    hit (`beyond_coefficients`). The exact fallback, run on exactly the pieces that this
+    drops (those the refinement without it would keep), finds no hit nearer than the
+    phantom's on any of them, and there are such pieces (float32 "general" pairs)."""
+    rays, curves = pj.families.make_family("general", 2048, seed=24, dtype=np.float32)
+    args = pj._compare.batch_minor_args(rays, curves)
+    method = _certified.CertifiedPhantom()
+    n, n_pairs = _certified._PIECES, rays.origins.shape[0]
+
+    @jax.jit
+    def stages(*a):
+        b = method.bounds_stage(*a)
+        c, s = method.certify_stage(b, method.iterate_stage(b))
+        return c, s, method.fallback_pending(c, s), method.refine_stage(c, s)
+
+    c, s, todo, s_refined = stages(*args)
+
+    @jax.jit
+    def without_depth(c, s):
+        """The refinement's verdict per piece without the depth certificate: kept or not."""
+        q, r = _certified._lane_pieces(jnp.arange(n * n_pairs), c["whole"])
+        pair = lambda x: jnp.tile(x, n)
+
+        def one(q, r, inv, size, margin):
+            own = _certified._piece_band(q, r, inv, size, method.band)
+            _, _, g = _certified.piece_certificate(q, r, inv, own)
+            return _certified.refine_piece(g, own, q, r, margin, band=method.band)[1] < jnp.inf
+
+        kept = jax.vmap(one, in_axes=(-1, -1, 0, 0, 0))(
+            q, r, pair(c["inv"]), pair(c["size"]), pair(c["margin"]))
+        return kept.reshape((n, n_pairs))
+
+    dropped = np.asarray(todo & without_depth(c, s) & ~s_refined["todo"])
+    assert dropped.sum() >= 20, dropped.sum()
+    assert np.asarray(s["found"])[dropped.any(axis=0)].all()  # only beyond a phantom hit
+    h = _fallback_on(c, dropped, args)
+    s_best = np.asarray(s["s_best"])
+    # none nearer than the phantom's hit (its depth is within the iteration's tolerance)
+    assert (h.s[h.hit] >= s_best[h.hit] * (1 - 1e-4)).all()
