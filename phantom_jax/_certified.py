@@ -585,10 +585,9 @@ class CertifiedPhantom(AbstractMethod):
         at_best = jnp.arange(n, dtype=jnp.int32)[:, None] == best[None]  # (n, P)
         # a hit on a piece the cheap tests rule out lies off the tube: not a hit
         found = r.found & jnp.any(at_best & bounds["near"], axis=0)
-        first_row = lambda x: jnp.where(jnp.arange(n)[:, None] == 0, x[None], 0)
         return dict(
-            evals=first_row(r.evaluations),
-            phantoms=first_row(r.phantoms),
+            evals=r.evaluations,  # (P,): the whole curve's cone evaluations
+            phantoms=r.phantoms,
             found=found,
             at_best=at_best,
             s_best=jnp.where(found, r.depth / dlen, jnp.inf),  # units of |d|
@@ -781,7 +780,7 @@ class CertifiedPhantom(AbstractMethod):
                 q, lax.stop_gradient(radii), zmin, zmax, tiny, found, s_best, t_best,
                 to_s=1 / dlen, allowed=~culled,
             )
-            iterations = jnp.where(culled, 0, jnp.sum(evals) + n + steps)
+            iterations = jnp.where(culled, 0, evals + n + steps)
             # a piece whose iteration reached its cap was solved exactly: only the
             # fallback can fail
             return geo.make_hit(
@@ -793,7 +792,7 @@ class CertifiedPhantom(AbstractMethod):
                 iterations=iterations,
                 result=jnp.where(complete, RESULTS.successful, RESULTS.max_iterations),
                 normal_mode=self.normal,
-                phantom_steps=jnp.where(culled, 0, jnp.sum(phantoms)),
+                phantom_steps=jnp.where(culled, 0, phantoms),
                 endpoint=endpoint,
                 piece=piece_best,
             )

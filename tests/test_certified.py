@@ -192,7 +192,7 @@ def _fallback_on(c, pieces, args):
     program for every test that calls it (same pytree, shapes and dtypes)."""
     n, n_pairs = pieces.shape
     zeros = jnp.zeros((n, n_pairs), jnp.int32)
-    state = dict(evals=zeros, phantoms=zeros, todo=jnp.asarray(pieces), zlo=c["zlo"],
+    state = dict(evals=zeros[0], phantoms=zeros[0], todo=jnp.asarray(pieces), zlo=c["zlo"],
                  s_best=jnp.full((n_pairs,), jnp.inf, jnp.float32),
                  t_best=jnp.zeros((n_pairs,), jnp.float32), piece_best=zeros[0], endpoint=zeros[0])
     return jax.device_get(_FALLBACK(c, state, *args))
