@@ -30,6 +30,7 @@ one pair cannot fit. See docs/memory.md for the measurements behind the constant
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -142,7 +143,22 @@ def hit_bytes_per_pair(dtype) -> int:
 def method_key(method) -> str:
     """The `_MODEL` name of a method object: its registry name when its settings are the
     defaults the table was measured with; `"certified"` for `Phantom(certified=True)`;
-    otherwise the name with `"*"` appended (not in the table: the largest constants)."""
+    otherwise the name with `"*"` appended (not in the table: the largest constants).
+
+    Memoized per method (equal settings, equal key): building the default method and
+    comparing the two took ~0.5 ms, and `pj.intersect` asks three times a call."""
+    try:
+        return _method_key_cached(method)
+    except TypeError:  # a method with an unhashable field
+        return _method_key(method)
+
+
+@functools.lru_cache(maxsize=256)
+def _method_key_cached(method) -> str:
+    return _method_key(method)
+
+
+def _method_key(method) -> str:
     name = getattr(method, "name", type(method).__name__.lower())
     if getattr(method, "certified", False) is True:
         return "certified"
