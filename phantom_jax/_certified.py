@@ -102,7 +102,7 @@ Pieces in doubt, the refinement and the fallback
   float64 pairs the fallback's pieces fell from 2771 to 1588, float32 from 3184 to 2008;
   every Hit field but `iterations` bit-identical on 16384 pairs of the six families in
   both dtypes; the same test on each of the certificate's pieces, before the refinement,
-  halved the pieces refined but cost more in the certificate than it saved: 1.0x). The
+  halved the pieces refined but cost about what it saved: 0.96-1.03x). The
   sub-pieces that may hold a root give the piece a sharper lower depth bound (min control
   depth minus max radius over them).
 - A piece still in doubt whose depth bound is below the best hit is solved exactly: every
