@@ -203,6 +203,12 @@ def _pair_band(q, radii, band: float):
     return inv, band * eps * coord * amax(list(mag))
 
 
+def _max_abs(a):
+    """The largest |a_k| over the coefficients of `a` (a sequence, or an array's first
+    axis), written out: a reduce over a small axis is slow under vmap (_lanes)."""
+    return functools.reduce(jnp.maximum, [jnp.abs(a[k]) for k in range(len(a))])
+
+
 def _pair_scale(q, rr):
     """`_pair_band`'s scaling `inv` alone, of every pair (batch-minor `q`, 4 tuples of
     (x, y, z), and radius coefficients `rr`)."""
@@ -268,13 +274,12 @@ def _piece_band(q, rr, g_units, size, band: float):
     coord = jnp.maximum(size / scale, 1)
     # max of G's term bound: each Bernstein coefficient of a product is a convex
     # combination of products of the factors' coefficients, so products of maxima bound it
-    top = lambda a: amax([jnp.abs(v) for v in a])
     xs, ys, zs = ([q[i, j] * g_units for i in range(4)] for j in range(3))
     rs = [rr[i] * g_units for i in range(4)]
     der = lambda a: [3 * (a[k + 1] - a[k]) for k in range(3)]
-    ax, ay, ar = top(xs), top(ys), top(rs)
-    mag = (top(der(zs)) ** 2 * (ax * ax + ay * ay + ar * ar)
-           + (ax * top(der(xs)) + ay * top(der(ys))) ** 2)
+    ax, ay, ar = _max_abs(xs), _max_abs(ys), _max_abs(rs)
+    mag = (_max_abs(der(zs)) ** 2 * (ax * ax + ay * ay + ar * ar)
+           + (ax * _max_abs(der(xs)) + ay * _max_abs(der(ys))) ** 2)
     return band * eps * coord * mag * float(_PIECES**2)
 
 
@@ -282,12 +287,6 @@ def _own_band(q, rr, g_units, size, band: float):
     """Per lane of a block (`q` `(4, 3, m)`, `rr` `(4, m)`, the rest `(m,)`): the piece's own
     band (`_piece_band`), the band the certificate and the refinement test G against."""
     return vm(lambda *a: _piece_band(*a, band))(q, rr, g_units, size)
-
-
-def _stacked(qs, rr):
-    """A block's pieces as arrays: `qs` (4 x 3 lane arrays) -> `(4, 3, block)`, `rr` (4) ->
-    `(4, block)`."""
-    return jnp.stack([jnp.stack(p) for p in qs]), jnp.stack(rr)
 
 
 def _lane_pieces(lane, whole):
@@ -299,11 +298,9 @@ def _lane_pieces(lane, whole):
     at = _take_at(lane % n_pairs)
     k = (lane // n_pairs).astype(whole.rr[0].dtype)
     a, b = k / _PIECES, (k + 1) / _PIECES
-    knots = ((a, a, a), (a, a, b), (a, b, b), (b, b, b))
     cols = [[at(p[j]) for p in whole.q] for j in range(3)]
-    rs = [at(r) for r in whole.rr]
-    q = jnp.stack([jnp.stack([bz.cubic_blossom(c, *u) for c in cols]) for u in knots])
-    return q, jnp.stack([bz.cubic_blossom(rs, *u) for u in knots])
+    q = jnp.stack([bz.cubic_subsegment(c, a, b) for c in cols], axis=1)
+    return q, bz.cubic_subsegment([at(r) for r in whole.rr], a, b)
 
 
 def _take_at(pair):
@@ -396,8 +393,7 @@ def beyond_coefficients(q, inv, z_best, size, band: float):
     xp, yp, zp = bz.bern_deriv(x), bz.bern_deriv(y), bz.bern_deriv(z)
     qq = bz.bern_mul(x, xp) + bz.bern_mul(y, yp)  # degree 5
     h = bz.bern_mul(bz.bern_mul(zp, zp), z) + bz.bern_mul(qq, zp)  # degree 7
-    top = lambda a: functools.reduce(jnp.maximum, [jnp.abs(a[k]) for k in range(a.shape[0])])
-    za, zpa, xa, ya, xpa, ypa = map(top, (z, zp, x, y, xp, yp))
+    za, zpa, xa, ya, xpa, ypa = map(_max_abs, (z, zp, x, y, xp, yp))
     qa = xa * xpa + ya * ypa  # bounds |q|'s coefficients
     terms = zpa * zpa * za + qa * zpa
     moved = 12 * zpa * za + zpa * zpa + zpa * (6 * (xa + ya) + xpa + ypa) + 6 * qa
