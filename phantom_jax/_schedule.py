@@ -103,7 +103,11 @@ def compact_indices(mask, size: int, fill: int):
     incl = _prefix_sum(flag)
     lane = jnp.arange(n, dtype=jnp.int32)
     dest = jnp.where(mask, incl - flag, size + lane)  # out of range (dropped), and unique
-    idx = jnp.full((size,), fill, jnp.int32).at[dest].set(lane, mode="drop", unique_indices=True)
+    # the scattered values masked too (the masked-off ones are dropped either way): a bare
+    # iota has no operands, and XLA scheduled every compaction's at the program's start, each
+    # an n-long int32 buffer held until its scatter
+    idx = jnp.full((size,), fill, jnp.int32).at[dest].set(jnp.where(mask, lane, 0), mode="drop",
+                                                          unique_indices=True)
     return idx, incl[-1] if n else jnp.zeros((), jnp.int32)
 
 
