@@ -170,7 +170,7 @@ from . import _geometry as geo
 from ._base import AbstractMethod, register
 from ._exact import Exact, _g_bernstein
 from ._phantom import Phantom, _Piece, hull_apart
-from ._schedule import batch_minor as vm, map_live
+from ._schedule import batch_minor as vm, map_live, over_live_blocks
 from ._types import RESULTS
 
 _LEVELS = 3
@@ -752,22 +752,45 @@ class CertifiedPhantom(AbstractMethod):
             h = exact.batch_kernel(o_, d_, tmin_, tmax_, pw, rw)
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
-        hk, sk, tk, k, ok = map_live(
-            solve, pend, (), (False, jnp.inf, 0.0, 0, True), block=fallback_block,
-            with_index=True, pad_index=True,
-        )
-        shape = lambda x: x.reshape((n, n_pairs))
-        pend, hk, sk, tk, k, ok = map(shape, (pend, hk, sk, tk, k, ok))
-        sk = jnp.where(pend & hk, sk, jnp.inf)
-        i = jnp.argmin(sk, axis=0)
-        pick = lambda a: jnp.take_along_axis(a, i[None], axis=0)[0]
-        better = pick(sk) < s_best
-        s_best = jnp.where(better, pick(sk), s_best)
-        t_best = jnp.where(better, (i.astype(dtype) + pick(tk)) / n, t_best).astype(dtype)
-        piece_best = jnp.where(better, i.astype(jnp.int32), piece_best)
+        # each block's answers go straight into per-pair carries (no (n P,) outputs: with
+        # them the float64 program's temporaries at 32768 pairs per device were 31 MiB, above
+        # what glibc's malloc reuses from call to call, `_memory._PREFERRED_SMALLER`). A
+        # pair's pending pieces come in lane order, piece-major, so in increasing piece
+        # order: a crossing replaces the pair's best only when strictly nearer than the best
+        # of the blocks before, and within a block the nearest, on the lowest piece, wins
+        # (`argmin` over the pieces, as before)
+        none = jnp.int32(n)
+        carry = (jnp.full((n_pairs,), jnp.inf, dtype), jnp.full((n_pairs,), none),
+                 jnp.zeros((n_pairs,), dtype), jnp.zeros((n_pairs,), jnp.int32),
+                 jnp.zeros((n_pairs,), bool))
+
+        def block(idx, carry):
+            s_fb, piece_fb, t_fb, steps, failed = carry
+            valid = idx < n * n_pairs  # the block's padding (index n P) holds no piece
+            pair = jnp.where(valid, idx % n_pairs, n_pairs)  # n_pairs: dropped by the scatters
+            piece = idx // n_pairs
+            hk, sk, tk, k, ok = lax.optimization_barrier(solve(lax.optimization_barrier(idx)))
+            s_lane = jnp.where(valid & hk, sk, jnp.inf)
+            s_new = s_fb.at[pair].min(s_lane, mode="drop")
+            near = jnp.take(s_new, pair, mode="clip")
+            wins = valid & hk & (s_lane == near) & (s_lane < jnp.take(s_fb, pair, mode="clip"))
+            low = jnp.full((n_pairs,), none).at[pair].min(jnp.where(wins, piece, none),
+                                                          mode="drop")
+            pick = wins & (piece == jnp.take(low, pair, mode="clip"))
+            t_fb = t_fb.at[jnp.where(pick, pair, n_pairs)].set(tk, mode="drop")
+            piece_fb = jnp.where(low < none, low, piece_fb)
+            steps = steps.at[pair].add(k, mode="drop")
+            failed = failed.at[pair].max(valid & ~ok, mode="drop")
+            return s_new, piece_fb, t_fb, steps, failed
+
+        s_fb, piece_fb, t_fb, steps, failed = over_live_blocks(pend, fallback_block, carry, block)
+        better = s_fb < s_best
+        s_best = jnp.where(better, s_fb, s_best)
+        t_best = jnp.where(better, (piece_fb.astype(dtype) + t_fb) / n, t_best).astype(dtype)
+        piece_best = jnp.where(better, piece_fb, piece_best)
         endpoint = jnp.where(better, 2, endpoint)
-        steps = jnp.sum(jnp.where(pend, k, 0), axis=0).astype(jnp.int32)
-        complete = jnp.all(ok | ~pend, axis=0)
+        steps = steps.astype(jnp.int32)
+        complete = ~failed
         found = jnp.isfinite(s_best)
 
         def finish(found, s_best, t_best, piece_best, endpoint, steps, complete, evals,

@@ -122,6 +122,26 @@ def test_preferred_chunk_keeps_temporaries_below_glibc_mmap_threshold():
             assert temp.temp_size_in_bytes * 2 > reused, (name, c, temp.temp_size_in_bytes)
 
 
+def test_certified_float64_chunk_program_temporaries_are_reused():
+    """Certified in float64 runs 32768 pairs per device (`_memory._PREFERRED_SMALLER`, set by
+    measured speed): the program `pj.intersect` runs on such a chunk (the input guard
+    included, with the package's compile options) keeps its XLA temporaries below the
+    size glibc's malloc hands back from call to call. Above it (34.0 MiB until 2026-12-25,
+    the compactions' iotas and the fallback's (8 P,) outputs) every call mapped them afresh,
+    and the call ran 1.3-1.45x slower (docs/speed.md, session 35); at 26.6 MiB a call
+    faults no page in."""
+    from phantom_jax import families
+
+    f64 = np.float64
+    c = _memory.preferred_chunk("certified", f64)
+    src = _api._Sources.build(*families.make_family("general", c, seed=0, dtype=f64), (c,))
+    args = _api._gather(jax.lax.stop_gradient(src), np.int32(0), chunk=c)
+    m = pj.CertifiedPhantom()
+    program = jax.jit(lambda *a: _api._guarded_chunk(m, *a), compiler_options=pj.compiler_options())
+    temp = program.lower(*args).compile().memory_analysis().temp_size_in_bytes
+    assert temp < 27 * 2**20, (c, temp / 2**20)
+
+
 def test_memory_error_only_when_nothing_fits():
     rays = pj.Rays(np.zeros((10**4, 1, 3), DT), np.ones((10**4, 1, 3), DT))
     p = np.asarray([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], DT)
