@@ -105,6 +105,11 @@ of MiB for every method."""
 # `pj.intersect(..., chunk_size=...)`, 2 host devices, alternating, general pairs: float32
 # 16384 -> 32768 1.35x on 65536 pairs, 32768 -> 65536 1.09x on 2^18; float64 8192 -> 16384
 # 1.44x on 65536, 16384 -> 32768 1.26x on 2^18, 32768 -> 65536 0.84x: 32768 kept).
+# Float64 certified's chunk program (the input guard included) at 32768 pairs per device
+# had grown to 34.0 MiB of temporaries by session 34, above glibc's 32 MiB cap, and faulted
+# them in on every call; 26.6 MiB since session 35 (masked compaction indices, the exact
+# fallback's answers in per-pair carries), 0 faults per call, 1.3-1.6x faster
+# (tests/test_memory.py checks it; docs/speed.md, session 35).
 _PREFERRED_SMALLER: dict[tuple[str, str], int] = {
     ("certified", "float64"): 1 << 15,
     ("cylinders", "float32"): 1 << 14,
