@@ -108,10 +108,12 @@ Pieces in doubt, the refinement and the fallback
 - A piece still in doubt whose depth bound is below the best hit is solved exactly: every
   such (pair, piece) is one lane of `Exact.batch_kernel` (isolation by Descartes' rule,
   Newton-bisection polishing; Exact's own batch schedule) on the piece's world control
-  points, gathered into blocks (`_schedule.map_live`), all in one pass; the block's padding
-  lanes get an empty ray interval, so Exact's box cull ends them at once (they repeated the
-  last pending piece's whole solve: 1.05x on 65536 "general" float32 pairs, same bits); the
-  nearest accepted crossing of each pair wins.
+  points, gathered into blocks (`_schedule.over_live_blocks`), all in one pass; the block's
+  padding lanes get an empty ray interval, so Exact's box cull ends them at once (they
+  repeated the last pending piece's whole solve: 1.05x on 65536 "general" float32 pairs,
+  same bits); the nearest accepted crossing of each pair wins, kept block by block in
+  per-pair arrays (no per-piece outputs: they put the float64 chunk program's temporaries
+  above what glibc's malloc reuses from call to call, `_memory._PREFERRED_SMALLER`).
 
 So every transversal hit is found either by the phantom iteration or by the exact solve of
 its piece: the answer agrees with `Exact` up to the phantom tolerance (5e-5 / 8 in t).
@@ -725,7 +727,7 @@ class CertifiedPhantom(AbstractMethod):
         piece_best, endpoint = state["piece_best"], state["endpoint"]
 
         # every pending (pair, piece) is one lane of Exact's own batch schedule, gathered
-        # into blocks (map_live): the cost follows the number of pending pieces. A lane's
+        # into blocks (over_live_blocks): the cost follows the number of pending pieces. A lane's
         # ray and world piece are built inside its block from the pair index (no n-fold
         # copies of the rays or world pieces of every pair)
         pend = self.fallback_pending(cert, state).reshape(-1)  # piece-major, as _to_lanes
