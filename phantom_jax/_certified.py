@@ -113,7 +113,7 @@ Pieces in doubt, the refinement and the fallback
   repeated the last pending piece's whole solve: 1.05x on 65536 "general" float32 pairs,
   same bits); the nearest accepted crossing of each pair wins, kept block by block in
   per-pair arrays (no per-piece outputs: they put the float64 chunk program's temporaries
-  above what glibc's malloc reuses from call to call, `_memory._PREFERRED_SMALLER`).
+  at the edge of what glibc's malloc reuses from call to call, `_memory._PREFERRED_SMALLER`).
 
 So every transversal hit is found either by the phantom iteration or by the exact solve of
 its piece: the answer agrees with `Exact` up to the phantom tolerance (5e-5 / 8 in t).
@@ -755,8 +755,9 @@ class CertifiedPhantom(AbstractMethod):
             return h.hit, h.s, h.t, h.iterations, h.result == RESULTS.successful
 
         # each block's answers go straight into per-pair carries (no (n P,) outputs: with
-        # them the float64 program's temporaries at 32768 pairs per device were 31 MiB, above
-        # what glibc's malloc reuses from call to call, `_memory._PREFERRED_SMALLER`). A
+        # them the float64 program's temporaries at 32768 pairs per device were 31.2 MiB,
+        # within 1 MiB of the 32 MiB above which glibc's malloc maps every block afresh,
+        # `_memory._PREFERRED_SMALLER`; 26.6 MiB without them). A
         # pair's pending pieces come in lane order, piece-major, so in increasing piece
         # order: a crossing replaces the pair's best only when strictly nearer than the best
         # of the blocks before, and within a block the nearest, on the lowest piece, wins

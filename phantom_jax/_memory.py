@@ -108,7 +108,7 @@ of MiB for every method."""
 # Float64 certified's chunk program (the input guard included) at 32768 pairs per device
 # had grown to 34.0 MiB of temporaries by session 34, above glibc's 32 MiB cap, and faulted
 # them in on every call; 26.6 MiB since session 35 (masked compaction indices, the exact
-# fallback's answers in per-pair carries), 0 faults per call, 1.3-1.6x faster
+# fallback's answers in per-pair carries), 0 faults per call, 1.2-1.6x faster
 # (tests/test_memory.py checks it; docs/speed.md, session 35).
 _PREFERRED_SMALLER: dict[tuple[str, str], int] = {
     ("certified", "float64"): 1 << 15,

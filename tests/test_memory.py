@@ -128,8 +128,8 @@ def test_certified_float64_chunk_program_temporaries_are_reused():
     included, with the package's compile options) keeps its XLA temporaries below the
     size glibc's malloc hands back from call to call. Above it (34.0 MiB until 2026-12-25,
     the compactions' iotas and the fallback's (8 P,) outputs) every call mapped them afresh,
-    and the call ran 1.3-1.45x slower (docs/speed.md, session 35); at 26.6 MiB a call
-    faults no page in."""
+    and the call ran 1.2-1.6x slower (docs/speed.md, session 35); at 26.6 MiB a call
+    faults no page in (at 31.2 MiB, 114 pages a call)."""
     from phantom_jax import families
 
     f64 = np.float64
