@@ -774,12 +774,12 @@ class CertifiedPhantom(AbstractMethod):
             piece = idx // n_pairs
             hk, sk, tk, k, ok = lax.optimization_barrier(solve(lax.optimization_barrier(idx)))
             s_lane = jnp.where(valid & hk, sk, jnp.inf)
+            at = _take_at(pair)
             s_new = s_fb.at[pair].min(s_lane, mode="drop")
-            near = jnp.take(s_new, pair, mode="clip")
-            wins = valid & hk & (s_lane == near) & (s_lane < jnp.take(s_fb, pair, mode="clip"))
+            wins = valid & hk & (s_lane == at(s_new)) & (s_lane < at(s_fb))
             low = jnp.full((n_pairs,), none).at[pair].min(jnp.where(wins, piece, none),
                                                           mode="drop")
-            pick = wins & (piece == jnp.take(low, pair, mode="clip"))
+            pick = wins & (piece == at(low))
             t_fb = t_fb.at[jnp.where(pick, pair, n_pairs)].set(tk, mode="drop")
             piece_fb = jnp.where(low < none, low, piece_fb)
             steps = steps.at[pair].add(k, mode="drop")
@@ -792,7 +792,6 @@ class CertifiedPhantom(AbstractMethod):
         t_best = jnp.where(better, (piece_fb.astype(dtype) + t_fb) / n, t_best).astype(dtype)
         piece_best = jnp.where(better, piece_fb, piece_best)
         endpoint = jnp.where(better, 2, endpoint)
-        steps = steps.astype(jnp.int32)
         complete = ~failed
         found = jnp.isfinite(s_best)
 
